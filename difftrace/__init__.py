@@ -1,0 +1,32 @@
+"""difftrace: a differentiable JAX ray tracer of the 1987 brightness equation."""
+
+from ._effects import Effects as Effects, effects as effects
+from ._examples import EXAMPLE_SCENES as EXAMPLE_SCENES, example_scene as example_scene
+from ._gbuffer import GBuffer as GBuffer, trace as trace
+from ._image import (
+    ImageError as ImageError,
+    read_image as read_image,
+    srgb_decode as srgb_decode,
+    srgb_encode as srgb_encode,
+    write_image as write_image,
+)
+from ._render import render as render, shade as shade, shade_samples as shade_samples
+from ._scene import (
+    Camera as Camera,
+    DirectionalLight as DirectionalLight,
+    Material as Material,
+    Plane as Plane,
+    PointLight as PointLight,
+    Scene as Scene,
+    Sphere as Sphere,
+)
+from ._scene_file import (
+    load_scene as load_scene,
+    save_scene as save_scene,
+    scene_from_dict as scene_from_dict,
+    scene_to_dict as scene_to_dict,
+)
+from ._shading import brightness as brightness
+from ._validate import SceneError as SceneError, check_scene as check_scene
+
+__version__ = "0.1.0"

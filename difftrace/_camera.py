@@ -1,0 +1,56 @@
+"""Primary rays and box-filter sub-pixel positions.
+
+Image coordinates are continuous pixel units: ``u`` runs along a row (column index),
+``v`` down the image (row index); pixel (i, j) covers ``[j, j+1) x [i, i+1)`` and its
+centre is ``(j + 0.5, i + 0.5)``. An n x n box filter samples the pixel at the centres of
+an n x n grid of equal cells and averages them with equal weights.
+"""
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._safe import safe_normalise
+from ._scene import Camera
+
+
+def subpixel_offsets(n: int, dtype) -> tuple[Float[Array, " m"], Float[Array, " m"]]:
+    """Offsets ``(du, dv)`` in [0, 1) of the n x n box-filter samples, row-major."""
+    cells = (jnp.arange(n, dtype=dtype) + 0.5) / n
+    dv, du = jnp.meshgrid(cells, cells, indexing="ij")
+    return du.reshape(-1), dv.reshape(-1)
+
+
+def pixel_grid(height: int, width: int, n: int, dtype) -> tuple[Float[Array, " m"], Float[Array, " m"]]:
+    """Image coordinates of every n x n sample, pixel-major (a pixel's samples adjacent)."""
+    du, dv = subpixel_offsets(n, dtype)
+    rows = jnp.arange(height, dtype=dtype)
+    cols = jnp.arange(width, dtype=dtype)
+    u = cols[None, :, None] + du[None, None, :]
+    v = rows[:, None, None] + dv[None, None, :]
+    u, v = jnp.broadcast_arrays(u, v)
+    return u.reshape(-1), v.reshape(-1)
+
+
+def corner_grid(height: int, width: int, dtype) -> tuple[Float[Array, " m"], Float[Array, " m"]]:
+    """Image coordinates of the (height+1) x (width+1) pixel corners, row-major."""
+    v, u = jnp.meshgrid(
+        jnp.arange(height + 1, dtype=dtype), jnp.arange(width + 1, dtype=dtype), indexing="ij"
+    )
+    return u.reshape(-1), v.reshape(-1)
+
+
+def primary_rays(
+    camera: Camera, u: Float[Array, " m"], v: Float[Array, " m"]
+) -> tuple[Float[Array, "3 m"], Float[Array, "3 m"]]:
+    """Origins and unit directions of the rays through image coordinates ``(u, v)``."""
+    forward, _ = safe_normalise(camera.look_at - camera.eye)
+    right, _ = safe_normalise(jnp.cross(forward, camera.up))
+    up = jnp.cross(right, forward)
+    tan_half = jnp.tan(jnp.deg2rad(camera.fov) / 2)
+    aspect = camera.width / camera.height
+    x = (2 * u / camera.width - 1) * tan_half * aspect
+    y = (1 - 2 * v / camera.height) * tan_half
+    d = forward[:, None] + x[None, :] * right[:, None] + y[None, :] * up[:, None]
+    d, _ = safe_normalise(d)
+    o = jnp.broadcast_to(camera.eye[:, None], d.shape)
+    return o, d

@@ -1,0 +1,157 @@
+"""Which effects a scene calls for, and why.
+
+The decision is static: it chooses which work the compiled program contains. It is made
+from the scene's structure and, where the numbers are concrete (not traced under `jit`),
+from their values. Every rule is exact: an effect is pruned only where it cannot change
+the image, so pruning changes the image by float rounding at most.
+"""
+
+import dataclasses
+
+import jax
+import numpy as np
+
+from ._scene import Plane, PointLight, Scene, Sphere
+
+__all__ = ["Effects", "effects"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Effects:
+    """The effects compiled into a render (hashable: usable as a static argument).
+
+    - `shadows`: one flag per light, in `scene.lights` order: trace shadow rays to it.
+    - `specular`: evaluate the specular term.
+    - `ambient`: add the ambient term.
+    - `channels`: 3, or 1 where every colour in the scene is grey (computed once, copied).
+    - `reasons`: why each choice was made, in words (not part of equality).
+    """
+
+    shadows: tuple[bool, ...]
+    specular: bool
+    ambient: bool
+    channels: int
+    reasons: tuple[str, ...] = dataclasses.field(default=(), compare=False)
+
+    def __post_init__(self):
+        if self.channels not in (1, 3):
+            raise ValueError(f"Effects.channels must be 1 or 3, got {self.channels}")
+
+    def __str__(self) -> str:
+        return "\n".join(self.reasons)
+
+
+def _concrete(*xs) -> bool:
+    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(xs))
+
+
+def _side_of_light(plane: Plane, light) -> float:
+    """Signed side of `plane` on which `light` lies (0: in the plane)."""
+    n = np.asarray(plane.normal, np.float64)
+    n = n / np.linalg.norm(n)
+    if isinstance(light, PointLight):
+        return float(np.dot(np.asarray(light.position, np.float64) - np.asarray(plane.point), n))
+    return float(-np.dot(np.asarray(light.direction, np.float64), n))
+
+
+def _cannot_occlude(occluder, receiver, light) -> bool:
+    """True where `occluder` provably never stands between `receiver` and `light`."""
+    if isinstance(occluder, Plane) and isinstance(receiver, Sphere):
+        if not _concrete(occluder, receiver, light):
+            return False
+        side = _side_of_light(occluder, light)
+        n = np.asarray(occluder.normal, np.float64)
+        n = n / np.linalg.norm(n)
+        centre = float(np.dot(np.asarray(receiver.center, np.float64) - np.asarray(occluder.point), n))
+        r = float(receiver.radius)
+        # The whole sphere lies on the light's side: every segment from it to the light
+        # stays on that side of the plane.
+        return (side > 0 and centre >= r) or (side < 0 and -centre >= r)
+    return False
+
+
+def _shadow_reason(scene: Scene, k: int) -> tuple[bool, str]:
+    light = scene.lights[k]
+    objs = scene.objects
+    if len(objs) < 2:
+        return False, "one convex object or none cannot shadow itself"
+    for i, receiver in enumerate(objs):
+        for j, occluder in enumerate(objs):
+            if i != j and not _cannot_occlude(occluder, receiver, light):
+                return True, f"objects[{j}] ({occluder.kind}) may shadow objects[{i}] ({receiver.kind})"
+    return False, "no object can stand between another and this light"
+
+
+def _is_grey(x) -> bool:
+    x = np.asarray(x)
+    return bool(np.all(x[..., 0] == x[..., 1]) and np.all(x[..., 1] == x[..., 2]))
+
+
+def effects(
+    scene: Scene,
+    *,
+    shadows: bool | tuple[bool, ...] | None = None,
+    specular: bool | None = None,
+    ambient: bool | None = None,
+    channels: int | None = None,
+) -> Effects:
+    """Decide which effects `scene` calls for; a keyword given forces that choice.
+
+    `print(difftrace.effects(scene))` explains each decision. Forcing an effect on is
+    always exact; forcing one off that the scene needs changes the image (on purpose).
+    """
+    reasons = []
+    n_lights = len(scene.lights)
+    if shadows is None:
+        flags = []
+        for k in range(n_lights):
+            on, why = _shadow_reason(scene, k)
+            flags.append(on)
+            reasons.append(f"shadows[{k}]: {'on' if on else 'off'}: {why}")
+        shadow_flags = tuple(flags)
+    else:
+        shadow_flags = (bool(shadows),) * n_lights if isinstance(shadows, bool) else tuple(shadows)
+        if len(shadow_flags) != n_lights:
+            raise ValueError(f"shadows needs {n_lights} flags (one per light), got {len(shadow_flags)}")
+        reasons.append(f"shadows: {shadow_flags}: forced")
+
+    css = [o.material.cs for o in scene.objects]
+    if specular is None:
+        if n_lights == 0 or not scene.objects:
+            specular, why = False, "no lights or no objects"
+        elif not _concrete(css):
+            specular, why = True, "cs is traced, so it may be > 0"
+        else:
+            specular = any(float(c) != 0 for c in css)
+            why = "some material has cs != 0" if specular else "every material has cs = 0"
+        reasons.append(f"specular: {'on' if specular else 'off'}: {why}")
+    else:
+        reasons.append(f"specular: {'on' if specular else 'off'}: forced")
+
+    if ambient is None:
+        if not scene.objects:
+            ambient, why = False, "no objects"
+        elif not _concrete(scene.ambient):
+            ambient, why = True, "ambient is traced"
+        else:
+            ambient = bool(np.any(np.asarray(scene.ambient) != 0))
+            why = "A != 0" if ambient else "A = 0"
+        reasons.append(f"ambient: {'on' if ambient else 'off'}: {why}")
+    else:
+        reasons.append(f"ambient: {'on' if ambient else 'off'}: forced")
+
+    if channels is None:
+        colours = [scene.ambient, scene.background]
+        colours += [o.material.ci for o in scene.objects]
+        colours += [light.intensity for light in scene.lights]
+        if not _concrete(colours):
+            channels, why = 3, "colours are traced"
+        elif all(_is_grey(c) for c in colours):
+            channels, why = 1, "every colour in the scene is grey"
+        else:
+            channels, why = 3, "some colour is not grey"
+        reasons.append(f"channels: {channels}: {why}")
+    else:
+        reasons.append(f"channels: {channels}: forced")
+
+    return Effects(shadow_flags, bool(specular), bool(ambient), int(channels), tuple(reasons))

@@ -1,0 +1,147 @@
+"""Reading and writing images through imageio, with exact sRGB encode/decode.
+
+Rendered values are linear brightness. 8- and 16-bit PNGs store sRGB-encoded values
+(IEC 61966-2-1, the piecewise curve: linear below 0.0031308, a 1/2.4 power above; not a
+plain gamma of 2.2), clipped to [0, 1]. TIFF (float32) and .npy keep exact linear values,
+unclipped.
+
+imageio (with tifffile) writes 8-bit PNGs and TIFFs. 16-bit RGB PNGs go through pypng,
+for reading and writing: Pillow, behind imageio's PNG plugin, has no 16-bit RGB mode and
+silently truncates such files to 8 bits when reading them.
+"""
+
+import os
+import tempfile
+
+import imageio.v3 as iio
+import numpy as np
+import png
+
+__all__ = ["srgb_encode", "srgb_decode", "write_image", "read_image", "ImageError"]
+
+
+class ImageError(ValueError):
+    """An image that cannot be read, or one of the wrong shape or content."""
+
+
+def srgb_encode(linear):
+    """Linear [0, 1] to sRGB-encoded [0, 1] (values outside are clipped first)."""
+    x = np.clip(np.asarray(linear, np.float64), 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+
+
+def srgb_decode(encoded):
+    """sRGB-encoded [0, 1] to linear [0, 1]; the exact inverse of `srgb_encode`."""
+    y = np.asarray(encoded, np.float64)
+    return np.where(y <= 0.04045, y / 12.92, np.power((y + 0.055) / 1.055, 2.4))
+
+
+def _kind(path: str) -> str:
+    ext = os.path.splitext(path)[1].lower()
+    if ext == ".png":
+        return "png"
+    if ext in (".tif", ".tiff"):
+        return "tiff"
+    if ext == ".npy":
+        return "npy"
+    raise ImageError(f"image path {path!r}: unknown extension {ext!r} (use .png, .tif, .tiff or .npy)")
+
+
+def write_image(path: str, image, *, bits: int = 8) -> None:
+    """Write a linear ``(height, width, 3)`` image to `path`, chosen by extension.
+
+    `.png`: sRGB-encoded, `bits` 8 or 16. `.tif`/`.tiff`: float32 linear. `.npy`: the
+    array as given (linear). The file appears whole or not at all (written to a temporary
+    file beside it, then renamed), so a failed run never leaves half an image.
+    """
+    kind = _kind(path)
+    img = np.asarray(image)
+    if img.ndim != 3 or img.shape[-1] != 3:
+        raise ImageError(f"image must have shape (height, width, 3), got {img.shape}")
+    if not np.all(np.isfinite(img)):
+        raise ImageError("image has NaN or inf values; refusing to write it")
+    if kind == "png":
+        if bits not in (8, 16):
+            raise ImageError(f"bits must be 8 or 16, got {bits}")
+        top = 2**bits - 1
+        data = np.round(srgb_encode(img) * top).astype(np.uint8 if bits == 8 else np.uint16)
+    elif kind == "tiff":
+        data = img.astype(np.float32)
+    else:
+        data = img
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=folder, suffix=os.path.splitext(path)[1])
+    os.close(fd)
+    try:
+        if kind == "npy":
+            np.save(tmp, data)
+        elif kind == "png" and bits == 16:
+            h, w, _ = data.shape
+            with open(tmp, "wb") as f:
+                png.Writer(w, h, greyscale=False, bitdepth=16).write_array(f, data.reshape(-1))
+        else:
+            iio.imwrite(tmp, data, extension=os.path.splitext(path)[1].lower())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def _read_png(path: str) -> np.ndarray:
+    w, h, rows, info = png.Reader(filename=path).asDirect()
+    dtype = np.uint16 if info["bitdepth"] > 8 else np.uint8
+    data = np.vstack([np.asarray(r, dtype) for r in rows]).reshape(h, w, info["planes"])
+    if info["bitdepth"] not in (8, 16):  # 1, 2, 4-bit greys: scale to 8 bits
+        data = (data.astype(np.uint32) * 255 // (2 ** info["bitdepth"] - 1)).astype(np.uint8)
+    return data
+
+
+def read_image(path: str) -> tuple[np.ndarray, np.ndarray]:
+    """Read `path` as a linear float64 ``(height, width, 3)`` image.
+
+    Returns ``(linear, clipped)``: `clipped` is True where a PNG channel sat at its
+    maximum code (255 or 65535), i.e. the true value may have been higher (censored).
+    PNGs are sRGB-decoded; TIFF and .npy are taken as linear. Grey images are
+    broadcast to three channels; an alpha channel is dropped.
+    """
+    kind = _kind(path)
+    if not os.path.exists(path):
+        raise ImageError(f"image {path!r} does not exist")
+    try:
+        if kind == "npy":
+            data = np.load(path)
+        elif kind == "png":
+            data = _read_png(path)
+        else:
+            data = iio.imread(path)
+    except Exception as e:  # imageio raises many types; the message is what matters
+        raise ImageError(f"image {path!r} could not be read: {e}") from None
+    data = np.asarray(data)
+    if data.ndim == 2:
+        data = data[..., None]
+    if data.ndim != 3:
+        raise ImageError(f"image {path!r} must be 2-D with channels, got shape {data.shape}")
+    if data.shape[-1] == 4:
+        data = data[..., :3]
+    if data.shape[-1] == 1:
+        data = np.repeat(data, 3, axis=-1)
+    if data.shape[-1] != 3:
+        raise ImageError(f"image {path!r} must have 1, 3 or 4 channels, got {data.shape[-1]}")
+    if kind == "png":
+        if data.dtype == np.uint8:
+            top = 255
+        elif data.dtype == np.uint16:
+            top = 65535
+        else:
+            raise ImageError(f"image {path!r}: unsupported PNG dtype {data.dtype}")
+        clipped = data == top
+        return srgb_decode(data.astype(np.float64) / top), clipped
+    linear = data.astype(np.float64)
+    if not np.all(np.isfinite(linear)):
+        bad = np.argwhere(~np.isfinite(linear))[0]
+        raise ImageError(
+            f"image {path!r} has a non-finite value at pixel (row {bad[0]}, column {bad[1]}): "
+            f"{linear[tuple(bad)]}"
+        )
+    return linear, np.zeros(linear.shape, bool)

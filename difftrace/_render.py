@@ -1,0 +1,92 @@
+"""`render(scene) = box_filter(shade(trace(scene)))`: the geometry pass, then shading."""
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._effects import Effects
+from ._filter import box_filter
+from ._gbuffer import GBuffer, trace
+from ._scene import Scene
+from ._shading import brightness
+from ._validate import check_scene, is_concrete
+
+__all__ = ["render", "shade", "shade_samples"]
+
+
+def shade_samples(gbuffer: GBuffer, scene: Scene) -> Float[Array, "c n"]:
+    """Linear brightness of every sample of `gbuffer` (before the box filter).
+
+    Reads only the scene's materials, light intensities, ambient light and background;
+    the geometry comes from the G-buffer. ``c`` is `gbuffer.effects.channels`.
+    """
+    fx = gbuffer.effects
+    c = fx.channels
+    dtype = gbuffer.position.dtype
+    mats = [o.material for o in scene.objects]
+    ci_tab = jnp.stack([m.ci for m in mats] + [jnp.zeros(3, dtype)], axis=-1)[:c]
+    cs_tab = jnp.stack([m.cs for m in mats] + [jnp.zeros((), dtype)])
+    es_tab = jnp.stack([m.es for m in mats] + [jnp.ones((), dtype)])
+    ids = gbuffer.object_id
+    k = len(scene.lights)
+    intensity = (
+        jnp.stack([light.intensity for light in scene.lights], axis=-1)[:c] if k else jnp.zeros((c, 0), dtype)
+    )
+    values = brightness(
+        ci_tab[:, ids],
+        cs_tab[ids],
+        es_tab[ids],
+        scene.ambient[:c] if fx.ambient else None,
+        intensity,
+        gbuffer.ndotl,
+        gbuffer.rdote if fx.specular else None,
+    )
+    return jnp.where(gbuffer.hit[None], values, scene.background[:c, None])
+
+
+@eqx.filter_jit
+def shade(gbuffer: GBuffer, scene: Scene) -> Float[Array, "height width 3"]:
+    """The shading pass: the brightness equation on a kept G-buffer, box-filtered.
+
+    Differentiable w.r.t. every material, light intensity, the ambient light and the
+    background. Returns linear brightness, shape ``(height, width, 3)``.
+    """
+    values = shade_samples(gbuffer, scene)
+    img = box_filter(
+        values,
+        height=gbuffer.height,
+        width=gbuffer.width,
+        samples=gbuffer.samples,
+        adaptive=gbuffer.adaptive,
+        edge_pixels=gbuffer.edge_pixels,
+    )
+    img = jnp.broadcast_to(img, (3,) + img.shape[1:])
+    return jnp.moveaxis(img, 0, -1)
+
+
+def render(
+    scene: Scene,
+    *,
+    samples: int = 1,
+    adaptive: bool = False,
+    effects: Effects | None = None,
+    capacity: int | None = None,
+) -> Float[Array, "height width 3"]:
+    """Render `scene` to a ``(height, width, 3)`` image of linear brightness.
+
+    - `samples`: n for an n x n box filter per pixel (1: one ray through each centre).
+    - `adaptive`: n x n samples only on pixels where the object or shadow state changes.
+    - `effects`: which effects to compile (default: `difftrace.effects(scene)`, which
+      keeps only what the scene calls for; pass `effects(scene, shadows=True, ...)` to
+      force).
+    - `capacity`: see `difftrace.trace`.
+
+    Works under `jax.jit`, `jax.grad`, `jax.jacfwd` and `jax.vmap` (w.r.t. materials,
+    intensities, ambient, background and, through the smooth part, light positions;
+    visibility edges are not differentiated). Concrete scenes are checked first and a
+    bad value raises `difftrace.SceneError` naming the field.
+    """
+    if is_concrete(scene):
+        check_scene(scene)
+    gb = trace(scene, samples=samples, adaptive=adaptive, effects=effects, capacity=capacity)
+    return shade(gb, scene)

@@ -1,0 +1,261 @@
+"""The scene: camera, objects with materials, lights, ambient light, background.
+
+Every number is an array leaf of the pytree (differentiable, never recompiles); counts,
+image size and object kinds are structure (a different value compiles a new program).
+Directions and positions are world-space; colours and intensities are linear RGB.
+"""
+
+import abc
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+__all__ = [
+    "Material",
+    "AbstractObject",
+    "Sphere",
+    "Plane",
+    "AbstractLight",
+    "PointLight",
+    "DirectionalLight",
+    "Camera",
+    "Scene",
+]
+
+
+def _float(x: ArrayLike) -> Array:
+    """An inexact array: keeps a float dtype given, else the default float dtype."""
+    x = jnp.asarray(x)
+    if not jnp.issubdtype(x.dtype, jnp.inexact) or getattr(x, "weak_type", False):
+        x = x.astype(jnp.result_type(float))
+    return x
+
+
+def _scalar(x: ArrayLike) -> Float[Array, ""]:
+    x = _float(x)
+    if x.shape != ():
+        raise ValueError(f"expected a scalar, got shape {x.shape}")
+    return x
+
+
+def _vec3(x: ArrayLike) -> Float[Array, "3"]:
+    x = _float(x)
+    if x.shape != (3,):
+        raise ValueError(f"expected 3 components, got shape {x.shape}")
+    return x
+
+
+def _rgb(x: ArrayLike) -> Float[Array, "3"]:
+    """An RGB triple; a scalar means grey (the same value in every channel)."""
+    x = _float(x)
+    if x.shape == ():
+        x = jnp.broadcast_to(x, (3,))
+    if x.shape != (3,):
+        raise ValueError(f"expected an RGB triple or a scalar, got shape {x.shape}")
+    return x
+
+
+class Material(eqx.Module):
+    """The surface coefficients of the brightness equation.
+
+    - `ci`: coefficient of incident (diffuse) reflection, RGB, each in [0, 1].
+    - `cs`: coefficient of specular reflection, a scalar in [0, 1].
+    - `es`: specular exponent, > 0 (the seed suggests 8 to 50).
+    """
+
+    ci: Float[Array, "3"] = eqx.field(converter=_rgb)
+    cs: Float[Array, ""] = eqx.field(converter=_scalar)
+    es: Float[Array, ""] = eqx.field(converter=_scalar)
+
+    def __init__(self, ci: ArrayLike = 0.8, cs: ArrayLike = 0.0, es: ArrayLike = 16.0):
+        self.ci = ci
+        self.cs = cs
+        self.es = es
+
+
+class AbstractObject(eqx.Module):
+    """A surface with a material. Concrete kinds: `Sphere`, `Plane` (final)."""
+
+    material: eqx.AbstractVar[Material]
+
+    @property
+    @abc.abstractmethod
+    def kind(self) -> str:
+        """The object's type name in scene files."""
+
+
+class Sphere(AbstractObject):
+    """A sphere of `radius` around `center`."""
+
+    center: Float[Array, "3"] = eqx.field(converter=_vec3)
+    radius: Float[Array, ""] = eqx.field(converter=_scalar)
+    material: Material
+
+    def __init__(self, center: ArrayLike, radius: ArrayLike, material: Material | None = None):
+        self.center = center
+        self.radius = radius
+        self.material = Material() if material is None else material
+
+    @property
+    def kind(self) -> str:
+        return "sphere"
+
+
+class Plane(AbstractObject):
+    """The infinite plane through `point` with normal `normal` (any length but 0).
+
+    Planes are two-sided: the shading normal is turned towards the eye.
+    """
+
+    point: Float[Array, "3"] = eqx.field(converter=_vec3)
+    normal: Float[Array, "3"] = eqx.field(converter=_vec3)
+    material: Material
+
+    def __init__(self, point: ArrayLike, normal: ArrayLike, material: Material | None = None):
+        self.point = point
+        self.normal = normal
+        self.material = Material() if material is None else material
+
+    @property
+    def kind(self) -> str:
+        return "plane"
+
+
+class AbstractLight(eqx.Module):
+    """A light source with an RGB `intensity`. Concrete: `PointLight`, `DirectionalLight`."""
+
+    intensity: eqx.AbstractVar[Float[Array, "3"]]
+
+    @property
+    @abc.abstractmethod
+    def kind(self) -> str:
+        """The light's type name in scene files."""
+
+
+class PointLight(AbstractLight):
+    """A point light at `position` with RGB `intensity` (no distance falloff: the seed has none)."""
+
+    position: Float[Array, "3"] = eqx.field(converter=_vec3)
+    intensity: Float[Array, "3"] = eqx.field(converter=_rgb)
+
+    def __init__(self, position: ArrayLike, intensity: ArrayLike = 1.0):
+        self.position = position
+        self.intensity = intensity
+
+    @property
+    def kind(self) -> str:
+        return "point"
+
+
+class DirectionalLight(AbstractLight):
+    """A light at infinity. `direction` is the way the light *travels* (from the light
+    into the scene, e.g. ``(0, -1, 0)`` for light falling straight down), as in Mitsuba;
+    the unit vector towards the light is ``L = -direction / |direction|``.
+    """
+
+    direction: Float[Array, "3"] = eqx.field(converter=_vec3)
+    intensity: Float[Array, "3"] = eqx.field(converter=_rgb)
+
+    def __init__(self, direction: ArrayLike, intensity: ArrayLike = 1.0):
+        self.direction = direction
+        self.intensity = intensity
+
+    @property
+    def kind(self) -> str:
+        return "directional"
+
+
+class Camera(eqx.Module):
+    """A pinhole camera at `eye` looking at `look_at`, `up` giving the image's up side.
+
+    `fov` is the vertical field of view in degrees; `width` and `height` are the image size
+    in pixels (static: a new size compiles a new program). Pixel (row 0, column 0) is the
+    top-left corner of the image.
+    """
+
+    eye: Float[Array, "3"] = eqx.field(converter=_vec3)
+    look_at: Float[Array, "3"] = eqx.field(converter=_vec3)
+    up: Float[Array, "3"] = eqx.field(converter=_vec3)
+    fov: Float[Array, ""] = eqx.field(converter=_scalar)
+    width: int = eqx.field(static=True)
+    height: int = eqx.field(static=True)
+
+    def __init__(
+        self,
+        eye: ArrayLike = (0.0, 0.0, -5.0),
+        look_at: ArrayLike = (0.0, 0.0, 0.0),
+        up: ArrayLike = (0.0, 1.0, 0.0),
+        fov: ArrayLike = 40.0,
+        width: int = 64,
+        height: int = 64,
+    ):
+        self.eye = eye
+        self.look_at = look_at
+        self.up = up
+        self.fov = fov
+        self.width = int(width)
+        self.height = int(height)
+
+
+class Scene(eqx.Module):
+    """Everything `difftrace.render` needs.
+
+    - `camera`: a `Camera`.
+    - `objects`: a tuple of `Sphere` and `Plane`; an object's id is its index here.
+    - `lights`: a tuple of `PointLight` and `DirectionalLight`.
+    - `ambient`: the ambient light A (RGB, or a scalar for grey). Never shadowed.
+    - `background`: the value of pixels whose ray hits nothing (linear RGB).
+    """
+
+    camera: Camera
+    objects: tuple[AbstractObject, ...]
+    lights: tuple[AbstractLight, ...]
+    ambient: Float[Array, "3"] = eqx.field(converter=_rgb)
+    background: Float[Array, "3"] = eqx.field(converter=_rgb)
+
+    def __init__(
+        self,
+        camera: Camera,
+        objects=(),
+        lights=(),
+        ambient: ArrayLike = 0.0,
+        background: ArrayLike = 0.0,
+    ):
+        self.camera = camera
+        self.objects = tuple(objects)
+        self.lights = tuple(lights)
+        self.ambient = ambient
+        self.background = background
+        for i, o in enumerate(self.objects):
+            if not isinstance(o, AbstractObject):
+                raise TypeError(f"objects[{i}] must be a Sphere or a Plane, got {type(o).__name__}")
+        for i, light in enumerate(self.lights):
+            if not isinstance(light, AbstractLight):
+                raise TypeError(
+                    f"lights[{i}] must be a PointLight or a DirectionalLight, got {type(light).__name__}"
+                )
+
+    @property
+    def dtype(self):
+        """The floating dtype of the scene's numbers (that of the camera's eye)."""
+        return self.camera.eye.dtype
+
+    def astype(self, dtype) -> "Scene":
+        """This scene with every floating leaf cast to `dtype` (float32 or float64)."""
+
+        def cast(x):
+            if eqx.is_inexact_array(x):
+                return x.astype(dtype)
+            return x
+
+        return jax.tree.map(cast, self)
+
+    def with_materials(self, materials) -> "Scene":
+        """This scene with `materials` (one `Material` per object, in order)."""
+        materials = tuple(materials)
+        if len(materials) != len(self.objects):
+            raise ValueError(f"with_materials needs {len(self.objects)} materials, got {len(materials)}")
+        objects = tuple(eqx.tree_at(lambda o: o.material, o, m) for o, m in zip(self.objects, materials))
+        return eqx.tree_at(lambda s: s.objects, self, objects)

@@ -1,0 +1,229 @@
+"""The JSON scene format: `load_scene`, `save_scene`, and the dict forms behind them.
+
+The format is documented in ``docs/scene_format.md``. Loading checks every field and
+raises `SceneError` naming the field path and the bad value; saving writes floats in
+their shortest exact form, so ``load_scene(save_scene(scene))`` gives the same numbers.
+"""
+
+import json
+import math
+import os
+import tempfile
+
+import jax.numpy as jnp
+import numpy as np
+
+from ._scene import Camera, DirectionalLight, Material, Plane, PointLight, Scene, Sphere
+from ._validate import SceneError, check_scene
+
+__all__ = ["load_scene", "save_scene", "scene_from_dict", "scene_to_dict"]
+
+FORMAT_VERSION = 1
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _number(d: dict, key: str, path: str, *, default=None):
+    if key not in d:
+        if default is not None:
+            return default
+        raise SceneError(f"{path}.{key}: missing key")
+    x = d[key]
+    if not _is_number(x):
+        raise SceneError(f"{path}.{key} must be a number, got {x!r}")
+    if not math.isfinite(x):
+        raise SceneError(f"{path}.{key} must be finite, got {x!r}")
+    return float(x)
+
+
+def _integer(d: dict, key: str, path: str) -> int:
+    if key not in d:
+        raise SceneError(f"{path}.{key}: missing key")
+    x = d[key]
+    if isinstance(x, bool) or not (isinstance(x, int) or (isinstance(x, float) and x.is_integer())):
+        raise SceneError(f"{path}.{key} must be an integer, got {x!r}")
+    return int(x)
+
+
+def _triple(d: dict, key: str, path: str, *, grey_ok: bool = False, default=None):
+    if key not in d:
+        if default is not None:
+            return default
+        raise SceneError(f"{path}.{key}: missing key")
+    x = d[key]
+    if grey_ok and _is_number(x):
+        x = [x, x, x]
+    what = "a list of 3 numbers" + (" or a number" if grey_ok else "")
+    if not isinstance(x, list):
+        raise SceneError(f"{path}.{key} must be {what}, got {x!r}")
+    if len(x) != 3:
+        raise SceneError(f"{path}.{key} must have 3 numbers, got {len(x)}: {x!r}")
+    for c in x:
+        if not _is_number(c):
+            raise SceneError(f"{path}.{key} must be {what}, got {x!r}")
+        if not math.isfinite(c):
+            raise SceneError(f"{path}.{key} must be finite, got {x!r}")
+    return [float(c) for c in x]
+
+
+def _mapping(x, path: str, allowed: set[str]) -> dict:
+    if not isinstance(x, dict):
+        raise SceneError(f"{path} must be an object ({{...}}), got {x!r}")
+    unknown = sorted(set(x) - allowed)
+    if unknown:
+        raise SceneError(f"{path}: unknown key {unknown[0]!r} (allowed: {', '.join(sorted(allowed))})")
+    return x
+
+
+def _list(d: dict, key: str, path: str) -> list:
+    x = d.get(key, [])
+    if not isinstance(x, list):
+        raise SceneError(f"{path}{key} must be a list, got {x!r}")
+    return x
+
+
+def scene_from_dict(d, *, dtype=None) -> Scene:
+    """Build and check a `Scene` from the JSON structure (see ``docs/scene_format.md``)."""
+    d = _mapping(d, "scene", {"format", "camera", "objects", "lights", "ambient", "background"})
+    if "format" in d and d["format"] != FORMAT_VERSION:
+        raise SceneError(f"format must be {FORMAT_VERSION}, got {d['format']!r}")
+    dtype = jnp.result_type(float) if dtype is None else dtype
+
+    def arr(x):
+        return jnp.asarray(np.asarray(x, np.float64), dtype)
+
+    if "camera" not in d:
+        raise SceneError("camera: missing key")
+    c = _mapping(d["camera"], "camera", {"eye", "look_at", "up", "fov", "width", "height"})
+    camera = Camera(
+        eye=arr(_triple(c, "eye", "camera")),
+        look_at=arr(_triple(c, "look_at", "camera")),
+        up=arr(_triple(c, "up", "camera", default=[0.0, 1.0, 0.0])),
+        fov=arr(_number(c, "fov", "camera")),
+        width=_integer(c, "width", "camera"),
+        height=_integer(c, "height", "camera"),
+    )
+    objects = []
+    for i, o in enumerate(_list(d, "objects", "")):
+        p = f"objects[{i}]"
+        if not isinstance(o, dict):
+            raise SceneError(f"{p} must be an object ({{...}}), got {o!r}")
+        kind = o.get("type")
+        if kind not in ("sphere", "plane"):
+            raise SceneError(f"{p}.type must be 'sphere' or 'plane', got {kind!r}")
+        keys = {"type", "material"} | ({"center", "radius"} if kind == "sphere" else {"point", "normal"})
+        _mapping(o, p, keys)
+        if "material" not in o:
+            raise SceneError(f"{p}.material: missing key")
+        m = _mapping(o["material"], f"{p}.material", {"ci", "cs", "es"})
+        mp = f"{p}.material"
+        material = Material(
+            ci=arr(_triple(m, "ci", mp, grey_ok=True)),
+            cs=arr(_number(m, "cs", mp)),
+            es=arr(_number(m, "es", mp)),
+        )
+        if kind == "sphere":
+            objects.append(Sphere(arr(_triple(o, "center", p)), arr(_number(o, "radius", p)), material))
+        else:
+            objects.append(Plane(arr(_triple(o, "point", p)), arr(_triple(o, "normal", p)), material))
+    lights = []
+    for k, light in enumerate(_list(d, "lights", "")):
+        p = f"lights[{k}]"
+        if not isinstance(light, dict):
+            raise SceneError(f"{p} must be an object ({{...}}), got {light!r}")
+        kind = light.get("type")
+        if kind not in ("point", "directional"):
+            raise SceneError(f"{p}.type must be 'point' or 'directional', got {kind!r}")
+        where = "position" if kind == "point" else "direction"
+        _mapping(light, p, {"type", "intensity", where})
+        intensity = arr(_triple(light, "intensity", p, grey_ok=True))
+        vec = arr(_triple(light, where, p))
+        lights.append(PointLight(vec, intensity) if kind == "point" else DirectionalLight(vec, intensity))
+    scene = Scene(
+        camera,
+        objects,
+        lights,
+        ambient=arr(_triple(d, "ambient", "scene", grey_ok=True, default=[0.0] * 3)),
+        background=arr(_triple(d, "background", "scene", grey_ok=True, default=[0.0] * 3)),
+    )
+    return check_scene(scene)
+
+
+def _vals(x) -> list[float]:
+    return [float(v) for v in np.asarray(x).reshape(-1)]
+
+
+def scene_to_dict(scene: Scene) -> dict:
+    """The JSON structure of `scene` (floats kept exactly)."""
+    c = scene.camera
+    out = {
+        "format": FORMAT_VERSION,
+        "camera": {
+            "eye": _vals(c.eye),
+            "look_at": _vals(c.look_at),
+            "up": _vals(c.up),
+            "fov": float(c.fov),
+            "width": c.width,
+            "height": c.height,
+        },
+        "ambient": _vals(scene.ambient),
+        "background": _vals(scene.background),
+        "objects": [],
+        "lights": [],
+    }
+    for o in scene.objects:
+        m = {"ci": _vals(o.material.ci), "cs": float(o.material.cs), "es": float(o.material.es)}
+        if isinstance(o, Sphere):
+            out["objects"].append(
+                {"type": "sphere", "center": _vals(o.center), "radius": float(o.radius), "material": m}
+            )
+        else:
+            out["objects"].append(
+                {"type": "plane", "point": _vals(o.point), "normal": _vals(o.normal), "material": m}
+            )
+    for light in scene.lights:
+        if isinstance(light, PointLight):
+            out["lights"].append(
+                {"type": "point", "position": _vals(light.position), "intensity": _vals(light.intensity)}
+            )
+        else:
+            out["lights"].append(
+                {
+                    "type": "directional",
+                    "direction": _vals(light.direction),
+                    "intensity": _vals(light.intensity),
+                }
+            )
+    return out
+
+
+def load_scene(path, *, dtype=None) -> Scene:
+    """Read a scene file; raise `SceneError` naming the field and value if it is bad.
+
+    `dtype`: float32 or float64 for the scene's numbers (default: JAX's default float).
+    """
+    path = os.fspath(path)
+    try:
+        with open(path, encoding="utf-8") as f:
+            text = f.read()
+    except OSError as e:
+        raise SceneError(f"scene file {path!r} could not be read: {e.strerror}") from None
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise SceneError(
+            f"scene file {path!r} is not valid JSON: line {e.lineno} column {e.colno}: {e.msg}"
+        ) from None
+    return scene_from_dict(d, dtype=dtype)
+
+
+def save_scene(scene: Scene, path) -> None:
+    """Write `scene` to a JSON file (whole or not at all)."""
+    path = os.fspath(path)
+    text = json.dumps(scene_to_dict(scene), indent=2) + "\n"
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".json")
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(text)
+    os.replace(tmp, path)

@@ -1,0 +1,52 @@
+"""The brightness equation (Ed Falk, comp.graphics, 4 February 1987), and nothing else.
+
+    Brightness = A*Ci + sum over lights k of [ I_k*Ci*(N.L_k) + I_k*Cs*(R_k.E)**Es ]
+    R_k = 2 N (N.L_k) - L_k
+
+N is the unit surface normal, L_k the unit vector towards light k, E the unit vector
+towards the eye; A the ambient light, I_k light k's RGB intensity; Ci (RGB) and Cs the
+coefficients of incident and specular reflection, Es the specular exponent.
+
+The seed prints the specular term as ``(R.L)**Es``. Its own prose says the opposite:
+"If you and the light source are close to the same angle from the surface, the specular
+reflection is bright", i.e. the viewer's angle matters, and R.L = 2(N.L)^2 - 1 does not
+depend on the eye at all. So R.E is meant, and R.E is what is computed here.
+
+Negative dot products contribute nothing: max(0, N.L_k) (the light is behind the
+surface), max(0, R_k.E) (the highlight points away). The specular term of light k counts
+only where N.L_k > 0, so there are no highlights on the dark side. Shadowed lights arrive
+here with N.L_k = 0. The ambient term is added once, never per light, never shadowed.
+"""
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._safe import safe_pow
+
+__all__ = ["brightness"]
+
+
+def brightness(
+    ci: Float[Array, "c n"],
+    cs: Float[Array, " n"],
+    es: Float[Array, " n"],
+    ambient: Float[Array, " c"] | None,
+    intensity: Float[Array, "c k"],
+    ndotl: Float[Array, "k n"],
+    rdote: Float[Array, "k n"] | None,
+) -> Float[Array, "c n"]:
+    """Brightness of n surface samples in c colour channels (1 or 3), lit by k lights.
+
+    `ambient=None` leaves out the ambient term and `rdote=None` the specular term (the
+    effects a scene does not call for); otherwise this is the equation above, exactly.
+    The power is gradient-safe: ``max(0, R.E)**Es`` and its Es-derivative are 0 where
+    R.E <= 0, and finite for Es from 1 to 1e4.
+    """
+    lit = ndotl > 0
+    incident = intensity @ jnp.maximum(ndotl, 0)  # sum_k I_k * max(0, N.L_k)
+    light = incident if ambient is None else ambient[:, None] + incident
+    out = ci * light  # A*Ci + sum_k I_k*Ci*(N.L_k)
+    if rdote is not None:
+        highlight = jnp.where(lit, safe_pow(jnp.maximum(rdote, 0), es[None]), 0)
+        out = out + cs[None] * (intensity @ highlight)  # sum_k I_k*Cs*(R_k.E)**Es
+    return out

@@ -1,0 +1,99 @@
+"""Checks of a scene's values, with messages that name the field path and the value.
+
+Run at the boundary (loading a file, `render` on concrete values), never inside `jit`.
+"""
+
+import jax
+import numpy as np
+
+from ._scene import DirectionalLight, Plane, PointLight, Scene, Sphere
+
+__all__ = ["SceneError", "check_scene"]
+
+
+class SceneError(ValueError):
+    """A scene (file or object) with a bad value; the message names the field and value."""
+
+
+def _fmt(x) -> str:
+    x = np.asarray(x)
+    if x.ndim == 0:
+        return repr(float(x)) if np.issubdtype(x.dtype, np.floating) else repr(x.item())
+    return "[" + ", ".join(_fmt(v) for v in x) + "]"
+
+
+def _finite(path, x):
+    if not np.all(np.isfinite(np.asarray(x, np.float64))):
+        raise SceneError(f"{path} must be finite, got {_fmt(x)}")
+
+
+def _range(path, x, lo, hi):
+    _finite(path, x)
+    a = np.asarray(x, np.float64)
+    if np.any(a < lo) or np.any(a > hi):
+        raise SceneError(f"{path} must lie in [{lo}, {hi}], got {_fmt(x)}")
+
+
+def _positive(path, x):
+    _finite(path, x)
+    if np.any(np.asarray(x, np.float64) <= 0):
+        raise SceneError(f"{path} must be > 0, got {_fmt(x)}")
+
+
+def _nonneg(path, x):
+    _finite(path, x)
+    if np.any(np.asarray(x, np.float64) < 0):
+        raise SceneError(f"{path} must be >= 0, got {_fmt(x)}")
+
+
+def _nonzero_vec(path, x):
+    _finite(path, x)
+    if not np.any(np.asarray(x, np.float64) != 0):
+        raise SceneError(f"{path} must not be the zero vector, got {_fmt(x)}")
+
+
+def is_concrete(tree) -> bool:
+    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree))
+
+
+def check_scene(scene: Scene) -> Scene:
+    """Raise `SceneError` for the first bad value in `scene`; return it unchanged if fine."""
+    cam = scene.camera
+    for name in ("width", "height"):
+        v = getattr(cam, name)
+        if v < 1:
+            raise SceneError(f"camera.{name} must be >= 1, got {v}")
+    _finite("camera.eye", cam.eye)
+    _finite("camera.look_at", cam.look_at)
+    _nonzero_vec("camera.up", cam.up)
+    _finite("camera.fov", cam.fov)
+    fov = float(cam.fov)
+    if not 0 < fov < 180:
+        raise SceneError(f"camera.fov must lie in (0, 180) degrees, got {fov!r}")
+    forward = np.asarray(cam.look_at, np.float64) - np.asarray(cam.eye, np.float64)
+    if not np.any(forward != 0):
+        raise SceneError(f"camera.look_at must differ from camera.eye, got {_fmt(cam.look_at)}")
+    if np.linalg.norm(np.cross(forward, np.asarray(cam.up, np.float64))) == 0:
+        raise SceneError(f"camera.up must not be parallel to the view direction, got {_fmt(cam.up)}")
+    for i, o in enumerate(scene.objects):
+        p = f"objects[{i}]"
+        if isinstance(o, Sphere):
+            _finite(f"{p}.center", o.center)
+            _positive(f"{p}.radius", o.radius)
+        elif isinstance(o, Plane):
+            _finite(f"{p}.point", o.point)
+            _nonzero_vec(f"{p}.normal", o.normal)
+        m = o.material
+        _range(f"{p}.material.ci", m.ci, 0, 1)
+        _range(f"{p}.material.cs", m.cs, 0, 1)
+        _positive(f"{p}.material.es", m.es)
+    for k, light in enumerate(scene.lights):
+        p = f"lights[{k}]"
+        if isinstance(light, PointLight):
+            _finite(f"{p}.position", light.position)
+        elif isinstance(light, DirectionalLight):
+            _nonzero_vec(f"{p}.direction", light.direction)
+        _nonneg(f"{p}.intensity", light.intensity)
+    _nonneg("ambient", scene.ambient)
+    _finite("background", scene.background)
+    return scene

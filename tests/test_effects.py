@@ -1,0 +1,156 @@
+"""Simulate only what the scene calls for: the decisions, their exactness, and proof
+that the pruned program lacks the work (counted in the jaxpr)."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import difftrace as dt
+from difftrace import _gbuffer
+from helpers import count_primitives, one_sphere, primitive_elements, sphere_on_plane
+
+
+def test_single_sphere_needs_no_shadows():
+    fx = dt.effects(one_sphere())
+    assert fx.shadows == (False,)
+    assert "cannot shadow itself" in str(fx)
+
+
+def test_sphere_on_plane_below_light_needs_shadows():
+    fx = dt.effects(sphere_on_plane(directional=False))
+    assert fx.shadows == (True,)
+    assert "may shadow" in str(fx)
+
+
+def test_plane_cannot_shadow_a_sphere_on_the_lights_side_but_the_sphere_can_shadow_it():
+    s = dt.Scene(
+        dt.Camera(eye=(0.0, 2.0, 5.0), width=8, height=8),
+        [dt.Sphere((0.0, 1.0, 0.0), 0.5), dt.Plane((0.0, 0.0, 0.0), (0.0, 1.0, 0.0))],
+        [dt.PointLight((0.0, 5.0, 0.0))],
+    )
+    from difftrace._effects import _cannot_occlude
+
+    assert _cannot_occlude(s.objects[1], s.objects[0], s.lights[0])
+    assert not _cannot_occlude(s.objects[0], s.objects[1], s.lights[0])
+    assert dt.effects(s).shadows == (True,)
+
+
+def test_sphere_on_the_far_side_of_a_plane_from_the_light():
+    # Plane at y=0 facing up, light above, sphere below the plane: the plane may shadow
+    # the sphere, so shadows stay on.
+    s = dt.Scene(
+        dt.Camera(eye=(0.0, 2.0, 5.0), width=8, height=8),
+        [dt.Sphere((0.0, -2.0, 0.0), 0.5), dt.Plane((0.0, 0.0, 0.0), (0.0, 1.0, 0.0))],
+        [dt.PointLight((0.0, 5.0, 0.0))],
+    )
+    from difftrace._effects import _cannot_occlude
+
+    assert not _cannot_occlude(s.objects[1], s.objects[0], s.lights[0])
+
+
+def test_two_spheres_above_a_plane_light_above_still_need_shadows():
+    s = sphere_on_plane(directional=False)
+    assert dt.effects(s).shadows == (True,)
+
+
+def test_specular_ambient_channels_decisions():
+    s = one_sphere(cs=0.0, ambient=0.0, ci=0.5, intensity=1.0)
+    s = eqx.tree_at(lambda t: t.background, s, jnp.full(3, 0.2))
+    fx = dt.effects(s)
+    assert (fx.specular, fx.ambient, fx.channels) == (False, False, 1)
+    fx = dt.effects(one_sphere())
+    assert (fx.specular, fx.ambient, fx.channels) == (True, True, 3)
+
+
+def test_overrides():
+    s = one_sphere()
+    fx = dt.effects(s, shadows=True, specular=False, ambient=False, channels=3)
+    assert fx.shadows == (True,) and not fx.specular and not fx.ambient
+    assert "forced" in str(fx)
+    with pytest.raises(ValueError, match="shadows needs 1 flags"):
+        dt.effects(s, shadows=(True, False))
+
+
+def test_traced_values_decide_conservatively():
+    s = one_sphere(cs=0.0)
+    seen = {}
+
+    def f(scene):
+        seen["fx"] = dt.effects(scene)
+        return 0.0
+
+    jax.jit(f)(s)
+    assert seen["fx"].specular and seen["fx"].ambient and seen["fx"].channels == 3
+
+
+SCENES = {
+    "one sphere, cs=0, grey": lambda: one_sphere(cs=0.0, ci=0.6, intensity=0.9, ambient=0.0),
+    "one sphere": lambda: one_sphere(),
+    "sphere on plane": lambda: sphere_on_plane(),
+}
+
+
+@pytest.mark.parametrize("name", list(SCENES))
+@pytest.mark.parametrize("kw", [{}, {"samples": 3}, {"samples": 3, "adaptive": True}])
+def test_pruning_is_exact(name, kw):
+    s = SCENES[name]()
+    everything = dt.effects(s, shadows=True, specular=True, ambient=True, channels=3)
+    pruned = dt.render(s, **kw)
+    full = dt.render(s, effects=everything, **kw)
+    np.testing.assert_allclose(np.asarray(pruned), np.asarray(full), rtol=1e-14, atol=1e-15)
+
+
+def _trace_jaxpr(scene, fx):
+    return jax.make_jaxpr(lambda sc: _gbuffer._trace_uniform(sc, 1, fx))(scene)
+
+
+def _shade_jaxpr(scene, fx):
+    gb = dt.trace(scene, effects=fx)
+    return jax.make_jaxpr(dt.shade)(gb, scene)
+
+
+def test_pruned_program_traces_no_shadow_rays():
+    s = one_sphere()
+    off = dt.effects(s)
+    on = dt.effects(s, shadows=True)
+    # One sqrt per sphere intersection call site (plus normalisations): the shadow pass
+    # adds another intersection, so the pruned program has strictly fewer.
+    n_off = count_primitives(_trace_jaxpr(s, off), "sqrt")
+    n_on = count_primitives(_trace_jaxpr(s, on), "sqrt")
+    assert n_on == n_off + 1
+    # The same with the shadow of one of two lights pruned.
+    s2 = sphere_on_plane()
+    both = dt.effects(s2)
+    one = dt.effects(s2, shadows=(True, False))
+    assert both.shadows == (True, True)
+    # Shadow rays of the lights that need them are traced together (vectorised over
+    # lights): pruning one light's shadows halves the shadow intersection work.
+    n_pix = 16 * 16
+    n_spheres = 2
+    saved = primitive_elements(_trace_jaxpr(s2, both), "sqrt") - primitive_elements(
+        _trace_jaxpr(s2, one), "sqrt"
+    )
+    assert saved == n_spheres * n_pix
+
+
+def test_pruned_program_has_no_specular_or_ambient_work():
+    s = one_sphere(cs=0.0, ambient=0.0)
+    fx = dt.effects(s)
+    on = dt.effects(s, specular=True, ambient=True)
+    assert count_primitives(_shade_jaxpr(s, fx), "exp") == 0
+    assert count_primitives(_shade_jaxpr(s, fx), "log") == 0
+    assert count_primitives(_shade_jaxpr(s, on), "exp") == 1
+    assert count_primitives(_shade_jaxpr(s, on), "add") > count_primitives(_shade_jaxpr(s, fx), "add")
+
+
+def test_grey_scene_shades_one_channel():
+    s = one_sphere(ci=0.6, intensity=0.9)
+    s_bg = eqx.tree_at(lambda t: t.background, s, jnp.full(3, 0.1))
+    fx = dt.effects(s_bg)
+    assert fx.channels == 1
+    gb = dt.trace(s_bg, effects=fx)
+    jaxpr = jax.make_jaxpr(dt.shade_samples)(gb, s_bg)
+    out = jaxpr.jaxpr.outvars[0].aval.shape
+    assert out[0] == 1

@@ -1,0 +1,87 @@
+"""The geometry pass: intersections against plain numpy, normals, shadows, directions."""
+
+import jax.numpy as jnp
+import numpy as np
+
+import difftrace as dt
+from difftrace import _intersect
+from helpers import one_sphere, sphere_on_plane
+
+
+def _np_sphere(o, d, c, r):
+    oc = o - c
+    b = d @ oc
+    disc = b * b - (oc @ oc - r * r)
+    if disc < 0:
+        return np.inf
+    for t in (-b - np.sqrt(disc), -b + np.sqrt(disc)):
+        if t > 0:
+            return t
+    return np.inf
+
+
+def test_ray_sphere_matches_numpy():
+    rng = np.random.default_rng(0)
+    o = rng.normal(size=(3, 200)) * 3
+    c, r = np.array([0.2, -0.1, 0.3]), 1.3
+    # Half the rays aim near the sphere (hits, tangents, near misses), half anywhere.
+    aim = c[:, None] + rng.normal(size=(3, 200)) * 0.8 - o
+    d = np.where(np.arange(200) < 100, aim, rng.normal(size=(3, 200)))
+    d /= np.linalg.norm(d, axis=0)
+    got = np.asarray(_intersect.ray_sphere(jnp.asarray(o), jnp.asarray(d), jnp.asarray(c), jnp.asarray(r)))
+    ref = np.array([_np_sphere(o[:, i], d[:, i], c, r) for i in range(200)])
+    assert np.isfinite(ref).sum() > 20 and np.isinf(ref).sum() > 20
+    np.testing.assert_allclose(got, ref, rtol=1e-12)
+
+
+def test_ray_plane():
+    o = jnp.asarray([[0.0, 0.0], [2.0, 2.0], [0.0, 0.0]])
+    d = jnp.asarray([[0.0, 1.0], [-1.0, 0.0], [0.0, 0.0]])  # one down, one parallel
+    t = _intersect.ray_plane(o, d, jnp.asarray([0.0, -1.0, 0.0]), jnp.asarray([0.0, 1.0, 0.0]))
+    np.testing.assert_array_equal(np.asarray(t), [3.0, np.inf])
+
+
+def test_normals_are_unit_and_face_the_eye():
+    scene = sphere_on_plane(size=16)
+    gb = dt.trace(scene)
+    hit = np.asarray(gb.hit)
+    n = np.asarray(gb.normal)[:, hit]
+    np.testing.assert_allclose(np.linalg.norm(n, axis=0), 1, rtol=1e-12)
+    e = np.asarray(scene.camera.eye)[:, None] - np.asarray(gb.position)[:, hit]
+    assert (np.sum(n * e, axis=0) > 0).all()
+
+
+def test_sphere_casts_shadow_on_plane():
+    # Light straight above the sphere: the plane right below it is dark, far away lit.
+    scene = dt.Scene(
+        dt.Camera(eye=(5.0, 4.0, 0.0), look_at=(0, -1, 0), fov=60.0, width=31, height=31),
+        [
+            dt.Sphere((0.0, 1.0, 0.0), 0.5, dt.Material(0.5, 0.0, 1.0)),
+            dt.Plane((0.0, -1.0, 0.0), (0.0, 1.0, 0.0), dt.Material(0.5, 0.0, 1.0)),
+        ],
+        [dt.DirectionalLight((0.0, -1.0, 0.0), 1.0)],
+    ).astype(jnp.float64)
+    gb = dt.trace(scene)
+    vis = np.asarray(gb.visible)[0].reshape(31, 31)
+    ids = np.asarray(gb.object_id).reshape(31, 31)
+    assert (vis[ids == 0]).all()  # the sphere sees the light wherever it faces it
+    assert ids[30, 0] == 1 and vis[30, 0]  # a far corner of the plane is lit
+    # The plane just outside the sphere's silhouette lies in its shadow.
+    ring = (ids == 1) & ~vis
+    assert ring.sum() > 4
+
+
+def test_directional_light_points_the_way_light_travels():
+    # Light travelling along -z (towards the camera at z=-5 looking at +z... here the
+    # camera sits at +z): the sphere's camera-facing side is lit when light travels -z.
+    s = one_sphere(size=9)
+    lit = dt.Scene(s.camera, s.objects, [dt.DirectionalLight((0.0, 0.0, -1.0), 1.0)]).astype(jnp.float64)
+    dark = dt.Scene(s.camera, s.objects, [dt.DirectionalLight((0.0, 0.0, 1.0), 1.0)]).astype(jnp.float64)
+    assert float(dt.render(lit)[4, 4, 0]) > 0.5
+    assert float(dt.render(dark)[4, 4, 0]) == 0.0
+
+
+def test_misses_are_background():
+    s = one_sphere(size=16)
+    img = np.asarray(dt.render(s))
+    np.testing.assert_array_equal(img[0, 0], [0.05, 0.0, 0.1])

@@ -1,0 +1,111 @@
+"""The brightness equation: closed forms, the clamps, R.E (not R.L), a numpy oracle."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import difftrace as dt
+from helpers import numpy_shading, one_sphere, sphere_on_plane
+
+
+def _single(ci, cs, es, ambient, intensity, ndotl, rdote):
+    a = lambda x: jnp.asarray(x, jnp.float64)  # noqa: E731
+    return np.asarray(
+        dt.brightness(
+            a(ci)[:, None], a([cs]), a([es]), a(ambient), a(intensity)[:, None], a([[ndotl]]), a([[rdote]])
+        )[:, 0]
+    )
+
+
+def test_closed_form_n_l_e_coincide():
+    # N = L = E: N.L = 1 and R = N, so R.E = 1: B = A*Ci + I*Ci + I*Cs exactly.
+    A, ci, I, cs = np.array([0.1, 0.2, 0.3]), np.array([0.8, 0.5, 0.25]), np.array([1.0, 0.5, 2.0]), 0.375
+    got = _single(ci, cs, 17.0, A, I, 1.0, 1.0)
+    np.testing.assert_array_equal(got, A * ci + I * ci + I * cs)
+
+
+def test_closed_form_half_angle_highlight():
+    # N.L = 0.5 with R = E: B = A*Ci + I*Ci/2 + I*Cs.
+    A, ci, I, cs = np.array([0.1, 0.1, 0.1]), np.array([0.5, 0.25, 1.0]), np.array([2.0, 1.0, 0.5]), 0.5
+    got = _single(ci, cs, 33.0, A, I, 0.5, 1.0)
+    np.testing.assert_allclose(got, A * ci + I * ci / 2 + I * cs, rtol=0, atol=1e-15)
+
+
+def test_closed_form_on_a_rendered_pixel():
+    # Eye and light on the same ray through the sphere's nearest point: the centre pixel
+    # of an odd-sized image sees N = L = E.
+    scene = one_sphere(
+        size=15,
+        light=(0.0, 0.0, 5.0),
+        ci=(0.8, 0.5, 0.25),
+        cs=0.375,
+        es=12.0,
+        ambient=(0.1, 0.2, 0.3),
+        intensity=(1.0, 0.5, 2.0),
+    )
+    img = np.asarray(dt.render(scene))
+    A, ci, I = np.array([0.1, 0.2, 0.3]), np.array([0.8, 0.5, 0.25]), np.array([1.0, 0.5, 2.0])
+    np.testing.assert_allclose(img[7, 7], A * ci + I * ci + I * 0.375, rtol=1e-12)
+
+
+def test_negative_dot_products_contribute_nothing():
+    # Light behind the surface: only ambient; and no highlight on the dark side even if
+    # R.E > 0 there.
+    got = _single([0.5, 0.5, 0.5], 1.0, 2.0, [0.1, 0.1, 0.1], [1.0, 1.0, 1.0], -0.3, 0.9)
+    np.testing.assert_array_equal(got, [0.05, 0.05, 0.05])
+    # Highlight pointing away (R.E < 0): diffuse only.
+    got = _single([0.5, 0.5, 0.5], 1.0, 2.0, [0.0, 0.0, 0.0], [1.0, 1.0, 1.0], 0.4, -0.9)
+    np.testing.assert_array_equal(got, [0.2, 0.2, 0.2])
+
+
+def test_specular_uses_r_dot_e_not_r_dot_l():
+    # R.L does not depend on the eye; R.E does. Moving the eye around a sphere with a fixed
+    # light must move the highlight, and the highlight sits where R = E.
+    a = one_sphere(size=31, eye=(0.0, 0.0, 5.0), light=(0.0, 0.0, 5.0), ci=0.0, cs=1.0, es=50.0, ambient=0.0)
+    img = np.asarray(dt.render(a))[..., 0]
+    assert np.unravel_index(np.argmax(img), img.shape) == (15, 15)
+    b = one_sphere(size=31, eye=(0.0, 0.0, 5.0), light=(5.0, 0.0, 0.0), ci=0.0, cs=1.0, es=50.0, ambient=0.0)
+    img_b = np.asarray(dt.render(b))[..., 0]
+    # The highlight is at the half vector between eye and light: to the right of centre
+    # in the image (x grows to the right for a camera looking down -z).
+    r, c = np.unravel_index(np.argmax(img_b), img_b.shape)
+    assert r == 15 and c > 18
+
+
+def test_matches_numpy_reference_pixel_by_pixel():
+    scene = sphere_on_plane(size=24)
+    gb = dt.trace(scene)
+    got = np.asarray(dt.shade_samples(gb, scene))
+    ref = numpy_shading(scene, gb)
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-14)
+    img = np.asarray(dt.render(scene))
+    np.testing.assert_allclose(img, ref.T.reshape(24, 24, 3), rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_dtype_is_kept(dtype):
+    scene = sphere_on_plane(size=8, dtype=dtype)
+    img = dt.render(scene)
+    assert img.dtype == dtype
+    assert img.shape == (8, 8, 3)
+
+
+def test_ambient_is_added_once_and_never_shadowed():
+    scene = sphere_on_plane(size=16)
+    lit = np.asarray(dt.render(scene))
+    dark = scene
+    import equinox as eqx
+
+    dark = eqx.tree_at(
+        lambda s: s.lights,
+        scene,
+        tuple(eqx.tree_at(lambda light: light.intensity, light, jnp.zeros(3)) for light in scene.lights),
+    )
+    amb_only = np.asarray(dt.render(dark))
+    gb = dt.trace(scene)
+    ids = np.asarray(gb.object_id).reshape(16, 16)
+    for i, o in enumerate(scene.objects):
+        mask = ids == i
+        expect = np.asarray(scene.ambient) * np.asarray(o.material.ci)
+        np.testing.assert_allclose(amb_only[mask], np.broadcast_to(expect, amb_only[mask].shape), rtol=1e-14)
+    assert (lit >= amb_only - 1e-15).all()
