@@ -1,5 +1,6 @@
 """difftrace: a differentiable JAX ray tracer of the 1987 brightness equation."""
 
+from ._allocator import keep_freed_memory as keep_freed_memory
 from ._effects import Effects as Effects, effects as effects
 from ._examples import EXAMPLE_SCENES as EXAMPLE_SCENES, example_scene as example_scene
 from ._gbuffer import GBuffer as GBuffer, trace as trace

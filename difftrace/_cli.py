@@ -4,6 +4,7 @@ import argparse
 import os
 import sys
 
+from ._allocator import keep_freed_memory
 from ._effects import effects
 from ._image import ImageError, write_image
 from ._render import render
@@ -59,6 +60,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
+    keep_freed_memory()
     try:
         if getattr(args, "float64", False):
             import jax

@@ -102,6 +102,8 @@ def effects(
     """
     reasons = []
     n_lights = len(scene.lights)
+    if _concrete(scene):
+        scene = jax.device_get(scene)  # one transfer of every leaf, then plain numpy
     if shadows is None:
         flags = []
         for k in range(n_lights):

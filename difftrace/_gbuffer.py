@@ -10,12 +10,12 @@ hits and whether a light is visible are discrete and carry no gradient.
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from . import _intersect
 from ._camera import corner_grid, pixel_grid, primary_rays
 from ._effects import Effects, effects as decide_effects
+from ._ops import dot3, fold_any_below, fold_nearest, select
 from ._safe import safe_normalise
 from ._scene import PointLight, Scene, Sphere
 
@@ -59,17 +59,20 @@ class GBuffer(eqx.Module):
 
 
 class _Packed(eqx.Module):
-    """The scene's geometry stacked by kind, object axis last (vectorised, not unrolled)."""
+    """The scene's geometry stacked by kind (spheres, then planes), object axis last.
+
+    Intersections are vectorised over each kind (not unrolled per object); per-entry
+    tables give each stacked entry's object id and what its normal needs.
+    """
 
     sphere_center: Float[Array, "3 s"]
     sphere_radius: Float[Array, " s"]
     plane_point: Float[Array, "3 p"]
     plane_normal: Float[Array, "3 p"]
-    # Per object id (plus one "miss" entry), for normals:
-    center: Float[Array, "3 o1"]
-    inv_radius: Float[Array, " o1"]
-    flat_normal: Float[Array, "3 o1"]
-    order: tuple[int, ...] = eqx.field(static=True)  # object id of each stacked entry
+    center: Float[Array, "3 o"]  # spheres' centres (0 for planes)
+    inv_radius: Float[Array, " o"]  # 1/radius (1 for planes)
+    flat_normal: Float[Array, "3 o"]  # planes' unit normals (0 for spheres)
+    object_id: tuple[int, ...] = eqx.field(static=True)
     is_sphere: tuple[bool, ...] = eqx.field(static=True)
 
 
@@ -78,30 +81,23 @@ def _pack(scene: Scene) -> _Packed:
     objs = scene.objects
     sph = [i for i, o in enumerate(objs) if isinstance(o, Sphere)]
     pln = [i for i, o in enumerate(objs) if not isinstance(o, Sphere)]
-    zero3 = jnp.zeros((3, 0), dtype)
 
-    def stack(xs, empty):
-        return jnp.stack(xs, axis=-1) if xs else empty
+    def stack(xs, shape):
+        return jnp.stack(xs, axis=-1) if xs else jnp.zeros(shape, dtype)
 
-    s_c = stack([objs[i].center for i in sph], zero3)
-    s_r = stack([objs[i].radius for i in sph], jnp.zeros((0,), dtype))
-    p_p = stack([objs[i].point for i in pln], zero3)
-    p_n = stack([safe_normalise(objs[i].normal)[0] for i in pln], zero3)
-    n = len(objs)
-    center = jnp.zeros((3, n + 1), dtype)
-    inv_r = jnp.ones((n + 1,), dtype)
-    flat = jnp.zeros((3, n + 1), dtype)
-    if sph:
-        center = center.at[:, np.array(sph)].set(s_c)
-        inv_r = inv_r.at[np.array(sph)].set(1 / s_r)
-    if pln:
-        flat = flat.at[:, np.array(pln)].set(p_n)
-    is_sphere = tuple(i in sph for i in range(n + 1))
-    return _Packed(s_c, s_r, p_p, p_n, center, inv_r, flat, tuple(sph + pln), is_sphere)
+    s_c = stack([objs[i].center for i in sph], (3, 0))
+    s_r = stack([objs[i].radius for i in sph], (0,))
+    p_p = stack([objs[i].point for i in pln], (3, 0))
+    p_n = stack([safe_normalise(objs[i].normal)[0] for i in pln], (3, 0))
+    ns, npl = len(sph), len(pln)
+    center = jnp.concatenate([s_c, jnp.zeros((3, npl), dtype)], axis=1)
+    inv_r = jnp.concatenate([1 / s_r, jnp.ones((npl,), dtype)])
+    flat = jnp.concatenate([jnp.zeros((3, ns), dtype), p_n], axis=1)
+    return _Packed(s_c, s_r, p_p, p_n, center, inv_r, flat, tuple(sph + pln), (True,) * ns + (False,) * npl)
 
 
 def _distances(packed: _Packed, o, d) -> Float[Array, "o ..."]:
-    """Distance to every object along every ray, stacked in `packed.order`."""
+    """Distance to every object along every ray, in stacked order."""
     ts = []
     if packed.sphere_radius.shape[0]:
         ts.append(_intersect.spheres(o, d, packed.sphere_center, packed.sphere_radius))
@@ -110,124 +106,121 @@ def _distances(packed: _Packed, o, d) -> Float[Array, "o ..."]:
     return jnp.concatenate(ts, axis=0)
 
 
-def _light_vectors(scene: Scene, position):
-    """Unit vectors towards each light and the distance to it (inf for directional)."""
-    dtype = scene.dtype
-    is_point = np.array([isinstance(light, PointLight) for light in scene.lights])
-    anchor = jnp.stack(
-        [light.position if isinstance(light, PointLight) else -light.direction for light in scene.lights],
-        axis=-1,
-    )  # (3, k)
-    v = anchor[:, :, None] - jnp.where(is_point[None, :, None], position[:, None, :], 0)
-    to_light, dist = safe_normalise(v)
-    dist = jnp.where(is_point[:, None], dist, jnp.asarray(jnp.inf, dtype))
-    return to_light, dist
+def _towards(light, position) -> tuple[Float[Array, "3 n"], Float[Array, " n"]]:
+    """Unit vectors from each sample towards `light`, and the distance (inf: directional)."""
+    if isinstance(light, PointLight):
+        return safe_normalise(light.position[:, None] - position)
+    unit, _ = safe_normalise(-light.direction)
+    n = position.shape[1]
+    return jnp.broadcast_to(unit[:, None], (3, n)), jnp.full((n,), jnp.inf, position.dtype)
 
 
-def _trace_samples(scene: Scene, packed: _Packed, fx: Effects, u, v):
-    """The geometry pass for the samples at image coordinates (u, v)."""
+def _coords(scene: Scene, where: str, samples: int, edge_pixels):
+    """Image coordinates of the samples: every pixel's n x n grid ("grid"), the pixel
+    corners ("corners"), or the n x n grids of the pixels in `edge_pixels` ("refined")."""
+    h, w = scene.camera.height, scene.camera.width
+    if where == "grid":
+        return pixel_grid(h, w, samples, scene.dtype)
+    if where == "corners":
+        return corner_grid(h, w, scene.dtype)
+    pix = jnp.minimum(edge_pixels, h * w - 1)
+    su, sv = pixel_grid(1, 1, samples, scene.dtype)
+    u = ((pix % w).astype(scene.dtype)[:, None] + su[None]).reshape(-1)
+    v = ((pix // w).astype(scene.dtype)[:, None] + sv[None]).reshape(-1)
+    return u, v
+
+
+@eqx.filter_jit
+def _hits(scene: Scene, where: str, samples: int, edge_pixels):
+    """Primary rays (see `_coords`): object hit, hit point, normal, eye direction."""
     dtype = scene.dtype
     n_obj = len(scene.objects)
+    u, v = _coords(scene, where, samples, edge_pixels)
     o, d = primary_rays(scene.camera, u, v)
-    m = u.shape[0]
-    k = len(scene.lights)
-    if n_obj == 0:
-        object_id = jnp.full((m,), n_obj, jnp.int32)
-        zeros3 = jnp.zeros((3, m), dtype)
-        zk = jnp.zeros((k, m), dtype)
-        return object_id, zeros3, zeros3, zk, zk, jnp.ones((k, m), bool)
-
-    t_all = _distances(packed, o, d)
-    nearest = jnp.argmin(t_all, axis=0)
-    t = jnp.min(t_all, axis=0)
-    hit = jnp.isfinite(t)
-    object_id = jnp.where(hit, jnp.asarray(packed.order, jnp.int32)[nearest], n_obj)
-    t = jnp.where(hit, t, 0)
-    position = o + t[None] * d
     eye = -d
+    if n_obj == 0:
+        return jnp.full(u.shape, n_obj, jnp.int32), jnp.zeros_like(o), jnp.zeros_like(o), eye
+    packed = _pack(scene)
+    t, which = fold_nearest(_distances(packed, o, d))
+    hit = jnp.isfinite(t)
+    ids = jnp.asarray(packed.object_id, jnp.int32)[None]
+    object_id = jnp.where(hit, select(which, ids)[0], n_obj)
+    position = o + jnp.where(hit, t, 0)[None] * d
+    sphere_n = (position - select(which, packed.center)) * select(which, packed.inv_radius[None])
+    is_sphere = select(which, jnp.asarray(packed.is_sphere)[None])
+    normal = jnp.where(is_sphere, sphere_n, select(which, packed.flat_normal))
+    normal = jnp.where(dot3(normal, eye) < 0, -normal, normal)
+    return object_id, position, normal.astype(dtype), eye
 
-    sphere_n = (position - packed.center[:, object_id]) * packed.inv_radius[object_id]
-    normal = jnp.where(jnp.asarray(packed.is_sphere)[object_id], sphere_n, packed.flat_normal[:, object_id])
-    facing = jnp.sum(normal * eye, axis=0)
-    normal = jnp.where(facing < 0, -normal, normal)
 
-    if k == 0:
-        zk = jnp.zeros((0, m), dtype)
-        return object_id, position, normal, zk, zk, jnp.ones((0, m), bool)
-
-    to_light, dist = _light_vectors(scene, position)
-    ndotl = jnp.sum(normal[:, None, :] * to_light, axis=0)
-    ndote = jnp.sum(normal * eye, axis=0)
-    ldote = jnp.sum(to_light * eye[:, None, :], axis=0)
-    rdote = 2 * ndotl * ndote[None] - ldote
-
-    visible = jnp.ones((k, m), bool)
-    shadowed_lights = [i for i, on in enumerate(fx.shadows) if on]
-    if shadowed_lights:
-        idx = np.array(shadowed_lights)
+@eqx.filter_jit
+def _lighting(scene: Scene, fx: Effects, object_id, position, normal, eye):
+    """Per light: N.L (0 where shadowed or missed), R.E, and visibility."""
+    m = object_id.shape[0]
+    k = len(scene.lights)
+    if k == 0 or not scene.objects:
+        zk = jnp.zeros((k, m), position.dtype)
+        return zk, zk, jnp.ones((k, m), bool)
+    hit = object_id < len(scene.objects)
+    packed = _pack(scene)
+    # Lights are unrolled (a handful, each a few fused element-wise loops): XLA on the
+    # CPU ran the (3, k, n) layout of all lights at once about twice as slowly.
+    ndote = dot3(normal, eye)
+    if any(fx.shadows):
         pos_ng = jax.lax.stop_gradient(position)
-        scale = 1 + jnp.max(jnp.abs(pos_ng), axis=0)
+        scale = 1 + jnp.maximum(jnp.maximum(jnp.abs(pos_ng[0]), jnp.abs(pos_ng[1])), jnp.abs(pos_ng[2]))
         origin = pos_ng + (1e-4 * scale)[None] * jax.lax.stop_gradient(normal)
-        dirs = jax.lax.stop_gradient(to_light[:, idx, :])
-        maxd = jax.lax.stop_gradient(dist[idx])
-        o_s = jnp.broadcast_to(origin[:, None, :], dirs.shape)
-        blocked = jnp.any(_distances(packed, o_s, dirs) < maxd[None], axis=0)
-        # Only a light in front of the surface can be shadowed (behind, N.L <= 0 already).
-        visible = visible.at[idx].set(~(blocked & (ndotl[idx] > 0)))
-    lit = visible & hit[None]
-    ndotl = jnp.where(lit, ndotl, 0)
-    rdote = jnp.where(hit[None], rdote, 0)
+    ndotls, rdotes, visibles = [], [], []
+    for light, shadowed in zip(scene.lights, fx.shadows):
+        to_light, dist = _towards(light, position)
+        ndotl = dot3(normal, to_light)
+        rdote = 2 * ndotl * ndote - dot3(to_light, eye)  # R.E with R = 2N(N.L) - L
+        visible = jnp.ones((m,), bool)
+        if shadowed:
+            ts = _distances(packed, origin, jax.lax.stop_gradient(to_light))
+            blocked = fold_any_below(ts, jax.lax.stop_gradient(dist))
+            # Only a light in front of the surface can be shadowed (behind, N.L <= 0).
+            visible = ~(blocked & (ndotl > 0))
+        ndotls.append(jnp.where(visible & hit, ndotl, 0))
+        rdotes.append(jnp.where(hit, rdote, 0))
+        visibles.append(visible)
+    return jnp.stack(ndotls), jnp.stack(rdotes), jnp.stack(visibles)
+
+
+def _trace_samples(scene: Scene, fx: Effects, where: str, samples: int = 1, edge_pixels=None):
+    """The geometry pass for the samples named by `where` (see `_coords`).
+
+    Two compiled programs, on purpose: in one, XLA's CPU fusion recomputes the whole
+    nearest-hit chain inside every consumer (each light's N.L, R.E and shadow ray) and
+    the pass ran about 3x slower; optimisation barriers do not survive its pipeline.
+    Under an outer `jit` the two are inlined (correct, slower): keep the G-buffer.
+    """
+    object_id, position, normal, eye = _hits(scene, where, samples, edge_pixels)
+    ndotl, rdote, visible = _lighting(scene, fx, object_id, position, normal, eye)
     return object_id, position, normal, ndotl, rdote, visible
 
 
+@jax.jit
 def _keys(object_id, visible):
     """One integer per sample naming its object and which lights it sees."""
-    bits = jnp.sum(
-        visible.astype(jnp.int32) << jnp.arange(visible.shape[0], dtype=jnp.int32)[:, None], axis=0
-    )
-    return object_id * (1 << visible.shape[0]) + bits
+    key = object_id
+    for k in range(visible.shape[0]):
+        key = key * 2 + visible[k].astype(key.dtype)
+    return key
 
 
-def _edges(scene, packed, fx, centres):
+@eqx.filter_jit
+def _edges(height: int, width: int, centre_keys, corner_keys):
     """Pixels whose corners disagree with their centre on object or shadow state.
 
     A straight edge that crosses a pixel separates at least one of its corners from
     another, so comparing corners (shared by neighbours) and centre finds every such
     pixel; features smaller than a pixel can still slip between the corners.
     """
-    h, w = scene.camera.height, scene.camera.width
-    cu, cv = corner_grid(h, w, scene.dtype)
-    cid, _, _, _, _, cvis = _trace_samples(scene, packed, fx, cu, cv)
-    ck = _keys(cid, cvis).reshape(h + 1, w + 1)
-    mid = _keys(centres[0], centres[5]).reshape(h, w)
+    ck = corner_keys.reshape(height + 1, width + 1)
+    mid = centre_keys.reshape(height, width)
     edge = (ck[:-1, :-1] != mid) | (ck[:-1, 1:] != mid) | (ck[1:, :-1] != mid) | (ck[1:, 1:] != mid)
-    return edge.reshape(-1)
-
-
-@eqx.filter_jit
-def _trace_uniform(scene: Scene, samples: int, fx: Effects):
-    packed = _pack(scene)
-    u, v = pixel_grid(scene.camera.height, scene.camera.width, samples, scene.dtype)
-    return _trace_samples(scene, packed, fx, u, v)
-
-
-@eqx.filter_jit
-def _trace_centres_and_edges(scene: Scene, fx: Effects):
-    packed = _pack(scene)
-    u, v = pixel_grid(scene.camera.height, scene.camera.width, 1, scene.dtype)
-    centres = _trace_samples(scene, packed, fx, u, v)
-    return centres, _edges(scene, packed, fx, centres)
-
-
-@eqx.filter_jit
-def _trace_refined(scene: Scene, samples: int, fx: Effects, edge_pixels):
-    packed = _pack(scene)
-    h, w = scene.camera.height, scene.camera.width
-    pix = jnp.minimum(edge_pixels, h * w - 1)
-    su, sv = pixel_grid(1, 1, samples, scene.dtype)
-    u = ((pix % w).astype(scene.dtype)[:, None] + su[None]).reshape(-1)
-    v = ((pix // w).astype(scene.dtype)[:, None] + sv[None]).reshape(-1)
-    return _trace_samples(scene, packed, fx, u, v)
+    return edge.reshape(-1), jnp.sum(edge)
 
 
 def _capacity(count: int, total: int) -> int:
@@ -266,17 +259,16 @@ def trace(
     h, w = scene.camera.height, scene.camera.width
     common = dict(height=h, width=w, samples=samples, n_objects=len(scene.objects), effects=fx)
     if not adaptive:
-        fields = _trace_uniform(scene, samples, fx)
+        fields = _trace_samples(scene, fx, "grid", samples)
         return GBuffer(*fields, jnp.zeros((0,), jnp.int32), adaptive=False, **common)
 
-    centres, edge = _trace_centres_and_edges(scene, fx)
+    centres = _trace_samples(scene, fx, "grid", 1)
+    corners = _trace_samples(scene, fx, "corners")
+    edge, count = _edges(h, w, _keys(centres[0], centres[5]), _keys(corners[0], corners[5]))
     if capacity is None:
-        if isinstance(edge, jax.core.Tracer):
-            capacity = h * w
-        else:
-            capacity = _capacity(int(jnp.sum(edge)), h * w)
+        capacity = h * w if isinstance(count, jax.core.Tracer) else _capacity(int(count), h * w)
     (edge_pixels,) = jnp.nonzero(edge, size=capacity, fill_value=h * w)
     edge_pixels = edge_pixels.astype(jnp.int32)
-    refined = _trace_refined(scene, samples, fx, edge_pixels)
+    refined = _trace_samples(scene, fx, "refined", samples, edge_pixels)
     fields = [jnp.concatenate([a, b], axis=-1) for a, b in zip(centres, refined)]
     return GBuffer(*fields, edge_pixels, adaptive=True, **common)

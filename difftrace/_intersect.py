@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ._ops import dot3
 from ._safe import safe_divide, safe_sqrt
 
 
@@ -28,8 +29,8 @@ def ray_sphere(
     exit point. A tangent ray (discriminant 0) has a finite distance and finite gradients.
     """
     oc = origin - _col(center, origin.ndim)
-    b = jnp.sum(direction * oc, axis=0)
-    c = jnp.sum(oc * oc, axis=0) - radius * radius
+    b = dot3(direction, oc)
+    c = dot3(oc, oc) - radius * radius
     disc = b * b - c
     s = safe_sqrt(disc)
     t0 = -b - s
@@ -47,8 +48,8 @@ def ray_plane(
 ) -> Float[Array, "..."]:
     """Distance along each ray to the plane; ``inf`` if parallel or behind the origin."""
     n = _col(normal, origin.ndim)
-    denom = jnp.sum(direction * n, axis=0)
-    num = jnp.sum((_col(point, origin.ndim) - origin) * n, axis=0)
+    denom = dot3(direction, n)
+    num = dot3(_col(point, origin.ndim) - origin, n)
     inf = jnp.full_like(denom, jnp.inf)
     t = safe_divide(num, denom, inf)
     return jnp.where(t > 0, t, inf)

@@ -7,6 +7,7 @@ from jaxtyping import Array, Float
 from ._effects import Effects
 from ._filter import box_filter
 from ._gbuffer import GBuffer, trace
+from ._ops import select
 from ._scene import Scene
 from ._shading import brightness
 from ._validate import check_scene, is_concrete
@@ -24,18 +25,20 @@ def shade_samples(gbuffer: GBuffer, scene: Scene) -> Float[Array, "c n"]:
     c = fx.channels
     dtype = gbuffer.position.dtype
     mats = [o.material for o in scene.objects]
-    ci_tab = jnp.stack([m.ci for m in mats] + [jnp.zeros(3, dtype)], axis=-1)[:c]
-    cs_tab = jnp.stack([m.cs for m in mats] + [jnp.zeros((), dtype)])
-    es_tab = jnp.stack([m.es for m in mats] + [jnp.ones((), dtype)])
-    ids = gbuffer.object_id
+    if not mats:
+        return jnp.broadcast_to(scene.background[:c, None], (c,) + gbuffer.object_id.shape)
+    ci_tab = jnp.stack([m.ci[:c] for m in mats], axis=-1)
+    cs_tab = jnp.stack([m.cs for m in mats])[None]
+    es_tab = jnp.stack([m.es for m in mats])[None]
+    ids = gbuffer.object_id  # misses select object 0's material; masked below
     k = len(scene.lights)
     intensity = (
-        jnp.stack([light.intensity for light in scene.lights], axis=-1)[:c] if k else jnp.zeros((c, 0), dtype)
+        jnp.stack([light.intensity[:c] for light in scene.lights], axis=-1) if k else jnp.zeros((c, 0), dtype)
     )
     values = brightness(
-        ci_tab[:, ids],
-        cs_tab[ids],
-        es_tab[ids],
+        select(ids, ci_tab),
+        select(ids, cs_tab)[0],
+        select(ids, es_tab)[0],
         scene.ambient[:c] if fx.ambient else None,
         intensity,
         gbuffer.ndotl,

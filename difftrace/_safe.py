@@ -8,6 +8,8 @@ then selects the output, so that neither the value nor the derivative is NaN or 
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ._ops import dot3
+
 
 def safe_pow(x: Float[Array, "..."], e: Float[Array, "..."]) -> Float[Array, "..."]:
     """``x**e`` for ``x >= 0`` and ``e > 0``, with 0 (and zero derivatives) at ``x <= 0``.
@@ -31,7 +33,7 @@ def safe_normalise(v: Float[Array, "3 ..."]) -> tuple[Float[Array, "3 ..."], Flo
 
     A zero vector gives the zero vector and length 0, with finite derivatives.
     """
-    n2 = jnp.sum(v * v, axis=0)
+    n2 = dot3(v, v)
     ok = n2 > 0
     n = jnp.sqrt(jnp.where(ok, n2, jnp.ones_like(n2)))
     unit = jnp.where(ok, v / n, jnp.zeros_like(v))

@@ -42,11 +42,18 @@ def brightness(
     The power is gradient-safe: ``max(0, R.E)**Es`` and its Es-derivative are 0 where
     R.E <= 0, and finite for Es from 1 to 1e4.
     """
-    lit = ndotl > 0
-    incident = intensity @ jnp.maximum(ndotl, 0)  # sum_k I_k * max(0, N.L_k)
-    light = incident if ambient is None else ambient[:, None] + incident
+    k = ndotl.shape[0]
+    # Sums over lights are written out: a (c, k) @ (k, n) product with k of 1 to 8 is
+    # slower on the CPU than k fused multiply-adds.
+    light = jnp.zeros_like(ci) if ambient is None else jnp.broadcast_to(ambient[:, None], ci.shape)
+    for j in range(k):
+        light = light + intensity[:, j : j + 1] * jnp.maximum(ndotl[j], 0)  # I_k*max(0, N.L_k)
     out = ci * light  # A*Ci + sum_k I_k*Ci*(N.L_k)
-    if rdote is not None:
-        highlight = jnp.where(lit, safe_pow(jnp.maximum(rdote, 0), es[None]), 0)
-        out = out + cs[None] * (intensity @ highlight)  # sum_k I_k*Cs*(R_k.E)**Es
+    if rdote is not None and k:
+        highlight = jnp.zeros_like(ci)
+        for j in range(k):
+            lit = ndotl[j] > 0
+            power = jnp.where(lit, safe_pow(jnp.maximum(rdote[j], 0), es), 0)  # (R_k.E)**Es
+            highlight = highlight + intensity[:, j : j + 1] * power
+        out = out + cs[None] * highlight  # sum_k I_k*Cs*(R_k.E)**Es
     return out

@@ -58,6 +58,8 @@ def is_concrete(tree) -> bool:
 
 def check_scene(scene: Scene) -> Scene:
     """Raise `SceneError` for the first bad value in `scene`; return it unchanged if fine."""
+    original = scene
+    scene = jax.device_get(scene)  # one transfer of every leaf, then plain numpy
     cam = scene.camera
     for name in ("width", "height"):
         v = getattr(cam, name)
@@ -96,4 +98,4 @@ def check_scene(scene: Scene) -> Scene:
         _nonneg(f"{p}.intensity", light.intensity)
     _nonneg("ambient", scene.ambient)
     _finite("background", scene.background)
-    return scene
+    return original

@@ -103,7 +103,7 @@ def test_pruning_is_exact(name, kw):
 
 
 def _trace_jaxpr(scene, fx):
-    return jax.make_jaxpr(lambda sc: _gbuffer._trace_uniform(sc, 1, fx))(scene)
+    return jax.make_jaxpr(lambda sc: _gbuffer._trace_samples(sc, fx, "grid", 1))(scene)
 
 
 def _shade_jaxpr(scene, fx):

@@ -1,0 +1,62 @@
+"""Render and shading times of the standard scenes (prints a markdown table).
+
+    python benchmarks/render_speed.py [--size 256]
+
+`render` is a call of `difftrace.render` (geometry pass, then shading and filter, each
+compiled); `shade` is the shading pass alone on a kept G-buffer (what a fitting step
+costs). Times are medians of
+repeated steady-state calls; compile time (first call) is reported apart.
+"""
+
+import argparse
+import os
+import platform
+import sys
+
+import jax
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _timing import ms, timeit  # noqa: E402
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--size", type=int, default=256)
+    args = ap.parse_args()
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    import difftrace as dt
+
+    kept = dt.keep_freed_memory()
+
+    print(
+        f"# render_speed: {args.size}x{args.size}, jax {jax.__version__}, {jax.devices()[0].device_kind}, "
+        f"{os.cpu_count()} cores, {platform.processor() or platform.machine()}, keep_freed_memory={kept}"
+    )
+    print()
+    print("| scene | dtype | samples | render ms | shade ms | trace compile s |")
+    print("|---|---|---|---:|---:|---:|")
+    for name in ("one_sphere", "three_spheres"):
+        for dtype in (jnp.float32, jnp.float64):
+            scene = dt.example_scene(name, size=args.size, dtype=dtype)
+            fx = dt.effects(scene)
+            for label, kw in (
+                ("1", dict(samples=1)),
+                ("4x4", dict(samples=4)),
+                ("4x4 adaptive", dict(samples=4, adaptive=True)),
+            ):
+
+                def run(s, kw=kw):
+                    return dt.render(s, effects=fx, **kw)
+
+                first, t_render = timeit(run, scene)
+                gb = dt.trace(scene, effects=fx, **kw)
+                _, t_shade = timeit(dt.shade, gb, scene)
+                print(
+                    f"| {name} | {jnp.dtype(dtype).name} | {label} | {ms(t_render)} | {ms(t_shade)} | {first:6.2f} |"
+                )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,50 @@
+"""Array formulations that XLA on the CPU runs fast (measured; see benchmarks/).
+
+XLA's CPU backend runs reductions over a short *leading* axis (``jnp.sum(v, 0)`` over
+x, y, z; ``jnp.min(t, 0)`` over objects) and gathers by a per-sample index (``table[:, id]``)
+several to tens of times slower than the same computation written as element-wise
+operations, which fuse into one loop over the samples. These helpers are those
+element-wise forms.
+"""
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int, Shaped
+
+
+def dot3(a: Float[Array, "3 ..."], b: Float[Array, "3 ..."]) -> Float[Array, "..."]:
+    """Dot product over the leading component axis, written out (65536 rays: 60x faster
+    than ``jnp.sum(a * b, 0)`` here)."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def select(which: Int[Array, "..."], table: Shaped[Array, "c m"]) -> Shaped[Array, "c ..."]:
+    """``table[:, which]`` as a chain of selects (fuses; a gather does not).
+
+    Entries of `which` outside ``[0, m)`` get column 0.
+    """
+    c, m = table.shape
+    out = jnp.broadcast_to(table[:, :1].reshape((c,) + (1,) * which.ndim), (c,) + which.shape)
+    for i in range(1, m):
+        out = jnp.where(which == i, table[:, i].reshape((c,) + (1,) * which.ndim), out)
+    return out
+
+
+def fold_nearest(ts: Float[Array, "m ..."]) -> tuple[Float[Array, "..."], Int[Array, "..."]]:
+    """``(min, argmin)`` over the leading axis as a fold (ties keep the first).
+
+    65536 rays: 0.46 ms against 1.2 ms for 4 objects, 2.4 against 30 ms for 64.
+    """
+    best, which = ts[0], jnp.zeros(ts.shape[1:], jnp.int32)
+    for i in range(1, ts.shape[0]):
+        closer = ts[i] < best
+        best = jnp.where(closer, ts[i], best)
+        which = jnp.where(closer, i, which)
+    return best, which
+
+
+def fold_any_below(ts: Float[Array, "m ..."], limit: Float[Array, "..."]) -> Array:
+    """``jnp.any(ts < limit, 0)`` as a fold."""
+    out = ts[0] < limit
+    for i in range(1, ts.shape[0]):
+        out = out | (ts[i] < limit)
+    return out
