@@ -27,7 +27,11 @@ from ._scene_file import (
     scene_from_dict as scene_from_dict,
     scene_to_dict as scene_to_dict,
 )
-from ._shading import brightness as brightness
+from ._shading import (
+    brightness as brightness,
+    diffuse_light as diffuse_light,
+    specular_light as specular_light,
+)
 from ._validate import SceneError as SceneError, check_scene as check_scene
 
 __version__ = "0.1.0"

@@ -23,7 +23,35 @@ from jaxtyping import Array, Float
 
 from ._safe import safe_pow
 
-__all__ = ["brightness"]
+__all__ = ["brightness", "diffuse_light", "specular_light"]
+
+
+def diffuse_light(
+    ambient: Float[Array, " c"] | None, intensity: Float[Array, "c k"], ndotl: Float[Array, "k n"]
+) -> Float[Array, "c n"]:
+    """``A + sum_k I_k*max(0, N.L_k)``: the light that Ci multiplies."""
+    n = ndotl.shape[1]
+    c = intensity.shape[0]
+    out = jnp.zeros((c, n), ndotl.dtype) if ambient is None else jnp.broadcast_to(ambient[:, None], (c, n))
+    # Sums over lights are written out: a (c, k) @ (k, n) product with k of 1 to 8 is
+    # slower on the CPU than k fused multiply-adds.
+    for j in range(ndotl.shape[0]):
+        out = out + intensity[:, j : j + 1] * jnp.maximum(ndotl[j], 0)
+    return out
+
+
+def specular_light(
+    intensity: Float[Array, "c k"],
+    ndotl: Float[Array, "k n"],
+    rdote: Float[Array, "k n"],
+    es: Float[Array, " n"],
+) -> Float[Array, "c n"]:
+    """``sum_k I_k*max(0, R_k.E)**Es`` over the lights with N.L_k > 0: what Cs multiplies."""
+    out = jnp.zeros((intensity.shape[0], ndotl.shape[1]), ndotl.dtype)
+    for j in range(ndotl.shape[0]):
+        power = jnp.where(ndotl[j] > 0, safe_pow(jnp.maximum(rdote[j], 0), es), 0)
+        out = out + intensity[:, j : j + 1] * power
+    return out
 
 
 def brightness(
@@ -37,23 +65,13 @@ def brightness(
 ) -> Float[Array, "c n"]:
     """Brightness of n surface samples in c colour channels (1 or 3), lit by k lights.
 
+    ``B = Ci * diffuse_light + Cs * specular_light``: linear in (Ci, Cs) for a fixed Es.
     `ambient=None` leaves out the ambient term and `rdote=None` the specular term (the
     effects a scene does not call for); otherwise this is the equation above, exactly.
     The power is gradient-safe: ``max(0, R.E)**Es`` and its Es-derivative are 0 where
     R.E <= 0, and finite for Es from 1 to 1e4.
     """
-    k = ndotl.shape[0]
-    # Sums over lights are written out: a (c, k) @ (k, n) product with k of 1 to 8 is
-    # slower on the CPU than k fused multiply-adds.
-    light = jnp.zeros_like(ci) if ambient is None else jnp.broadcast_to(ambient[:, None], ci.shape)
-    for j in range(k):
-        light = light + intensity[:, j : j + 1] * jnp.maximum(ndotl[j], 0)  # I_k*max(0, N.L_k)
-    out = ci * light  # A*Ci + sum_k I_k*Ci*(N.L_k)
-    if rdote is not None and k:
-        highlight = jnp.zeros_like(ci)
-        for j in range(k):
-            lit = ndotl[j] > 0
-            power = jnp.where(lit, safe_pow(jnp.maximum(rdote[j], 0), es), 0)  # (R_k.E)**Es
-            highlight = highlight + intensity[:, j : j + 1] * power
-        out = out + cs[None] * highlight  # sum_k I_k*Cs*(R_k.E)**Es
+    out = ci * diffuse_light(ambient, intensity, ndotl)  # A*Ci + sum_k I_k*Ci*(N.L_k)
+    if rdote is not None and ndotl.shape[0]:
+        out = out + cs[None] * specular_light(intensity, ndotl, rdote, es)  # sum_k I_k*Cs*(R_k.E)**Es
     return out

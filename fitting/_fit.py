@@ -1,0 +1,363 @@
+"""`fit`: trace once, solve the shading-only least squares with optimistix, report.
+
+`make_problem` and `solve` are the pure core (jit/vmap/grad them in research code);
+`fit` wraps them with a start, timings, the covariance and the warnings.
+"""
+
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+import difftrace as dt
+
+from . import _jacobian, _varpro
+from ._jacobian import gauss_newton_matrix
+from ._params import Layout, make_layout
+from ._residual import Problem, compact, residual, residual_physical, row_weights
+from ._result import FitResult
+from ._solvers import SOLVERS, make_solver
+from ._target import Target, load_target, make_target
+
+__all__ = ["fit", "make_problem", "solve", "Problem"]
+
+_BOUND_TOL = 1e-7
+
+
+def make_problem(scene: dt.Scene, target, *, free=("ci", "cs", "es"), samples=1, adaptive=False) -> Problem:
+    """Trace `scene` once and bundle it with the target and the free-parameter layout.
+
+    `target`: a `Target`, an image array (linear, ``(height, width, 3)``) or a path.
+    The G-buffer keeps the specular term and three channels whatever the scene's start
+    values are (a start with cs = 0 must not prune the highlight it is fitting).
+    """
+    dt.check_scene(scene)
+    layout = make_layout(scene, free)
+    if not isinstance(target, Target):
+        if isinstance(target, (str, bytes)) or hasattr(target, "__fspath__"):
+            target = load_target(target, scene)
+        else:
+            target = make_target(target, scene)
+    fx = dt.effects(scene, specular=True, channels=3)
+    gb = dt.trace(scene, samples=samples, adaptive=adaptive, effects=fx)
+    return Problem(scene, gb, target, compact(gb, target), layout)
+
+
+def _is_least_squares(name):
+    return name in ("lm", "gn", "dogleg")
+
+
+def solve(
+    problem: Problem,
+    theta0,
+    *,
+    solver="lm",
+    max_steps=256,
+    rtol=1e-10,
+    atol=1e-10,
+    adjoint=None,
+    structured_solver=True,
+):
+    """The pure solve: optimistix from unconstrained θ0; returns an `optx.Solution`
+    (its `value` is θ).
+
+    Safe under `jax.jit`, `jax.vmap` and `jax.grad` (implicit adjoint by default).
+    "lm", "gn" and "dogleg" run as `StructuredGaussNewton` on variables scaled by the
+    square root of the diagonal of J^T J at the start (Marquardt's scaling: the damping
+    then acts alike on ci, cs and log es). `structured_solver=False` uses optimistix's
+    stock least-squares solvers (which materialise J through forward-mode products in
+    every damped trial) for comparison.
+    """
+    kw = {} if adjoint is None else {"adjoint": adjoint}
+    if _is_least_squares(solver) and not structured_solver:
+        s = make_solver(solver, rtol=rtol, atol=atol)
+        return optx.least_squares(
+            residual, s, theta0, args=problem, options={"jac": "fwd"}, max_steps=max_steps, throw=False, **kw
+        )
+    if _is_least_squares(solver):
+        H0 = gauss_newton_matrix(theta0, problem)
+        # Scaled so that diag(J^T J) = 1e3: optimistix's damping starts at lambda = 1,
+        # i.e. Marquardt's classical 1e-3 of the curvature, for every parameter alike.
+        d = jnp.sqrt(jnp.diag(H0) / 1e3)
+        d = jnp.where(d > 1e-12 * jnp.max(d), d, jnp.max(d))
+        scale = jax.lax.stop_gradient(1 / d)
+        s = make_solver(solver, rtol=rtol, atol=atol, problem=problem, scale=scale)
+        sol = optx.minimise(
+            _jacobian.loss,
+            s,
+            theta0 / scale,
+            args=(problem, scale),
+            options={"autodiff_mode": "fwd"},
+            max_steps=max_steps,
+            throw=False,
+            **kw,
+        )
+        return eqx.tree_at(lambda t: t.value, sol, sol.value * scale)
+    s = make_solver(solver, rtol=rtol, atol=atol)
+    return optx.least_squares(residual, s, theta0, args=problem, max_steps=max_steps, throw=False, **kw)
+
+
+_COMPILED: dict = {}
+
+
+def _timed(key, f, *args):
+    """Run `f(*args)` compiled: ``(output, compile seconds, run seconds)``.
+
+    Compiled programs are kept per (`key`, structure and shapes of the arguments), so a
+    second fit of the same kind of problem (other numbers, same sizes) compiles nothing
+    and reports a compile time of 0.
+    """
+    dyn, static = eqx.partition(args, eqx.is_array)
+    leaves, treedef = jax.tree.flatten(dyn)
+    s_leaves, s_treedef = jax.tree.flatten(static)
+    cache_key = (key, treedef, tuple((x.shape, x.dtype) for x in leaves), s_treedef, tuple(s_leaves))
+    t0 = time.perf_counter()
+    compiled = _COMPILED.get(cache_key)
+    if compiled is None:
+        compiled = eqx.filter_jit(f).lower(*args).compile()
+        _COMPILED[cache_key] = compiled
+    t1 = time.perf_counter()
+    out = jax.block_until_ready(compiled(*args))
+    return out, t1 - t0, time.perf_counter() - t1
+
+
+def _interior(layout: Layout, p):
+    """Start values nudged off the bounds (the reflection's slope is undefined there)."""
+    kinds = layout.kinds()
+    is_unit = np.array([k != "es" for k in kinds])
+    return jnp.where(is_unit, jnp.clip(p, 1e-6, 1 - 1e-6), p)
+
+
+def fit(
+    scene: dt.Scene,
+    target,
+    *,
+    free=("ci", "cs", "es"),
+    solver: str = "lm",
+    start: str = "varpro",
+    samples: int = 1,
+    adaptive: bool = False,
+    max_steps: int = 256,
+    rtol: float = 1e-10,
+    atol: float = 1e-10,
+    noise: float | None = None,
+    truth=None,
+) -> FitResult:
+    """Recover the free material coefficients of `scene` from `target`.
+
+    - `free`: kinds free for every object (``("ci", "cs", "es")``), or
+      ``{object index: kinds}``; the rest stay at the scene's values.
+    - `solver`: one of ``fitting.SOLVERS``: "lm" (default), "gn", "dogleg" (optimistix
+      least squares), "bfgs", "adam" (minimisers of the sum of squares), or "varpro"
+      (exact bounded linear solve of ci, cs inside LM on log es).
+    - `start`: "varpro" (no guess needed: best exact (ci, cs) over an es grid) or
+      "scene" (the scene's materials are the initial guess).
+    - `samples`, `adaptive`: antialiasing of the model (match how the target was made).
+    - `noise`: the noise standard deviation for the standard errors (default: estimated
+      from the residual).
+    - `truth`: a scene with the true materials, to report errors against.
+    """
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
+    if start not in ("varpro", "scene"):
+        raise ValueError(f"start must be 'varpro' or 'scene', got {start!r}")
+    if noise is not None and not noise > 0:
+        raise ValueError(f"noise must be > 0, got {noise!r}")
+    problem = make_problem(scene, target, free=free, samples=samples, adaptive=adaptive)
+    layout = problem.layout
+    p_scene = layout.read(scene)
+    feat = None
+    t_start = 0.0
+    if start == "varpro" or solver == "varpro":
+        one = problem if problem.compact is not None else make_problem(scene, problem.target, free=free)
+        feat = _varpro.Features(scene, one.compact)
+
+    t_compile0 = 0.0
+    if start == "varpro":
+        (x, es), t_compile0, t_start = _timed(("grid", layout), _grid_start(layout), feat, scene)
+        p0 = _varpro.to_vector(layout, x, es)
+    else:
+        p0 = p_scene
+
+    if solver == "varpro":
+        es0 = jnp.stack([o.material.es for o in scene.objects]) if start == "scene" else es
+        config = ("varpro", layout, max_steps, rtol, atol)
+        (p, code, steps), t_compile, t_run = _timed(
+            config, _run_varpro(layout, max_steps, rtol, atol), feat, scene, es0
+        )
+    else:
+        theta0 = layout.from_physical(_interior(layout, p0))
+        config = (solver, max_steps, rtol, atol)
+        (p, code, steps), t_compile, t_run = _timed(
+            config, _run(solver, max_steps, rtol, atol), theta0, problem
+        )
+
+    return _report(
+        problem, p, p0, code, int(steps), solver, t_compile0 + t_compile, t_start + t_run, noise, truth
+    )
+
+
+class _grid_start(eqx.Module):
+    layout: Layout = eqx.field(static=True)
+
+    def __call__(self, feat, scene):
+        return _varpro.grid_start(feat, self.layout, scene)
+
+
+class _run(eqx.Module):
+    solver: str = eqx.field(static=True)
+    max_steps: int = eqx.field(static=True)
+    rtol: float = eqx.field(static=True)
+    atol: float = eqx.field(static=True)
+
+    def __call__(self, theta0, problem):
+        sol = solve(
+            problem, theta0, solver=self.solver, max_steps=self.max_steps, rtol=self.rtol, atol=self.atol
+        )
+        return problem.layout.to_physical(sol.value), sol.result, sol.stats["num_steps"]
+
+
+class _run_varpro(eqx.Module):
+    layout: Layout = eqx.field(static=True)
+    max_steps: int = eqx.field(static=True)
+    rtol: float = eqx.field(static=True)
+    atol: float = eqx.field(static=True)
+
+    def __call__(self, feat, scene, es0):
+        res_v, solve_x, idx = _varpro.projected(feat, self.layout, scene)
+        lm = make_solver("varpro", rtol=self.rtol, atol=self.atol)
+        sol = optx.least_squares(
+            res_v, lm, jnp.log(es0[idx]), options={"jac": "fwd"}, max_steps=self.max_steps, throw=False
+        )
+        xv, esv, _ = solve_x(sol.value)
+        return _varpro.to_vector(self.layout, xv, esv), sol.result, sol.stats["num_steps"]
+
+
+def _report(problem: Problem, p, p0, code, steps, solver, t_compile, t_run, noise, truth) -> FitResult:
+    layout = problem.layout
+    scene = problem.scene
+    names = layout.names()
+    kinds = layout.kinds()
+    objs = layout.objects()
+    p = jnp.asarray(p)
+    r = residual_physical(p, problem)
+    J = np.asarray(jax.jacfwd(residual_physical)(p, problem))
+    r = np.asarray(r)
+    vals = np.asarray(p, np.float64)
+    used = np.asarray(row_weights(problem)) > 0
+    m = int(used.sum())
+    n = len(vals)
+    warnings = []
+
+    at_bound = [
+        names[i]
+        for i in range(n)
+        if kinds[i] != "es" and (vals[i] <= _BOUND_TOL or vals[i] >= 1 - _BOUND_TOL)
+    ]
+    ids = np.asarray(problem.gbuffer.object_id)
+    w = np.asarray(problem.target.weight)
+    pix_w = (
+        w.reshape(-1, 3).sum(-1) if problem.gbuffer.samples == 1 and not problem.gbuffer.adaptive else None
+    )
+    unident = set()
+    for o in sorted(set(objs.tolist())):
+        cols = np.flatnonzero(objs == o)
+        visible = (ids == o).any() if pix_w is None else ((ids == o) & (pix_w > 0)).any()
+        if not visible:
+            warnings.append(
+                f"objects[{o}] covers no used pixel of the target: its parameters are not identifiable"
+            )
+            unident.update(cols.tolist())
+            continue
+        for i in cols:
+            if not np.any(J[:, i] != 0):
+                unident.add(int(i))
+                if kinds[i] == "es":
+                    cs_val = (
+                        float(scene.objects[o].material.cs)
+                        if f"objects[{o}].cs" not in names
+                        else vals[names.index(f"objects[{o}].cs")]
+                    )
+                    why = (
+                        "cs = 0, so the exponent has no effect"
+                        if cs_val <= _BOUND_TOL
+                        else "no highlight is visible"
+                    )
+                    warnings.append(f"objects[{o}].es is not identifiable from this image: {why}")
+                elif kinds[i] == "cs":
+                    warnings.append(
+                        f"{names[i]} is not identifiable: no pixel of objects[{o}] shows a highlight"
+                    )
+                else:
+                    warnings.append(
+                        f"{names[i]} is not identifiable: objects[{o}] has no lit pixel in this channel"
+                    )
+    for nme in at_bound:
+        warnings.append(f"{nme} ended on its bound ({vals[names.index(nme)]:.3g})")
+
+    keep = np.array([i not in unident and names[i] not in at_bound for i in range(n)], bool)
+    dof = m - int(keep.sum())
+    sigma = (
+        float(noise)
+        if noise is not None
+        else (float(np.sqrt(np.sum(r**2) / dof)) if dof > 0 else float("nan"))
+    )
+    stderr = np.full(n, np.nan)
+    corr = np.full((n, n), np.nan)
+    if keep.any():
+        Jk = J[:, keep]
+        JtJ = Jk.T @ Jk
+        cov = sigma**2 * np.linalg.pinv(JtJ)
+        se = np.sqrt(np.maximum(np.diag(cov), 0))
+        stderr[keep] = se
+        with np.errstate(invalid="ignore", divide="ignore"):
+            c = cov / np.outer(se, se)
+        ki = np.flatnonzero(keep)
+        corr[np.ix_(ki, ki)] = c
+        for o in sorted(set(objs.tolist())):
+            a, b = f"objects[{o}].cs", f"objects[{o}].es"
+            if a in names and b in names:
+                ia, ib = names.index(a), names.index(b)
+                if keep[ia] and keep[ib] and abs(corr[ia, ib]) > 0.95:
+                    warnings.append(
+                        f"objects[{o}].cs and objects[{o}].es are strongly correlated (r = {corr[ia, ib]:.3f}): "
+                        "the image barely tells them apart"
+                    )
+    code_msg = optx.RESULTS[code] if hasattr(optx.RESULTS, "__getitem__") else str(code)
+    success = bool(code == optx.RESULTS.successful)
+    result = "successful" if success else _result_name(code)
+    if not success:
+        warnings.append(f"the solver did not converge: {result}")
+    del code_msg
+    fitted = layout.apply(p, scene)
+    truth_vec = None if truth is None else np.asarray(layout.read(truth), np.float64)
+    return FitResult(
+        scene=fitted,
+        names=names,
+        values=vals,
+        stderr=stderr,
+        correlation=corr,
+        sigma=sigma,
+        at_bound=at_bound,
+        warnings=warnings,
+        result=result,
+        success=success,
+        steps=steps,
+        cost=float(0.5 * np.sum(r**2)),
+        rms=float(np.sqrt(np.mean(r[used] ** 2))) if m else float("nan"),
+        compile_s=t_compile,
+        run_s=t_run,
+        solver=solver,
+        start=np.asarray(p0, np.float64),
+        truth=truth_vec,
+    )
+
+
+def _result_name(code) -> str:
+    for name in ("successful", "max_steps_reached", "nonlinear_divergence", "nonlinear_max_steps_reached"):
+        if hasattr(optx.RESULTS, name) and code == getattr(optx.RESULTS, name):
+            return name
+    return str(code)

@@ -1,0 +1,135 @@
+"""Which parameters are free, and the map between the solver's vector and the scene.
+
+The solver works on an unconstrained vector θ. Coefficients in [0, 1] (each channel of
+ci, and cs) are reached through a reflection (triangle wave) ``p = |((u + 1) mod 2) - 1|``:
+it is the identity inside [0, 1], folds an overshoot back into the box instead of
+saturating, and reaches a bound at a finite u with slope ±1, so a truth on a bound
+(ci = (1, 0, 0), cs = 0) is reached without the vanishing gradient of a sigmoid. The
+exponent is ``es = exp(v)``, positive by construction.
+"""
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+
+import difftrace as dt
+
+__all__ = ["Layout", "make_layout", "KINDS"]
+
+KINDS = ("ci", "cs", "es")
+_SIZE = {"ci": 3, "cs": 1, "es": 1}
+
+
+def reflect(u):
+    """The triangle wave onto [0, 1]: identity on [0, 1], mirrored outside."""
+    return jnp.abs(jnp.mod(u + 1, 2) - 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Which (object, kind) pairs are free, in θ order (static, hashable).
+
+    `entries[i] = (object index, kind, offset into θ)`.
+    """
+
+    n_objects: int
+    entries: tuple[tuple[int, str, int], ...]
+
+    @property
+    def size(self) -> int:
+        return sum(_SIZE[k] for _, k, _ in self.entries)
+
+    def names(self) -> list[str]:
+        """One name per element of θ, e.g. ``objects[1].ci[2]``."""
+        out = []
+        for o, k, _ in self.entries:
+            if k == "ci":
+                out += [f"objects[{o}].ci[{c}]" for c in range(3)]
+            else:
+                out.append(f"objects[{o}].{k}")
+        return out
+
+    def kinds(self) -> list[str]:
+        out = []
+        for _, k, _ in self.entries:
+            out += [k] * _SIZE[k]
+        return out
+
+    def objects(self) -> np.ndarray:
+        out = []
+        for o, k, _ in self.entries:
+            out += [o] * _SIZE[k]
+        return np.array(out, int)
+
+    def to_physical(self, theta):
+        """θ -> physical values (same order): reflected ci, cs; exp of es."""
+        kinds = self.kinds()
+        is_es = np.array([k == "es" for k in kinds])
+        return jnp.where(is_es, jnp.exp(theta), reflect(theta))
+
+    def from_physical(self, p):
+        kinds = self.kinds()
+        is_es = np.array([k == "es" for k in kinds])
+        p = jnp.asarray(p)
+        return jnp.where(is_es, jnp.log(jnp.where(is_es, p, 1.0)), p)
+
+    def read(self, scene: dt.Scene):
+        """The physical values of the free parameters in `scene`."""
+        vals = []
+        for o, k, _ in self.entries:
+            m = scene.objects[o].material
+            vals.append(jnp.atleast_1d(getattr(m, k)))
+        return jnp.concatenate(vals) if vals else jnp.zeros((0,), scene.dtype)
+
+    def tables(self, p, scene: dt.Scene):
+        """Material tables ``ci (3, o)``, ``cs (o,)``, ``es (o,)`` with the free entries
+        taken from the physical vector `p` and the rest from `scene`."""
+        ci = jnp.stack([o.material.ci for o in scene.objects], axis=-1)
+        cs = jnp.stack([o.material.cs for o in scene.objects])
+        es = jnp.stack([o.material.es for o in scene.objects])
+        for o, k, off in self.entries:
+            if k == "ci":
+                ci = ci.at[:, o].set(p[off : off + 3])
+            elif k == "cs":
+                cs = cs.at[o].set(p[off])
+            else:
+                es = es.at[o].set(p[off])
+        return ci, cs, es
+
+    def apply(self, p, scene: dt.Scene) -> dt.Scene:
+        """`scene` with the free materials set from the physical vector `p`."""
+        ci, cs, es = self.tables(p, scene)
+        mats = [dt.Material(ci[:, i], cs[i], es[i]) for i in range(len(scene.objects))]
+        return scene.with_materials(mats)
+
+
+def make_layout(scene: dt.Scene, free) -> Layout:
+    """Build a `Layout` from a free-parameter spec.
+
+    `free` is a sequence of kinds applied to every object (``("ci", "cs", "es")``, the
+    default), or a dict ``{object index: kinds}``; a string ``"ci,es"`` is split on commas.
+    """
+    n = len(scene.objects)
+    if isinstance(free, str):
+        free = [f.strip() for f in free.split(",") if f.strip()]
+    if isinstance(free, dict):
+        spec = {}
+        for o, kinds in free.items():
+            if not isinstance(o, (int, np.integer)) or not 0 <= o < n:
+                raise ValueError(f"free: object index must be in [0, {n}), got {o!r}")
+            spec[int(o)] = [kinds] if isinstance(kinds, str) else list(kinds)
+    else:
+        spec = {o: list(free) for o in range(n)}
+    entries, off = [], 0
+    for o in sorted(spec):
+        for k in KINDS:
+            if k in spec[o]:
+                entries.append((o, k, off))
+                off += _SIZE[k]
+        for k in spec[o]:
+            if k not in KINDS:
+                raise ValueError(f"free: unknown parameter kind {k!r} for objects[{o}] (use ci, cs, es)")
+    if not entries:
+        raise ValueError("free: no parameter is free")
+    return Layout(n, tuple(entries))

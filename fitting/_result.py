@@ -1,0 +1,122 @@
+"""`FitResult`: fitted values, standard errors, correlations, warnings, codes, timings."""
+
+import dataclasses
+import json
+
+import numpy as np
+
+import difftrace as dt
+
+__all__ = ["FitResult"]
+
+
+@dataclasses.dataclass
+class FitResult:
+    """What a fit found and how far to trust it.
+
+    - `scene`: the input scene with the fitted materials.
+    - `names`, `values`: the free parameters (physical units) in order.
+    - `stderr`: standard errors from the Gauss-Newton covariance ``sigma^2 (J^T J)^-1``
+      at the solution (NaN where not identifiable or on a bound); `sigma` is the noise
+      level used (given, or estimated from the residual).
+    - `correlation`: correlation matrix of the parameters with finite `stderr`.
+    - `at_bound`: names of the parameters that ended on a bound (ci, cs at 0 or 1).
+    - `warnings`: identifiability and solver warnings, in words.
+    - `result`, `success`, `steps`: optimistix's result code, whether it reports success,
+      and the number of solver steps.
+    - `cost`: 0.5 * sum of squared weighted residuals; `rms`: their root mean square.
+    - `compile_s`, `run_s`: compile time of the solve, and its run time once compiled.
+    - `start`, `truth`: the starting values, and the true ones where known.
+    """
+
+    scene: dt.Scene
+    names: list
+    values: np.ndarray
+    stderr: np.ndarray
+    correlation: np.ndarray
+    sigma: float
+    at_bound: list
+    warnings: list
+    result: str
+    success: bool
+    steps: int
+    cost: float
+    rms: float
+    compile_s: float
+    run_s: float
+    solver: str
+    start: np.ndarray
+    truth: np.ndarray | None = None
+
+    def value(self, name: str) -> float:
+        return float(self.values[self.names.index(name)])
+
+    def max_relative_error(self) -> float:
+        """Largest |fitted - true| / max(|true|, 1e-12) over the free parameters."""
+        if self.truth is None:
+            raise ValueError("no true values are known for this fit")
+        return float(np.max(np.abs(self.values - self.truth) / np.maximum(np.abs(self.truth), 1e-12)))
+
+    def summary(self) -> str:
+        """A table: per parameter, true value (if known), start, fitted ± standard error."""
+        head = f"{'parameter':<18} {'true':>10} {'start':>10} {'fitted':>12} {'± stderr':>10}"
+        lines = [head, "-" * len(head)]
+        for i, n in enumerate(self.names):
+            true = f"{self.truth[i]:10.5g}" if self.truth is not None else f"{'':>10}"
+            se = f"{self.stderr[i]:10.2g}" if np.isfinite(self.stderr[i]) else f"{'n/a':>10}"
+            mark = "  (bound)" if n in self.at_bound else ""
+            lines.append(f"{n:<18} {true} {self.start[i]:10.5g} {self.values[i]:12.7g} {se}{mark}")
+        lines.append("")
+        status = "converged" if self.success else "NOT converged"
+        lines.append(
+            f"solver {self.solver}: {status} ({self.result}), {self.steps} steps, rms residual {self.rms:.3g}, "
+            f"compile {self.compile_s:.2f} s, run {1e3 * self.run_s:.1f} ms"
+        )
+        if self.truth is not None:
+            lines.append(f"max relative error against the truth: {self.max_relative_error():.3g}")
+        for w in self.warnings:
+            lines.append(f"warning: {w}")
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict:
+        def num(x):
+            return None if not np.isfinite(x) else float(x)
+
+        params = {}
+        for i, n in enumerate(self.names):
+            params[n] = {
+                "value": float(self.values[i]),
+                "stderr": num(self.stderr[i]),
+                "start": float(self.start[i]),
+                "at_bound": n in self.at_bound,
+            }
+            if self.truth is not None:
+                params[n]["true"] = float(self.truth[i])
+        return {
+            "solver": self.solver,
+            "result": self.result,
+            "success": self.success,
+            "steps": self.steps,
+            "cost": self.cost,
+            "rms": self.rms,
+            "sigma": num(self.sigma),
+            "compile_s": self.compile_s,
+            "run_s": self.run_s,
+            "parameters": params,
+            "correlation": [[num(v) for v in row] for row in self.correlation],
+            "warnings": list(self.warnings),
+            "scene": dt.scene_to_dict(self.scene),
+        }
+
+    def to_json(self, path=None) -> str:
+        """The result as JSON text; written to `path` (whole or not at all) if given."""
+        text = json.dumps(self.to_dict(), indent=2) + "\n"
+        if path is not None:
+            import os
+            import tempfile
+
+            fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".json")
+            with os.fdopen(fd, "w") as f:
+                f.write(text)
+            os.replace(tmp, path)
+        return text

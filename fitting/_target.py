@@ -1,0 +1,85 @@
+"""Targets: the image to fit, with a per-channel weight and the censored (clipped) pixels.
+
+A target is linear brightness. PNG targets are sRGB-decoded; a channel at the PNG's top
+code (255 or 65535) is *censored*: the true value was at least that, so the residual
+there is one-sided (``min(model - 1, 0)``): a model brighter than the clip is not
+penalised, a darker one is.
+"""
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+import difftrace as dt
+
+__all__ = ["Target", "make_target", "load_target", "TargetError"]
+
+
+class TargetError(ValueError):
+    """A target image that does not fit the scene or cannot be used."""
+
+
+class Target(eqx.Module):
+    """- `image`: linear brightness ``(height, width, 3)``.
+    - `weight`: per-channel least-squares weight (0 masks a channel out).
+    - `clipped`: True where the value is censored from above (a saturated PNG code)."""
+
+    image: Float[Array, "height width 3"]
+    weight: Float[Array, "height width 3"]
+    clipped: Bool[Array, "height width 3"]
+
+
+def make_target(image, scene: dt.Scene, *, mask=None, weights=None, clipped=None, name="target") -> Target:
+    """Check `image` against `scene` and build a `Target` (arrays in the scene's dtype).
+
+    `mask`: boolean ``(height, width)`` or ``(height, width, 3)``, True where used.
+    `weights`: non-negative, same shapes as `mask`. `clipped`: censored channels.
+    """
+    img = np.asarray(image, np.float64)
+    h, w = scene.camera.height, scene.camera.width
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=-1)
+    if img.ndim != 3 or img.shape[-1] != 3:
+        raise TargetError(f"{name} must have shape (height, width, 3), got {img.shape}")
+    if img.shape[:2] != (h, w):
+        raise TargetError(
+            f"{name} is {img.shape[1]}x{img.shape[0]} (width x height) but the scene's camera is {w}x{h}"
+        )
+    if not np.all(np.isfinite(img)):
+        r, c, _ = np.argwhere(~np.isfinite(img))[0]
+        raise TargetError(
+            f"{name} has a non-finite value at pixel (row {r}, column {c}): {img[r, c].tolist()}"
+        )
+    if not np.any(img != 0):
+        raise TargetError(f"{name} is all black (every value 0): there is nothing to fit")
+
+    def per_channel(x, what):
+        x = np.asarray(x)
+        if x.shape == (h, w):
+            x = np.repeat(x[..., None], 3, axis=-1)
+        if x.shape != (h, w, 3):
+            raise TargetError(f"{what} must have shape ({h}, {w}) or ({h}, {w}, 3), got {x.shape}")
+        return x
+
+    wt = np.ones_like(img)
+    if weights is not None:
+        wt = per_channel(weights, "weights").astype(np.float64)
+        if not np.all(np.isfinite(wt)) or np.any(wt < 0):
+            raise TargetError("weights must be finite and >= 0")
+    if mask is not None:
+        wt = wt * per_channel(mask, "mask").astype(bool)
+    if not np.any(wt > 0):
+        raise TargetError("mask/weights leave no pixel to fit")
+    cl = np.zeros(img.shape, bool) if clipped is None else per_channel(clipped, "clipped").astype(bool)
+    dtype = scene.dtype
+    return Target(jnp.asarray(img, dtype), jnp.asarray(wt, dtype), jnp.asarray(cl))
+
+
+def load_target(path, scene: dt.Scene, *, mask=None, weights=None) -> Target:
+    """Read a target image (.npy, .tif/.tiff: exact linear; .png: sRGB, clipped censored)."""
+    try:
+        img, clipped = dt.read_image(str(path))
+    except dt.ImageError as e:
+        raise TargetError(str(e)) from None
+    return make_target(img, scene, mask=mask, weights=weights, clipped=clipped, name=f"target {str(path)!r}")

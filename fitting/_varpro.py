@@ -1,0 +1,192 @@
+"""Variable projection: brightness is linear in (ci, cs) once es is fixed.
+
+    B_c = ci_c * D_c + cs * S_c(es),   D = A + sum_k I_k max(0, N.L_k),
+                                       S(es) = sum_k I_k max(0, R_k.E)**es  (lit lights)
+
+For a given es, each object's best (ci, cs) within the box [0, 1]^4 is a tiny bounded
+linear least-squares problem, solved *exactly* here: every active set (each unknown free,
+at 0 or at 1: 3^4 = 81 of them) is solved as a 4 x 4 system, and the best feasible one
+wins (by the KKT conditions the optimum is among them). What remains is a search over es
+alone, one number per object: a grid for a start that needs no guess, then optimistix's
+Levenberg-Marquardt on the projected residual (Golub-Pereyra).
+
+This needs one sample per pixel (each pixel sees one object), in the compacted form of
+`fitting._residual.compact`; `fit` builds such a problem for it when the fit itself uses
+antialiasing.
+"""
+
+import itertools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import difftrace as dt
+from difftrace._ops import select
+
+from ._params import Layout
+
+_COMBOS = np.array(list(itertools.product((0, 1, 2), repeat=4)), np.int32)  # 0 free, 1 at 0, 2 at 1
+
+
+def box_lsq(G, b, pinned, pinned_value):
+    """argmin over x in [0, 1]^4 of ``x.G.x - 2 b.x``, with `pinned` entries held fixed.
+
+    Exact (active-set enumeration), batched over leading axes of `G` (…, 4, 4).
+    """
+    dtype = G.dtype
+    eye = jnp.eye(4, dtype=dtype)
+    scale = jnp.trace(G, axis1=-2, axis2=-1)[..., None, None] / 4
+    Gr = G + (1e-13 * scale + jnp.finfo(dtype).tiny) * eye  # keeps singular cases solvable
+    combos = jnp.asarray(_COMBOS)
+    fixed = (combos != 0) | pinned[..., None, :]  # (…, 81, 4)
+    value = jnp.where(
+        pinned[..., None, :], pinned_value[..., None, :], jnp.where(combos == 2, 1.0, 0.0)
+    ).astype(dtype)
+    free = ~fixed
+    both = free[..., :, None] & free[..., None, :]
+    A = jnp.where(both, Gr[..., None, :, :], 0) + jnp.where(fixed[..., :, None], eye, 0)
+    moved = jnp.einsum("...ij,...kj->...ki", Gr, jnp.where(fixed, value, 0))
+    rhs = jnp.where(free, b[..., None, :] - moved, value)
+    x = jnp.linalg.solve(A, rhs[..., None])[..., 0]
+    tol = 1e-9
+    ok = jnp.all(fixed | ((x >= -tol) & (x <= 1 + tol)), axis=-1)
+    f = jnp.einsum("...ki,...ij,...kj->...k", x, G, x) - 2 * jnp.einsum("...ki,...i->...k", x, b)
+    best = jnp.argmin(jnp.where(ok, f, jnp.inf), axis=-1)
+    xb = jnp.take_along_axis(x, best[..., None, None], axis=-2)[..., 0, :]
+    return jnp.clip(xb, 0, 1)
+
+
+class Features(eqx.Module):
+    """Per-sample quantities of a compacted problem (hit samples sorted by object)."""
+
+    ids: jnp.ndarray
+    intensity: jnp.ndarray
+    ndotl: jnp.ndarray
+    rdote: jnp.ndarray
+    diffuse: jnp.ndarray  # (3, m): what ci multiplies
+    t: jnp.ndarray  # (3, m) target
+    w: jnp.ndarray  # (3, m) weight (0 on censored channels)
+    bounds: tuple = eqx.field(static=True)
+    n_objects: int = eqx.field(static=True)
+
+    def __init__(self, scene: dt.Scene, compact):
+        if compact is None:
+            raise ValueError("variable projection needs a 1-sample-per-pixel G-buffer")
+        gb = compact.gbuffer
+        self.ids = gb.object_id
+        self.intensity = jnp.stack([light.intensity for light in scene.lights], axis=-1)
+        self.ndotl, self.rdote = gb.ndotl, gb.rdote
+        self.diffuse = dt.diffuse_light(scene.ambient, self.intensity, gb.ndotl)
+        self.t = compact.image
+        self.w = jnp.where(compact.clipped, 0, compact.weight)
+        self.bounds = compact.bounds
+        self.n_objects = len(scene.objects)
+
+    def specular(self, es_per_object):
+        es = select(self.ids, es_per_object[None])[0]
+        return dt.specular_light(self.intensity, self.ndotl, self.rdote, es)
+
+    def normal_equations(self, spec):
+        """Per object: the 4 x 4 Gram matrix and right-hand side of (ci_r, ci_g, ci_b, cs),
+        and the constant sum of w t^2. Objects with no sample get zeros."""
+        o = self.n_objects
+        dtype = spec.dtype
+        G = jnp.zeros((o, 4, 4), dtype)
+        b = jnp.zeros((o, 4), dtype)
+        const = jnp.zeros((o,), dtype)
+        for obj, lo, hi in self.bounds:  # contiguous per object: dot products, no masks
+            D, S = self.diffuse[:, lo:hi], spec[:, lo:hi]
+            t, w = self.t[:, lo:hi], self.w[:, lo:hi]
+            wD, wS = w * D, w * S
+            dd = jnp.einsum("cm,cm->c", wD, D)
+            ds = jnp.einsum("cm,cm->c", wD, S)
+            ss = jnp.einsum("cm,cm->", wS, S)
+            dt_ = jnp.einsum("cm,cm->c", wD, t)
+            st = jnp.einsum("cm,cm->", wS, t)
+            Go = jnp.diag(jnp.concatenate([dd, ss[None]]))
+            Go = Go.at[:3, 3].set(ds).at[3, :3].set(ds)
+            G = G.at[obj].set(Go)
+            b = b.at[obj].set(jnp.concatenate([dt_, st[None]]))
+            const = const.at[obj].set(jnp.einsum("cm,cm->", w * t, t))
+        return G, b, const
+
+
+def _pins(layout: Layout, scene: dt.Scene):
+    """Which of each object's (ci_r, ci_g, ci_b, cs) are held fixed, and at what."""
+    n = len(scene.objects)
+    pinned = np.ones((n, 4), bool)
+    for o, k, _ in layout.entries:
+        if k == "ci":
+            pinned[o, :3] = False
+        elif k == "cs":
+            pinned[o, 3] = False
+    value = jnp.stack([jnp.concatenate([ob.material.ci, ob.material.cs[None]]) for ob in scene.objects])
+    return jnp.asarray(pinned), value
+
+
+def _es_free(layout: Layout, n: int) -> np.ndarray:
+    out = np.zeros(n, bool)
+    for o, k, _ in layout.entries:
+        if k == "es":
+            out[o] = True
+    return out
+
+
+def grid_start(feat: Features, layout: Layout, scene: dt.Scene, grid=None):
+    """Best (ci, cs) for each es on a log grid, best es per object: ``(x (o, 4), es (o,))``."""
+    dtype = feat.t.dtype
+    grid = jnp.geomspace(1.0, 1e4, 25, dtype=dtype) if grid is None else jnp.asarray(grid, dtype)
+    pinned, value = _pins(layout, scene)
+    es_now = jnp.stack([o.material.es for o in scene.objects])
+    free_es = jnp.asarray(_es_free(layout, len(scene.objects)))
+
+    def at(g):
+        es = jnp.where(free_es, g, es_now)
+        G, b, c = feat.normal_equations(feat.specular(es))
+        x = box_lsq(G, b, pinned, value)
+        cost = jnp.einsum("oi,oij,oj->o", x, G, x) - 2 * jnp.einsum("oi,oi->o", x, b) + c
+        return x, cost
+
+    xs, costs = jax.lax.map(at, grid)  # (g, o, 4), (g, o)
+    best = jnp.argmin(costs, axis=0)
+    x = xs[best, jnp.arange(xs.shape[1])]
+    es = jnp.where(free_es, grid[best], es_now)
+    return x, es
+
+
+def projected(feat: Features, layout: Layout, scene: dt.Scene):
+    """The projected residual r(log es of the objects whose es is free) and a map back."""
+    pinned, value = _pins(layout, scene)
+    es_now = jnp.stack([o.material.es for o in scene.objects])
+    free_es = _es_free(layout, len(scene.objects))
+    idx = np.flatnonzero(free_es)
+
+    def solve_x(v):
+        es = es_now.at[idx].set(jnp.exp(v))
+        spec = feat.specular(es)
+        G, b, _ = feat.normal_equations(spec)
+        return box_lsq(G, b, pinned, value), es, spec
+
+    def residual(v, _args):
+        x, es, spec = solve_x(v)
+        ci = select(feat.ids, x[:, :3].T)
+        cs = select(feat.ids, x[:, 3][None])[0]
+        model = ci * feat.diffuse + cs[None] * spec
+        return (jnp.sqrt(feat.w) * (model - feat.t)).reshape(-1)
+
+    return residual, solve_x, idx
+
+
+def to_vector(layout: Layout, x, es):
+    """The physical parameter vector (layout order) from per-object (ci, cs) and es."""
+    out = []
+    for o, k, _ in layout.entries:
+        if k == "ci":
+            out.append(x[o, :3])
+        elif k == "cs":
+            out.append(x[o, 3:4])
+        else:
+            out.append(es[o : o + 1])
+    return jnp.concatenate(out)

@@ -1,0 +1,209 @@
+"""Fitting: recovery of the truth, bounds, starts, warnings, errors, derivatives."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import difftrace as dt
+import fitting
+
+
+def scene3(size=24):
+    """Two spheres on a plane, two coloured point lights (four objects' worth of cases)."""
+    return dt.Scene(
+        dt.Camera(eye=(0.0, 1.5, 5.0), look_at=(0.0, -0.3, 0.0), fov=45.0, width=size, height=size),
+        [
+            dt.Plane((0.0, -1.0, 0.0), (0.0, 1.0, 0.0), dt.Material((0.5, 0.55, 0.5), 0.2, 5.0)),
+            dt.Sphere((-0.7, -0.2, 0.0), 0.8, dt.Material((0.8, 0.3, 0.2), 0.5, 20.0)),
+            dt.Sphere((0.9, -0.5, 0.6), 0.5, dt.Material((0.2, 0.3, 0.9), 0.6, 12.0)),
+        ],
+        [dt.PointLight((-2.0, 4.0, 4.0), (0.8, 0.75, 0.7)), dt.PointLight((3.0, 2.0, 3.0), (0.3, 0.35, 0.5))],
+        ambient=0.1,
+    ).astype(jnp.float64)
+
+
+def poor_start(scene, ci=0.5, cs=0.2, es=10.0):
+    return scene.with_materials([dt.Material(ci, cs, es)] * len(scene.objects))
+
+
+@pytest.fixture(scope="module")
+def truth():
+    return scene3()
+
+
+@pytest.fixture(scope="module")
+def target(truth):
+    return dt.render(truth)
+
+
+@pytest.mark.parametrize(
+    "solver,start",
+    [("lm", "varpro"), ("gn", "varpro"), ("dogleg", "varpro"), ("varpro", "varpro"), ("lm", "scene")],
+)
+def test_noise_free_fit_recovers_truth(truth, target, solver, start):
+    r = fitting.fit(poor_start(truth), target, solver=solver, start=start, truth=truth)
+    assert r.success, r.summary()
+    assert r.max_relative_error() <= 1e-8, r.summary()
+
+
+def test_minimisers_reduce_the_error(truth, target):
+    # BFGS (and Adam, for comparison with Adam-based renderers) on the sum of squares.
+    for solver, tol in (("bfgs", 1e-4), ("adam", 0.2)):
+        r = fitting.fit(poor_start(truth), target, solver=solver, start="varpro", truth=truth, max_steps=400)
+        start_err = np.max(np.abs(r.start - r.truth) / r.truth)
+        assert r.max_relative_error() < min(tol, start_err), (solver, r.summary())
+
+
+def test_float32_fit(truth):
+    t32 = truth.astype(jnp.float32)
+    r = fitting.fit(poor_start(t32), dt.render(t32), truth=t32)
+    assert r.max_relative_error() <= 1e-4, r.summary()
+
+
+def test_truth_on_bounds_is_reached_and_reported():
+    s = scene3()
+    mats = [o.material for o in s.objects]
+    mats[1] = dt.Material((1.0, 0.0, 0.0), 0.0, 20.0)
+    truth = s.with_materials(mats)
+    free = {0: ("ci", "cs", "es"), 1: ("ci", "cs"), 2: ("ci", "cs", "es")}
+    for solver in ("lm", "varpro"):
+        r = fitting.fit(poor_start(truth), dt.render(truth), free=free, solver=solver, truth=truth)
+        assert r.max_relative_error() < 1e-8 or np.max(np.abs(r.values - r.truth)) < 1e-9, r.summary()
+        for name in ("objects[1].ci[0]", "objects[1].ci[1]", "objects[1].ci[2]", "objects[1].cs"):
+            assert name in r.at_bound, (solver, r.at_bound)
+        assert any("objects[1].cs ended on its bound" in w for w in r.warnings)
+
+
+def test_plain_lm_from_cs_zero_cannot_move_es_and_the_varpro_start_fixes_it(truth, target):
+    # At cs = 0 the image does not depend on es: its gradient is exactly 0, so plain LM
+    # never moves es off its start.
+    bad = poor_start(truth, cs=0.0, es=3.0)
+    plain = fitting.fit(bad, target, start="scene", truth=truth, max_steps=60)
+    es_names = [n for n in plain.names if n.endswith(".es")]
+    moved = [abs(plain.value(n) - 3.0) for n in es_names]
+    assert plain.max_relative_error() > 1e-3 or max(moved) < 1e-2
+    fixed = fitting.fit(bad, target, start="varpro", truth=truth)
+    assert fixed.max_relative_error() <= 1e-8, fixed.summary()
+
+
+def test_identifiability_warnings():
+    s = scene3()
+    # A sphere hidden behind the camera covers no pixel; a light behind everything
+    # gives no highlight.
+    hidden = dt.Sphere((0.0, 0.0, 9.0), 0.2, dt.Material(0.5, 0.5, 10.0))
+    s2 = dt.Scene(s.camera, list(s.objects) + [hidden], s.lights, ambient=s.ambient).astype(jnp.float64)
+    r = fitting.fit(s2, dt.render(s2), free={1: ("ci",), 3: ("ci", "cs", "es")})
+    assert any("objects[3] covers no used pixel" in w for w in r.warnings), r.warnings
+    assert np.isnan(r.stderr[r.names.index("objects[3].es")])
+
+    behind = dt.Scene(s.camera, [s.objects[1]], [dt.PointLight((0.0, 0.0, -20.0), 1.0)], ambient=0.2)
+    behind = behind.astype(jnp.float64)
+    r = fitting.fit(behind, dt.render(behind))
+    assert any("es is not identifiable" in w or "not identifiable" in w for w in r.warnings), r.warnings
+
+
+def test_correlated_cs_es_warning_and_summary_and_json(truth, target, tmp_path):
+    r = fitting.fit(poor_start(truth), target, truth=truth)
+    text = r.summary()
+    assert "objects[1].es" in text and "max relative error" in text
+    import json
+
+    d = json.loads(r.to_json(tmp_path / "r.json"))
+    assert d["parameters"]["objects[1].cs"]["true"] == pytest.approx(0.5)
+    assert (tmp_path / "r.json").exists()
+    assert d["success"] is True
+
+
+def test_antialiased_fit_uses_the_dense_path(truth):
+    target = dt.render(truth, samples=2)
+    r = fitting.fit(poor_start(truth), target, samples=2, truth=truth)
+    assert r.max_relative_error() <= 1e-8, r.summary()
+
+
+def test_clipped_srgb_target_is_censored(tmp_path):
+    s = scene3()
+    bright = dt.Scene(s.camera, s.objects, [dt.PointLight((-2.0, 4.0, 4.0), 1.6)], ambient=0.1).astype(
+        jnp.float64
+    )
+    img = dt.render(bright)
+    assert float(jnp.max(img)) > 1.2  # the highlights saturate
+    p = tmp_path / "t.png"
+    dt.write_image(str(p), img)
+    tgt = fitting.load_target(p, bright)
+    assert bool(jnp.any(tgt.clipped))
+    cens = fitting.fit(poor_start(bright), tgt, truth=bright)
+    naive = fitting.fit(poor_start(bright), fitting.make_target(np.asarray(tgt.image), bright), truth=bright)
+    # 8-bit quantisation leaves the plane's faint highlight weakly determined (its cs
+    # and es are flagged as strongly correlated); judge each parameter by its own error.
+    z = np.abs(cens.values - cens.truth) / cens.stderr
+    assert np.all(z < 6), cens.summary()
+    spheres = [i for i, n in enumerate(cens.names) if not n.startswith("objects[0]")]
+    err = lambda r: np.max(np.abs(r.values - r.truth)[spheres] / r.truth[spheres])  # noqa: E731
+    assert err(cens) < 0.02, cens.summary()
+    assert err(naive) > 2 * err(cens), naive.summary()
+
+
+def test_standard_errors_match_the_spread_over_noise_draws():
+    s = dt.Scene(
+        dt.Camera(eye=(0.0, 0.0, 5.0), fov=30.0, width=20, height=20),
+        [dt.Sphere((0.0, 0.0, 0.0), 1.0, dt.Material((0.7, 0.5, 0.3), 0.4, 15.0))],
+        [dt.PointLight((-2.0, 2.0, 4.0), 1.0)],
+        ambient=0.1,
+    ).astype(jnp.float64)
+    clean = np.asarray(dt.render(s))
+    sigma = 0.01
+    rng = np.random.default_rng(0)
+    fits, ses = [], []
+    for _ in range(48):
+        r = fitting.fit(s, clean + sigma * rng.normal(size=clean.shape), start="scene")
+        fits.append(r.values)
+        ses.append(r.stderr)
+    spread = np.std(np.array(fits), axis=0, ddof=1)
+    reported = np.median(np.array(ses), axis=0)
+    # With 48 draws the sample spread itself is uncertain by about 10%.
+    np.testing.assert_allclose(reported / spread, 1.0, atol=0.3)
+
+
+def test_fit_inside_grad_implicit_adjoint(truth, target):
+    # Sensitivity of the recovered es of one sphere to the target image, through
+    # optimistix's implicit adjoint, against central differences along one direction.
+    pb = fitting.make_problem(truth, target)
+    theta0 = pb.layout.from_physical(pb.layout.read(truth))
+    i = pb.layout.names().index("objects[1].es")
+    direction = jnp.asarray(np.random.default_rng(1).normal(size=target.shape))
+
+    def es_of(eps):
+        t = eqx.tree_at(lambda p: p.target.image, pb, pb.target.image + eps * direction)
+        from fitting._residual import compact
+
+        t = eqx.tree_at(lambda p: p.compact, t, compact(t.gbuffer, t.target))
+        sol = fitting.solve(t, theta0, solver="lm")
+        return jnp.exp(sol.value[i])
+
+    g = jax.grad(es_of)(0.0)
+    h = 1e-5
+    fd = (es_of(h) - es_of(-h)) / (2 * h)
+    np.testing.assert_allclose(float(g), float(fd), rtol=1e-4)
+
+
+def test_bad_inputs(truth, target):
+    with pytest.raises(fitting.TargetError, match="is 12x12 .* but the scene's camera is 24x24"):
+        fitting.fit(truth, np.zeros((12, 12, 3)) + 0.5)
+    bad = np.asarray(target).copy()
+    bad[3, 4, 1] = np.nan
+    with pytest.raises(fitting.TargetError, match=r"non-finite value at pixel \(row 3, column 4\)"):
+        fitting.fit(truth, bad)
+    with pytest.raises(fitting.TargetError, match="all black"):
+        fitting.fit(truth, np.zeros((24, 24, 3)))
+    with pytest.raises(fitting.TargetError, match="must have shape"):
+        fitting.fit(truth, np.zeros((24, 24, 2)))
+    with pytest.raises(ValueError, match="solver must be one of"):
+        fitting.fit(truth, target, solver="newton")
+    with pytest.raises(ValueError, match="unknown parameter kind 'ks'"):
+        fitting.fit(truth, target, free=("ci", "ks"))
+    with pytest.raises(ValueError, match=r"object index must be in \[0, 3\)"):
+        fitting.fit(truth, target, free={7: ("ci",)})
+    with pytest.raises(dt.SceneError, match=r"objects\[0\].material.es must be > 0"):
+        fitting.fit(truth.with_materials([dt.Material(0.5, 0.5, -1.0)] * 3), target)
