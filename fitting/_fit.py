@@ -60,6 +60,7 @@ def solve(
     atol=1e-10,
     adjoint=None,
     structured_solver=True,
+    progress=False,
 ):
     """The pure solve: optimistix from unconstrained θ0; returns an `optx.Solution`
     (its `value` is θ).
@@ -84,7 +85,7 @@ def solve(
         d = jnp.sqrt(jnp.diag(H0) / 1e3)
         d = jnp.where(d > 1e-12 * jnp.max(d), d, jnp.max(d))
         scale = jax.lax.stop_gradient(1 / d)
-        s = make_solver(solver, rtol=rtol, atol=atol, problem=problem, scale=scale)
+        s = make_solver(solver, rtol=rtol, atol=atol, problem=problem, scale=scale, progress=progress)
         sol = optx.minimise(
             _jacobian.loss,
             s,
@@ -145,6 +146,7 @@ def fit(
     atol: float = 1e-10,
     noise: float | None = None,
     truth=None,
+    progress: bool = False,
 ) -> FitResult:
     """Recover the free material coefficients of `scene` from `target`.
 
@@ -159,6 +161,8 @@ def fit(
     - `noise`: the noise standard deviation for the standard errors (default: estimated
       from the residual).
     - `truth`: a scene with the true materials, to report errors against.
+    - `progress`: print the step and the loss while a Gauss-Newton-type solve runs
+      longer than a second.
     """
     if solver not in SOLVERS:
         raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")

@@ -14,6 +14,40 @@ def _quiet(**kwargs):
     pass
 
 
+class _Progress:
+    """Host-side progress printer: quiet for the first second, then a line every half
+    second with the step count and the loss."""
+
+    def __init__(self):
+        import time
+
+        self.time = time.perf_counter
+        self.t0 = None
+        self.last = 0.0
+        self.step = 0
+
+    def __call__(self, loss):
+        now = self.time()
+        if self.t0 is None:
+            self.t0 = now
+        self.step += 1
+        if now - self.t0 > 1.0 and now - self.last > 0.5:
+            self.last = now
+            print(f"  step {self.step}: 0.5*|r|^2 = {float(loss):.6g}", flush=True)
+
+
+def progress_verbose(**kwargs):
+    """An optimistix `verbose` callable that reports progress from inside the solve."""
+    import jax
+
+    printer = _PRINTER[0]
+    if printer is not None and "loss_this_step" in kwargs:
+        jax.debug.callback(printer, kwargs["loss_this_step"][1])
+
+
+_PRINTER: list = [None]
+
+
 class StructuredGaussNewton(optx.AbstractQuasiNewton):
     """Optimistix's Gauss-Newton-type solvers, fed the exact Gauss-Newton matrix.
 
@@ -34,10 +68,10 @@ class StructuredGaussNewton(optx.AbstractQuasiNewton):
     verbose: Callable
     hessian_fn: Callable
 
-    def __init__(self, hessian_fn, *, kind: str, rtol: float, atol: float):
+    def __init__(self, hessian_fn, *, kind: str, rtol: float, atol: float, progress: bool = False):
         self.rtol, self.atol, self.norm = rtol, atol, optx.max_norm
         self.use_inverse = False
-        self.verbose = _quiet
+        self.verbose = progress_verbose if progress else _quiet
         self.hessian_fn = hessian_fn
         if kind == "lm":
             self.descent, self.search = optx.DampedNewtonDescent(), optx.ClassicalTrustRegion()
@@ -83,7 +117,14 @@ SOLVERS = ("varpro", "lm", "gn", "dogleg", "bfgs", "adam")
 
 
 def make_solver(
-    name: str, *, rtol: float, atol: float, learning_rate: float = 0.02, problem=None, scale=None
+    name: str,
+    *,
+    rtol: float,
+    atol: float,
+    learning_rate: float = 0.02,
+    problem=None,
+    scale=None,
+    progress: bool = False,
 ):
     """The optimistix solver for `name` (see `SOLVERS`; "varpro" runs LM on log es).
 
@@ -94,7 +135,9 @@ def make_solver(
     """
     normal = lx.Normal(lx.Cholesky())
     if problem is not None and name in ("lm", "gn", "dogleg"):
-        return StructuredGaussNewton(HessianOf(problem, scale), kind=name, rtol=rtol, atol=atol)
+        return StructuredGaussNewton(
+            HessianOf(problem, scale), kind=name, rtol=rtol, atol=atol, progress=progress
+        )
     if name in ("lm", "varpro"):
         return optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=normal)
     if name == "gn":

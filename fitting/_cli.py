@@ -1,0 +1,169 @@
+"""The ``fitting`` command: fit materials to a target image, or run the demo."""
+
+import argparse
+import os
+import sys
+
+DESCRIPTION = """\
+Recover the material coefficients (ci, cs, es per object) of a scene from a target image
+with optimistix. The geometry (camera, objects, lights) comes from the scene file; the
+scene's materials are the start when --start scene is given.
+"""
+
+
+def _free(specs):
+    """--free ci,cs,es (every object) or --free 1:ci,cs (one object), repeatable."""
+    if not specs:
+        return ("ci", "cs", "es")
+    per, every = {}, None
+    for spec in specs:
+        if ":" in spec:
+            o, kinds = spec.split(":", 1)
+            try:
+                per[int(o)] = tuple(k.strip() for k in kinds.split(",") if k.strip())
+            except ValueError:
+                raise ValueError(f"--free {spec!r}: the object index must be an integer") from None
+        else:
+            every = tuple(k.strip() for k in spec.split(",") if k.strip())
+    if per and every is not None:
+        raise ValueError("--free: give either kinds for every object or per-object specs, not both")
+    return per or every
+
+
+def _parser():
+    from ._solvers import SOLVERS
+
+    p = argparse.ArgumentParser(
+        prog="fitting", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+    f = sub.add_parser(
+        "fit",
+        help="fit materials to a target image",
+        description="Fit the free material parameters of SCENE to TARGET and print a table "
+        "(true value where --truth is given, start, fitted, standard error).",
+    )
+    f.add_argument(
+        "scene", metavar="SCENE.json", help="scene file: geometry, lights, and the start materials"
+    )
+    f.add_argument(
+        "target",
+        metavar="TARGET",
+        help="target image: .npy or .tif/.tiff (linear, exact), .png (sRGB; saturated channels "
+        "are treated as censored)",
+    )
+    f.add_argument(
+        "--free",
+        action="append",
+        metavar="SPEC",
+        help="free parameters: 'ci,cs,es' for every object (default), or 'INDEX:KINDS' for one "
+        "object (repeat for several), e.g. --free 0:ci --free 2:ci,cs,es",
+    )
+    f.add_argument(
+        "--solver",
+        choices=SOLVERS,
+        default="lm",
+        help="lm (default), gn, dogleg: optimistix least squares on the structured Jacobian; "
+        "bfgs, adam: minimisers of the sum of squares; varpro: exact (ci, cs) inside LM on log es",
+    )
+    f.add_argument(
+        "--start",
+        choices=("varpro", "scene"),
+        default="varpro",
+        help="varpro (default): no guess needed, best exact (ci, cs) over a grid of es; "
+        "scene: start from the scene file's materials",
+    )
+    f.add_argument(
+        "--samples",
+        type=int,
+        default=1,
+        metavar="N",
+        help="model antialiasing, N x N box filter (match how the target was made; default 1)",
+    )
+    f.add_argument(
+        "--noise",
+        type=float,
+        metavar="SIGMA",
+        help="noise standard deviation of the target for the standard errors "
+        "(default: estimated from the residual)",
+    )
+    f.add_argument("--truth", metavar="TRUE.json", help="a scene file with the true materials, to compare")
+    f.add_argument("--max-steps", type=int, default=256, metavar="N", help="solver step limit (default 256)")
+    f.add_argument("--float32", action="store_true", help="fit in float32 (default float64)")
+    f.add_argument("--out", metavar="RESULT.json", help="write the result as JSON (whole or not at all)")
+    d = sub.add_parser(
+        "demo",
+        help="fit the embedded default scene and print recovered vs true values",
+        description="Render the embedded three-spheres scene (three spheres on a plane, two "
+        "coloured point lights, shadows) as the target, then recover all 20 material "
+        "parameters with no starting guess and print recovered vs true.",
+    )
+    d.add_argument("--size", type=int, default=256, help="image width and height (default 256)")
+    d.add_argument("--solver", choices=SOLVERS, default="lm", help="solver (default lm)")
+    d.add_argument(
+        "--noise",
+        type=float,
+        default=0.0,
+        metavar="SIGMA",
+        help="add Gaussian noise of this standard deviation to the target (default 0)",
+    )
+    return p
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    import jax
+
+    jax.config.update("jax_enable_x64", not getattr(args, "float32", False))
+    import numpy as np
+
+    import difftrace as dt
+
+    from ._fit import fit
+    from ._target import TargetError
+
+    dt.keep_freed_memory()
+    try:
+        if args.command == "demo":
+            truth = dt.example_scene("three_spheres", size=args.size)
+            target = np.asarray(dt.render(truth))
+            if args.noise:
+                target = target + args.noise * np.random.default_rng(0).normal(size=target.shape)
+            start = truth.with_materials([dt.Material(0.5, 0.2, 10.0)] * len(truth.objects))
+            print(
+                f"difftrace demo: three spheres on a plane, two lights, {args.size}x{args.size}, float64; "
+                "fitting ci, cs, es of all 4 objects (20 parameters) with no starting guess"
+            )
+            r = fit(start, target, solver=args.solver, truth=truth, progress=True)
+            print(r.summary())
+            return 0
+        if args.samples < 1:
+            raise ValueError(f"--samples must be >= 1, got {args.samples}")
+        if args.out and not os.path.isdir(os.path.dirname(os.path.abspath(args.out))):
+            raise ValueError(f"--out: folder {os.path.dirname(os.path.abspath(args.out))!r} does not exist")
+        scene = dt.load_scene(args.scene)
+        truth = dt.load_scene(args.truth) if args.truth else None
+        r = fit(
+            scene,
+            args.target,
+            free=_free(args.free),
+            solver=args.solver,
+            start=args.start,
+            samples=args.samples,
+            noise=args.noise,
+            truth=truth,
+            max_steps=args.max_steps,
+            progress=True,
+        )
+        print(r.summary())
+        if args.out:
+            r.to_json(args.out)
+            print(f"wrote {args.out}")
+        return 0 if r.success else 1
+    except (dt.SceneError, dt.ImageError, TargetError, ValueError) as err:
+        print(f"fitting: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,39 @@
+"""The `fitting` command line."""
+
+import json
+import os
+import subprocess
+import sys
+
+from fitting._cli import main
+
+HERE = os.path.join(os.path.dirname(__file__), "..", "data_synthetic")
+
+
+def test_fit_prints_table_and_writes_json(tmp_path, capsys):
+    scene = os.path.join(HERE, "one_sphere.json")
+    out = tmp_path / "r.json"
+    rc = main(["fit", scene, os.path.join(HERE, "one_sphere.npy"), "--truth", scene, "--out", str(out)])
+    text = capsys.readouterr().out
+    assert rc == 0
+    assert "objects[0].es" in text and "true" in text and "fitted" in text
+    d = json.loads(out.read_text())
+    assert abs(d["parameters"]["objects[0].es"]["value"] - 25.0) < 1e-8
+
+
+def test_fit_errors_are_one_line_exit_2(tmp_path, capsys):
+    scene = os.path.join(HERE, "one_sphere.json")
+    assert main(["fit", scene, os.path.join(HERE, "sharp_highlight.npy")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("fitting: error: target") and "64x64" in err[0]
+    assert main(["fit", scene, str(tmp_path / "missing.npy")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["fit", scene, os.path.join(HERE, "one_sphere.npy"), "--free", "0:ks"]) == 2
+    assert "unknown parameter kind 'ks'" in capsys.readouterr().err
+
+
+def test_help_explains_every_option():
+    r = subprocess.run([sys.executable, "-m", "fitting", "fit", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0
+    for opt in ("--free", "--solver", "--start", "--samples", "--noise", "--truth", "--max-steps", "--out"):
+        assert opt in r.stdout
