@@ -14,7 +14,7 @@ import optimistix as optx
 
 import difftrace as dt
 
-from . import _jacobian, _varpro
+from . import _jacobian, _solvers, _varpro
 from ._jacobian import gauss_newton_matrix
 from ._params import Layout, make_layout
 from ._residual import Problem, compact, residual, residual_physical, row_weights
@@ -43,7 +43,10 @@ def make_problem(scene: dt.Scene, target, *, free=("ci", "cs", "es"), samples=1,
             target = make_target(target, scene)
     fx = dt.effects(scene, specular=True, channels=3)
     gb = dt.trace(scene, samples=samples, adaptive=adaptive, effects=fx)
-    return Problem(scene, gb, target, compact(gb, target), layout)
+    used = target.weight > 0
+    scale = jnp.sqrt(jnp.sum(jnp.where(used, target.image**2, 0)) / jnp.maximum(jnp.sum(used), 1))
+    scale = jnp.where(scale > 0, scale, 1).astype(target.image.dtype)
+    return Problem(scene, gb, target, compact(gb, target), scale, layout)
 
 
 def _is_least_squares(name):
@@ -147,6 +150,7 @@ def fit(
     noise: float | None = None,
     truth=None,
     progress: bool = False,
+    structured: bool = True,
 ) -> FitResult:
     """Recover the free material coefficients of `scene` from `target`.
 
@@ -163,6 +167,8 @@ def fit(
     - `truth`: a scene with the true materials, to report errors against.
     - `progress`: print the step and the loss while a Gauss-Newton-type solve runs
       longer than a second.
+    - `structured=False`: optimistix's stock least-squares solvers instead of the
+      structured Jacobian (for comparison; see `solve`).
     """
     if solver not in SOLVERS:
         raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
@@ -177,7 +183,7 @@ def fit(
     t_start = 0.0
     if start == "varpro" or solver == "varpro":
         one = problem if problem.compact is not None else make_problem(scene, problem.target, free=free)
-        feat = _varpro.Features(scene, one.compact)
+        feat = _varpro.Features(scene, one.compact, one.scale)
 
     t_compile0 = 0.0
     if start == "varpro":
@@ -194,9 +200,10 @@ def fit(
         )
     else:
         theta0 = layout.from_physical(_interior(layout, p0))
-        config = (solver, max_steps, rtol, atol)
+        config = (solver, max_steps, rtol, atol, progress, structured)
+        _solvers._PRINTER[0] = _solvers._Progress() if progress else None
         (p, code, steps), t_compile, t_run = _timed(
-            config, _run(solver, max_steps, rtol, atol), theta0, problem
+            config, _run(solver, max_steps, rtol, atol, progress, structured), theta0, problem
         )
 
     return _report(
@@ -216,10 +223,19 @@ class _run(eqx.Module):
     max_steps: int = eqx.field(static=True)
     rtol: float = eqx.field(static=True)
     atol: float = eqx.field(static=True)
+    progress: bool = eqx.field(static=True)
+    structured: bool = eqx.field(static=True)
 
     def __call__(self, theta0, problem):
         sol = solve(
-            problem, theta0, solver=self.solver, max_steps=self.max_steps, rtol=self.rtol, atol=self.atol
+            problem,
+            theta0,
+            solver=self.solver,
+            max_steps=self.max_steps,
+            rtol=self.rtol,
+            atol=self.atol,
+            progress=self.progress,
+            structured_solver=self.structured,
         )
         return problem.layout.to_physical(sol.value), sol.result, sol.stats["num_steps"]
 
@@ -276,21 +292,28 @@ def _report(problem: Problem, p, p0, code, steps, solver, t_compile, t_run, nois
             )
             unident.update(cols.tolist())
             continue
+        rows = int(np.sum(np.any(J[:, cols] != 0, axis=1)))
+        if rows < len(cols):
+            warnings.append(
+                f"objects[{o}] gives {rows} informative values for {len(cols)} free parameters: "
+                "its parameters are not identifiable (cover more pixels, or free fewer)"
+            )
+            unident.update(cols.tolist())
+            continue
+        cs_name = f"objects[{o}].cs"
+        cs_val = vals[names.index(cs_name)] if cs_name in names else float(scene.objects[o].material.cs)
         for i in cols:
-            if not np.any(J[:, i] != 0):
+            if kinds[i] == "es" and cs_val <= _BOUND_TOL:
+                unident.add(int(i))
+                warnings.append(
+                    f"objects[{o}].es is not identifiable from this image: cs = 0, so the exponent has no effect"
+                )
+            elif not np.any(J[:, i] != 0):
                 unident.add(int(i))
                 if kinds[i] == "es":
-                    cs_val = (
-                        float(scene.objects[o].material.cs)
-                        if f"objects[{o}].cs" not in names
-                        else vals[names.index(f"objects[{o}].cs")]
+                    warnings.append(
+                        f"objects[{o}].es is not identifiable from this image: no highlight is visible"
                     )
-                    why = (
-                        "cs = 0, so the exponent has no effect"
-                        if cs_val <= _BOUND_TOL
-                        else "no highlight is visible"
-                    )
-                    warnings.append(f"objects[{o}].es is not identifiable from this image: {why}")
                 elif kinds[i] == "cs":
                     warnings.append(
                         f"{names[i]} is not identifiable: no pixel of objects[{o}] shows a highlight"
@@ -304,8 +327,9 @@ def _report(problem: Problem, p, p0, code, steps, solver, t_compile, t_run, nois
 
     keep = np.array([i not in unident and names[i] not in at_bound for i in range(n)], bool)
     dof = m - int(keep.sum())
+    scale = float(problem.scale)
     sigma = (
-        float(noise)
+        float(noise) / scale
         if noise is not None
         else (float(np.sqrt(np.sum(r**2) / dof)) if dof > 0 else float("nan"))
     )
@@ -344,14 +368,14 @@ def _report(problem: Problem, p, p0, code, steps, solver, t_compile, t_run, nois
         values=vals,
         stderr=stderr,
         correlation=corr,
-        sigma=sigma,
+        sigma=sigma * scale,
         at_bound=at_bound,
         warnings=warnings,
         result=result,
         success=success,
         steps=steps,
-        cost=float(0.5 * np.sum(r**2)),
-        rms=float(np.sqrt(np.mean(r[used] ** 2))) if m else float("nan"),
+        cost=float(0.5 * np.sum(r**2)) * scale**2,
+        rms=float(np.sqrt(np.mean(r[used] ** 2))) * scale if m else float("nan"),
         compile_s=t_compile,
         run_s=t_run,
         solver=solver,

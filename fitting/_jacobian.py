@@ -53,24 +53,30 @@ def grad_and_matrix(theta, problem: Problem, scale=None):
     k = seeds.shape[0]
 
     def along(c):  # the residual along the colour directions: J_c = d r / d c at 0
-        out = fn(z + seeds.T @ c)
-        return out, out
+        return fn(z + seeds.T @ c)
 
-    # One forward pass: the primal once, every colour's tangent batched. (This form
-    # measured 3.5 ms against 7.7 ms for a vmap of jvp over the seeds.)
-    Jc, r = jax.jacfwd(along, has_aux=True)(jnp.zeros((k,), theta.dtype))
-    Jc = Jc.reshape(3, -1, k)
+    # One forward pass: the primal once, every colour's tangent batched, laid out
+    # (colour, channel, sample) so that each object's rows are contiguous slices.
+    # (Tangents through a k-vector of colour coefficients compiled to a faster program
+    # than a vmap of jvp over the n-dimensional seeds: 3.5 ms against 7.7 ms here.)
+    c0 = jnp.zeros((k,), theta.dtype)
+    r, Jc = jax.vmap(lambda e: jax.jvp(along, (c0,), (e,)), out_axes=(None, 0))(jnp.eye(k, dtype=theta.dtype))
+    Jc = Jc.reshape(k, 3, -1)
     r3 = r.reshape(3, -1)
-    g = jnp.zeros((n,), theta.dtype)
-    H = jnp.zeros((n, n), theta.dtype)
+    blocks_g, blocks_h = [], []
     for o, lo, hi in problem.compact.bounds:
-        idx = np.flatnonzero(objs == o)
-        if not len(idx):
-            continue
-        Jo = Jc[:, lo:hi].reshape(-1, k)  # this object's rows are contiguous
-        ro = r3[:, lo:hi].reshape(-1)
-        g = g.at[idx].set((Jo.T @ ro)[colour[idx]])
-        H = H.at[np.ix_(idx, idx)].set((Jo.T @ Jo)[np.ix_(colour[idx], colour[idx])])
+        Jo = Jc[:, :, lo:hi]
+        blocks_g.append(jnp.einsum("kcm,cm->k", Jo, r3[:, lo:hi]))
+        blocks_h.append(jnp.einsum("kcm,lcm->kl", Jo, Jo))
+    present = {o: i for i, (o, _, _) in enumerate(problem.compact.bounds)}
+    # Assemble with static gathers: element i of θ reads its object's block at its colour.
+    Gs = jnp.stack(blocks_g) if blocks_g else jnp.zeros((1, k), theta.dtype)
+    Hs = jnp.stack(blocks_h) if blocks_h else jnp.zeros((1, k, k), theta.dtype)
+    has = np.array([o in present for o in objs])
+    bi = np.array([present.get(o, 0) for o in objs])
+    g = jnp.where(has, Gs[bi, colour], 0)
+    same = (objs[:, None] == objs[None, :]) & has[:, None] & has[None, :]
+    H = jnp.where(same, Hs[bi[:, None], colour[:, None], colour[None, :]], 0)
     return 0.5 * jnp.sum(r * r), g, H
 
 

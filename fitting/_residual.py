@@ -64,12 +64,18 @@ def compact(gb: dt.GBuffer, target: Target) -> Compact | None:
 
 
 class Problem(eqx.Module):
-    """Everything a residual evaluation needs besides θ (a pytree: pass as `args`)."""
+    """Everything a residual evaluation needs besides θ (a pytree: pass as `args`).
+
+    `scale` is the root-mean-square target value over the used pixels: residuals are
+    divided by it, so a target of brightness 1e-30 (a very dim light) is fitted as
+    well as one of brightness 1 (the solvers' absolute tolerances see a unit scale).
+    """
 
     scene: dt.Scene
     gbuffer: dt.GBuffer
     target: Target
     compact: Compact | None
+    scale: jnp.ndarray
     layout: Layout = eqx.field(static=True)
 
 
@@ -83,7 +89,8 @@ def _censor(diff, clipped):
 
 
 def residual_physical(p, problem: Problem):
-    """Weighted residuals (flat) at physical parameters `p`; censored channels one-sided.
+    """Weighted residuals (flat, in units of `problem.scale`) at physical parameters `p`;
+    censored channels one-sided.
 
     Compacted problems give per-sample rows ``(channel, sample)``; others the image's
     ``(row, column, channel)``.
@@ -91,10 +98,10 @@ def residual_physical(p, problem: Problem):
     scene = problem.layout.apply(p, problem.scene)
     c = problem.compact
     if c is not None:
-        diff = dt.shade_samples(c.gbuffer, scene) - c.image
+        diff = (dt.shade_samples(c.gbuffer, scene) - c.image) / problem.scale
         return (jnp.sqrt(c.weight) * _censor(diff, c.clipped)).reshape(-1)
     t = problem.target
-    diff = dt.shade(problem.gbuffer, scene) - t.image
+    diff = (dt.shade(problem.gbuffer, scene) - t.image) / problem.scale
     return (jnp.sqrt(t.weight) * _censor(diff, t.clipped)).reshape(-1)
 
 

@@ -71,15 +71,16 @@ class Features(eqx.Module):
     bounds: tuple = eqx.field(static=True)
     n_objects: int = eqx.field(static=True)
 
-    def __init__(self, scene: dt.Scene, compact):
+    def __init__(self, scene: dt.Scene, compact, scale=1.0):
         if compact is None:
             raise ValueError("variable projection needs a 1-sample-per-pixel G-buffer")
         gb = compact.gbuffer
         self.ids = gb.object_id
-        self.intensity = jnp.stack([light.intensity for light in scene.lights], axis=-1)
+        # Everything in units of `scale` (the target's rms): (ci, cs) are unchanged by it.
+        self.intensity = jnp.stack([light.intensity for light in scene.lights], axis=-1) / scale
         self.ndotl, self.rdote = gb.ndotl, gb.rdote
-        self.diffuse = dt.diffuse_light(scene.ambient, self.intensity, gb.ndotl)
-        self.t = compact.image
+        self.diffuse = dt.diffuse_light(scene.ambient / scale, self.intensity, gb.ndotl)
+        self.t = compact.image / scale
         self.w = jnp.where(compact.clipped, 0, compact.weight)
         self.bounds = compact.bounds
         self.n_objects = len(scene.objects)

@@ -1,0 +1,139 @@
+"""Fit speed and accuracy (prints markdown tables).
+
+    python benchmarks/fit_speed.py [--size 256] [--draws 100]
+
+1. Speed: three spheres on a plane, two lights, 20 free parameters, float64, from
+   ci = 0.5, cs = 0.2, es = 10 (or from the variable-projection start, which needs no
+   guess), for each solver; first call (compile) apart from the steady state (median
+   of repeated fits). "stock" rows are optimistix's own least-squares solvers, which
+   materialise J through forward-mode products in every damped trial.
+2. The cost of one step's pieces: residual, coloured J^T J, dense J.
+3. Accuracy: noise-free max relative parameter error, float64 and float32.
+4. Noise: over repeated draws (sigma = 0.01), the spread of each fitted parameter
+   against the Cramer-Rao bound sqrt(diag(sigma^2 (J^T J)^-1)) at the truth, and the
+   reported standard errors against the observed spread (medians over parameters).
+"""
+
+import argparse
+import os
+import platform
+import sys
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _timing import ms, timeit  # noqa: E402
+
+import difftrace as dt  # noqa: E402
+import fitting  # noqa: E402
+from fitting import _jacobian, _residual  # noqa: E402
+
+
+def poor(scene):
+    return scene.with_materials([dt.Material(0.5, 0.2, 10.0)] * len(scene.objects))
+
+
+def speed(size, repeat):
+    truth = dt.example_scene("three_spheres", size=size)
+    target = dt.render(truth)
+    print(f"## Fit speed: three_spheres {size}x{size}, 20 parameters, float64\n")
+    print("| solver | start | steps | max rel. error | first call s | steady ms | ms/step |")
+    print("|---|---|---:|---:|---:|---:|---:|")
+    rows = [
+        ("gn", "scene", True),
+        ("lm", "scene", True),
+        ("dogleg", "scene", True),
+        ("gn", "varpro", True),
+        ("lm", "varpro", True),
+        ("varpro", "varpro", True),
+        ("bfgs", "varpro", True),
+        ("gn", "scene", False),
+        ("lm", "scene", False),
+        ("lm", "varpro", False),
+    ]
+    for solver, start, structured in rows:
+        first = fitting.fit(
+            poor(truth), target, solver=solver, start=start, truth=truth, structured=structured
+        )
+        runs = [
+            fitting.fit(poor(truth), target, solver=solver, start=start, truth=truth, structured=structured)
+            for _ in range(repeat)
+        ]
+        t = float(np.median([r.run_s for r in runs]))
+        r = runs[0]
+        name = solver + ("" if structured or solver not in ("lm", "gn", "dogleg") else " (stock)")
+        print(
+            f"| {name} | {start} | {r.steps} | {r.max_relative_error():.1e} | {first.compile_s + first.run_s:6.2f} "
+            f"| {ms(t)} | {1e3 * t / max(r.steps, 1):6.2f} |"
+        )
+    pb = fitting.make_problem(poor(truth), target)
+    th = pb.layout.from_physical(pb.layout.read(poor(truth)))
+    print("\n| piece (one evaluation) | ms |\n|---|---:|")
+    print(f"| residual | {ms(timeit(jax.jit(_residual.residual), th, pb)[1])} |")
+    print(
+        f"| residual + J^T r + J^T J, coloured | {ms(timeit(jax.jit(_jacobian.grad_and_matrix), th, pb)[1])} |"
+    )
+    print(
+        f"| dense J (jacfwd, 20 columns) | {ms(timeit(jax.jit(jax.jacfwd(_residual.residual)), th, pb)[1])} |"
+    )
+
+
+def accuracy(size):
+    print(f"\n## Noise-free accuracy: three_spheres {size}x{size}, lm from the variable-projection start\n")
+    print("| dtype | max relative error | steps |\n|---|---:|---:|")
+    for dtype in (jnp.float64, jnp.float32):
+        truth = dt.example_scene("three_spheres", size=size, dtype=dtype)
+        r = fitting.fit(poor(truth), dt.render(truth), truth=truth)
+        print(f"| {jnp.dtype(dtype).name} | {r.max_relative_error():.2e} | {r.steps} |")
+
+
+def noise(draws, size):
+    sigma = 0.01
+    print(f"\n## Noise: sigma = {sigma}, {draws} draws, {size}x{size}\n")
+    print("| scene | median spread / CRB | min | max | median reported s.e. / spread | min | max |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    rng = np.random.default_rng(0)
+    for name in ("one_sphere", "three_spheres"):
+        truth = dt.example_scene(name, size=size)
+        clean = np.asarray(dt.render(truth))
+        pb = fitting.make_problem(truth, clean)
+        p_true = pb.layout.read(truth)
+        J = np.asarray(jax.jacfwd(_residual.residual_physical)(p_true, pb))
+        crb = sigma * np.sqrt(np.diag(np.linalg.inv(J.T @ J)))
+        vals, ses = [], []
+        for _ in range(draws):
+            r = fitting.fit(truth, clean + sigma * rng.normal(size=clean.shape), start="scene")
+            vals.append(r.values)
+            ses.append(r.stderr)
+        spread = np.std(np.array(vals), axis=0, ddof=1)
+        a = spread / crb
+        b = np.nanmedian(np.array(ses), axis=0) / spread  # NaN only in draws where a value sat on a bound
+        print(
+            f"| {name} | {np.median(a):.3f} | {a.min():.3f} | {a.max():.3f} | {np.nanmedian(b):.3f} "
+            f"| {np.nanmin(b):.3f} | {np.nanmax(b):.3f} |"
+        )
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--draws", type=int, default=100)
+    ap.add_argument("--noise-size", type=int, default=64)
+    args = ap.parse_args()
+    kept = dt.keep_freed_memory()
+    print(
+        f"# fit_speed: jax {jax.__version__}, {jax.devices()[0].device_kind}, {os.cpu_count()} cores, "
+        f"{platform.machine()}, keep_freed_memory={kept}\n"
+    )
+    speed(args.size, args.repeat)
+    accuracy(args.size)
+    noise(args.draws, args.noise_size)
+
+
+if __name__ == "__main__":
+    main()

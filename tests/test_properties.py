@@ -1,0 +1,107 @@
+"""Property-based search (hypothesis) over random valid scenes: the image and the
+gradients are finite, and the renderer agrees with an independent plain-numpy
+evaluation of the equation on the pixels' G-buffer.
+
+CI runs a modest number of examples. To run many more locally:
+
+    HYPOTHESIS_PROFILE=many python -m pytest tests/test_properties.py -q
+
+(`many` is 10,000 examples per test; `HYPOTHESIS_EXAMPLES=N` sets another count.)
+"""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+import difftrace as dt
+from helpers import numpy_shading
+
+settings.register_profile(
+    "ci",
+    max_examples=int(os.environ.get("HYPOTHESIS_EXAMPLES", 25)),
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow],
+    derandomize=True,
+)
+settings.register_profile(
+    "many",
+    max_examples=int(os.environ.get("HYPOTHESIS_EXAMPLES", 10_000)),
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow],
+)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+SIZE = 8
+unit = st.floats(0.0, 1.0)
+coord = st.floats(-3.0, 3.0)
+vec = st.tuples(coord, coord, coord)
+direction = vec.filter(lambda v: np.linalg.norm(v) > 1e-3)
+
+
+@st.composite
+def materials(draw):
+    es = 10 ** draw(st.floats(0.0, 4.0))  # 1 to 1e4, log-uniform
+    return dt.Material(tuple(draw(unit) for _ in range(3)), draw(unit), es)
+
+
+@st.composite
+def scenes(draw):
+    objects = [
+        dt.Sphere(draw(vec), draw(st.floats(0.05, 2.0)), draw(materials()))
+        for _ in range(draw(st.integers(1, 2)))
+    ]
+    if draw(st.booleans()):
+        objects.append(dt.Plane(draw(vec), draw(direction), draw(materials())))
+    lights = []
+    for _ in range(draw(st.integers(1, 2))):
+        intensity = tuple(10 ** draw(st.floats(-3.0, 3.0)) for _ in range(3))
+        if draw(st.booleans()):
+            lights.append(dt.PointLight(tuple(2 * c for c in draw(vec)), intensity))
+        else:
+            lights.append(dt.DirectionalLight(draw(direction), intensity))
+    theta, phi = draw(st.floats(0.0, 2 * np.pi)), draw(st.floats(-1.2, 1.2))
+    r = draw(st.floats(4.0, 9.0))
+    eye = (r * np.cos(phi) * np.sin(theta), r * np.sin(phi), r * np.cos(phi) * np.cos(theta))
+    camera = dt.Camera(
+        eye=eye, look_at=(0.0, 0.0, 0.0), fov=draw(st.floats(20.0, 90.0)), width=SIZE, height=SIZE
+    )
+    return dt.Scene(camera, objects, lights, ambient=draw(unit), background=draw(unit)).astype(jnp.float64)
+
+
+def _everything(scene):
+    return dt.effects(scene, shadows=True, specular=True, ambient=True, channels=3)
+
+
+@jax.jit
+def _loss_and_grad(scene, gb):
+    return jax.value_and_grad(lambda s: jnp.sum(dt.shade(gb, s) ** 2))(scene)
+
+
+@given(scenes())
+def test_random_scenes_match_numpy_and_stay_finite(scene):
+    gb = dt.trace(scene, effects=_everything(scene))
+    got = np.asarray(dt.shade_samples(gb, scene))
+    assert np.isfinite(got).all()
+    np.testing.assert_allclose(got, numpy_shading(scene, gb), rtol=1e-9, atol=1e-12)
+    value, grad = _loss_and_grad(scene, gb)
+    assert np.isfinite(float(value))
+    for leaf in jax.tree.leaves(grad):
+        assert np.isfinite(np.asarray(leaf)).all()
+
+
+@settings(
+    max_examples=min(settings().max_examples, 10)
+    if os.environ.get("HYPOTHESIS_PROFILE", "ci") == "ci"
+    else settings().max_examples
+)
+@given(scenes())
+def test_random_scenes_gradient_through_geometry_is_finite(scene):
+    # Light positions and directions are differentiated through the whole render.
+    fx = _everything(scene)
+    g = jax.grad(lambda s: jnp.sum(dt.render(s, effects=fx)))(scene)
+    for light in g.lights:
+        for leaf in jax.tree.leaves(light):
+            assert np.isfinite(np.asarray(leaf)).all()
