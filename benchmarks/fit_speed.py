@@ -102,7 +102,8 @@ def noise(draws, size):
         clean = np.asarray(dt.render(truth))
         pb = fitting.make_problem(truth, clean)
         p_true = pb.layout.read(truth)
-        J = np.asarray(jax.jacfwd(_residual.residual_physical)(p_true, pb))
+        # Residuals are in units of the target's rms (pb.scale): back to image units.
+        J = np.asarray(jax.jacfwd(_residual.residual_physical)(p_true, pb)) * float(pb.scale)
         crb = sigma * np.sqrt(np.diag(np.linalg.inv(J.T @ J)))
         vals, ses = [], []
         for _ in range(draws):
