@@ -207,3 +207,11 @@ def test_bad_inputs(truth, target):
         fitting.fit(truth, target, free={7: ("ci",)})
     with pytest.raises(dt.SceneError, match=r"objects\[0\].material.es must be > 0"):
         fitting.fit(truth.with_materials([dt.Material(0.5, 0.5, -1.0)] * 3), target)
+
+
+def test_a_fit_that_runs_out_of_steps_says_so(truth, target):
+    r = fitting.fit(poor_start(truth), target, start="scene", max_steps=2, truth=truth)
+    assert not r.success
+    assert r.result != "successful"
+    assert any("did not converge" in w for w in r.warnings), r.warnings
+    assert "NOT converged" in r.summary()
