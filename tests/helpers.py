@@ -61,17 +61,31 @@ def central_difference(f, x, eps=1e-6):
 def numpy_shading(scene, gb):
     """Independent plain-numpy evaluation of the equation on the G-buffer's geometry.
 
-    Uses the G-buffer's hit points, normals and visibility, but recomputes L, E and the
-    reflected vector R explicitly (as vectors, not the dot-product identity used by
-    difftrace), and the clamps and power in plain numpy. Returns (3, n) per-sample values.
+    Uses the G-buffer's hit points, normals and visibility (one sample per pixel), but
+    recomputes the eye direction from the camera, L, and the reflected vector R
+    explicitly (as vectors, not the dot-product identity used by difftrace), and the
+    clamps and power in plain numpy. Returns (3, n) per-sample values.
     """
     P = np.asarray(gb.position, np.float64)
     N = np.asarray(gb.normal, np.float64)
     ids = np.asarray(gb.object_id)
     vis = np.asarray(gb.visible)
     n = P.shape[1]
-    E = np.asarray(scene.camera.eye, np.float64)[:, None] - P
-    E /= np.maximum(np.linalg.norm(E, axis=0), 1e-300)
+    # E is minus the primary ray's direction, recomputed here from the camera (one
+    # sample per pixel, at its centre). Not eye - P: a hit a hair's breadth from the eye
+    # (1e-252 away, found by the property search) makes that difference pure rounding.
+    cam = scene.camera
+    eye, look, up = (np.asarray(v, np.float64) for v in (cam.eye, cam.look_at, cam.up))
+    fwd = (look - eye) / np.linalg.norm(look - eye)
+    right = np.cross(fwd, up)
+    right /= np.linalg.norm(right)
+    true_up = np.cross(right, fwd)
+    tan_half = np.tan(np.deg2rad(float(cam.fov)) / 2)
+    col, row = np.arange(n) % cam.width + 0.5, np.arange(n) // cam.width + 0.5
+    x = (2 * col / cam.width - 1) * tan_half * cam.width / cam.height
+    y = (1 - 2 * row / cam.height) * tan_half
+    d = fwd[:, None] + x * right[:, None] + y * true_up[:, None]
+    E = -d / np.linalg.norm(d, axis=0)
     A = np.asarray(scene.ambient, np.float64)
     out = np.zeros((3, n))
     for s in range(n):

@@ -80,6 +80,24 @@ def _loss_and_grad(scene, gb):
     return jax.value_and_grad(lambda s: jnp.sum(dt.shade(gb, s) ** 2))(scene)
 
 
+def test_eye_a_hair_from_a_plane_matches_numpy():
+    # Found by the property search: the eye 3e-253 below a plane, so half the rays hit it
+    # at that distance. The renderer was right (E is the unit ray direction); the numpy
+    # oracle's |eye - P| underflowed.
+    s = dt.Scene(
+        dt.Camera(eye=(0.0, 0.0, 4.0), fov=20.0, width=SIZE, height=SIZE),
+        [
+            dt.Sphere((0.0, 0.0, 0.0), 1.0, dt.Material(0.0, 0.0, 1.0)),
+            dt.Plane((0.0, 3.26638377e-253, 0.0), (0.0, 1.0, 0.0), dt.Material(0.0, 1.0, 1.0)),
+        ],
+        [dt.DirectionalLight((0.0, 1.0, 0.0), 1.0)],
+    ).astype(jnp.float64)
+    gb = dt.trace(s, effects=_everything(s))
+    np.testing.assert_allclose(
+        np.asarray(dt.shade_samples(gb, s)), numpy_shading(s, gb), rtol=1e-9, atol=1e-12
+    )
+
+
 @given(scenes())
 def test_random_scenes_match_numpy_and_stay_finite(scene):
     gb = dt.trace(scene, effects=_everything(scene))
