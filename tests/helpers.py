@@ -58,13 +58,16 @@ def central_difference(f, x, eps=1e-6):
     return g
 
 
-def numpy_shading(scene, gb):
+def numpy_shading(scene, gb, *, with_ambiguous=False):
     """Independent plain-numpy evaluation of the equation on the G-buffer's geometry.
 
     Uses the G-buffer's hit points, normals and visibility (one sample per pixel), but
     recomputes the eye direction from the camera, L, and the reflected vector R
     explicitly (as vectors, not the dot-product identity used by difftrace), and the
-    clamps and power in plain numpy. Returns (3, n) per-sample values.
+    clamps and power in plain numpy. Returns (3, n) per-sample values, and with
+    `with_ambiguous` also a mask of the samples where some light's |N.L| < 1e-9: there
+    the specular term switches on or off with the sign of N.L (the equation counts it
+    only where N.L > 0), so rounding alone decides, and the two evaluations may differ.
     """
     P = np.asarray(gb.position, np.float64)
     N = np.asarray(gb.normal, np.float64)
@@ -88,6 +91,7 @@ def numpy_shading(scene, gb):
     E = -d / np.linalg.norm(d, axis=0)
     A = np.asarray(scene.ambient, np.float64)
     out = np.zeros((3, n))
+    ambiguous = np.zeros(n, bool)
     for s in range(n):
         if ids[s] >= len(scene.objects):
             out[:, s] = np.asarray(scene.background, np.float64)
@@ -103,13 +107,14 @@ def numpy_shading(scene, gb):
             L = L / np.linalg.norm(L)
             I = np.asarray(light.intensity, np.float64)
             nl = float(N[:, s] @ L)
+            ambiguous[s] |= abs(nl) < 1e-9
             if not vis[k, s] or nl <= 0:
                 continue
             R = 2 * N[:, s] * nl - L
             re = float(R @ E[:, s])
             b = b + I * ci * nl + (I * cs * max(re, 0.0) ** es if re > 0 else 0.0)
         out[:, s] = b
-    return out
+    return (out, ambiguous) if with_ambiguous else out
 
 
 def _equations(jaxpr):

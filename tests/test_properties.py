@@ -80,6 +80,21 @@ def _loss_and_grad(scene, gb):
     return jax.value_and_grad(lambda s: jnp.sum(dt.shade(gb, s) ** 2))(scene)
 
 
+def test_light_exactly_in_a_plane_is_flagged_ambiguous_not_wrong():
+    s = dt.Scene(
+        dt.Camera(eye=(0.0, 0.0, 4.0), fov=20.0, width=SIZE, height=SIZE),
+        [dt.Plane((0.0, 0.0, 0.0), (0.0, 1.0, 1.0), dt.Material(0.0, 1.0, 1.0))],
+        [dt.PointLight((0.0, 0.0, 0.0), 1.0)],
+    ).astype(jnp.float64)
+    gb = dt.trace(s, effects=_everything(s))
+    got = np.asarray(dt.shade_samples(gb, s))
+    ref, ambiguous = numpy_shading(s, gb, with_ambiguous=True)
+    hit = np.asarray(gb.hit)
+    assert ambiguous[hit].all()  # every plane sample: the light lies in the plane
+    assert np.isfinite(got).all()
+    np.testing.assert_allclose(got[:, ~ambiguous], ref[:, ~ambiguous], rtol=1e-9, atol=1e-12)
+
+
 def test_eye_a_hair_from_a_plane_matches_numpy():
     # Found by the property search: the eye 3e-253 below a plane, so half the rays hit it
     # at that distance. The renderer was right (E is the unit ray direction); the numpy
@@ -103,7 +118,10 @@ def test_random_scenes_match_numpy_and_stay_finite(scene):
     gb = dt.trace(scene, effects=_everything(scene))
     got = np.asarray(dt.shade_samples(gb, scene))
     assert np.isfinite(got).all()
-    np.testing.assert_allclose(got, numpy_shading(scene, gb), rtol=1e-9, atol=1e-12)
+    ref, ambiguous = numpy_shading(scene, gb, with_ambiguous=True)
+    # Where N.L is 0 to rounding the highlight's on/off switch is rounding (found by the
+    # search: a point light exactly in a plane); compare everywhere else.
+    np.testing.assert_allclose(got[:, ~ambiguous], ref[:, ~ambiguous], rtol=1e-9, atol=1e-12)
     value, grad = _loss_and_grad(scene, gb)
     assert np.isfinite(float(value))
     for leaf in jax.tree.leaves(grad):
