@@ -354,12 +354,10 @@ def _report(problem: Problem, p, p0, code, steps, solver, t_compile, t_run, nois
                         f"objects[{o}].cs and objects[{o}].es are strongly correlated (r = {corr[ia, ib]:.3f}): "
                         "the image barely tells them apart"
                     )
-    code_msg = optx.RESULTS[code] if hasattr(optx.RESULTS, "__getitem__") else str(code)
     success = bool(code == optx.RESULTS.successful)
     result = "successful" if success else _result_name(code)
     if not success:
         warnings.append(f"the solver did not converge: {result}")
-    del code_msg
     fitted = layout.apply(p, scene)
     truth_vec = None if truth is None else np.asarray(layout.read(truth), np.float64)
     return FitResult(

@@ -85,19 +85,17 @@ def gauss_newton_matrix(theta, problem: Problem, scale=None):
     return grad_and_matrix(theta, problem, scale)[2]
 
 
-@jax.custom_jvp
-def loss(z, args):
-    """``0.5 |r(z * scale)|^2`` for ``args = (problem, scale)``; its derivative w.r.t. z
-    comes from the coloured forward pass (``J^T r``) instead of a reverse pass."""
-    problem, scale = args
-    r = residual(z * scale, problem)
-    return 0.5 * jnp.sum(r * r)
-
-
 def _plain_loss(z, args):
     problem, scale = args
     r = residual(z * scale, problem)
     return 0.5 * jnp.sum(r * r)
+
+
+@jax.custom_jvp
+def loss(z, args):
+    """``0.5 |r(z * scale)|^2`` for ``args = (problem, scale)``; its derivative w.r.t. z
+    comes from the coloured forward pass (``J^T r``) instead of a reverse pass."""
+    return _plain_loss(z, args)
 
 
 def _loss_jvp(primals, tangents):
