@@ -31,6 +31,7 @@ def _free(specs):
 
 
 def _parser():
+    from ._fit import STARTS
     from ._solvers import SOLVERS
 
     p = argparse.ArgumentParser(
@@ -68,10 +69,11 @@ def _parser():
     )
     f.add_argument(
         "--start",
-        choices=("varpro", "scene"),
+        choices=STARTS,
         default="varpro",
         help="varpro (default): no guess needed, best exact (ci, cs) over a grid of es; "
-        "scene: start from the scene file's materials",
+        "project: the scene file's es, with ci and cs solved exactly for it; "
+        "scene: start from the scene file's materials as they are",
     )
     f.add_argument(
         "--samples",

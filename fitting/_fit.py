@@ -14,17 +14,18 @@ import optimistix as optx
 
 import difftrace as dt
 
-from . import _jacobian, _solvers, _varpro
+from . import _jacobian, _report, _solvers, _varpro
 from ._jacobian import gauss_newton_matrix
 from ._params import Layout, make_layout
-from ._residual import Problem, compact, residual, residual_physical, row_weights
+from ._residual import Problem, compact, residual
 from ._result import FitResult
 from ._solvers import SOLVERS, make_solver
 from ._target import Target, load_target, make_target
 
 __all__ = ["fit", "make_problem", "solve", "Problem"]
 
-_BOUND_TOL = 1e-7
+#: Where a fit starts: see `fit`.
+STARTS = ("varpro", "project", "scene")
 
 
 def make_problem(scene: dt.Scene, target, *, free=("ci", "cs", "es"), samples=1, adaptive=False) -> Problem:
@@ -88,7 +89,7 @@ def solve(
         d = jnp.sqrt(jnp.diag(H0) / 1e3)
         d = jnp.where(d > 1e-12 * jnp.max(d), d, jnp.max(d))
         scale = jax.lax.stop_gradient(1 / d)
-        s = make_solver(solver, rtol=rtol, atol=atol, problem=problem, scale=scale, progress=progress)
+        s = make_solver(solver, rtol=rtol, atol=atol, structured=True, progress=progress)
         sol = optx.minimise(
             _jacobian.loss,
             s,
@@ -159,8 +160,9 @@ def fit(
     - `solver`: one of ``fitting.SOLVERS``: "lm" (default), "gn", "dogleg" (optimistix
       least squares), "bfgs", "adam" (minimisers of the sum of squares), or "varpro"
       (exact bounded linear solve of ci, cs inside LM on log es).
-    - `start`: "varpro" (no guess needed: best exact (ci, cs) over an es grid) or
-      "scene" (the scene's materials are the initial guess).
+    - `start`: "varpro" (no guess needed: best exact (ci, cs) over an es grid),
+      "project" (the scene's es, with ci and cs solved exactly for it: a guess of es
+      is all it uses) or "scene" (the scene's materials as they are).
     - `samples`, `adaptive`: antialiasing of the model (match how the target was made).
     - `noise`: the noise standard deviation for the standard errors (default: estimated
       from the residual).
@@ -172,8 +174,8 @@ def fit(
     """
     if solver not in SOLVERS:
         raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
-    if start not in ("varpro", "scene"):
-        raise ValueError(f"start must be 'varpro' or 'scene', got {start!r}")
+    if start not in STARTS:
+        raise ValueError(f"start must be one of {', '.join(STARTS)}, got {start!r}")
     if noise is not None and not noise > 0:
         raise ValueError(f"noise must be > 0, got {noise!r}")
     problem = make_problem(scene, target, free=free, samples=samples, adaptive=adaptive)
@@ -181,13 +183,16 @@ def fit(
     p_scene = layout.read(scene)
     feat = None
     t_start = 0.0
-    if start == "varpro" or solver == "varpro":
+    if start != "scene" or solver == "varpro":
         one = problem if problem.compact is not None else make_problem(scene, problem.target, free=free)
         feat = _varpro.Features(scene, one.compact, one.scale)
 
     t_compile0 = 0.0
     if start == "varpro":
         (x, es), t_compile0, t_start = _timed(("grid", layout), _grid_start(layout), feat, scene)
+        p0 = _varpro.to_vector(layout, x, es)
+    elif start == "project":
+        (x, es), t_compile0, t_start = _timed(("project", layout), _project_start(layout), feat, scene)
         p0 = _varpro.to_vector(layout, x, es)
     else:
         p0 = p_scene
@@ -206,8 +211,9 @@ def fit(
             config, _run(solver, max_steps, rtol, atol, progress, structured), theta0, problem
         )
 
-    return _report(
-        problem, p, p0, code, int(steps), solver, t_compile0 + t_compile, t_start + t_run, noise, truth
+    st, _, _ = _timed(("stats",), _report.stats, problem, p)
+    return _report.build_result(
+        st, problem, p, p0, code, int(steps), solver, t_compile0 + t_compile, t_start + t_run, noise, truth
     )
 
 
@@ -216,6 +222,13 @@ class _grid_start(eqx.Module):
 
     def __call__(self, feat, scene):
         return _varpro.grid_start(feat, self.layout, scene)
+
+
+class _project_start(eqx.Module):
+    layout: Layout = eqx.field(static=True)
+
+    def __call__(self, feat, scene):
+        return _varpro.project_start(feat, self.layout, scene)
 
 
 class _run(eqx.Module):
@@ -254,136 +267,3 @@ class _run_varpro(eqx.Module):
         )
         xv, esv, _ = solve_x(sol.value)
         return _varpro.to_vector(self.layout, xv, esv), sol.result, sol.stats["num_steps"]
-
-
-def _report(problem: Problem, p, p0, code, steps, solver, t_compile, t_run, noise, truth) -> FitResult:
-    layout = problem.layout
-    scene = problem.scene
-    names = layout.names()
-    kinds = layout.kinds()
-    objs = layout.objects()
-    p = jnp.asarray(p)
-    r = residual_physical(p, problem)
-    J = np.asarray(jax.jacfwd(residual_physical)(p, problem))
-    r = np.asarray(r)
-    vals = np.asarray(p, np.float64)
-    used = np.asarray(row_weights(problem)) > 0
-    m = int(used.sum())
-    n = len(vals)
-    warnings = []
-
-    at_bound = [
-        names[i]
-        for i in range(n)
-        if kinds[i] != "es" and (vals[i] <= _BOUND_TOL or vals[i] >= 1 - _BOUND_TOL)
-    ]
-    ids = np.asarray(problem.gbuffer.object_id)
-    w = np.asarray(problem.target.weight)
-    pix_w = (
-        w.reshape(-1, 3).sum(-1) if problem.gbuffer.samples == 1 and not problem.gbuffer.adaptive else None
-    )
-    unident = set()
-    for o in sorted(set(objs.tolist())):
-        cols = np.flatnonzero(objs == o)
-        visible = (ids == o).any() if pix_w is None else ((ids == o) & (pix_w > 0)).any()
-        if not visible:
-            warnings.append(
-                f"objects[{o}] covers no used pixel of the target: its parameters are not identifiable"
-            )
-            unident.update(cols.tolist())
-            continue
-        rows = int(np.sum(np.any(J[:, cols] != 0, axis=1)))
-        if rows < len(cols):
-            warnings.append(
-                f"objects[{o}] gives {rows} informative values for {len(cols)} free parameters: "
-                "its parameters are not identifiable (cover more pixels, or free fewer)"
-            )
-            unident.update(cols.tolist())
-            continue
-        cs_name = f"objects[{o}].cs"
-        cs_val = vals[names.index(cs_name)] if cs_name in names else float(scene.objects[o].material.cs)
-        for i in cols:
-            if kinds[i] == "es" and cs_val <= _BOUND_TOL:
-                unident.add(int(i))
-                warnings.append(
-                    f"objects[{o}].es is not identifiable from this image: cs = 0, so the exponent has no effect"
-                )
-            elif not np.any(J[:, i] != 0):
-                unident.add(int(i))
-                if kinds[i] == "es":
-                    warnings.append(
-                        f"objects[{o}].es is not identifiable from this image: no highlight is visible"
-                    )
-                elif kinds[i] == "cs":
-                    warnings.append(
-                        f"{names[i]} is not identifiable: no pixel of objects[{o}] shows a highlight"
-                    )
-                else:
-                    warnings.append(
-                        f"{names[i]} is not identifiable: objects[{o}] has no lit pixel in this channel"
-                    )
-    for nme in at_bound:
-        warnings.append(f"{nme} ended on its bound ({vals[names.index(nme)]:.3g})")
-
-    keep = np.array([i not in unident and names[i] not in at_bound for i in range(n)], bool)
-    dof = m - int(keep.sum())
-    scale = float(problem.scale)
-    sigma = (
-        float(noise) / scale
-        if noise is not None
-        else (float(np.sqrt(np.sum(r**2) / dof)) if dof > 0 else float("nan"))
-    )
-    stderr = np.full(n, np.nan)
-    corr = np.full((n, n), np.nan)
-    if keep.any():
-        Jk = J[:, keep]
-        JtJ = Jk.T @ Jk
-        cov = sigma**2 * np.linalg.pinv(JtJ)
-        se = np.sqrt(np.maximum(np.diag(cov), 0))
-        stderr[keep] = se
-        with np.errstate(invalid="ignore", divide="ignore"):
-            c = cov / np.outer(se, se)
-        ki = np.flatnonzero(keep)
-        corr[np.ix_(ki, ki)] = c
-        for o in sorted(set(objs.tolist())):
-            a, b = f"objects[{o}].cs", f"objects[{o}].es"
-            if a in names and b in names:
-                ia, ib = names.index(a), names.index(b)
-                if keep[ia] and keep[ib] and abs(corr[ia, ib]) > 0.95:
-                    warnings.append(
-                        f"objects[{o}].cs and objects[{o}].es are strongly correlated (r = {corr[ia, ib]:.3f}): "
-                        "the image barely tells them apart"
-                    )
-    success = bool(code == optx.RESULTS.successful)
-    result = "successful" if success else _result_name(code)
-    if not success:
-        warnings.append(f"the solver did not converge: {result}")
-    fitted = layout.apply(p, scene)
-    truth_vec = None if truth is None else np.asarray(layout.read(truth), np.float64)
-    return FitResult(
-        scene=fitted,
-        names=names,
-        values=vals,
-        stderr=stderr,
-        correlation=corr,
-        sigma=sigma * scale,
-        at_bound=at_bound,
-        warnings=warnings,
-        result=result,
-        success=success,
-        steps=steps,
-        cost=float(0.5 * np.sum(r**2)) * scale**2,
-        rms=float(np.sqrt(np.mean(r[used] ** 2))) * scale if m else float("nan"),
-        compile_s=t_compile,
-        run_s=t_run,
-        solver=solver,
-        start=np.asarray(p0, np.float64),
-        truth=truth_vec,
-    )
-
-
-def _result_name(code) -> str:
-    for name in ("successful", "max_steps_reached", "nonlinear_divergence", "nonlinear_max_steps_reached"):
-        if hasattr(optx.RESULTS, name) and code == getattr(optx.RESULTS, name):
-            return name
-    return str(code)

@@ -39,6 +39,43 @@ def _seeds(problem: Problem, n: int, dtype):
     return objs, colour, jnp.asarray(seeds)
 
 
+def coloured_jacobian(fn, z, problem: Problem):
+    """``(r, Jc)`` of the compacted residual function `fn` at z: Jc ``(colours, 3, m)``
+    holds, for each colour, the sum of the columns of J of that colour (one per object,
+    on disjoint rows). One forward pass: the primal once, every colour's tangent batched,
+    laid out (colour, channel, sample) so that each object's rows are contiguous slices.
+    """
+    objs, colour, seeds = _seeds(problem, z.shape[0], z.dtype)
+    k = seeds.shape[0]
+
+    def along(c):  # the residual along the colour directions: J_c = d r / d c at 0
+        return fn(z + seeds.T @ c)
+
+    # (Tangents through a k-vector of colour coefficients compiled to a faster program
+    # than a vmap of jvp over the n-dimensional seeds: 3.5 ms against 7.7 ms here.)
+    c0 = jnp.zeros((k,), z.dtype)
+    r, Jc = jax.vmap(lambda e: jax.jvp(along, (c0,), (e,)), out_axes=(None, 0))(jnp.eye(k, dtype=z.dtype))
+    return r, Jc.reshape(k, 3, -1)
+
+
+def assemble(problem: Problem, blocks, dtype):
+    """The dense ``(n, n)`` matrix (or, for ``(k,)`` blocks, the n-vector) of θ from one
+    block per present object (`problem.compact.bounds` order), by static gathers:
+    element i of θ reads its object's block at its colour; absent objects give 0."""
+    objs, colour, n_colours = _colours(problem)
+    present = {o: i for i, (o, _, _) in enumerate(problem.compact.bounds)}
+    has = np.array([o in present for o in objs])
+    bi = np.array([present.get(o, 0) for o in objs])
+    matrix = blocks[0].ndim == 2 if blocks else False
+    if not blocks:
+        return jnp.zeros((len(objs),) * (1 + matrix), dtype)
+    B = jnp.stack(blocks)
+    if not matrix:
+        return jnp.where(has, B[bi, colour], 0)
+    same = (objs[:, None] == objs[None, :]) & has[:, None] & has[None, :]
+    return jnp.where(same, B[bi[:, None], colour[:, None], colour[None, :]], 0)
+
+
 def grad_and_matrix(theta, problem: Problem, scale=None):
     """``(0.5 |r|^2, J^T r, J^T J)`` at θ, with θ = z * scale if `scale` is given (then
     derivatives are w.r.t. z). Coloured and block-diagonal where `structured`."""
@@ -49,34 +86,15 @@ def grad_and_matrix(theta, problem: Problem, scale=None):
     if not structured(problem):
         J, r = jax.jacfwd(lambda z_: (fn(z_), fn(z_)), has_aux=True)(z)
         return 0.5 * jnp.sum(r * r), J.T @ r, J.T @ J
-    objs, colour, seeds = _seeds(problem, n, theta.dtype)
-    k = seeds.shape[0]
-
-    def along(c):  # the residual along the colour directions: J_c = d r / d c at 0
-        return fn(z + seeds.T @ c)
-
-    # One forward pass: the primal once, every colour's tangent batched, laid out
-    # (colour, channel, sample) so that each object's rows are contiguous slices.
-    # (Tangents through a k-vector of colour coefficients compiled to a faster program
-    # than a vmap of jvp over the n-dimensional seeds: 3.5 ms against 7.7 ms here.)
-    c0 = jnp.zeros((k,), theta.dtype)
-    r, Jc = jax.vmap(lambda e: jax.jvp(along, (c0,), (e,)), out_axes=(None, 0))(jnp.eye(k, dtype=theta.dtype))
-    Jc = Jc.reshape(k, 3, -1)
+    r, Jc = coloured_jacobian(fn, z, problem)
     r3 = r.reshape(3, -1)
     blocks_g, blocks_h = [], []
-    for o, lo, hi in problem.compact.bounds:
+    for _, lo, hi in problem.compact.bounds:
         Jo = Jc[:, :, lo:hi]
         blocks_g.append(jnp.einsum("kcm,cm->k", Jo, r3[:, lo:hi]))
         blocks_h.append(jnp.einsum("kcm,lcm->kl", Jo, Jo))
-    present = {o: i for i, (o, _, _) in enumerate(problem.compact.bounds)}
-    # Assemble with static gathers: element i of θ reads its object's block at its colour.
-    Gs = jnp.stack(blocks_g) if blocks_g else jnp.zeros((1, k), theta.dtype)
-    Hs = jnp.stack(blocks_h) if blocks_h else jnp.zeros((1, k, k), theta.dtype)
-    has = np.array([o in present for o in objs])
-    bi = np.array([present.get(o, 0) for o in objs])
-    g = jnp.where(has, Gs[bi, colour], 0)
-    same = (objs[:, None] == objs[None, :]) & has[:, None] & has[None, :]
-    H = jnp.where(same, Hs[bi[:, None], colour[:, None], colour[None, :]], 0)
+    g = assemble(problem, blocks_g, theta.dtype)
+    H = assemble(problem, blocks_h, theta.dtype)
     return 0.5 * jnp.sum(r * r), g, H
 
 

@@ -3,6 +3,7 @@
 from collections.abc import Callable
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
@@ -38,8 +39,6 @@ class _Progress:
 
 def progress_verbose(**kwargs):
     """An optimistix `verbose` callable that reports progress from inside the solve."""
-    import jax
-
     printer = _PRINTER[0]
     if printer is not None and "loss_this_step" in kwargs:
         jax.debug.callback(printer, kwargs["loss_this_step"][1])
@@ -48,38 +47,64 @@ def progress_verbose(**kwargs):
 _PRINTER: list = [None]
 
 
-class StructuredGaussNewton(optx.AbstractQuasiNewton):
-    """Optimistix's Gauss-Newton-type solvers, fed the exact Gauss-Newton matrix.
+class _State(eqx.Module):
+    first_step: jnp.ndarray
+    y_eval: jnp.ndarray
+    search_state: eqx.Module
+    f_info: optx.FunctionInfo.EvalGradHessian
+    descent_state: eqx.Module
+    terminate: jnp.ndarray
+    result: optx.RESULTS
+    num_accepted_steps: jnp.ndarray
 
-    A quasi-Newton minimiser of ``0.5 * |r|^2`` whose "Hessian update" is ``J^T J``
-    computed by `hessian_fn` (coloured, block-diagonal: see `fitting._jacobian`) at
-    each accepted point. The descent and the search are optimistix's own: Levenberg-
-    Marquardt is `DampedNewtonDescent` with `ClassicalTrustRegion`, Gauss-Newton is
-    `NewtonDescent` with a unit step, Dogleg is `DoglegDescent` with the trust region.
-    Each damped trial then solves an n x n system instead of re-materialising J.
+
+def _select(pred, a, b):
+    """`a` where `pred` else `b`, leaf by leaf (both branches are cheap n x n work)."""
+    da, sa = eqx.partition(a, eqx.is_array)
+    db, _ = eqx.partition(b, eqx.is_array)
+    return eqx.combine(jax.tree.map(lambda x, y: jnp.where(pred, x, y), da, db), sa)
+
+
+def _converged(rtol, atol, y, y_diff, f, f_diff):
+    """Optimistix's Cauchy criterion: small change in both y and f."""
+    y_ok = jnp.max(jnp.abs(y_diff) / (atol + rtol * jnp.abs(y))) < 1
+    f_ok = jnp.abs(f_diff) / (atol + rtol * jnp.abs(f)) < 1
+    return y_ok & f_ok
+
+
+class StructuredGaussNewton(optx.AbstractMinimiser):
+    """Optimistix's Gauss-Newton-type solvers on ``0.5 * |r|^2``, fed the exact
+    Gauss-Newton matrix from one structured pass per step.
+
+    `derivatives(y, args) -> (f, J^T r, J^T J)` (in `fitting`: the coloured,
+    block-diagonal forward pass of `fitting._jacobian`) is called once per step, at
+    the trial point; the value decides acceptance, the gradient and matrix feed the
+    next descent. The descent and the search are optimistix's own: Levenberg-Marquardt
+    is `DampedNewtonDescent` with `ClassicalTrustRegion`, Gauss-Newton is
+    `NewtonDescent` with a backtracking Armijo search (a full Newton step where it
+    decreases the loss enough, halved where not: plain unit steps diverge from poor
+    starts), Dogleg is `DoglegDescent` with the trust region. The step is optimistix's
+    quasi-Newton step, except that it evaluates the loss, gradient and matrix together
+    (optimistix's would linearise the loss and then rebuild the matrix: two passes).
     """
 
     rtol: float
     atol: float
     norm: Callable
-    use_inverse: bool
     descent: optx.AbstractDescent
     search: optx.AbstractSearch
     verbose: Callable
-    hessian_fn: Callable
+    derivatives: Callable
 
-    def __init__(self, hessian_fn, *, kind: str, rtol: float, atol: float, progress: bool = False):
+    def __init__(self, derivatives, *, kind: str, rtol: float, atol: float, progress: bool = False):
         self.rtol, self.atol, self.norm = rtol, atol, optx.max_norm
-        self.use_inverse = False
         self.verbose = progress_verbose if progress else _quiet
-        self.hessian_fn = hessian_fn
+        self.derivatives = derivatives
         if kind == "lm":
             self.descent, self.search = optx.DampedNewtonDescent(), optx.ClassicalTrustRegion()
         elif kind == "gn":
-            self.descent, self.search = (
-                optx.NewtonDescent(linear_solver=lx.Cholesky()),
-                optx.LearningRate(1.0),
-            )
+            self.descent = optx.NewtonDescent(linear_solver=lx.Cholesky())
+            self.search = optx.BacktrackingArmijo()
         elif kind == "dogleg":
             self.descent, self.search = (
                 optx.DoglegDescent(linear_solver=lx.Cholesky()),
@@ -88,28 +113,76 @@ class StructuredGaussNewton(optx.AbstractQuasiNewton):
         else:
             raise ValueError(f"unknown Gauss-Newton kind {kind!r}")
 
-    def init_hessian(self, y, f, grad):
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        if aux_struct is not None:
+            raise ValueError("StructuredGaussNewton does not support has_aux=True")
         n = y.shape[0]
         eye = lx.MatrixLinearOperator(jnp.eye(n, dtype=y.dtype), lx.positive_semidefinite_tag)
-        return optx.FunctionInfo.EvalGradHessian(f, grad, eye), None
+        f_info = optx.FunctionInfo.EvalGradHessian(
+            jnp.zeros(f_struct.shape, f_struct.dtype), jnp.zeros_like(y), eye
+        )
+        f_info_struct = eqx.filter_eval_shape(lambda: f_info)
+        return _State(
+            first_step=jnp.array(True),
+            y_eval=y,
+            search_state=self.search.init(y, f_info_struct),
+            f_info=f_info,
+            descent_state=self.descent.init(y, f_info_struct),
+            terminate=jnp.array(False),
+            result=optx.RESULTS.successful,
+            num_accepted_steps=jnp.array(0),
+        )
 
-    def update_hessian(self, y, y_eval, f_info, f_eval_info, hessian_update_state):
-        H = self.hessian_fn(y_eval)
-        op = lx.MatrixLinearOperator(H, lx.positive_semidefinite_tag)
-        return optx.FunctionInfo.EvalGradHessian(f_eval_info.f, f_eval_info.grad, op), None
+    def step(self, fn, y, args, options, state, tags):
+        f_eval, grad, H = self.derivatives(state.y_eval, args)
+        step_size, accept, search_result, search_state = self.search.step(
+            state.first_step,
+            y,
+            state.y_eval,
+            state.f_info,
+            optx.FunctionInfo.Eval(f_eval),
+            state.search_state,
+        )
+        info = optx.FunctionInfo.EvalGradHessian(
+            f_eval, grad, lx.MatrixLinearOperator(H, lx.positive_semidefinite_tag)
+        )
+        queried = self.descent.query(state.y_eval, info, state.descent_state)
+        done = _converged(
+            self.rtol, self.atol, state.y_eval, state.y_eval - y, f_eval, f_eval - state.f_info.f
+        )
+        y, f_info, descent_state, terminate = _select(
+            accept,
+            (state.y_eval, info, queried, done & ~state.first_step),
+            (y, state.f_info, state.descent_state, jnp.array(False)),
+        )
+        self.verbose(loss_this_step=("Loss on this step", f_eval))
+        y_descent, descent_result = self.descent.step(step_size, descent_state)
+        result = optx.RESULTS.where(search_result == optx.RESULTS.successful, descent_result, search_result)
+        state = _State(
+            first_step=jnp.array(False),
+            y_eval=y + y_descent,
+            search_state=search_state,
+            f_info=f_info,
+            descent_state=descent_state,
+            terminate=terminate,
+            result=result,
+            num_accepted_steps=state.num_accepted_steps + jnp.where(accept, 1, 0),
+        )
+        return y, state, None
+
+    def terminate(self, fn, y, args, options, state, tags):
+        return state.terminate, state.result
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return y, aux, {}
 
 
-class HessianOf(eqx.Module):
-    """``z -> J^T J`` (w.r.t. z, θ = z * scale) for a fixed problem (a pytree, so the
-    solver carries it)."""
+def structured_derivatives(z, args):
+    """``(0.5 |r|^2, J^T r, J^T J)`` w.r.t. z for ``args = (problem, scale)``, θ = z * scale."""
+    from ._jacobian import grad_and_matrix
 
-    problem: eqx.Module
-    scale: jnp.ndarray
-
-    def __call__(self, z):
-        from ._jacobian import gauss_newton_matrix
-
-        return gauss_newton_matrix(z * self.scale, self.problem, self.scale)
+    problem, scale = args
+    return grad_and_matrix(z * scale, problem, scale)
 
 
 #: Least-squares solvers (use the residual vector) and minimisers (use its sum of squares).
@@ -122,21 +195,20 @@ def make_solver(
     rtol: float,
     atol: float,
     learning_rate: float = 0.02,
-    problem=None,
-    scale=None,
+    structured: bool = False,
     progress: bool = False,
 ):
     """The optimistix solver for `name` (see `SOLVERS`; "varpro" runs LM on log es).
 
-    With a fitting `problem`, "lm", "gn" and "dogleg" are `StructuredGaussNewton`
-    (optimistix's descents and searches fed the structured J^T J). Without one they are
+    `structured=True`: "lm", "gn" and "dogleg" are `StructuredGaussNewton` minimisers
+    of `fitting._jacobian.loss`, with ``args = (problem, scale)``. Otherwise they are
     optimistix's own least-squares solvers, with a Cholesky solve of the normal
     equations: with few parameters and many pixels it costs less than QR of J.
     """
     normal = lx.Normal(lx.Cholesky())
-    if problem is not None and name in ("lm", "gn", "dogleg"):
+    if structured and name in ("lm", "gn", "dogleg"):
         return StructuredGaussNewton(
-            HessianOf(problem, scale), kind=name, rtol=rtol, atol=atol, progress=progress
+            structured_derivatives, kind=name, rtol=rtol, atol=atol, progress=progress
         )
     if name in ("lm", "varpro"):
         return optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=normal)

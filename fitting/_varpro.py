@@ -157,6 +157,18 @@ def grid_start(feat: Features, layout: Layout, scene: dt.Scene, grid=None):
     return x, es
 
 
+def project_start(feat: Features, layout: Layout, scene: dt.Scene):
+    """The exact best (ci, cs) at the scene's own es: ``(x (o, 4), es (o,))``.
+
+    One step of variable projection from a guess: its ci and cs are replaced by the
+    optimum for its es (the guess for them can only be worse, for that es).
+    """
+    pinned, value = _pins(layout, scene)
+    es = jnp.stack([o.material.es for o in scene.objects])
+    G, b, _ = feat.normal_equations(feat.specular(es))
+    return box_lsq(G, b, pinned, value), es
+
+
 def projected(feat: Features, layout: Layout, scene: dt.Scene):
     """The projected residual r(log es of the objects whose es is free) and a map back."""
     pinned, value = _pins(layout, scene)

@@ -40,12 +40,33 @@ def target(truth):
 
 @pytest.mark.parametrize(
     "solver,start",
-    [("lm", "varpro"), ("gn", "varpro"), ("dogleg", "varpro"), ("varpro", "varpro"), ("lm", "scene")],
+    [
+        ("lm", "varpro"),
+        ("gn", "varpro"),
+        ("dogleg", "varpro"),
+        ("varpro", "varpro"),
+        ("lm", "scene"),
+        ("gn", "scene"),  # full Gauss-Newton steps diverge from here: the Armijo search saves it
+        ("dogleg", "project"),
+        ("gn", "project"),
+    ],
 )
 def test_noise_free_fit_recovers_truth(truth, target, solver, start):
     r = fitting.fit(poor_start(truth), target, solver=solver, start=start, truth=truth)
     assert r.success, r.summary()
     assert r.max_relative_error() <= 1e-8, r.summary()
+
+
+def test_project_start_is_the_exact_linear_optimum_at_the_guessed_es(truth, target):
+    # The "project" start keeps the guess's es and solves (ci, cs) exactly: at the true
+    # es that is the truth itself, and from the poor guess it saves most of the steps.
+    at_true_es = truth.with_materials([dt.Material(0.5, 0.2, o.material.es) for o in truth.objects])
+    r = fitting.fit(at_true_es, target, start="project", truth=truth, max_steps=256)
+    assert np.max(np.abs(r.start - r.truth) / r.truth) < 1e-7, r.summary()  # cs-es correlated: 0.98
+    raw = fitting.fit(poor_start(truth), target, start="scene", truth=truth)
+    projected = fitting.fit(poor_start(truth), target, start="project", truth=truth)
+    assert projected.max_relative_error() <= 1e-8, projected.summary()
+    assert projected.steps < raw.steps, (projected.steps, raw.steps)
 
 
 def test_minimisers_reduce_the_error(truth, target):

@@ -1,0 +1,187 @@
+"""What a fit's solution says: standard errors, correlations, identifiability warnings.
+
+`stats` is the array part (residual, physical J^T J, which columns and rows of J are
+informative): pure, jit- and vmap-able, computed by the same coloured forward pass as
+the solver's steps. `build_result` turns it into a `FitResult` on the host (a few
+n x n numpy operations and the warnings, in words).
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from ._jacobian import assemble, coloured_jacobian
+from ._residual import Problem, residual_physical, row_weights
+from ._result import FitResult
+
+_BOUND_TOL = 1e-7
+
+
+class Stats(eqx.Module):
+    """The arrays a report needs, at physical parameters p (batchable)."""
+
+    r: jnp.ndarray  # weighted residual rows, in units of the problem's scale
+    used: jnp.ndarray  # rows with weight > 0
+    H: jnp.ndarray  # (n, n) J^T J with respect to the physical parameters
+    nonzero: jnp.ndarray  # (n,) rows where each column of J is nonzero
+    rows: jnp.ndarray  # (objects,) rows where any of the object's columns is nonzero
+    visible: jnp.ndarray  # (objects,) the object covers a used pixel
+
+
+def stats(problem: Problem, p) -> Stats:
+    n_obj = problem.layout.n_objects
+    r = residual_physical(p, problem)
+    used = row_weights(problem) > 0
+    rows = jnp.zeros((n_obj,), jnp.int32)
+    visible = jnp.zeros((n_obj,), bool)
+    c = problem.compact
+    if c is not None:
+        _, Jc = coloured_jacobian(lambda q: residual_physical(q, problem), p, problem)
+        blocks_h, blocks_nz = [], []
+        for o, lo, hi in c.bounds:
+            Jo = Jc[:, :, lo:hi]
+            nz = Jo != 0
+            blocks_h.append(jnp.einsum("kcm,lcm->kl", Jo, Jo))
+            blocks_nz.append(jnp.sum(nz, axis=(1, 2), dtype=jnp.int32))
+            rows = rows.at[o].set(jnp.sum(jnp.any(nz, axis=0), dtype=jnp.int32))
+            visible = visible.at[o].set(jnp.any(c.weight[:, lo:hi] > 0))
+        H = assemble(problem, blocks_h, p.dtype)
+        nonzero = assemble(problem, blocks_nz, jnp.int32)
+    else:
+        J = jax.jacfwd(residual_physical)(p, problem)
+        nz = J != 0
+        H = J.T @ J
+        nonzero = jnp.sum(nz, axis=0, dtype=jnp.int32)
+        objs = problem.layout.objects()
+        ids = problem.gbuffer.object_id
+        for o in range(n_obj):
+            cols = np.flatnonzero(objs == o)
+            if len(cols):
+                rows = rows.at[o].set(jnp.sum(jnp.any(nz[:, cols], axis=1), dtype=jnp.int32))
+            visible = visible.at[o].set(jnp.any(ids == o))
+    return Stats(r, used, H, nonzero, rows, visible)
+
+
+def result_name(code) -> str:
+    for name in ("successful", "max_steps_reached", "nonlinear_divergence", "nonlinear_max_steps_reached"):
+        if hasattr(optx.RESULTS, name) and code == getattr(optx.RESULTS, name):
+            return name
+    return str(code)
+
+
+def build_result(
+    st: Stats, problem: Problem, p, p0, code, steps, solver, t_compile, t_run, noise, truth
+) -> FitResult:
+    """The `FitResult` of one fit from its `Stats` (numpy; no device work but `apply`)."""
+    layout = problem.layout
+    scene = problem.scene
+    names, kinds, objs = layout.names(), layout.kinds(), layout.objects()
+    r = np.asarray(st.r)
+    used = np.asarray(st.used)
+    H = np.asarray(st.H, np.float64)
+    nonzero, rows, visible = np.asarray(st.nonzero), np.asarray(st.rows), np.asarray(st.visible)
+    vals = np.asarray(p, np.float64)
+    m = int(used.sum())
+    n = len(vals)
+    warnings = []
+
+    at_bound = [
+        names[i]
+        for i in range(n)
+        if kinds[i] != "es" and (vals[i] <= _BOUND_TOL or vals[i] >= 1 - _BOUND_TOL)
+    ]
+    unident = set()
+    for o in sorted(set(objs.tolist())):
+        cols = np.flatnonzero(objs == o)
+        if not visible[o]:
+            warnings.append(
+                f"objects[{o}] covers no used pixel of the target: its parameters are not identifiable"
+            )
+            unident.update(cols.tolist())
+            continue
+        if rows[o] < len(cols):
+            warnings.append(
+                f"objects[{o}] gives {rows[o]} informative values for {len(cols)} free parameters: "
+                "its parameters are not identifiable (cover more pixels, or free fewer)"
+            )
+            unident.update(cols.tolist())
+            continue
+        cs_name = f"objects[{o}].cs"
+        cs_val = vals[names.index(cs_name)] if cs_name in names else float(scene.objects[o].material.cs)
+        for i in cols:
+            if kinds[i] == "es" and cs_val <= _BOUND_TOL:
+                unident.add(int(i))
+                warnings.append(
+                    f"objects[{o}].es is not identifiable from this image: cs = 0, so the exponent has no effect"
+                )
+            elif nonzero[i] == 0:
+                unident.add(int(i))
+                if kinds[i] == "es":
+                    warnings.append(
+                        f"objects[{o}].es is not identifiable from this image: no highlight is visible"
+                    )
+                elif kinds[i] == "cs":
+                    warnings.append(
+                        f"{names[i]} is not identifiable: no pixel of objects[{o}] shows a highlight"
+                    )
+                else:
+                    warnings.append(
+                        f"{names[i]} is not identifiable: objects[{o}] has no lit pixel in this channel"
+                    )
+    for nme in at_bound:
+        warnings.append(f"{nme} ended on its bound ({vals[names.index(nme)]:.3g})")
+
+    keep = np.array([i not in unident and names[i] not in at_bound for i in range(n)], bool)
+    dof = m - int(keep.sum())
+    scale = float(problem.scale)
+    sigma = (
+        float(noise) / scale
+        if noise is not None
+        else (float(np.sqrt(np.sum(r**2) / dof)) if dof > 0 else float("nan"))
+    )
+    stderr = np.full(n, np.nan)
+    corr = np.full((n, n), np.nan)
+    if keep.any():
+        cov = sigma**2 * np.linalg.pinv(H[np.ix_(keep, keep)])
+        se = np.sqrt(np.maximum(np.diag(cov), 0))
+        stderr[keep] = se
+        with np.errstate(invalid="ignore", divide="ignore"):
+            c = cov / np.outer(se, se)
+        ki = np.flatnonzero(keep)
+        corr[np.ix_(ki, ki)] = c
+        for o in sorted(set(objs.tolist())):
+            a, b = f"objects[{o}].cs", f"objects[{o}].es"
+            if a in names and b in names:
+                ia, ib = names.index(a), names.index(b)
+                if keep[ia] and keep[ib] and abs(corr[ia, ib]) > 0.95:
+                    warnings.append(
+                        f"objects[{o}].cs and objects[{o}].es are strongly correlated (r = {corr[ia, ib]:.3f}): "
+                        "the image barely tells them apart"
+                    )
+    success = bool(code == optx.RESULTS.successful)
+    result = "successful" if success else result_name(code)
+    if not success:
+        warnings.append(f"the solver did not converge: {result}")
+    truth_vec = None if truth is None else np.asarray(layout.read(truth), np.float64)
+    return FitResult(
+        scene=layout.apply(jnp.asarray(p), scene),
+        names=names,
+        values=vals,
+        stderr=stderr,
+        correlation=corr,
+        sigma=sigma * scale,
+        at_bound=at_bound,
+        warnings=warnings,
+        result=result,
+        success=success,
+        steps=int(steps),
+        cost=float(0.5 * np.sum(r**2)) * scale**2,
+        rms=float(np.sqrt(np.mean(r[used] ** 2))) * scale if m else float("nan"),
+        compile_s=t_compile,
+        run_s=t_run,
+        solver=solver,
+        start=np.asarray(p0, np.float64),
+        truth=truth_vec,
+    )
