@@ -1,5 +1,12 @@
 """fitting: recover material coefficients (Ci, Cs, Es) from images with optimistix."""
 
+from ._batch import (
+    BatchResult as BatchResult,
+    default_mesh as default_mesh,
+    fit_batch as fit_batch,
+    fit_joint as fit_joint,
+    stack_problems as stack_problems,
+)
 from ._fit import (
     STARTS as STARTS,
     Problem as Problem,
@@ -7,7 +14,7 @@ from ._fit import (
     make_problem as make_problem,
     solve as solve,
 )
-from ._params import KINDS as KINDS, Layout as Layout, make_layout as make_layout
+from ._params import ES_RANGE as ES_RANGE, KINDS as KINDS, Layout as Layout, make_layout as make_layout
 from ._result import FitResult as FitResult
 from ._solvers import SOLVERS as SOLVERS, make_solver as make_solver
 from ._target import (

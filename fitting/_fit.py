@@ -16,11 +16,11 @@ import difftrace as dt
 
 from . import _jacobian, _report, _solvers, _varpro
 from ._jacobian import gauss_newton_matrix
-from ._params import Layout, make_layout
+from ._params import ES_RANGE, Layout, make_layout
 from ._residual import Problem, compact, residual
 from ._result import FitResult
 from ._solvers import SOLVERS, make_solver
-from ._target import Target, load_target, make_target
+from ._target import Target, load_target, make_target, rms_scale
 
 __all__ = ["fit", "make_problem", "solve", "Problem"]
 
@@ -44,9 +44,7 @@ def make_problem(scene: dt.Scene, target, *, free=("ci", "cs", "es"), samples=1,
             target = make_target(target, scene)
     fx = dt.effects(scene, specular=True, channels=3)
     gb = dt.trace(scene, samples=samples, adaptive=adaptive, effects=fx)
-    used = target.weight > 0
-    scale = jnp.sqrt(jnp.sum(jnp.where(used, target.image**2, 0)) / jnp.maximum(jnp.sum(used), 1))
-    scale = jnp.where(scale > 0, scale, 1).astype(target.image.dtype)
+    scale = jnp.asarray(rms_scale(target), target.image.dtype)
     return Problem(scene, gb, target, compact(gb, target), scale, layout)
 
 
@@ -83,12 +81,7 @@ def solve(
             residual, s, theta0, args=problem, options={"jac": "fwd"}, max_steps=max_steps, throw=False, **kw
         )
     if _is_least_squares(solver):
-        H0 = gauss_newton_matrix(theta0, problem)
-        # Scaled so that diag(J^T J) = 1e3: optimistix's damping starts at lambda = 1,
-        # i.e. Marquardt's classical 1e-3 of the curvature, for every parameter alike.
-        d = jnp.sqrt(jnp.diag(H0) / 1e3)
-        d = jnp.where(d > 1e-12 * jnp.max(d), d, jnp.max(d))
-        scale = jax.lax.stop_gradient(1 / d)
+        scale = marquardt_scale(problem, theta0)
         s = make_solver(solver, rtol=rtol, atol=atol, structured=True, progress=progress)
         sol = optx.minimise(
             _jacobian.loss,
@@ -103,6 +96,23 @@ def solve(
         return eqx.tree_at(lambda t: t.value, sol, sol.value * scale)
     s = make_solver(solver, rtol=rtol, atol=atol)
     return optx.least_squares(residual, s, theta0, args=problem, max_steps=max_steps, throw=False, **kw)
+
+
+def marquardt_scale(problem: Problem, theta0):
+    """Variables z = θ / scale with diag(J^T J) = 1e3 at the start: optimistix's damping
+    starts at lambda = 1, i.e. Marquardt's classical 1e-3 of the curvature, for every
+    parameter alike."""
+    return scale_from_matrix(gauss_newton_matrix(theta0, problem))
+
+
+def scale_from_matrix(H0):
+    """`marquardt_scale` from J^T J at the start. A parameter the start's image does not
+    depend on (a zero column) gets the largest scale of the others, or 1 if all are zero
+    (a 1/0 there made the whole solve NaN)."""
+    d = jnp.sqrt(jnp.diag(H0) / 1e3)
+    top = jnp.max(d)
+    d = jnp.where(d > 1e-12 * top, d, jnp.where(top > 0, top, 1.0))
+    return jax.lax.stop_gradient(1 / d)
 
 
 _COMPILED: dict = {}
@@ -133,7 +143,8 @@ def _interior(layout: Layout, p):
     """Start values nudged off the bounds (the reflection's slope is undefined there)."""
     kinds = layout.kinds()
     is_unit = np.array([k != "es" for k in kinds])
-    return jnp.where(is_unit, jnp.clip(p, 1e-6, 1 - 1e-6), p)
+    lo, hi = ES_RANGE
+    return jnp.where(is_unit, jnp.clip(p, 1e-6, 1 - 1e-6), jnp.clip(p, lo * (1 + 1e-6), hi * (1 - 1e-6)))
 
 
 def fit(

@@ -5,7 +5,13 @@ ci, and cs) are reached through a reflection (triangle wave) ``p = |((u + 1) mod
 it is the identity inside [0, 1], folds an overshoot back into the box instead of
 saturating, and reaches a bound at a finite u with slope ±1, so a truth on a bound
 (ci = (1, 0, 0), cs = 0) is reached without the vanishing gradient of a sigmoid. The
-exponent is ``es = exp(v)``, positive by construction.
+exponent is ``es = exp(v)`` with v clipped to ``log ES_RANGE`` = log [1e-30, 1e30]:
+positive by construction, and finite (in float32 too) where the image does not
+constrain it: a noisy target whose highlight is lost in the noise drove an unclipped es
+to inf, and NaN, in 6 steps. The range is far outside any material's so that it never
+binds on the way: a narrower one ([1e-2, 1e6]) changed which minimum LM from a poor
+guess ended in (its path passes through es < 0.01), and a reflection sent steps past
+the top back to es ~ 1e3. A fit that ends on an end of the range is reported.
 """
 
 import dataclasses
@@ -18,6 +24,10 @@ import difftrace as dt
 __all__ = ["Layout", "make_layout", "KINDS"]
 
 KINDS = ("ci", "cs", "es")
+
+#: The range of es a fit can reach (a fit that ends on either end reports it).
+ES_RANGE = (1e-30, 1e30)
+_LOG_ES = (float(np.log(ES_RANGE[0])), float(np.log(ES_RANGE[1])))
 _SIZE = {"ci": 3, "cs": 1, "es": 1}
 
 
@@ -63,16 +73,17 @@ class Layout:
         return np.array(out, int)
 
     def to_physical(self, theta):
-        """θ -> physical values (same order): reflected ci, cs; exp of es."""
+        """θ -> physical values (same order): reflected ci, cs; exp of clipped log es."""
         kinds = self.kinds()
         is_es = np.array([k == "es" for k in kinds])
-        return jnp.where(is_es, jnp.exp(theta), reflect(theta))
+        log_es = jnp.clip(theta, *_LOG_ES)
+        return jnp.where(is_es, jnp.exp(jnp.where(is_es, log_es, 0.0)), reflect(theta))
 
     def from_physical(self, p):
         kinds = self.kinds()
         is_es = np.array([k == "es" for k in kinds])
         p = jnp.asarray(p)
-        return jnp.where(is_es, jnp.log(jnp.where(is_es, p, 1.0)), p)
+        return jnp.where(is_es, jnp.log(jnp.clip(jnp.where(is_es, p, 1.0), *ES_RANGE)), p)
 
     def read(self, scene: dt.Scene):
         """The physical values of the free parameters in `scene`."""

@@ -13,6 +13,7 @@ import numpy as np
 import optimistix as optx
 
 from ._jacobian import assemble, coloured_jacobian
+from ._params import ES_RANGE
 from ._residual import Problem, residual_physical, row_weights
 from ._result import FitResult
 
@@ -22,8 +23,8 @@ _BOUND_TOL = 1e-7
 class Stats(eqx.Module):
     """The arrays a report needs, at physical parameters p (batchable)."""
 
-    r: jnp.ndarray  # weighted residual rows, in units of the problem's scale
-    used: jnp.ndarray  # rows with weight > 0
+    ssq: jnp.ndarray  # sum of squared weighted residuals, in units of the problem's scale
+    used: jnp.ndarray  # how many residual rows have weight > 0
     H: jnp.ndarray  # (n, n) J^T J with respect to the physical parameters
     nonzero: jnp.ndarray  # (n,) rows where each column of J is nonzero
     rows: jnp.ndarray  # (objects,) rows where any of the object's columns is nonzero
@@ -61,7 +62,7 @@ def stats(problem: Problem, p) -> Stats:
             if len(cols):
                 rows = rows.at[o].set(jnp.sum(jnp.any(nz[:, cols], axis=1), dtype=jnp.int32))
             visible = visible.at[o].set(jnp.any(ids == o))
-    return Stats(r, used, H, nonzero, rows, visible)
+    return Stats(jnp.sum(r * r), jnp.sum(used, dtype=jnp.int32), H, nonzero, rows, visible)
 
 
 def result_name(code) -> str:
@@ -72,25 +73,29 @@ def result_name(code) -> str:
 
 
 def build_result(
-    st: Stats, problem: Problem, p, p0, code, steps, solver, t_compile, t_run, noise, truth
+    st: Stats, problem: Problem, p, p0, code, steps, solver, t_compile, t_run, noise, truth, fitted=None
 ) -> FitResult:
-    """The `FitResult` of one fit from its `Stats` (numpy; no device work but `apply`)."""
+    """The `FitResult` of one fit from its `Stats` (numpy; no device work but `apply`).
+
+    `truth`: a scene, or already its parameter vector; `fitted`: the fitted scene where
+    the caller has it (a batch builds them all in one program)."""
     layout = problem.layout
-    scene = problem.scene
+    scene = layout.apply(jnp.asarray(p), problem.scene) if fitted is None else fitted
     names, kinds, objs = layout.names(), layout.kinds(), layout.objects()
-    r = np.asarray(st.r)
-    used = np.asarray(st.used)
+    ssq = float(st.ssq)
     H = np.asarray(st.H, np.float64)
     nonzero, rows, visible = np.asarray(st.nonzero), np.asarray(st.rows), np.asarray(st.visible)
     vals = np.asarray(p, np.float64)
-    m = int(used.sum())
+    m = int(st.used)
     n = len(vals)
     warnings = []
 
+    lo, hi = ES_RANGE
     at_bound = [
         names[i]
         for i in range(n)
-        if kinds[i] != "es" and (vals[i] <= _BOUND_TOL or vals[i] >= 1 - _BOUND_TOL)
+        if (kinds[i] != "es" and (vals[i] <= _BOUND_TOL or vals[i] >= 1 - _BOUND_TOL))
+        or (kinds[i] == "es" and (vals[i] <= lo * (1 + 1e-5) or vals[i] >= hi * (1 - 1e-5)))
     ]
     unident = set()
     for o in sorted(set(objs.tolist())):
@@ -139,7 +144,7 @@ def build_result(
     sigma = (
         float(noise) / scale
         if noise is not None
-        else (float(np.sqrt(np.sum(r**2) / dof)) if dof > 0 else float("nan"))
+        else (float(np.sqrt(ssq / dof)) if dof > 0 else float("nan"))
     )
     stderr = np.full(n, np.nan)
     corr = np.full((n, n), np.nan)
@@ -164,9 +169,12 @@ def build_result(
     result = "successful" if success else result_name(code)
     if not success:
         warnings.append(f"the solver did not converge: {result}")
-    truth_vec = None if truth is None else np.asarray(layout.read(truth), np.float64)
+    if truth is None or isinstance(truth, np.ndarray):
+        truth_vec = truth
+    else:
+        truth_vec = np.asarray(layout.read(truth), np.float64)
     return FitResult(
-        scene=layout.apply(jnp.asarray(p), scene),
+        scene=scene,
         names=names,
         values=vals,
         stderr=stderr,
@@ -177,8 +185,8 @@ def build_result(
         result=result,
         success=success,
         steps=int(steps),
-        cost=float(0.5 * np.sum(r**2)) * scale**2,
-        rms=float(np.sqrt(np.mean(r[used] ** 2))) * scale if m else float("nan"),
+        cost=0.5 * ssq * scale**2,
+        rms=float(np.sqrt(ssq / m)) * scale if m else float("nan"),
         compile_s=t_compile,
         run_s=t_run,
         solver=solver,

@@ -76,6 +76,15 @@ def make_target(image, scene: dt.Scene, *, mask=None, weights=None, clipped=None
     return Target(jnp.asarray(img, dtype), jnp.asarray(wt, dtype), jnp.asarray(cl))
 
 
+def rms_scale(target: Target) -> float:
+    """The root-mean-square target value over the used (weight > 0) channels, or 1
+    where that is 0: the unit in which a fit measures residuals."""
+    img = np.asarray(target.image, np.float64)
+    used = np.asarray(target.weight) > 0
+    s = float(np.sqrt(np.sum(img[used] ** 2) / max(int(used.sum()), 1)))
+    return s if s > 0 else 1.0
+
+
 def load_target(path, scene: dt.Scene, *, mask=None, weights=None) -> Target:
     """Read a target image (.npy, .tif/.tiff: exact linear; .png: sRGB, clipped censored)."""
     try:

@@ -114,6 +114,15 @@ class Features(eqx.Module):
         return G, b, const
 
 
+def _normal_equations(feat: Features, es):
+    """Per-object normal equations at `es`; for stacked views (a leading axis on the
+    features: several images of one set of materials) they add up."""
+    if feat.t.ndim == 3:
+        G, b, c = jax.vmap(lambda f: f.normal_equations(f.specular(es)))(feat)
+        return G.sum(0), b.sum(0), c.sum(0)
+    return feat.normal_equations(feat.specular(es))
+
+
 def _pins(layout: Layout, scene: dt.Scene):
     """Which of each object's (ci_r, ci_g, ci_b, cs) are held fixed, and at what."""
     n = len(scene.objects)
@@ -145,7 +154,7 @@ def grid_start(feat: Features, layout: Layout, scene: dt.Scene, grid=None):
 
     def at(g):
         es = jnp.where(free_es, g, es_now)
-        G, b, c = feat.normal_equations(feat.specular(es))
+        G, b, c = _normal_equations(feat, es)
         x = box_lsq(G, b, pinned, value)
         cost = jnp.einsum("oi,oij,oj->o", x, G, x) - 2 * jnp.einsum("oi,oi->o", x, b) + c
         return x, cost
@@ -165,7 +174,7 @@ def project_start(feat: Features, layout: Layout, scene: dt.Scene):
     """
     pinned, value = _pins(layout, scene)
     es = jnp.stack([o.material.es for o in scene.objects])
-    G, b, _ = feat.normal_equations(feat.specular(es))
+    G, b, _ = _normal_equations(feat, es)
     return box_lsq(G, b, pinned, value), es
 
 

@@ -46,9 +46,9 @@ def target(truth):
         ("dogleg", "varpro"),
         ("varpro", "varpro"),
         ("lm", "scene"),
-        ("gn", "scene"),  # full Gauss-Newton steps diverge from here: the Armijo search saves it
-        ("dogleg", "project"),
+        ("gn", "scene"),  # unit Gauss-Newton steps diverged from here: the Armijo search fixes it
         ("gn", "project"),
+        ("dogleg", "project"),
     ],
 )
 def test_noise_free_fit_recovers_truth(truth, target, solver, start):
@@ -65,7 +65,7 @@ def test_project_start_is_the_exact_linear_optimum_at_the_guessed_es(truth, targ
     assert np.max(np.abs(r.start - r.truth) / r.truth) < 1e-7, r.summary()  # cs-es correlated: 0.98
     raw = fitting.fit(poor_start(truth), target, start="scene", truth=truth)
     projected = fitting.fit(poor_start(truth), target, start="project", truth=truth)
-    assert projected.max_relative_error() <= 1e-8, projected.summary()
+    assert projected.success and projected.max_relative_error() <= 1e-8, projected.summary()
     assert projected.steps < raw.steps, (projected.steps, raw.steps)
 
 
@@ -107,6 +107,27 @@ def test_plain_lm_from_cs_zero_cannot_move_es_and_the_varpro_start_fixes_it(trut
     assert plain.max_relative_error() > 1e-3 or max(moved) < 1e-2
     fixed = fitting.fit(bad, target, start="varpro", truth=truth)
     assert fixed.max_relative_error() <= 1e-8, fixed.summary()
+
+
+def test_es_stays_finite_where_the_image_does_not_bound_it():
+    # A noisy target whose highlight is lost in the noise once drove es = exp(v) to inf
+    # (and the next step to NaN). The exponent is clipped to fitting.ES_RANGE: finite in
+    # float32 and float64, with finite derivatives, and a fit ending there says so.
+    for dtype in (jnp.float32, jnp.float64):
+        s = scene3().astype(dtype)
+        layout = fitting.make_layout(s, ("es",))
+        theta = jnp.array([-1e4, 5.0, 1e4], dtype)
+        p = layout.to_physical(theta)
+        assert np.all(np.isfinite(p)) and float(p[0]) > 0, p
+        np.testing.assert_allclose(np.asarray(p)[[0, 2]], fitting.ES_RANGE, rtol=1e-5)
+        img = jax.jacfwd(lambda t: dt.shade(dt.trace(s), layout.apply(layout.to_physical(t), s)))(theta)
+        assert np.all(np.isfinite(np.asarray(img)))
+    s = scene3()
+    mats = [o.material for o in s.objects]
+    mats[1] = dt.Material(mats[1].ci, mats[1].cs, 1e30)
+    s = s.with_materials(mats)
+    r = fitting.fit(s, dt.render(s), free={1: ("es",)}, start="scene", max_steps=3)
+    assert "objects[1].es" in r.at_bound and np.isfinite(r.values).all(), r.summary()
 
 
 def test_identifiability_warnings():

@@ -1,0 +1,637 @@
+"""Many fits at once (`fit_batch`) and one fit over several images (`fit_joint`).
+
+Both stand on a *stacked* problem: every member's compacted G-buffer and target (hit
+samples sorted by object, `fitting._residual.compact`) padded to one shared layout, so
+that each object occupies the same rows in every member. Padding rows have weight 0
+(they add nothing to any sum) and the static object bounds are shared, so the
+structured Jacobian of `fitting._jacobian` applies unchanged to each member.
+
+- `fit_batch`: independent fits, one compiled program. Each member runs its own
+  `StructuredGaussNewton` loop under `jax.vmap`: a member that has converged keeps its
+  state (the batched while-loop's select) while the others go on, and the solver's
+  step has no branches (acceptance is a select of cheap n x n values), so each member's
+  answer is its own single fit's. Chunks of the batch are spread over the devices of a
+  `jax.sharding.Mesh` with `jax.shard_map`: every device runs its own loop over its own
+  members (no cross-device traffic inside the solve), and the same code runs over the
+  global devices of several processes after `jax.distributed.initialize()`.
+- `fit_joint`: one set of materials seen in several images (other lights, other
+  views): the loss, gradient and J^T J are sums over the views of the per-view ones.
+"""
+
+import dataclasses
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+import difftrace as dt
+
+from . import _jacobian, _report, _varpro
+from ._fit import STARTS, _interior, marquardt_scale, scale_from_matrix
+from ._params import Layout, make_layout
+from ._residual import Compact, Problem
+from ._result import FitResult
+from ._solvers import StructuredGaussNewton, make_solver
+from ._target import Target, load_target, make_target, rms_scale
+
+__all__ = ["fit_batch", "fit_joint", "BatchResult", "stack_problems"]
+
+_BATCH_SOLVERS = ("lm", "gn", "dogleg")
+
+
+def _as_members(scenes, targets):
+    """(list of scenes, list of targets) of one length, checked."""
+    if isinstance(targets, (np.ndarray, jax.Array)) and np.ndim(targets) == 4:
+        targets = list(targets)
+    elif isinstance(targets, (Target, np.ndarray, jax.Array, str)) or hasattr(targets, "__fspath__"):
+        targets = [targets]
+    targets = list(targets)
+    if isinstance(scenes, dt.Scene):
+        scenes = [scenes] * len(targets)
+    scenes = list(scenes)
+    if not scenes:
+        raise ValueError("fit_batch/fit_joint need at least one scene and target")
+    if len(scenes) != len(targets):
+        raise ValueError(
+            f"got {len(scenes)} scenes for {len(targets)} targets: give one scene, or one per target"
+        )
+    first = jax.tree.structure(scenes[0])
+    for i, s in enumerate(scenes):
+        if not isinstance(s, dt.Scene):
+            raise TypeError(f"scenes[{i}] is a {type(s).__name__}, not a difftrace.Scene")
+        if jax.tree.structure(s) != first:
+            raise ValueError(
+                f"scenes[{i}] differs in structure from scenes[0] (objects, lights, camera size or dtype): "
+                "a batch needs scenes of one structure"
+            )
+    out = []
+    for i, (s, t) in enumerate(zip(scenes, targets, strict=True)):
+        if isinstance(t, Target):
+            out.append(t)
+        elif isinstance(t, (str, bytes)) or hasattr(t, "__fspath__"):
+            out.append(load_target(t, s))
+        else:
+            out.append(make_target(t, s, name=f"targets[{i}]"))
+    return scenes, out
+
+
+def _union_effects(scenes):
+    """The effects every member needs (shadows to a light wherever any member needs them),
+    with the specular term and three channels kept for fitting."""
+    fxs = [dt.effects(s) for s in _distinct(scenes)]
+    shadows = tuple(any(f.shadows[k] for f in fxs) for k in range(len(fxs[0].shadows)))
+    return dt.effects(
+        scenes[0], shadows=shadows, specular=True, ambient=any(f.ambient for f in fxs), channels=3
+    )
+
+
+def _distinct(scenes):
+    seen, out = set(), []
+    for s in scenes:
+        if id(s) not in seen:
+            seen.add(id(s))
+            out.append(s)
+    return out
+
+
+class _Member(eqx.Module):
+    """One member's pieces on the host (numpy), before padding."""
+
+    perm: np.ndarray
+    ids: np.ndarray
+    gb: dict
+    target: dict
+    scale: float
+
+
+def _member(gb: dt.GBuffer, target: Target) -> _Member:
+    ids = np.asarray(gb.object_id)
+    w = np.asarray(target.weight).reshape(-1, 3)
+    keep = np.flatnonzero((ids < gb.n_objects) & (w.sum(-1) > 0))
+    perm = keep[np.argsort(ids[keep], kind="stable")]
+    fields = {k: np.asarray(getattr(gb, k)) for k in ("ndotl", "rdote")}
+    img = np.asarray(target.image)
+    tgt = {
+        "image": img.reshape(-1, 3).T,
+        "weight": np.asarray(target.weight).reshape(-1, 3).T,
+        "clipped": np.asarray(target.clipped).reshape(-1, 3).T,
+    }
+    return _Member(perm, ids[perm], fields, tgt, rms_scale(target))
+
+
+def stack_problems(scenes, targets, *, free=("ci", "cs", "es"), common_scale=False):
+    """Trace every member once and pad them to one layout: ``(problem, layout)``, where
+    `problem` is a `Problem` whose array leaves have a leading member axis.
+
+    `scenes`: one `Scene` for all targets, or one per target (all of one structure).
+    `common_scale`: divide every member's residual by the rms of all targets together
+    (joint fits: one noise level for every view) instead of each by its own.
+    The leaves are numpy arrays (one host copy; fits move chunks of it to the devices).
+    The stacked G-buffer keeps what shading reads (object ids, N.L with shadows folded
+    in, R.E); its positions, normals and visibility are empty.
+    """
+    scenes, targets = _as_members(scenes, targets)
+    for s in _distinct(scenes):
+        dt.check_scene(s)
+    layout = make_layout(scenes[0], free)
+    fx = _union_effects(scenes)
+    traced = {}
+    members = []
+    for s, t in zip(scenes, targets, strict=True):
+        if id(s) not in traced:
+            traced[id(s)] = dt.trace(s, effects=fx)
+        members.append(_member(traced[id(s)], t))
+    n_obj = len(scenes[0].objects)
+    counts = np.array([np.bincount(m.ids, minlength=n_obj) for m in members])  # (B, objects)
+    width = counts.max(axis=0)
+    bounds, lo = [], 0
+    for o in range(n_obj):
+        if width[o]:
+            bounds.append((o, lo, lo + int(width[o])))
+            lo += int(width[o])
+    M = max(lo, 1)
+    seg_ids = np.full(M, n_obj, np.int32)
+    for o, a, b in bounds:
+        seg_ids[a:b] = o
+    if common_scale:
+        num = sum(float(np.sum(np.asarray(t.image)[np.asarray(t.weight) > 0] ** 2)) for t in targets)
+        den = sum(int(np.sum(np.asarray(t.weight) > 0)) for t in targets)
+        joint = np.sqrt(num / max(den, 1))
+    dtype = scenes[0].dtype
+    cols = {k: [] for k in ("ndotl", "rdote", "image", "weight", "clipped")}
+    scales = []
+    for m in members:
+        idx = np.full(M, -1)
+        for o, a, _ in bounds:
+            mine = m.perm[m.ids == o]
+            idx[a : a + len(mine)] = mine
+        valid = idx >= 0
+        take = np.where(valid, idx, 0)
+        for k, v in list(m.gb.items()) + list(m.target.items()):
+            cols[k].append(np.where(valid, v[:, take], np.zeros((), v.dtype)))
+        scales.append((joint if joint > 0 else 1.0) if common_scale else m.scale)
+    B = len(members)
+    stacked = {k: np.stack(v) for k, v in cols.items()}
+    cgb = dt.GBuffer(
+        np.ascontiguousarray(np.broadcast_to(seg_ids, (B, M))),
+        np.zeros((B, 3, 0), dtype),  # positions and normals: shading never reads them
+        np.zeros((B, 3, 0), dtype),
+        stacked["ndotl"].astype(dtype),
+        stacked["rdote"].astype(dtype),
+        np.zeros((B, stacked["ndotl"].shape[1], 0), bool),  # folded into N.L already
+        np.zeros((B, 0), np.int32),
+        height=1,
+        width=M,
+        samples=1,
+        adaptive=False,
+        n_objects=n_obj,
+        effects=fx,
+    )
+    compact = Compact(
+        cgb,
+        stacked["image"].astype(dtype),
+        stacked["weight"].astype(dtype),
+        stacked["clipped"],
+        tuple(bounds),
+    )
+    scene = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *scenes)
+    problem = Problem(scene, None, None, compact, np.asarray(scales, dtype), layout)
+    return problem, layout
+
+
+def _take(tree, i):
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def _start_vector(layout: Layout, start: str, scene, feat):
+    if start == "varpro":
+        x, es = _varpro.grid_start(feat, layout, scene)
+        return _varpro.to_vector(layout, x, es)
+    if start == "project":
+        x, es = _varpro.project_start(feat, layout, scene)
+        return _varpro.to_vector(layout, x, es)
+    return layout.read(scene)
+
+
+@eqx.filter_jit
+def _apply_all(layout, p, scenes):
+    return jax.vmap(layout.apply)(p, scenes)
+
+
+@eqx.filter_jit
+def _read_all(layout, scenes):
+    return jax.vmap(layout.read)(scenes)
+
+
+def _as_stack(scenes, n):
+    if isinstance(scenes, dt.Scene):
+        return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), scenes)
+    scenes = list(scenes)
+    if len(scenes) != n:
+        raise ValueError(f"got {len(scenes)} truths for {n} targets")
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *scenes)
+
+
+class _Config(eqx.Module):
+    solver: str = eqx.field(static=True)
+    start: str = eqx.field(static=True)
+    max_steps: int = eqx.field(static=True)
+    rtol: float = eqx.field(static=True)
+    atol: float = eqx.field(static=True)
+
+    def make(self):
+        return make_solver(self.solver, rtol=self.rtol, atol=self.atol, structured=True)
+
+
+class _Carry(eqx.Module):
+    """One member's solve in flight (batched: a leading member axis on every leaf)."""
+
+    y: jnp.ndarray
+    scale: jnp.ndarray
+    state: eqx.Module
+    steps: jnp.ndarray
+    done: jnp.ndarray
+
+
+class _begin(eqx.Module):
+    """Start vector, Marquardt scaling and solver state of one member (vmapped)."""
+
+    config: _Config
+
+    def __call__(self, problem: Problem):
+        layout = problem.layout
+        feat = (
+            None
+            if self.config.start == "scene"
+            else _varpro.Features(problem.scene, problem.compact, problem.scale)
+        )
+        p0 = _start_vector(layout, self.config.start, problem.scene, feat)
+        theta0 = layout.from_physical(_interior(layout, p0))
+        scale = marquardt_scale(problem, theta0)
+        y0 = theta0 / scale
+        f_struct = jax.ShapeDtypeStruct((), y0.dtype)
+        state = self.config.make().init(_jacobian.loss, y0, (problem, scale), {}, f_struct, None, frozenset())
+        return p0, _Carry(y0, scale, state, jnp.array(0), jnp.array(False))
+
+
+def _where(mask, a, b):
+    da, sa = eqx.partition(a, eqx.is_array)
+    db, _ = eqx.partition(b, eqx.is_array)
+    out = jax.tree.map(lambda x, y: jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - 1)), x, y), da, db)
+    return eqx.combine(out, sa)
+
+
+class _advance(eqx.Module):
+    """Up to `budget` more solver steps for every member of a chunk that is not done;
+    then the report arrays of every member. A member stops exactly where optimistix's
+    loop would: terminated, a non-successful result, or `max_steps`."""
+
+    config: _Config
+
+    def __call__(self, problems: Problem, carry: _Carry, budget):
+        solver = self.config.make()
+
+        def one(problem, c: _Carry):
+            y, state, _ = solver.step(_jacobian.loss, c.y, (problem, c.scale), {}, c.state, frozenset())
+            terminate, result = solver.terminate(
+                _jacobian.loss, y, (problem, c.scale), {}, state, frozenset()
+            )
+            result = optx.RESULTS.where(jnp.all(jnp.isfinite(y)), result, optx.RESULTS.nonfinite)
+            steps = c.steps + 1
+            stop = terminate | (result != optx.RESULTS.successful) | (steps >= self.config.max_steps)
+            return _Carry(y, c.scale, state, steps, stop)
+
+        def cond(loop):
+            i, c = loop
+            return (i < budget) & ~jnp.all(c.done)
+
+        def body(loop):
+            i, c = loop
+            new = eqx.filter_vmap(one)(problems, c)
+            return i + 1, _where(c.done, c, new)
+
+        _, carry = jax.lax.while_loop(cond, body, (jnp.array(0), carry))
+
+        def report(problem, c: _Carry):
+            terminate, result = solver.terminate(
+                _jacobian.loss, c.y, (problem, c.scale), {}, c.state, frozenset()
+            )
+            result = optx.RESULTS.where(jnp.all(jnp.isfinite(c.y)), result, optx.RESULTS.nonfinite)
+            result = optx.RESULTS.where(
+                (result == optx.RESULTS.successful) & ~terminate,
+                optx.RESULTS.nonlinear_max_steps_reached,
+                result,
+            )
+            p = problem.layout.to_physical(c.y * c.scale)
+            return p, result, _report.stats(problem, p)
+
+        return carry, eqx.filter_vmap(report)(problems, carry)
+
+
+_COMPILED: dict = {}
+
+
+def _compiled(name, fn, mesh: Mesh, *args):
+    """`fn` compiled for `args` laid out over `mesh`'s batch axis (every leaf's leading
+    axis; scalars replicated): ``(compiled, the array part of args on the mesh)``."""
+    dyn, static = eqx.partition(args, eqx.is_array)
+    batch, whole = NamedSharding(mesh, P("batch")), NamedSharding(mesh, P())
+    dyn = jax.tree.map(lambda x: _to_global(x, batch if np.ndim(x) else whole), dyn)
+    leaves, treedef = jax.tree.flatten(dyn)
+    key = (name, mesh, treedef, tuple((x.shape, x.dtype) for x in leaves), jax.tree.structure(static))
+    if key not in _COMPILED:
+
+        def run(d):
+            return fn(*eqx.combine(d, static))
+
+        _COMPILED[key] = jax.jit(run).lower(dyn).compile()
+    return _COMPILED[key], dyn
+
+
+def _to_global(x, sharding):
+    x = np.asarray(x)
+    return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+
+
+def _to_host(x):
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(x)
+
+
+def default_mesh() -> Mesh:
+    """A 1-D mesh named "batch" over every device JAX sees (all processes' devices after
+    `jax.distributed.initialize()`)."""
+    return Mesh(np.array(jax.devices()), ("batch",))
+
+
+@dataclasses.dataclass
+class BatchResult:
+    """The fits of a batch, in input order, and what the batch cost.
+
+    - `results`: one `FitResult` per target (their `compile_s` and `run_s` are the
+      batch's, divided by the number of fits).
+    - `prepare_s`: tracing and padding; `compile_s`; `run_s`: the solves (and their
+      report arrays); `report_s`: building the results on the host.
+    - `devices`: how many devices the batch was spread over; `chunk`: fits per program call.
+    """
+
+    results: list
+    prepare_s: float
+    compile_s: float
+    run_s: float
+    report_s: float
+    devices: int
+    chunk: int
+
+    def __len__(self):
+        return len(self.results)
+
+    def __getitem__(self, i) -> FitResult:
+        return self.results[i]
+
+    def __iter__(self):
+        return iter(self.results)
+
+    @property
+    def values(self) -> np.ndarray:
+        """``(fits, parameters)`` fitted values."""
+        return np.stack([r.values for r in self.results])
+
+    @property
+    def stderr(self) -> np.ndarray:
+        return np.stack([r.stderr for r in self.results])
+
+    @property
+    def per_fit_s(self) -> float:
+        """Steady-state seconds per fit (everything but compilation)."""
+        return (self.prepare_s + self.run_s + self.report_s) / max(len(self.results), 1)
+
+    def summary(self) -> str:
+        ok = sum(r.success for r in self.results)
+        worst = ""
+        if all(r.truth is not None for r in self.results):
+            worst = f", worst max relative error {max(r.max_relative_error() for r in self.results):.3g}"
+        return (
+            f"{len(self.results)} fits on {self.devices} device(s), {ok} converged{worst}; "
+            f"prepare {self.prepare_s:.2f} s, compile {self.compile_s:.2f} s, run {self.run_s:.2f} s, "
+            f"report {self.report_s:.2f} s: {1e3 * self.per_fit_s:.1f} ms per fit"
+        )
+
+
+def _check_options(solver, start, noise):
+    if solver not in _BATCH_SOLVERS:
+        raise ValueError(
+            f"batched and joint fits use the structured least-squares solvers {', '.join(_BATCH_SOLVERS)}; "
+            f"got solver={solver!r} (use fitting.fit for the others)"
+        )
+    if start not in STARTS:
+        raise ValueError(f"start must be one of {', '.join(STARTS)}, got {start!r}")
+    if noise is not None and not noise > 0:
+        raise ValueError(f"noise must be > 0, got {noise!r}")
+
+
+def fit_batch(
+    scenes,
+    targets,
+    *,
+    free=("ci", "cs", "es"),
+    solver: str = "lm",
+    start: str = "varpro",
+    max_steps: int = 256,
+    rtol: float = 1e-10,
+    atol: float = 1e-10,
+    noise: float | None = None,
+    truths=None,
+    chunk: int = 64,
+    mesh: Mesh | None = None,
+) -> BatchResult:
+    """Fit many targets independently, with one compiled program.
+
+    - `scenes`: one `Scene` (the same geometry and lights for every target: traced
+      once) or one per target, all of one structure (numbers may differ: lights,
+      cameras, objects' places, start materials).
+    - `targets`: an array ``(fits, height, width, 3)``, or a sequence of images,
+      `Target`s or paths.
+    - `free`, `solver` ("lm", "gn", "dogleg"), `start`, `max_steps`, `rtol`, `atol`,
+      `noise`: as in `fitting.fit`, for every member.
+    - `truths`: one true scene per target (or one for all), for the errors.
+    - `chunk`: fits per call of the compiled program (memory grows with it; rounded up
+      to a multiple of the device count).
+    - `mesh`: a 1-D `jax.sharding.Mesh` with axis "batch" to spread each chunk over
+      (default: every device, `default_mesh()`).
+    """
+    _check_options(solver, start, noise)
+    t0 = time.perf_counter()
+    problem, layout = stack_problems(scenes, targets, free=free)
+    B = problem.scale.shape[0]
+    mesh = default_mesh() if mesh is None else mesh
+    n_dev = mesh.devices.size
+    width = -(-max(1, min(chunk, B)) // n_dev) * n_dev
+    dyn, static = eqx.partition(problem, eqx.is_array)
+    host = jax.tree.map(np.asarray, dyn)
+    config = _Config(solver, start, max_steps, rtol, atol)
+    begin = eqx.filter_vmap(_begin(config))
+    advance = _advance(config)
+    t1 = time.perf_counter()
+    timing = {"compile": 0.0, "run": 0.0}
+
+    def call(name, fn, *args):
+        ta = time.perf_counter()
+        compiled, dyn_args = _compiled((name, solver, start, max_steps, rtol, atol), fn, mesh, *args)
+        tb = time.perf_counter()
+        out = jax.tree.map(_to_host, jax.block_until_ready(compiled(dyn_args)))
+        timing["compile"] += tb - ta
+        timing["run"] += time.perf_counter() - tb
+        return out
+
+    def members(idx):
+        return eqx.combine(jax.tree.map(lambda x: x[idx], host), static)
+
+    # Rounds: every member gets `budget` steps in chunks of `width`; the few that are
+    # not done (the stragglers: a vmapped loop runs until its slowest member stops) are
+    # pooled, with their solver states, into fewer, narrower chunks and continued with
+    # a doubled budget, until every member has stopped where its own fit would.
+    carries, p0s, outs = [None] * B, [None] * B, [None] * B
+    pending, budget, first = np.arange(B), 8, True
+    while len(pending):
+        w = width if len(pending) > width // 4 or n_dev == width else n_dev
+        for lo in range(0, len(pending), w):
+            idx = pending[lo : lo + w]
+            full = np.concatenate([idx, np.repeat(idx[-1:], w - len(idx))])
+            pb = members(full)
+            if first:
+                p0, carry = call("begin", begin, pb)
+            else:
+                carry = jax.tree.map(lambda *xs: np.stack(xs), *[carries[i] for i in full])
+            carry, out = call("advance", advance, pb, carry, np.int32(budget))
+            for j, i in enumerate(idx):
+                carries[i] = _take(carry, j)
+                outs[i] = _take(out, j)
+                if first:
+                    p0s[i] = p0[j]
+        first = False
+        pending = np.array([i for i in pending if not bool(carries[i].done)], int)
+        budget *= 2
+    t2 = time.perf_counter()
+    values = np.stack([o[0] for o in outs])
+    fitted = jax.device_get(_apply_all(layout, values, problem.scene))
+    if truths is None:
+        truth_vecs = [None] * B
+    else:
+        truth_vecs = list(np.asarray(_read_all(layout, _as_stack(truths, B)), np.float64))
+    results = []
+    for i in range(B):
+        p, code, st = outs[i]
+        pb = Problem(None, None, None, None, host.scale[i], layout)
+        scene_i = jax.tree.map(lambda x: jnp.asarray(x[i]), fitted)
+        results.append(
+            _report.build_result(
+                st,
+                pb,
+                p,
+                p0s[i],
+                code,
+                int(carries[i].steps),
+                solver,
+                timing["compile"] / B,
+                timing["run"] / B,
+                noise,
+                truth_vecs[i],
+                fitted=scene_i,
+            )
+        )
+    t3 = time.perf_counter()
+    prepare = (t1 - t0) + (t2 - t1 - timing["compile"] - timing["run"])
+    return BatchResult(results, prepare, timing["compile"], timing["run"], t3 - t2, n_dev, width)
+
+
+class _joint_derivatives(eqx.Module):
+    """``(f, J^T r, J^T J)`` summed over the views (stacked problems in `args`)."""
+
+    def __call__(self, z, args):
+        problems, scale = args
+        f, g, H = jax.vmap(lambda pb: _jacobian.grad_and_matrix(z * scale, pb, scale))(problems)
+        return f.sum(), g.sum(0), H.sum(0)
+
+
+def _joint_loss(z, args):
+    problems, scale = args
+    return jnp.sum(jax.vmap(lambda pb: _jacobian.loss(z, (pb, scale)))(problems))
+
+
+class _joint_fit(eqx.Module):
+    solver: str = eqx.field(static=True)
+    start: str = eqx.field(static=True)
+    max_steps: int = eqx.field(static=True)
+    rtol: float = eqx.field(static=True)
+    atol: float = eqx.field(static=True)
+
+    def __call__(self, problems: Problem):
+        layout = problems.layout
+        scene0 = _take(problems.scene, 0)
+        if self.start == "scene":
+            p0 = layout.read(scene0)
+        else:
+            feats = eqx.filter_vmap(lambda pb: _varpro.Features(pb.scene, pb.compact, pb.scale))(problems)
+            x, es = (_varpro.grid_start if self.start == "varpro" else _varpro.project_start)(
+                feats, layout, scene0
+            )
+            p0 = _varpro.to_vector(layout, x, es)
+        theta0 = layout.from_physical(_interior(layout, p0))
+        scale = scale_from_matrix(_joint_derivatives()(theta0, (problems, jnp.ones_like(theta0)))[2])
+        s = StructuredGaussNewton(_joint_derivatives(), kind=self.solver, rtol=self.rtol, atol=self.atol)
+        sol = optx.minimise(
+            _joint_loss, s, theta0 / scale, args=(problems, scale), max_steps=self.max_steps, throw=False
+        )
+        p = layout.to_physical(sol.value * scale)
+        st = jax.vmap(lambda pb: _report.stats(pb, p))(problems)
+        st = _report.Stats(
+            st.ssq.sum(),
+            st.used.sum(),
+            st.H.sum(0),
+            st.nonzero.sum(0),
+            st.rows.sum(0),
+            jnp.any(st.visible, axis=0),
+        )
+        return p, p0, sol.result, sol.stats["num_steps"], st
+
+
+def fit_joint(
+    scenes,
+    targets,
+    *,
+    free=("ci", "cs", "es"),
+    solver: str = "lm",
+    start: str = "varpro",
+    max_steps: int = 256,
+    rtol: float = 1e-10,
+    atol: float = 1e-10,
+    noise: float | None = None,
+    truth=None,
+) -> FitResult:
+    """Fit one set of materials to several images of it together.
+
+    `scenes[i]` describes how `targets[i]` was taken (its camera and lights; the objects
+    and their places are the same in every view, and `scenes[0]`'s materials are the
+    start). Every view's residual is in units of the rms of all targets together, so the
+    views are weighted alike, as for one noise level. The result's `scene` is
+    `scenes[0]` with the fitted materials; its standard errors use every view.
+    """
+    _check_options(solver, start, noise)
+    t0 = time.perf_counter()
+    problems, layout = stack_problems(scenes, targets, free=free, common_scale=True)
+    fn = _joint_fit(solver, start, max_steps, rtol, atol)
+    from ._fit import _timed
+
+    (p, p0, code, steps, st), t_compile, t_run = _timed(("joint", fn), fn, problems)
+    first = scenes[0] if not isinstance(scenes, dt.Scene) else scenes
+    pb = Problem(first, None, None, None, problems.scale[0], layout)
+    del t0
+    return _report.build_result(st, pb, p, p0, code, int(steps), solver, t_compile, t_run, noise, truth)

@@ -1,0 +1,197 @@
+"""Batched fits equal single fits; joint fits over several views; the multi-device path."""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import difftrace as dt
+import fitting
+
+
+def family(n, size=24, seed=0):
+    """n scenes of one structure: two spheres on a plane, lights moved and materials
+    drawn per member (so each member has its own G-buffer, shadows and highlights)."""
+    rng = np.random.default_rng(seed)
+    base = dt.Scene(
+        dt.Camera(eye=(0.0, 1.5, 5.0), look_at=(0.0, -0.3, 0.0), fov=45.0, width=size, height=size),
+        [
+            dt.Plane((0.0, -1.0, 0.0), (0.0, 1.0, 0.0), dt.Material(0.5, 0.2, 5.0)),
+            dt.Sphere((-0.7, -0.2, 0.0), 0.8, dt.Material(0.5, 0.5, 20.0)),
+            dt.Sphere((0.9, -0.5, 0.6), 0.5, dt.Material(0.5, 0.6, 12.0)),
+        ],
+        [dt.PointLight((-2.0, 4.0, 4.0), (0.8, 0.75, 0.7)), dt.PointLight((3.0, 2.0, 3.0), (0.3, 0.35, 0.5))],
+        ambient=0.1,
+    ).astype(jnp.float64)
+    out = []
+    for _ in range(n):
+        lights = [
+            dt.PointLight(light.position + jnp.asarray(rng.uniform(-0.3, 0.3, 3)), light.intensity)
+            for light in base.lights
+        ]
+        # The plane's highlight is broad (es <= 6) so that it reaches into the view.
+        mats = [dt.Material(rng.uniform(0.2, 0.8, 3), rng.uniform(0.2, 0.4), rng.uniform(3.0, 6.0))] + [
+            dt.Material(rng.uniform(0.2, 0.8, 3), rng.uniform(0.3, 0.6), rng.uniform(8.0, 30.0))
+            for _ in base.objects[1:]
+        ]
+        out.append(dt.Scene(base.camera, base.objects, lights, ambient=base.ambient).with_materials(mats))
+    return out
+
+
+def poor(scene):
+    return scene.with_materials([dt.Material(0.5, 0.2, 10.0)] * len(scene.objects))
+
+
+@pytest.fixture(scope="module")
+def members():
+    truths = family(5)
+    rng = np.random.default_rng(1)
+    targets = [np.asarray(dt.render(s)) + 0.01 * rng.normal(size=(24, 24, 3)) for s in truths]
+    return truths, targets
+
+
+def assert_same_fit(a: fitting.FitResult, b: fitting.FitResult, steps=True):
+    """Same answer to rounding. A vmapped program sums in another order, and a noisy
+    fit ends where its change per step is at rounding level (rtol 1e-10), so there the
+    number of steps is left uncompared (`steps=False`)."""
+    assert a.names == b.names
+    np.testing.assert_allclose(a.values, b.values, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(a.stderr, b.stderr, rtol=1e-5)
+    assert a.result == b.result and (a.steps == b.steps or not steps), (a.steps, b.steps, a.result, b.result)
+    assert a.warnings == b.warnings
+    assert a.at_bound == b.at_bound
+
+
+def test_each_member_equals_its_own_fit(members):
+    truths, targets = members
+    starts = [poor(s) for s in truths]
+    batch = fitting.fit_batch(starts, targets, truths=truths, chunk=4)
+    assert len(batch) == 5 and batch.devices >= 1
+    for a, s, t, tr in zip(batch, starts, targets, truths):
+        assert_same_fit(a, fitting.fit(s, t, truth=tr), steps=False)
+    assert batch.values.shape == (5, 15)
+    assert "5 fits" in batch.summary()
+
+
+def test_members_continue_across_rounds_and_stop_where_alone(members):
+    # Noise-free from the raw guess: the fits need from 7 to over 30 steps and end
+    # crisply. Rounds give 8, then 16 more, then 32 more steps: members are continued,
+    # with their solver state, across rounds, and the slowest stop on max_steps = 30.
+    truths, _ = members
+    starts = [poor(s) for s in truths]
+    targets = [dt.render(s) for s in truths]
+    kw = dict(start="scene", max_steps=30, noise=0.01)  # a given sigma: errors not from rounding
+    batch = fitting.fit_batch(starts, targets, truths=truths, chunk=4, **kw)
+    singles = [fitting.fit(s, t, truth=tr, **kw) for s, t, tr in zip(starts, targets, truths)]
+    assert {r.result for r in singles} == {"successful", "nonlinear_max_steps_reached"}, [
+        (r.result, r.steps) for r in singles
+    ]
+    assert any(8 < r.steps < 30 for r in singles), [r.steps for r in singles]  # continued, then done
+    for a, b in zip(batch, singles):
+        assert_same_fit(a, b)
+
+
+def test_one_scene_many_targets(members):
+    truths, _ = members
+    scene = truths[0]
+    rng = np.random.default_rng(2)
+    clean = np.asarray(dt.render(scene))
+    targets = np.stack([clean + 0.01 * rng.normal(size=clean.shape) for _ in range(3)])
+    batch = fitting.fit_batch(scene, targets, truths=scene)
+    for i in range(3):
+        assert_same_fit(batch[i], fitting.fit(scene, targets[i], truth=scene), steps=False)
+
+
+def test_batch_reports_what_single_fits_report():
+    # A member whose highlight is absent (cs = 0): the same warnings as its own fit.
+    truths = family(2, seed=3)
+    mats = [o.material for o in truths[1].objects]
+    mats[1] = dt.Material(mats[1].ci, 0.0, 20.0)
+    truths[1] = truths[1].with_materials(mats)
+    targets = [dt.render(s) for s in truths]
+    batch = fitting.fit_batch(truths, targets, free={1: ("ci", "cs", "es")}, start="scene")
+    single = fitting.fit(truths[1], targets[1], free={1: ("ci", "cs", "es")}, start="scene")
+    assert any("objects[1].es is not identifiable" in w for w in batch[1].warnings), batch[1].warnings
+    assert batch[1].warnings == single.warnings
+
+
+def test_joint_fit_recovers_truth_and_errors_shrink_with_views():
+    views = family(4, seed=4)
+    truth_mats = [o.material for o in views[0].objects]
+    views = [v.with_materials(truth_mats) for v in views]  # one material, four lightings
+    clean = [dt.render(v) for v in views]
+    r = fitting.fit_joint([poor(v) for v in views], clean, truth=views[0])
+    assert r.success and r.max_relative_error() <= 1e-8, r.summary()
+    rng = np.random.default_rng(5)
+    noisy = [np.asarray(c) + 0.01 * rng.normal(size=c.shape) for c in clean]
+    se = [fitting.fit_joint(views[:k], noisy[:k], noise=0.01).stderr for k in (1, 2, 4)]
+    assert np.all(np.isfinite(se[0]))
+    assert np.all(se[1] < se[0]) and np.all(se[2] < se[1]), se
+    # One view's joint fit is that view's own fit.
+    one = fitting.fit_joint(views[:1], noisy[:1], noise=0.01)
+    alone = fitting.fit(views[0], noisy[0], noise=0.01)
+    np.testing.assert_allclose(one.values, alone.values, rtol=1e-5)  # plane cs-es correlated 0.98
+    np.testing.assert_allclose(one.stderr, alone.stderr, rtol=1e-4)
+
+
+def test_bad_batch_input():
+    truths = family(2)
+    targets = [dt.render(s) for s in truths]
+    with pytest.raises(ValueError, match="solver='bfgs'"):
+        fitting.fit_batch(truths, targets, solver="bfgs")
+    with pytest.raises(ValueError, match="2 scenes for 1 targets"):
+        fitting.fit_batch(truths, targets[:1])
+    other = dt.Scene(truths[1].camera, truths[1].objects[:2], truths[1].lights, ambient=0.1).astype(
+        jnp.float64
+    )
+    with pytest.raises(ValueError, match=r"scenes\[1\] differs in structure"):
+        fitting.fit_batch([truths[0], other], targets)
+    with pytest.raises(fitting.TargetError, match=r"targets\[1\]"):
+        fitting.fit_batch(truths, [targets[0], np.zeros((3, 3, 3))])
+
+
+_MULTI = textwrap.dedent(
+    """
+    import os, sys
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    from jax.sharding import Mesh
+    sys.path.insert(0, sys.argv[1])
+    from test_batch import family, poor
+    import difftrace as dt, fitting
+    assert len(jax.devices()) == 4, jax.devices()
+    truths = family(6, size=16)
+    targets = [dt.render(s) for s in truths]
+    starts = [poor(s) for s in truths]
+    kw = dict(truths=truths, noise=0.01)  # a given sigma: standard errors not from rounding
+    four = fitting.fit_batch(starts, targets, **kw)  # the default mesh: all 4 devices
+    one = fitting.fit_batch(starts, targets, mesh=Mesh(np.array(jax.devices()[:1]), ("batch",)), **kw)
+    assert four.devices == 4 and one.devices == 1
+    assert four.chunk % 4 == 0
+    np.testing.assert_allclose(four.values, one.values, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(four.stderr, one.stderr, rtol=1e-6)
+    assert [r.steps for r in four] == [r.steps for r in one]
+    assert max(r.max_relative_error() for r in four) < 1e-6
+    print("ok", four.summary())
+    """
+)
+
+
+def test_four_host_devices_give_the_single_device_answers():
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    out = subprocess.run(
+        [sys.executable, "-c", _MULTI, os.path.dirname(__file__)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "ok 6 fits on 4 device(s)" in out.stdout, out.stdout
