@@ -3,8 +3,9 @@
     python benchmarks/fit_speed.py [--size 256] [--draws 100]
 
 1. Speed: three spheres on a plane, two lights, 20 free parameters, float64, from
-   ci = 0.5, cs = 0.2, es = 10 (or from the variable-projection start, which needs no
-   guess), for each solver; first call (compile) apart from the steady state (median
+   ci = 0.5, cs = 0.2, es = 10 as it is ("scene"), or with its ci, cs solved exactly
+   for its es ("project"), or from the variable-projection start, which needs no
+   guess ("varpro"), for each solver; first call (compile) apart from the steady state (median
    of repeated fits). "stock" rows are optimistix's own least-squares solvers, which
    materialise J through forward-mode products in every damped trial.
 2. The cost of one step's pieces: residual, coloured J^T J, dense J.
@@ -47,6 +48,9 @@ def speed(size, repeat):
         ("gn", "scene", True),
         ("lm", "scene", True),
         ("dogleg", "scene", True),
+        ("gn", "project", True),
+        ("lm", "project", True),
+        ("dogleg", "project", True),
         ("gn", "varpro", True),
         ("lm", "varpro", True),
         ("varpro", "varpro", True),
@@ -72,14 +76,13 @@ def speed(size, repeat):
         )
     pb = fitting.make_problem(poor(truth), target)
     th = pb.layout.from_physical(pb.layout.read(poor(truth)))
-    print("\n| piece (one evaluation) | ms |\n|---|---:|")
-    print(f"| residual | {ms(timeit(jax.jit(_residual.residual), th, pb)[1])} |")
-    print(
-        f"| residual + J^T r + J^T J, coloured | {ms(timeit(jax.jit(_jacobian.grad_and_matrix), th, pb)[1])} |"
-    )
-    print(
-        f"| dense J (jacfwd, 20 columns) | {ms(timeit(jax.jit(jax.jacfwd(_residual.residual)), th, pb)[1])} |"
-    )
+    t_r = timeit(jax.jit(_residual.residual), th, pb)[1]
+    t_c = timeit(jax.jit(_jacobian.grad_and_matrix), th, pb)[1]
+    t_d = timeit(jax.jit(jax.jacfwd(_residual.residual)), th, pb)[1]
+    print("\n| piece (one evaluation) | ms | / residual |\n|---|---:|---:|")
+    print(f"| residual | {ms(t_r)} | 1.00 |")
+    print(f"| residual + J^T r + J^T J, coloured (one solver step's pass) | {ms(t_c)} | {t_c / t_r:.2f} |")
+    print(f"| dense J (jacfwd, 20 columns) | {ms(t_d)} | {t_d / t_r:.2f} |")
 
 
 def accuracy(size):

@@ -4,8 +4,11 @@
 
 `render` is a call of `difftrace.render` (geometry pass, then shading and filter, each
 compiled); `shade` is the shading pass alone on a kept G-buffer (what a fitting step
-costs). Times are medians of
-repeated steady-state calls; compile time (first call) is reported apart.
+costs). `stream` is a jitted program that reads every G-buffer array shading reads
+(object id, N.L and R.E per light) once and writes an image of the output's size: the
+memory traffic of shading with no arithmetic; `shade / stream` says how far shading is
+from that bandwidth limit. Times are medians of repeated steady-state calls; compile
+time (first call) is reported apart.
 """
 
 import argparse
@@ -35,8 +38,14 @@ def main():
         f"{os.cpu_count()} cores, {platform.processor() or platform.machine()}, keep_freed_memory={kept}"
     )
     print()
-    print("| scene | dtype | samples | render ms | shade ms | trace compile s |")
-    print("|---|---|---|---:|---:|---:|")
+
+    @jax.jit
+    def stream(gb):
+        total = jnp.sum(gb.object_id) + jnp.sum(gb.ndotl) + jnp.sum(gb.rdote)
+        return jnp.broadcast_to(total.astype(gb.ndotl.dtype), (gb.height, gb.width, 3))
+
+    print("| scene | dtype | samples | render ms | shade ms | stream ms | shade / stream | trace compile s |")
+    print("|---|---|---|---:|---:|---:|---:|---:|")
     for name in ("one_sphere", "three_spheres"):
         for dtype in (jnp.float32, jnp.float64):
             scene = dt.example_scene(name, size=args.size, dtype=dtype)
@@ -53,8 +62,11 @@ def main():
                 first, t_render = timeit(run, scene)
                 gb = dt.trace(scene, effects=fx, **kw)
                 _, t_shade = timeit(dt.shade, gb, scene)
+                _, t_stream = timeit(stream, gb)
                 print(
-                    f"| {name} | {jnp.dtype(dtype).name} | {label} | {ms(t_render)} | {ms(t_shade)} | {first:6.2f} |"
+                    f"| {name} | {jnp.dtype(dtype).name} | {label} | {ms(t_render)} | {ms(t_shade)} "
+                    f"| {ms(t_stream)} | {t_shade / t_stream:5.2f} | {first:6.2f} |",
+                    flush=True,
                 )
 
 

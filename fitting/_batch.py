@@ -41,6 +41,7 @@ from ._target import Target, load_target, make_target, rms_scale
 __all__ = ["fit_batch", "fit_joint", "BatchResult", "stack_problems"]
 
 _BATCH_SOLVERS = ("lm", "gn", "dogleg")
+_ROUND = 8  # solver steps per round of a batch
 
 
 def _as_members(scenes, targets):
@@ -286,9 +287,9 @@ def _where(mask, a, b):
 
 
 class _advance(eqx.Module):
-    """Up to `budget` more solver steps for every member of a chunk that is not done;
-    then the report arrays of every member. A member stops exactly where optimistix's
-    loop would: terminated, a non-successful result, or `max_steps`."""
+    """Up to `budget` more solver steps for every member of a chunk that is not done.
+    A member stops exactly where optimistix's loop would: terminated, a non-successful
+    result, or `max_steps`."""
 
     config: _Config
 
@@ -315,21 +316,25 @@ class _advance(eqx.Module):
             return i + 1, _where(c.done, c, new)
 
         _, carry = jax.lax.while_loop(cond, body, (jnp.array(0), carry))
+        return carry
 
-        def report(problem, c: _Carry):
-            terminate, result = solver.terminate(
-                _jacobian.loss, c.y, (problem, c.scale), {}, c.state, frozenset()
-            )
-            result = optx.RESULTS.where(jnp.all(jnp.isfinite(c.y)), result, optx.RESULTS.nonfinite)
-            result = optx.RESULTS.where(
-                (result == optx.RESULTS.successful) & ~terminate,
-                optx.RESULTS.nonlinear_max_steps_reached,
-                result,
-            )
-            p = problem.layout.to_physical(c.y * c.scale)
-            return p, result, _report.stats(problem, p)
 
-        return carry, eqx.filter_vmap(report)(problems, carry)
+class _finish(eqx.Module):
+    """A stopped member's physical values, result code and report arrays (vmapped)."""
+
+    config: _Config
+
+    def __call__(self, problem: Problem, c: _Carry):
+        solver = self.config.make()
+        terminate, result = solver.terminate(
+            _jacobian.loss, c.y, (problem, c.scale), {}, c.state, frozenset()
+        )
+        result = optx.RESULTS.where(jnp.all(jnp.isfinite(c.y)), result, optx.RESULTS.nonfinite)
+        result = optx.RESULTS.where(
+            (result == optx.RESULTS.successful) & ~terminate, optx.RESULTS.nonlinear_max_steps_reached, result
+        )
+        p = problem.layout.to_physical(c.y * c.scale)
+        return p, result, _report.stats(problem, p)
 
 
 _COMPILED: dict = {}
@@ -479,6 +484,7 @@ def fit_batch(
     config = _Config(solver, start, max_steps, rtol, atol)
     begin = eqx.filter_vmap(_begin(config))
     advance = _advance(config)
+    finish = eqx.filter_vmap(_finish(config))
     t1 = time.perf_counter()
     timing = {"compile": 0.0, "run": 0.0}
 
@@ -494,33 +500,39 @@ def fit_batch(
     def members(idx):
         return eqx.combine(jax.tree.map(lambda x: x[idx], host), static)
 
-    # Rounds: every member gets `budget` steps in chunks of `width`; the few that are
-    # not done (the stragglers: a vmapped loop runs until its slowest member stops) are
-    # pooled, with their solver states, into fewer, narrower chunks and continued with
-    # a doubled budget, until every member has stopped where its own fit would.
-    carries, p0s, outs = [None] * B, [None] * B, [None] * B
-    pending, budget, first = np.arange(B), 8, True
+    def chunks(order, w):
+        for lo in range(0, len(order), w):
+            idx = order[lo : lo + w]
+            yield idx, np.concatenate([idx, np.repeat(idx[-1:], w - len(idx))])
+
+    def store(into, idx, out):
+        if into is None:
+            into = jax.tree.map(lambda x: np.empty((B,) + x.shape[1:], x.dtype), out)
+        for a, x in zip(jax.tree.leaves(into), jax.tree.leaves(out), strict=True):
+            a[idx] = x[: len(idx)]
+        return into
+
+    p0s = carries = outs = None
+    for idx, full in chunks(np.arange(B), width):
+        p0, carry = call("begin", begin, members(full))
+        p0s, carries = store(p0s, idx, p0), store(carries, idx, carry)
+    # Rounds of `_ROUND` steps: after each, the members not done (the stragglers: a
+    # vmapped loop runs until its slowest member stops) are packed, with their solver
+    # states, into full chunks again (a narrow one, one member per device, once few are
+    # left, given every step it may still take), so a chunk's members stop within a
+    # round of each other.
+    pending = np.arange(B)
     while len(pending):
-        w = width if len(pending) > width // 4 or n_dev == width else n_dev
-        for lo in range(0, len(pending), w):
-            idx = pending[lo : lo + w]
-            full = np.concatenate([idx, np.repeat(idx[-1:], w - len(idx))])
-            pb = members(full)
-            if first:
-                p0, carry = call("begin", begin, pb)
-            else:
-                carry = jax.tree.map(lambda *xs: np.stack(xs), *[carries[i] for i in full])
-            carry, out = call("advance", advance, pb, carry, np.int32(budget))
-            for j, i in enumerate(idx):
-                carries[i] = _take(carry, j)
-                outs[i] = _take(out, j)
-                if first:
-                    p0s[i] = p0[j]
-        first = False
-        pending = np.array([i for i in pending if not bool(carries[i].done)], int)
-        budget *= 2
+        w = width if len(pending) > width // 4 else n_dev
+        budget = _ROUND if w > n_dev else max_steps  # one member per device: no one to wait for
+        for idx, full in chunks(pending, w):
+            carry = call("advance", advance, members(full), _take(carries, full), np.int32(budget))
+            carries = store(carries, idx, carry)
+        pending = pending[~carries.done[pending]]
+    for idx, full in chunks(np.arange(B), width):
+        outs = store(outs, idx, call("finish", finish, members(full), _take(carries, full)))
     t2 = time.perf_counter()
-    values = np.stack([o[0] for o in outs])
+    values = outs[0]
     fitted = jax.device_get(_apply_all(layout, values, problem.scene))
     if truths is None:
         truth_vecs = [None] * B
@@ -528,7 +540,7 @@ def fit_batch(
         truth_vecs = list(np.asarray(_read_all(layout, _as_stack(truths, B)), np.float64))
     results = []
     for i in range(B):
-        p, code, st = outs[i]
+        p, code, st = _take(outs, i)
         pb = Problem(None, None, None, None, host.scale[i], layout)
         scene_i = jax.tree.map(lambda x: jnp.asarray(x[i]), fitted)
         results.append(
@@ -538,7 +550,7 @@ def fit_batch(
                 p,
                 p0s[i],
                 code,
-                int(carries[i].steps),
+                int(carries.steps[i]),
                 solver,
                 timing["compile"] / B,
                 timing["run"] / B,

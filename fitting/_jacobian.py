@@ -1,12 +1,14 @@
 """The Gauss-Newton matrix J^T J of a fit, using its structure.
 
-Each object's parameters touch only its own pixels (with one sample per pixel), so
-columns of J that belong to different objects have disjoint rows. Grouping one column
-of every object into a "colour" (Curtis, Powell and Reid's compression) gives all of J
-from as many forward-mode products as the largest number of free parameters of one
-object (5: ci r, g, b, cs, es) instead of one per parameter (20 for four objects), and
-J^T J is block diagonal, one small block per object. Antialiased G-buffers, whose edge
-pixels mix objects, use the plain dense J^T J instead.
+Two sparsities of J, both exact (Curtis, Powell and Reid's compression):
+- each object's parameters touch only its own pixels (one sample per pixel), so columns
+  of different objects have disjoint rows;
+- each channel of ci touches only that channel's rows (B_c = ci_c * D_c + cs * S_c).
+So one "colour" per kind of parameter (ci, cs, es) holds a column of every object, and
+its three channels at once: all of J comes from 3 forward-mode products instead of one
+per parameter (20 for four objects), and J^T J is block diagonal, one small block per
+object, assembled from per-channel sums. Antialiased G-buffers, whose edge pixels mix
+objects, use the plain dense J^T J instead.
 """
 
 import jax
@@ -17,14 +19,23 @@ from ._residual import Problem, residual
 
 
 def _colours(problem: Problem):
-    """Each θ element's object and colour (its index among that object's free values)."""
-    objs = problem.layout.objects()
-    colour = np.zeros(len(objs), int)
+    """Each θ element's object, colour (its kind's index among its object's free kinds)
+    and channel mask ``(n, 3)``: the channels of the residual it touches."""
+    layout = problem.layout
+    n = layout.size
+    objs = layout.objects()
+    colour = np.zeros(n, int)
+    mask = np.ones((n, 3), bool)
     seen: dict[int, int] = {}
-    for i, o in enumerate(objs):
-        colour[i] = seen.get(int(o), 0)
-        seen[int(o)] = colour[i] + 1
-    return objs, colour, max(seen.values())
+    for o, kind, off in layout.entries:
+        c = seen.get(o, 0)
+        seen[o] = c + 1
+        if kind == "ci":
+            colour[off : off + 3] = c
+            mask[off : off + 3] = np.eye(3, dtype=bool)
+        else:
+            colour[off] = c
+    return objs, colour, mask, max(seen.values())
 
 
 def structured(problem: Problem) -> bool:
@@ -33,19 +44,20 @@ def structured(problem: Problem) -> bool:
 
 
 def _seeds(problem: Problem, n: int, dtype):
-    objs, colour, n_colours = _colours(problem)
+    _, colour, _, n_colours = _colours(problem)
     seeds = np.zeros((n_colours, n), dtype)
     seeds[colour, np.arange(n)] = 1
-    return objs, colour, jnp.asarray(seeds)
+    return jnp.asarray(seeds)
 
 
 def coloured_jacobian(fn, z, problem: Problem):
     """``(r, Jc)`` of the compacted residual function `fn` at z: Jc ``(colours, 3, m)``
-    holds, for each colour, the sum of the columns of J of that colour (one per object,
-    on disjoint rows). One forward pass: the primal once, every colour's tangent batched,
-    laid out (colour, channel, sample) so that each object's rows are contiguous slices.
+    holds, for each colour, the sum of the columns of J of that colour (on disjoint rows:
+    other objects, other channels). One forward pass: the primal once, every colour's
+    tangent batched, laid out (colour, channel, sample) so that each object's rows are
+    contiguous slices.
     """
-    objs, colour, seeds = _seeds(problem, z.shape[0], z.dtype)
+    seeds = _seeds(problem, z.shape[0], z.dtype)
     k = seeds.shape[0]
 
     def along(c):  # the residual along the colour directions: J_c = d r / d c at 0
@@ -58,22 +70,26 @@ def coloured_jacobian(fn, z, problem: Problem):
     return r, Jc.reshape(k, 3, -1)
 
 
-def assemble(problem: Problem, blocks, dtype):
-    """The dense ``(n, n)`` matrix (or, for ``(k,)`` blocks, the n-vector) of θ from one
-    block per present object (`problem.compact.bounds` order), by static gathers:
-    element i of θ reads its object's block at its colour; absent objects give 0."""
-    objs, colour, n_colours = _colours(problem)
+def assemble(problem: Problem, blocks, dtype, matrix: bool):
+    """θ's dense ``(n, n)`` matrix from per-object, per-channel blocks ``(k, k, 3)``
+    (sums over one object's rows of one channel), or its n-vector from ``(k, 3)``
+    blocks, in `problem.compact.bounds` order: element (i, j) sums the channels both
+    touch of its object's block at their colours; absent objects give 0."""
+    objs, colour, mask, _ = _colours(problem)
+    n = len(objs)
+    if not blocks:
+        return jnp.zeros((n, n) if matrix else (n,), dtype)
     present = {o: i for i, (o, _, _) in enumerate(problem.compact.bounds)}
     has = np.array([o in present for o in objs])
     bi = np.array([present.get(o, 0) for o in objs])
-    matrix = blocks[0].ndim == 2 if blocks else False
-    if not blocks:
-        return jnp.zeros((len(objs),) * (1 + matrix), dtype)
     B = jnp.stack(blocks)
-    if not matrix:
-        return jnp.where(has, B[bi, colour], 0)
+    m = jnp.asarray(mask, B.dtype)
+    if not matrix:  # (objects, k, 3) blocks
+        return jnp.where(has, jnp.einsum("ic,ic->i", B[bi, colour], m), 0)
+    both = m[:, None, :] * m[None, :, :]  # (n, n, 3)
+    vals = jnp.einsum("ijc,ijc->ij", B[bi[:, None], colour[:, None], colour[None, :]], both)
     same = (objs[:, None] == objs[None, :]) & has[:, None] & has[None, :]
-    return jnp.where(same, B[bi[:, None], colour[:, None], colour[None, :]], 0)
+    return jnp.where(same, vals, 0)
 
 
 def grad_and_matrix(theta, problem: Problem, scale=None):
@@ -91,10 +107,10 @@ def grad_and_matrix(theta, problem: Problem, scale=None):
     blocks_g, blocks_h = [], []
     for _, lo, hi in problem.compact.bounds:
         Jo = Jc[:, :, lo:hi]
-        blocks_g.append(jnp.einsum("kcm,cm->k", Jo, r3[:, lo:hi]))
-        blocks_h.append(jnp.einsum("kcm,lcm->kl", Jo, Jo))
-    g = assemble(problem, blocks_g, theta.dtype)
-    H = assemble(problem, blocks_h, theta.dtype)
+        blocks_g.append(jnp.einsum("kcm,cm->kc", Jo, r3[:, lo:hi]))
+        blocks_h.append(jnp.einsum("kcm,lcm->klc", Jo, Jo))
+    g = assemble(problem, blocks_g, theta.dtype, matrix=False)
+    H = assemble(problem, blocks_h, theta.dtype, matrix=True)
     return 0.5 * jnp.sum(r * r), g, H
 
 

@@ -44,12 +44,12 @@ def stats(problem: Problem, p) -> Stats:
         for o, lo, hi in c.bounds:
             Jo = Jc[:, :, lo:hi]
             nz = Jo != 0
-            blocks_h.append(jnp.einsum("kcm,lcm->kl", Jo, Jo))
-            blocks_nz.append(jnp.sum(nz, axis=(1, 2), dtype=jnp.int32))
+            blocks_h.append(jnp.einsum("kcm,lcm->klc", Jo, Jo))
+            blocks_nz.append(jnp.sum(nz, axis=2, dtype=jnp.int32))
             rows = rows.at[o].set(jnp.sum(jnp.any(nz, axis=0), dtype=jnp.int32))
             visible = visible.at[o].set(jnp.any(c.weight[:, lo:hi] > 0))
-        H = assemble(problem, blocks_h, p.dtype)
-        nonzero = assemble(problem, blocks_nz, jnp.int32)
+        H = assemble(problem, blocks_h, p.dtype, matrix=True)
+        nonzero = assemble(problem, blocks_nz, jnp.int32, matrix=False)
     else:
         J = jax.jacfwd(residual_physical)(p, problem)
         nz = J != 0

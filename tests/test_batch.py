@@ -78,19 +78,20 @@ def test_each_member_equals_its_own_fit(members):
 
 
 def test_members_continue_across_rounds_and_stop_where_alone(members):
-    # Noise-free from the raw guess: the fits need from 7 to over 30 steps and end
-    # crisply. Rounds give 8, then 16 more, then 32 more steps: members are continued,
-    # with their solver state, across rounds, and the slowest stop on max_steps = 30.
+    # Noise-free, from the projected guess: the fits converge quadratically and end
+    # crisply, in 7 to 15 steps. With max_steps one below the slowest member's need,
+    # members are continued, with their solver state, past the first round (8 steps),
+    # and the slowest stops on max_steps, in the batch as alone.
     truths, _ = members
     starts = [poor(s) for s in truths]
     targets = [dt.render(s) for s in truths]
-    kw = dict(start="scene", max_steps=30, noise=0.01)  # a given sigma: errors not from rounding
+    kw = dict(start="project", noise=0.01)  # a given sigma: errors not from rounding
+    need = [fitting.fit(s, t, **kw).steps for s, t in zip(starts, targets)]
+    assert max(need) - 1 > 8, need
+    kw["max_steps"] = max(need) - 1
     batch = fitting.fit_batch(starts, targets, truths=truths, chunk=4, **kw)
     singles = [fitting.fit(s, t, truth=tr, **kw) for s, t, tr in zip(starts, targets, truths)]
-    assert {r.result for r in singles} == {"successful", "nonlinear_max_steps_reached"}, [
-        (r.result, r.steps) for r in singles
-    ]
-    assert any(8 < r.steps < 30 for r in singles), [r.steps for r in singles]  # continued, then done
+    assert {r.result for r in singles} == {"successful", "nonlinear_max_steps_reached"}, need
     for a, b in zip(batch, singles):
         assert_same_fit(a, b)
 

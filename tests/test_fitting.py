@@ -69,6 +69,33 @@ def test_project_start_is_the_exact_linear_optimum_at_the_guessed_es(truth, targ
     assert projected.steps < raw.steps, (projected.steps, raw.steps)
 
 
+@pytest.mark.parametrize("free", [("ci", "cs", "es"), {0: ("es",), 2: ("ci", "cs", "es")}, {1: ("cs", "ci")}])
+def test_structured_jacobian_equals_dense(truth, free):
+    # The coloured pass (one tangent per kind: objects' rows and ci's channels disjoint)
+    # against jax.jacfwd of the same residual: value, J^T r, J^T J, and the report's
+    # physical J^T J and per-column counts; with weights, a mask and censored channels.
+    from fitting import _jacobian, _report, _residual
+
+    rng = np.random.default_rng(0)
+    img = np.asarray(dt.render(truth)) * 1.05 + 0.01 * rng.normal(size=(24, 24, 3))
+    clipped = img > 0.6
+    tgt = fitting.make_target(img, truth, weights=rng.uniform(0.5, 2.0, (24, 24)), clipped=clipped)
+    pb = fitting.make_problem(poor_start(truth), tgt, free=free)
+    assert pb.compact is not None
+    p = pb.layout.read(truth) * 0.9
+    th = pb.layout.from_physical(p)
+    f, g, H = jax.jit(_jacobian.grad_and_matrix)(th, pb)
+    J = jax.jit(jax.jacfwd(_residual.residual))(th, pb)
+    r = jax.jit(_residual.residual)(th, pb)
+    np.testing.assert_allclose(f, 0.5 * r @ r, rtol=1e-12)
+    np.testing.assert_allclose(g, J.T @ r, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(H, J.T @ J, rtol=1e-10, atol=1e-10)
+    st = jax.jit(_report.stats)(pb, p)
+    Jp = np.asarray(jax.jit(jax.jacfwd(_residual.residual_physical))(p, pb))
+    np.testing.assert_allclose(st.H, Jp.T @ Jp, rtol=1e-10, atol=1e-10)
+    np.testing.assert_array_equal(st.nonzero, (Jp != 0).sum(0))
+
+
 def test_minimisers_reduce_the_error(truth, target):
     # BFGS (and Adam, for comparison with Adam-based renderers) on the sum of squares.
     for solver, tol in (("bfgs", 1e-4), ("adam", 0.2)):
