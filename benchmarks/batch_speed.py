@@ -9,8 +9,9 @@ projection) and solver (LM), to a target with Gaussian noise sigma = 0.01.
 
 - loop: `fitting.fit` one target after another (compiled once; per-fit wall time of
   min(batch, 8) fits, everything included: tracing, the solve, the report);
-- batch: `fitting.fit_batch` of the whole batch; the second call's wall time per fit
-  (steady state), and the first call's extra time (compilation) apart.
+- batch: `fitting.fit_batch` of the whole batch (mode "auto": vmap at 64x64, map at
+  256x256 on a CPU); the second call's wall time per fit (steady state), and the first
+  call's extra time (compilation) apart.
 Then the same batch over 1 and over N host devices (`--devices`, a subprocess with
 XLA_FLAGS=--xla_force_host_platform_device_count=N): fits per second each way.
 """
@@ -59,35 +60,38 @@ def loop_per_fit(starts, targets):
     return (time.perf_counter() - t0) / n, float(np.mean(steps))
 
 
-def batch_run(starts, targets, truths, **kw):
-    t0 = time.perf_counter()
-    fitting.fit_batch(starts, targets, **kw)
-    first = time.perf_counter() - t0
+def batch_run(starts, targets, truths, repeat=True, **kw):
     t0 = time.perf_counter()
     b = fitting.fit_batch(starts, targets, truths=truths, **kw)
-    steady = time.perf_counter() - t0
-    return b, first, steady
+    first = time.perf_counter() - t0
+    if not repeat:
+        return b, first, first
+    t0 = time.perf_counter()
+    b = fitting.fit_batch(starts, targets, truths=truths, **kw)
+    return b, first, time.perf_counter() - t0
 
 
 def speed(sizes, batches):
     print("## fit_batch against a loop of fit (1 device)\n")
     print(
-        "| size | batch | loop ms/fit | batch ms/fit | speedup | fits/s (batch) | compile s | mean steps "
-        "| worst max rel. error vs truth |"
+        "| size | batch | mode | loop ms/fit | batch ms/fit | speedup | fits/s (batch) | compile s | mean steps "
+        "| converged |"
     )
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|")
     for size in sizes:
         big = max(batches)
         starts, targets, truths = family(big, size)
         loop, _ = loop_per_fit(starts, targets)
         for B in batches:
-            b, first, steady = batch_run(starts[:B], targets[:B], truths[:B])
+            # The largest batch reuses the program compiled for 64 (chunks of 64): one call.
+            b, first, steady = batch_run(starts[:B], targets[:B], truths[:B], repeat=B <= 64)
             per = steady / B
             steps = np.mean([r.steps for r in b])
-            worst = max(r.max_relative_error() for r in b)
+            ok = sum(r.success for r in b)
+            compile_s = f"{first - steady:.1f}" if B <= 64 else "(reused)"
             print(
-                f"| {size} | {B} | {1e3 * loop:.1f} | {1e3 * per:.1f} | {loop / per:.2f} | {1 / per:.1f} "
-                f"| {first - steady:.1f} | {steps:.1f} | {worst:.2g} |",
+                f"| {size} | {B} | {b.mode} | {1e3 * loop:.1f} | {1e3 * per:.1f} | {loop / per:.2f} | {1 / per:.1f} "
+                f"| {compile_s} | {steps:.1f} | {ok}/{B} |",
                 flush=True,
             )
 
@@ -101,18 +105,18 @@ import numpy as np
 from jax.sharding import Mesh
 sys.path.insert(0, sys.argv[2])
 from batch_speed import family, batch_run
-for size, B in ((64, 64), (256, 64)):
+for size, B in ((64, 64), (256, 16)):
     starts, targets, truths = family(B, size)
     for n in (1, len(jax.devices())):
         mesh = Mesh(np.array(jax.devices()[:n]), ("batch",))
         b, first, steady = batch_run(starts, targets, truths, mesh=mesh)
-        print(f"| {size} | {B} | {n} | {B / steady:.1f} | {1e3 * steady / B:.1f} |", flush=True)
+        print(f"| {size} | {B} | {b.mode} | {n} | {B / steady:.1f} | {1e3 * steady / B:.1f} |", flush=True)
 """
 
 
 def devices(n):
     print(f"\n## The same batch over 1 and {n} host devices (XLA_FLAGS forced host devices)\n")
-    print("| size | batch | devices | fits/s | ms/fit |\n|---:|---:|---:|---:|---:|")
+    print("| size | batch | mode | devices | fits/s | ms/fit |\n|---:|---:|---|---:|---:|---:|")
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)
     out = subprocess.run(

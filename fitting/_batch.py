@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh
 
 import difftrace as dt
 
@@ -41,7 +41,10 @@ from ._target import Target, load_target, make_target, rms_scale
 __all__ = ["fit_batch", "fit_joint", "BatchResult", "stack_problems"]
 
 _BATCH_SOLVERS = ("lm", "gn", "dogleg")
-_ROUND = 8  # solver steps per round of a batch
+_ROUND = 8  # solver steps per round of a vmapped batch
+# On this 2-core CPU, vmapped members beat a loop of fits 1.6x at 64x64 (~4k hit samples)
+# and lost 1.6x at 256x256 (~50k), where mapped members ran at the loop's speed.
+_MAP_ABOVE = 16384
 
 
 def _as_members(scenes, targets):
@@ -286,25 +289,49 @@ def _where(mask, a, b):
     return eqx.combine(out, sa)
 
 
+def _one_step(config: "_Config", problem: Problem, c: "_Carry") -> "_Carry":
+    """One solver step of one member; it stops exactly where optimistix's loop would:
+    terminated, a non-successful result, or `max_steps`."""
+    solver = config.make()
+    y, state, _ = solver.step(_jacobian.loss, c.y, (problem, c.scale), {}, c.state, frozenset())
+    terminate, result = solver.terminate(_jacobian.loss, y, (problem, c.scale), {}, state, frozenset())
+    result = optx.RESULTS.where(jnp.all(jnp.isfinite(y)), result, optx.RESULTS.nonfinite)
+    steps = c.steps + 1
+    stop = terminate | (result != optx.RESULTS.successful) | (steps >= config.max_steps)
+    return _Carry(y, c.scale, state, steps, stop)
+
+
+class _whole(eqx.Module):
+    """One member's whole fit in one loop: start, solve to the end, report arrays.
+    Mapped (`jax.lax.map`) over the members of a chunk: one after another inside one
+    program, each running exactly its own number of steps."""
+
+    config: _Config
+
+    def __call__(self, problem: Problem):
+        p0, carry = _begin(self.config)(problem)
+        carry = jax.lax.while_loop(lambda c: ~c.done, lambda c: _one_step(self.config, problem, c), carry)
+        return p0, carry, _finish(self.config)(problem, carry)
+
+
+class _mapped(eqx.Module):
+    """`_whole` over a chunk laid out ``(devices, members per device, ...)``: mapped
+    within a device, vmapped across devices (the device axis is the sharded one)."""
+
+    config: _Config
+
+    def __call__(self, problems: Problem):
+        return jax.vmap(lambda pbs: jax.lax.map(_whole(self.config), pbs))(problems)  # (1, width, ...)
+
+
 class _advance(eqx.Module):
-    """Up to `budget` more solver steps for every member of a chunk that is not done.
-    A member stops exactly where optimistix's loop would: terminated, a non-successful
-    result, or `max_steps`."""
+    """Up to `budget` more solver steps for every member of a chunk that is not done."""
 
     config: _Config
 
     def __call__(self, problems: Problem, carry: _Carry, budget):
-        solver = self.config.make()
-
-        def one(problem, c: _Carry):
-            y, state, _ = solver.step(_jacobian.loss, c.y, (problem, c.scale), {}, c.state, frozenset())
-            terminate, result = solver.terminate(
-                _jacobian.loss, y, (problem, c.scale), {}, state, frozenset()
-            )
-            result = optx.RESULTS.where(jnp.all(jnp.isfinite(y)), result, optx.RESULTS.nonfinite)
-            steps = c.steps + 1
-            stop = terminate | (result != optx.RESULTS.successful) | (steps >= self.config.max_steps)
-            return _Carry(y, c.scale, state, steps, stop)
+        def one(problem, c):
+            return _one_step(self.config, problem, c)
 
         def cond(loop):
             i, c = loop
@@ -340,14 +367,15 @@ class _finish(eqx.Module):
 _COMPILED: dict = {}
 
 
-def _compiled(name, fn, mesh: Mesh, *args):
-    """`fn` compiled for `args` laid out over `mesh`'s batch axis (every leaf's leading
-    axis; scalars replicated): ``(compiled, the array part of args on the mesh)``."""
+def _compiled(name, fn, device, *args):
+    """`fn` compiled for `args` on one device: ``(compiled, the array part of args
+    there)``. One program per device, no collectives: the members are independent. (A
+    single program partitioned over the mesh deadlocked in XLA's in-process collectives
+    on forced CPU host devices with 16 or more members per device.)"""
     dyn, static = eqx.partition(args, eqx.is_array)
-    batch, whole = NamedSharding(mesh, P("batch")), NamedSharding(mesh, P())
-    dyn = jax.tree.map(lambda x: _to_global(x, batch if np.ndim(x) else whole), dyn)
+    dyn = jax.device_put(dyn, device)
     leaves, treedef = jax.tree.flatten(dyn)
-    key = (name, mesh, treedef, tuple((x.shape, x.dtype) for x in leaves), jax.tree.structure(static))
+    key = (name, device, treedef, tuple((x.shape, x.dtype) for x in leaves), jax.tree.structure(static))
     if key not in _COMPILED:
 
         def run(d):
@@ -357,23 +385,9 @@ def _compiled(name, fn, mesh: Mesh, *args):
     return _COMPILED[key], dyn
 
 
-def _to_global(x, sharding):
-    x = np.asarray(x)
-    return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
-
-
-def _to_host(x):
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
-    return np.asarray(x)
-
-
 def default_mesh() -> Mesh:
-    """A 1-D mesh named "batch" over every device JAX sees (all processes' devices after
-    `jax.distributed.initialize()`)."""
-    return Mesh(np.array(jax.devices()), ("batch",))
+    """A 1-D mesh named "batch" over this process's devices (`jax.local_devices()`)."""
+    return Mesh(np.array(jax.local_devices()), ("batch",))
 
 
 @dataclasses.dataclass
@@ -384,7 +398,8 @@ class BatchResult:
       batch's, divided by the number of fits).
     - `prepare_s`: tracing and padding; `compile_s`; `run_s`: the solves (and their
       report arrays); `report_s`: building the results on the host.
-    - `devices`: how many devices the batch was spread over; `chunk`: fits per program call.
+    - `devices`: how many devices the batch was spread over; `chunk`: fits per program
+      call; `mode`: "map" or "vmap" (see `fit_batch`).
     """
 
     results: list
@@ -394,6 +409,7 @@ class BatchResult:
     report_s: float
     devices: int
     chunk: int
+    mode: str
 
     def __len__(self):
         return len(self.results)
@@ -424,7 +440,7 @@ class BatchResult:
         if all(r.truth is not None for r in self.results):
             worst = f", worst max relative error {max(r.max_relative_error() for r in self.results):.3g}"
         return (
-            f"{len(self.results)} fits on {self.devices} device(s), {ok} converged{worst}; "
+            f"{len(self.results)} fits on {self.devices} device(s) ({self.mode}), {ok} converged{worst}; "
             f"prepare {self.prepare_s:.2f} s, compile {self.compile_s:.2f} s, run {self.run_s:.2f} s, "
             f"report {self.report_s:.2f} s: {1e3 * self.per_fit_s:.1f} ms per fit"
         )
@@ -456,6 +472,7 @@ def fit_batch(
     truths=None,
     chunk: int = 64,
     mesh: Mesh | None = None,
+    mode: str = "auto",
 ) -> BatchResult:
     """Fit many targets independently, with one compiled program.
 
@@ -467,35 +484,66 @@ def fit_batch(
     - `free`, `solver` ("lm", "gn", "dogleg"), `start`, `max_steps`, `rtol`, `atol`,
       `noise`: as in `fitting.fit`, for every member.
     - `truths`: one true scene per target (or one for all), for the errors.
-    - `chunk`: fits per call of the compiled program (memory grows with it; rounded up
-      to a multiple of the device count).
-    - `mesh`: a 1-D `jax.sharding.Mesh` with axis "batch" to spread each chunk over
-      (default: every device, `default_mesh()`).
+    - `chunk`: most fits per call of the compiled program on one device (memory grows
+      with it).
+    - `mesh`: a 1-D `jax.sharding.Mesh` of this process's devices to spread the chunks
+      over, one program per device (default: `default_mesh()`, every local device).
+    - `mode`: how a device runs its members. "vmap": side by side (`jax.vmap`) in
+      rounds of 8 steps, repacking the members not done after each: what fills a
+      GPU, and a CPU with small images. "map": one after another inside one program
+      (`jax.lax.map`), each for exactly its own steps: on a CPU with large images one
+      fit already keeps the cores and the memory busy, and side by side only adds
+      cache misses. "auto" (default): "vmap", except on CPU devices for members of more
+      than `_MAP_ABOVE` hit samples (measured here: docs/benchmarks.md).
     """
     _check_options(solver, start, noise)
+    if mode not in ("auto", "map", "vmap"):
+        raise ValueError(f"mode must be 'auto', 'map' or 'vmap', got {mode!r}")
     t0 = time.perf_counter()
     problem, layout = stack_problems(scenes, targets, free=free)
     B = problem.scale.shape[0]
     mesh = default_mesh() if mesh is None else mesh
-    n_dev = mesh.devices.size
-    width = -(-max(1, min(chunk, B)) // n_dev) * n_dev
+    devices = list(mesh.devices.flat)
+    if any(d.process_index != jax.process_index() for d in devices):
+        raise ValueError(
+            "fit_batch runs on this process's devices: give a mesh of jax.local_devices() "
+            "(several hosts: give each process its share, see docs/batching.md)"
+        )
+    n_dev = len(devices)
+    width = max(1, min(chunk, -(-B // n_dev)))  # members per program call (per device)
+    if mode == "auto":
+        cpu = devices[0].platform == "cpu"
+        mode = "map" if cpu and problem.compact.gbuffer.width > _MAP_ABOVE else "vmap"
     dyn, static = eqx.partition(problem, eqx.is_array)
     host = jax.tree.map(np.asarray, dyn)
     config = _Config(solver, start, max_steps, rtol, atol)
     begin = eqx.filter_vmap(_begin(config))
     advance = _advance(config)
     finish = eqx.filter_vmap(_finish(config))
+    mapped = _mapped(config)
     t1 = time.perf_counter()
     timing = {"compile": 0.0, "run": 0.0}
 
-    def call(name, fn, *args):
+    def call(name, fn, jobs):
+        """Run `fn` on every job's arguments, job j on device j mod n: all dispatched
+        (asynchronously, so the devices work at once), then all fetched."""
         ta = time.perf_counter()
-        compiled, dyn_args = _compiled((name, solver, start, max_steps, rtol, atol), fn, mesh, *args)
+        ready = [
+            _compiled((name, solver, start, max_steps, rtol, atol), fn, devices[j % n_dev], *args)
+            for j, args in enumerate(jobs)
+        ]
         tb = time.perf_counter()
-        out = jax.tree.map(_to_host, jax.block_until_ready(compiled(dyn_args)))
+        if devices[0].platform == "cpu":
+            # One at a time: two CPU "devices" share the process's thread pool, and
+            # programs dispatched to both at once deadlocked there (forced host devices,
+            # 2 cores, 16 vmapped members a program); one CPU program uses every core.
+            outs = [jax.device_get(compiled(dyn_args)) for compiled, dyn_args in ready]
+        else:
+            futures = [compiled(dyn_args) for compiled, dyn_args in ready]  # all devices at once
+            outs = [jax.device_get(f) for f in futures]
         timing["compile"] += tb - ta
         timing["run"] += time.perf_counter() - tb
-        return out
+        return outs
 
     def members(idx):
         return eqx.combine(jax.tree.map(lambda x: x[idx], host), static)
@@ -513,24 +561,38 @@ def fit_batch(
         return into
 
     p0s = carries = outs = None
-    for idx, full in chunks(np.arange(B), width):
-        p0, carry = call("begin", begin, members(full))
-        p0s, carries = store(p0s, idx, p0), store(carries, idx, carry)
-    # Rounds of `_ROUND` steps: after each, the members not done (the stragglers: a
+    if mode == "map":
+        parts = list(chunks(np.arange(B), width))
+        results_ = call("map", mapped, [(members(full[None]),) for _, full in parts])
+        for (idx, _), res in zip(parts, results_, strict=True):
+            p0, carry, out = jax.tree.map(lambda x: x[0], res)
+            p0s, carries, outs = store(p0s, idx, p0), store(carries, idx, carry), store(outs, idx, out)
+        pending = np.arange(0)
+    else:
+        parts = list(chunks(np.arange(B), width))
+        for (idx, _), (p0, carry) in zip(
+            parts, call("begin", begin, [(members(f),) for _, f in parts]), strict=True
+        ):
+            p0s, carries = store(p0s, idx, p0), store(carries, idx, carry)
+        pending = np.arange(B)
+    # vmap: rounds of `_ROUND` steps: after each, the members not done (the stragglers: a
     # vmapped loop runs until its slowest member stops) are packed, with their solver
-    # states, into full chunks again (a narrow one, one member per device, once few are
-    # left, given every step it may still take), so a chunk's members stop within a
-    # round of each other.
-    pending = np.arange(B)
+    # states, into full chunks again (chunks of one member, given every step they may
+    # still take, once fewer are left than fill the devices), so a chunk's members stop
+    # within a round of each other.
     while len(pending):
-        w = width if len(pending) > width // 4 else n_dev
-        budget = _ROUND if w > n_dev else max_steps  # one member per device: no one to wait for
-        for idx, full in chunks(pending, w):
-            carry = call("advance", advance, members(full), _take(carries, full), np.int32(budget))
+        w = width if len(pending) > n_dev * width // 4 else 1
+        budget = _ROUND if w > 1 else max_steps  # a chunk of one has no one to wait for
+        parts = list(chunks(pending, w))
+        jobs = [(members(full), _take(carries, full), np.int32(budget)) for _, full in parts]
+        for (idx, _), carry in zip(parts, call("advance", advance, jobs), strict=True):
             carries = store(carries, idx, carry)
         pending = pending[~carries.done[pending]]
-    for idx, full in chunks(np.arange(B), width):
-        outs = store(outs, idx, call("finish", finish, members(full), _take(carries, full)))
+    if mode == "vmap":
+        parts = list(chunks(np.arange(B), width))
+        jobs = [(members(full), _take(carries, full)) for _, full in parts]
+        for (idx, _), out in zip(parts, call("finish", finish, jobs), strict=True):
+            outs = store(outs, idx, out)
     t2 = time.perf_counter()
     values = outs[0]
     fitted = jax.device_get(_apply_all(layout, values, problem.scene))
@@ -561,7 +623,7 @@ def fit_batch(
         )
     t3 = time.perf_counter()
     prepare = (t1 - t0) + (t2 - t1 - timing["compile"] - timing["run"])
-    return BatchResult(results, prepare, timing["compile"], timing["run"], t3 - t2, n_dev, width)
+    return BatchResult(results, prepare, timing["compile"], timing["run"], t3 - t2, n_dev, width, mode)
 
 
 class _joint_derivatives(eqx.Module):

@@ -66,11 +66,12 @@ def assert_same_fit(a: fitting.FitResult, b: fitting.FitResult, steps=True):
     assert a.at_bound == b.at_bound
 
 
-def test_each_member_equals_its_own_fit(members):
+@pytest.mark.parametrize("mode", ["vmap", "map"])
+def test_each_member_equals_its_own_fit(members, mode):
     truths, targets = members
     starts = [poor(s) for s in truths]
-    batch = fitting.fit_batch(starts, targets, truths=truths, chunk=4)
-    assert len(batch) == 5 and batch.devices >= 1
+    batch = fitting.fit_batch(starts, targets, truths=truths, chunk=4, mode=mode)
+    assert len(batch) == 5 and batch.devices >= 1 and batch.mode == mode
     for a, s, t, tr in zip(batch, starts, targets, truths):
         assert_same_fit(a, fitting.fit(s, t, truth=tr), steps=False)
     assert batch.values.shape == (5, 15)
@@ -144,6 +145,8 @@ def test_bad_batch_input():
     targets = [dt.render(s) for s in truths]
     with pytest.raises(ValueError, match="solver='bfgs'"):
         fitting.fit_batch(truths, targets, solver="bfgs")
+    with pytest.raises(ValueError, match="mode must be"):
+        fitting.fit_batch(truths, targets, mode="pmap")
     with pytest.raises(ValueError, match="2 scenes for 1 targets"):
         fitting.fit_batch(truths, targets[:1])
     other = dt.Scene(truths[1].camera, truths[1].objects[:2], truths[1].lights, ambient=0.1).astype(
@@ -171,15 +174,16 @@ _MULTI = textwrap.dedent(
     targets = [dt.render(s) for s in truths]
     starts = [poor(s) for s in truths]
     kw = dict(truths=truths, noise=0.01)  # a given sigma: standard errors not from rounding
-    four = fitting.fit_batch(starts, targets, **kw)  # the default mesh: all 4 devices
     one = fitting.fit_batch(starts, targets, mesh=Mesh(np.array(jax.devices()[:1]), ("batch",)), **kw)
-    assert four.devices == 4 and one.devices == 1
-    assert four.chunk % 4 == 0
-    np.testing.assert_allclose(four.values, one.values, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(four.stderr, one.stderr, rtol=1e-6)
-    assert [r.steps for r in four] == [r.steps for r in one]
-    assert max(r.max_relative_error() for r in four) < 1e-6
-    print("ok", four.summary())
+    for mode in ("vmap", "map"):
+        four = fitting.fit_batch(starts, targets, mode=mode, **kw)  # the default mesh: all 4 devices
+        assert four.devices == 4 and one.devices == 1
+        assert four.chunk == 2  # 6 members over 4 devices: at most 2 per program call
+        np.testing.assert_allclose(four.values, one.values, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(four.stderr, one.stderr, rtol=1e-6)
+        assert [r.steps for r in four] == [r.steps for r in one]
+        assert max(r.max_relative_error() for r in four) < 1e-6
+        print("ok", four.summary())
     """
 )
 
@@ -195,4 +199,5 @@ def test_four_host_devices_give_the_single_device_answers():
         timeout=600,
     )
     assert out.returncode == 0, out.stdout + out.stderr
-    assert "ok 6 fits on 4 device(s)" in out.stdout, out.stdout
+    assert "ok 6 fits on 4 device(s) (vmap)" in out.stdout, out.stdout
+    assert "ok 6 fits on 4 device(s) (map)" in out.stdout, out.stdout
