@@ -1,6 +1,6 @@
 """How cost grows with the scene, what pruning saves, and the peak memory of a big fit.
 
-    python benchmarks/scaling.py [--size 128] [--fit-size 512]
+    python benchmarks/scaling.py [--size 128] [--fit-size 512] [--only growth|pruning|memory]
 
 1. Spheres (1, 4, 16, 64 on a plane, 2 lights) and lights (1, 2, 8; 4 spheres): render
    time (1 sample, float32), fit time (every material free, float64, LM from the
@@ -111,6 +111,15 @@ def pruning(size):
         print(f"| {name} | {what} | {1e3 * t_p:.2f} | {1e3 * t_on:.2f} | {t_on / t_p:.2f}x |", flush=True)
 
 
+_RENDER = """
+import sys
+import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+import difftrace as dt
+np.save(sys.argv[2], np.asarray(dt.render(dt.example_scene("three_spheres", size=int(sys.argv[1]), dtype="float64"))))
+"""
+
 _MEMORY = """
 import resource, sys, time
 import jax
@@ -119,7 +128,7 @@ import numpy as np
 import difftrace as dt, fitting
 size = int(sys.argv[1])
 truth = dt.example_scene("three_spheres", size=size, dtype="float64")
-target = np.asarray(dt.render(truth))
+target = np.load(sys.argv[2])  # rendered in another process: its peak is not counted here
 guess = truth.with_materials([dt.Material(0.5, 0.2, 10.0)] * len(truth.objects))
 before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 t0 = time.perf_counter()
@@ -138,12 +147,17 @@ def memory(size):
         "| peak RSS after MiB | growth MiB |"
     )
     print("|---|---:|---:|---:|---:|---:|---:|")
-    out = subprocess.run([sys.executable, "-c", _MEMORY, str(size)], capture_output=True, text=True)
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "target.npy")
+        subprocess.run([sys.executable, "-c", _RENDER, str(size), path], check=True)
+        out = subprocess.run([sys.executable, "-c", _MEMORY, str(size), path], capture_output=True, text=True)
     print(out.stdout.strip() or out.stderr[-2000:])
-    hit = int(size * size * 0.9)
     print(
-        f"\nFor scale: one float64 value per pixel of a {size}x{size} image is {8 * size * size / 2**20:.1f} MiB; "
-        f"the fit keeps per hit sample (about {hit} here) the G-buffer, the target and five Jacobian columns."
+        f"\nFor scale: one float64 value per pixel of a {size}x{size} image is {8 * size * size / 2**20:.1f} MiB. "
+        "'Before' is the process with JAX imported, the scene built and the target loaded; the growth "
+        "includes compiling the fit's programs."
     )
 
 
@@ -151,15 +165,19 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--fit-size", type=int, default=512)
+    ap.add_argument("--only", choices=("growth", "pruning", "memory"), help="run one of the three tables")
     args = ap.parse_args()
     kept = dt.keep_freed_memory()
     print(
         f"# scaling: jax {jax.__version__}, {jax.devices()[0].device_kind}, {os.cpu_count()} cores, "
         f"{platform.machine()}, keep_freed_memory={kept}\n"
     )
-    growth(args.size)
-    pruning(256)
-    memory(args.fit_size)
+    if args.only in (None, "growth"):
+        growth(args.size)
+    if args.only in (None, "pruning"):
+        pruning(256)
+    if args.only in (None, "memory"):
+        memory(args.fit_size)
 
 
 if __name__ == "__main__":
