@@ -6,14 +6,14 @@ that each object occupies the same rows in every member. Padding rows have weigh
 (they add nothing to any sum) and the static object bounds are shared, so the
 structured Jacobian of `fitting._jacobian` applies unchanged to each member.
 
-- `fit_batch`: independent fits, one compiled program. Each member runs its own
-  `StructuredGaussNewton` loop under `jax.vmap`: a member that has converged keeps its
-  state (the batched while-loop's select) while the others go on, and the solver's
-  step has no branches (acceptance is a select of cheap n x n values), so each member's
-  answer is its own single fit's. Chunks of the batch are spread over the devices of a
-  `jax.sharding.Mesh` with `jax.shard_map`: every device runs its own loop over its own
-  members (no cross-device traffic inside the solve), and the same code runs over the
-  global devices of several processes after `jax.distributed.initialize()`.
+- `fit_batch`: independent fits, one compiled program per device. "vmap" mode: each
+  member runs its own `StructuredGaussNewton` loop under `jax.vmap`; a member that has
+  stopped keeps its state (the batched while-loop's select) while the others go on, and
+  the solver's step has no branches (acceptance is a select of cheap n x n values), so
+  each member's answer is its own single fit's; rounds of 8 steps with repacking keep
+  stragglers from holding a chunk. "map" mode: `jax.lax.map`, one member after another,
+  each for exactly its own steps. Chunks go round-robin to the devices of a
+  `jax.sharding.Mesh` of local devices, one program per device, no cross-device traffic.
 - `fit_joint`: one set of materials seen in several images (other lights, other
   views): the loss, gradient and J^T J are sums over the views of the per-view ones.
 """
