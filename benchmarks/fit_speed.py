@@ -10,9 +10,10 @@
    materialise J through forward-mode products in every damped trial.
 2. The cost of one step's pieces: residual, coloured J^T J, dense J.
 3. Accuracy: noise-free max relative parameter error, float64 and float32.
-4. Noise: over repeated draws (sigma = 0.01), the spread of each fitted parameter
-   against the Cramer-Rao bound sqrt(diag(sigma^2 (J^T J)^-1)) at the truth, and the
-   reported standard errors against the observed spread (medians over parameters).
+4. Noise: over repeated draws (sigma = 0.01, 400 at 128x128 by default, fitted with
+   `fitting.fit_batch`), the spread of each fitted parameter against the Cramer-Rao
+   bound sqrt(diag(sigma^2 (J^T J)^-1)) at the truth, and the reported standard errors
+   against the observed spread (medians over parameters, and the worst three).
 """
 
 import argparse
@@ -96,10 +97,13 @@ def accuracy(size):
 
 def noise(draws, size):
     sigma = 0.01
-    print(f"\n## Noise: sigma = {sigma}, {draws} draws, {size}x{size}\n")
+    print(
+        f"\n## Noise: sigma = {sigma}, {draws} draws, {size}x{size} (fitting.fit_batch, start at the truth)\n"
+    )
     print("| scene | median spread / CRB | min | max | median reported s.e. / spread | min | max |")
     print("|---|---:|---:|---:|---:|---:|---:|")
     rng = np.random.default_rng(0)
+    worst = []
     for name in ("one_sphere", "three_spheres"):
         truth = dt.example_scene(name, size=size)
         clean = np.asarray(dt.render(truth))
@@ -108,26 +112,29 @@ def noise(draws, size):
         # Residuals are in units of the target's rms (pb.scale): back to image units.
         J = np.asarray(jax.jacfwd(_residual.residual_physical)(p_true, pb)) * float(pb.scale)
         crb = sigma * np.sqrt(np.diag(np.linalg.inv(J.T @ J)))
-        vals, ses = [], []
-        for _ in range(draws):
-            r = fitting.fit(truth, clean + sigma * rng.normal(size=clean.shape), start="scene")
-            vals.append(r.values)
-            ses.append(r.stderr)
-        spread = np.std(np.array(vals), axis=0, ddof=1)
+        noisy = np.stack([clean + sigma * rng.normal(size=clean.shape) for _ in range(draws)])
+        batch = fitting.fit_batch(truth, noisy, start="scene")
+        spread = np.std(batch.values, axis=0, ddof=1)
         a = spread / crb
-        b = np.nanmedian(np.array(ses), axis=0) / spread  # NaN only in draws where a value sat on a bound
+        b = np.nanmedian(batch.stderr, axis=0) / spread  # NaN only in draws where a value sat on a bound
         print(
             f"| {name} | {np.median(a):.3f} | {a.min():.3f} | {a.max():.3f} | {np.nanmedian(b):.3f} "
             f"| {np.nanmin(b):.3f} | {np.nanmax(b):.3f} |"
         )
+        names = pb.layout.names()
+        for i in np.argsort(-np.abs(a - 1))[:3]:
+            worst.append(f"| {name} | {names[i]} | {a[i]:.3f} | {b[i]:.3f} |")
+    print("\nThe parameters farthest from the bound:\n")
+    print("| scene | parameter | spread / CRB | reported s.e. / spread |\n|---|---|---:|---:|")
+    print("\n".join(worst))
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--draws", type=int, default=100)
-    ap.add_argument("--noise-size", type=int, default=64)
+    ap.add_argument("--draws", type=int, default=400)
+    ap.add_argument("--noise-size", type=int, default=128)
     args = ap.parse_args()
     kept = dt.keep_freed_memory()
     print(
