@@ -117,13 +117,9 @@ def _member(gb: dt.GBuffer, target: Target) -> _Member:
     w = np.asarray(target.weight).reshape(-1, 3)
     keep = np.flatnonzero((ids < gb.n_objects) & (w.sum(-1) > 0))
     perm = keep[np.argsort(ids[keep], kind="stable")]
-    fields = {k: np.asarray(getattr(gb, k)) for k in ("ndotl", "rdote")}
-    img = np.asarray(target.image)
-    tgt = {
-        "image": img.reshape(-1, 3).T,
-        "weight": np.asarray(target.weight).reshape(-1, 3).T,
-        "clipped": np.asarray(target.clipped).reshape(-1, 3).T,
-    }
+    # Kept compacted (hit samples only): a batch holds every member until it is padded.
+    fields = {k: np.asarray(getattr(gb, k))[:, perm] for k in ("ndotl", "rdote")}
+    tgt = {k: np.asarray(getattr(target, k)).reshape(-1, 3)[perm].T for k in ("image", "weight", "clipped")}
     return _Member(perm, ids[perm], fields, tgt, rms_scale(target))
 
 
@@ -166,20 +162,17 @@ def stack_problems(scenes, targets, *, free=("ci", "cs", "es"), common_scale=Fal
         den = sum(int(np.sum(np.asarray(t.weight) > 0)) for t in targets)
         joint = np.sqrt(num / max(den, 1))
     dtype = scenes[0].dtype
-    cols = {k: [] for k in ("ndotl", "rdote", "image", "weight", "clipped")}
-    scales = []
-    for m in members:
-        idx = np.full(M, -1)
-        for o, a, _ in bounds:
-            mine = m.perm[m.ids == o]
-            idx[a : a + len(mine)] = mine
-        valid = idx >= 0
-        take = np.where(valid, idx, 0)
-        for k, v in list(m.gb.items()) + list(m.target.items()):
-            cols[k].append(np.where(valid, v[:, take], np.zeros((), v.dtype)))
-        scales.append((joint if joint > 0 else 1.0) if common_scale else m.scale)
     B = len(members)
-    stacked = {k: np.stack(v) for k, v in cols.items()}
+    first = {**members[0].gb, **members[0].target}
+    stacked = {k: np.zeros((B, v.shape[0], M), v.dtype) for k, v in first.items()}  # padding: 0
+    scales = []
+    for i, m in enumerate(members):
+        for o, a, _ in bounds:
+            mine = np.flatnonzero(m.ids == o)  # columns of the member's compacted arrays
+            for k, v in list(m.gb.items()) + list(m.target.items()):
+                stacked[k][i, :, a : a + len(mine)] = v[:, mine]
+        scales.append((joint if joint > 0 else 1.0) if common_scale else m.scale)
+        members[i] = None  # done with it
     cgb = dt.GBuffer(
         np.ascontiguousarray(np.broadcast_to(seg_ids, (B, M))),
         np.zeros((B, 3, 0), dtype),  # positions and normals: shading never reads them
