@@ -36,7 +36,12 @@ def test_committed_target_is_reproducible(name, tmp_path):
     path = make.make(name, str(tmp_path))
     new, _ = dt.read_image(path)
     old, _ = dt.read_image(make.target_path(name, HERE))
-    np.testing.assert_allclose(new, old, rtol=0, atol=1e-12 if path.endswith(".npy") else 0)
+    # Float targets agree to rounding, not bit for bit: XLA's exp and log differ in the
+    # last bits between CPUs, and a highlight of es = 1000 multiplies that by 1000 (a
+    # fresh CI machine differed by 9e-12 relative on 12 pixels of `sharp_highlight`).
+    # 8-bit PNGs must match exactly.
+    tol = dict(rtol=1e-10, atol=1e-12) if path.endswith(".npy") else dict(rtol=0, atol=0)
+    np.testing.assert_allclose(new, old, **tol)
 
 
 @pytest.mark.parametrize("name", ["one_sphere", "three_spheres", "grazing", "sharp_highlight"])
