@@ -15,7 +15,7 @@ from jaxtyping import Array, Bool, Float, Int
 from . import _intersect
 from ._camera import corner_grid, pixel_grid, primary_rays
 from ._effects import Effects, effects as decide_effects
-from ._ops import dot3, fold_any_below, fold_nearest, select
+from ._ops import SELECT_CHAIN_MAX, dot3, fold_any_below, fold_nearest, select
 from ._safe import safe_normalise
 from ._scene import PointLight, Scene, Sphere
 
@@ -130,18 +130,22 @@ def _coords(scene: Scene, where: str, samples: int, edge_pixels):
     return u, v
 
 
-@eqx.filter_jit
-def _hits(scene: Scene, where: str, samples: int, edge_pixels):
-    """Primary rays (see `_coords`): object hit, hit point, normal, eye direction."""
+def _nearest(scene: Scene, where: str, samples: int, edge_pixels):
+    """Primary rays (see `_coords`): distance to the nearest hit (inf: none) and its
+    stacked object index."""
+    u, v = _coords(scene, where, samples, edge_pixels)
+    o, d = primary_rays(scene.camera, u, v)
+    return fold_nearest(_distances(_pack(scene), o, d))
+
+
+def _surface(scene: Scene, where: str, samples: int, edge_pixels, t, which):
+    """Object hit, hit point, normal and eye direction of the primary rays."""
     dtype = scene.dtype
     n_obj = len(scene.objects)
     u, v = _coords(scene, where, samples, edge_pixels)
     o, d = primary_rays(scene.camera, u, v)
     eye = -d
-    if n_obj == 0:
-        return jnp.full(u.shape, n_obj, jnp.int32), jnp.zeros_like(o), jnp.zeros_like(o), eye
     packed = _pack(scene)
-    t, which = fold_nearest(_distances(packed, o, d))
     hit = jnp.isfinite(t)
     ids = jnp.asarray(packed.object_id, jnp.int32)[None]
     object_id = jnp.where(hit, select(which, ids)[0], n_obj)
@@ -151,6 +155,34 @@ def _hits(scene: Scene, where: str, samples: int, edge_pixels):
     normal = jnp.where(is_sphere, sphere_n, select(which, packed.flat_normal))
     normal = jnp.where(dot3(normal, eye) < 0, -normal, normal)
     return object_id, position, normal.astype(dtype), eye
+
+
+@eqx.filter_jit
+def _hits_fused(scene: Scene, where: str, samples: int, edge_pixels):
+    if not scene.objects:
+        u, v = _coords(scene, where, samples, edge_pixels)
+        o, d = primary_rays(scene.camera, u, v)
+        return jnp.zeros(u.shape, jnp.int32), jnp.zeros_like(o), jnp.zeros_like(o), -d
+    t, which = _nearest(scene, where, samples, edge_pixels)
+    return _surface(scene, where, samples, edge_pixels, t, which)
+
+
+_nearest_jit = eqx.filter_jit(_nearest)
+_surface_jit = eqx.filter_jit(_surface)
+
+
+def _hits(scene: Scene, where: str, samples: int, edge_pixels):
+    """Primary rays (see `_coords`): object hit, hit point, normal, eye direction.
+
+    One program for up to `SELECT_CHAIN_MAX` objects; beyond, the nearest hit is its own
+    program: in one, XLA's CPU fusion recomputed the fold over every object inside each
+    consumer of the hit (64 spheres, 128 x 128: 50 ms against 4.9 ms split; 4 spheres:
+    1.07 ms in one program against 1.28 split).
+    """
+    if len(scene.objects) <= SELECT_CHAIN_MAX:
+        return _hits_fused(scene, where, samples, edge_pixels)
+    t, which = _nearest_jit(scene, where, samples, edge_pixels)
+    return _surface_jit(scene, where, samples, edge_pixels, t, which)
 
 
 @eqx.filter_jit

@@ -17,12 +17,22 @@ def dot3(a: Float[Array, "3 ..."], b: Float[Array, "3 ..."]) -> Float[Array, "..
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
+#: Up to this many columns `select` is a chain of selects; beyond, a gather.
+SELECT_CHAIN_MAX = 8
+
+
 def select(which: Int[Array, "..."], table: Shaped[Array, "c m"]) -> Shaped[Array, "c ..."]:
-    """``table[:, which]`` as a chain of selects (fuses; a gather does not).
+    """``table[:, which]`` as a chain of selects (fuses; a gather does not) for up to
+    `SELECT_CHAIN_MAX` columns, as a gather beyond (64 objects, 65536 samples: the
+    chain's consumers recomputed its input inside each fusion, 64 ms for the primary
+    hits against 1.6 ms with gathers, and 4 s to compile against 0.7 s).
 
     Entries of `which` outside ``[0, m)`` get column 0.
     """
     c, m = table.shape
+    if m > SELECT_CHAIN_MAX:
+        idx = jnp.where((which >= 0) & (which < m), which, 0)
+        return jnp.take(table, idx, axis=1)
     out = jnp.broadcast_to(table[:, :1].reshape((c,) + (1,) * which.ndim), (c,) + which.shape)
     for i in range(1, m):
         out = jnp.where(which == i, table[:, i].reshape((c,) + (1,) * which.ndim), out)

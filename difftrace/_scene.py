@@ -257,5 +257,4 @@ class Scene(eqx.Module):
         materials = tuple(materials)
         if len(materials) != len(self.objects):
             raise ValueError(f"with_materials needs {len(self.objects)} materials, got {len(materials)}")
-        objects = tuple(eqx.tree_at(lambda o: o.material, o, m) for o, m in zip(self.objects, materials))
-        return eqx.tree_at(lambda s: s.objects, self, objects)
+        return eqx.tree_at(lambda s: [o.material for o in s.objects], self, list(materials))

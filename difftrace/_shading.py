@@ -26,44 +26,56 @@ from ._safe import safe_pow
 __all__ = ["brightness", "diffuse_light", "specular_light"]
 
 
+def _column(x: Float[Array, " c"], ndim: int) -> Float[Array, "c ..."]:
+    return x.reshape(x.shape + (1,) * ndim)
+
+
 def diffuse_light(
-    ambient: Float[Array, " c"] | None, intensity: Float[Array, "c k"], ndotl: Float[Array, "k n"]
-) -> Float[Array, "c n"]:
-    """``A + sum_k I_k*max(0, N.L_k)``: the light that Ci multiplies."""
-    n = ndotl.shape[1]
-    c = intensity.shape[0]
-    out = jnp.zeros((c, n), ndotl.dtype) if ambient is None else jnp.broadcast_to(ambient[:, None], (c, n))
+    ambient: Float[Array, " c"] | None, intensity: Float[Array, "c k"], ndotl: Float[Array, "k ..."]
+) -> Float[Array, "c ..."]:
+    """``A + sum_k I_k*max(0, N.L_k)``: the light that Ci multiplies (samples may have
+    several trailing axes)."""
+    shape = (intensity.shape[0],) + ndotl.shape[1:]
+    ndim = ndotl.ndim - 1
+    out = (
+        jnp.zeros(shape, ndotl.dtype) if ambient is None else jnp.broadcast_to(_column(ambient, ndim), shape)
+    )
     # Sums over lights are written out: a (c, k) @ (k, n) product with k of 1 to 8 is
     # slower on the CPU than k fused multiply-adds.
     for j in range(ndotl.shape[0]):
-        out = out + intensity[:, j : j + 1] * jnp.maximum(ndotl[j], 0)
+        out = out + _column(intensity[:, j], ndim) * jnp.maximum(ndotl[j], 0)
     return out
 
 
 def specular_light(
     intensity: Float[Array, "c k"],
-    ndotl: Float[Array, "k n"],
-    rdote: Float[Array, "k n"],
-    es: Float[Array, " n"],
-) -> Float[Array, "c n"]:
-    """``sum_k I_k*max(0, R_k.E)**Es`` over the lights with N.L_k > 0: what Cs multiplies."""
-    out = jnp.zeros((intensity.shape[0], ndotl.shape[1]), ndotl.dtype)
+    ndotl: Float[Array, "k ..."],
+    rdote: Float[Array, "k ..."],
+    es: Float[Array, "..."],
+) -> Float[Array, "c ..."]:
+    """``sum_k I_k*max(0, R_k.E)**Es`` over the lights with N.L_k > 0: what Cs multiplies.
+    `es` broadcasts against the sample axes (one per sample, or per block of samples)."""
+    ndim = ndotl.ndim - 1
+    out = jnp.zeros((intensity.shape[0],) + ndotl.shape[1:], ndotl.dtype)
     for j in range(ndotl.shape[0]):
         power = jnp.where(ndotl[j] > 0, safe_pow(jnp.maximum(rdote[j], 0), es), 0)
-        out = out + intensity[:, j : j + 1] * power
+        out = out + _column(intensity[:, j], ndim) * power
     return out
 
 
 def brightness(
-    ci: Float[Array, "c n"],
-    cs: Float[Array, " n"],
-    es: Float[Array, " n"],
+    ci: Float[Array, "c ..."],
+    cs: Float[Array, "..."],
+    es: Float[Array, "..."],
     ambient: Float[Array, " c"] | None,
     intensity: Float[Array, "c k"],
-    ndotl: Float[Array, "k n"],
-    rdote: Float[Array, "k n"] | None,
-) -> Float[Array, "c n"]:
+    ndotl: Float[Array, "k ..."],
+    rdote: Float[Array, "k ..."] | None,
+) -> Float[Array, "c ..."]:
     """Brightness of n surface samples in c colour channels (1 or 3), lit by k lights.
+
+    The sample axes ``*n`` may be several (a blocked layout); the materials broadcast
+    against them (one per sample, or one per block).
 
     ``B = Ci * diffuse_light + Cs * specular_light``: linear in (Ci, Cs) for a fixed Es.
     `ambient=None` leaves out the ambient term and `rdote=None` the specular term (the
