@@ -1,10 +1,10 @@
 """Many fits at once (`fit_batch`) and one fit over several images (`fit_joint`).
 
 Both stand on a *stacked* problem: every member's compacted G-buffer and target (hit
-samples sorted by object, `fitting._residual.compact`) padded to one shared layout, so
-that each object occupies the same rows in every member. Padding rows have weight 0
-(they add nothing to any sum) and the static object bounds are shared, so the
-structured Jacobian of `fitting._jacobian` applies unchanged to each member.
+samples in the blocked layout of `fitting._residual.compact`: chunks of rows, each
+owned by one object, its owner an array entry) padded with empty chunks to one number
+of chunks. Padding rows have weight 0 (they add nothing to any sum), so the structured
+Jacobian of `fitting._jacobian` applies unchanged to each member.
 
 - `fit_batch`: independent fits, one compiled program per device. "vmap" mode: each
   member runs its own `StructuredGaussNewton` loop under `jax.vmap`; a member that has
@@ -33,7 +33,7 @@ import difftrace as dt
 from . import _jacobian, _report, _varpro
 from ._fit import STARTS, _interior, marquardt_scale, scale_from_matrix
 from ._params import Layout, make_layout
-from ._residual import Compact, Problem
+from ._residual import CHUNK, Compact, Problem, blocked_rows, take_rows
 from ._result import FitResult
 from ._solvers import StructuredGaussNewton, make_solver
 from ._target import Target, load_target, make_target, rms_scale
@@ -103,12 +103,10 @@ def _distinct(scenes):
 
 
 class _Member(eqx.Module):
-    """One member's pieces on the host (numpy), before padding."""
+    """One member's pieces on the host (numpy), compacted to its blocked layout."""
 
-    perm: np.ndarray
-    ids: np.ndarray
-    gb: dict
-    target: dict
+    chunk_object: np.ndarray
+    fields: dict
     scale: float
 
 
@@ -116,23 +114,27 @@ def _member(gb: dt.GBuffer, target: Target) -> _Member:
     ids = np.asarray(gb.object_id)
     w = np.asarray(target.weight).reshape(-1, 3)
     keep = np.flatnonzero((ids < gb.n_objects) & (w.sum(-1) > 0))
-    perm = keep[np.argsort(ids[keep], kind="stable")]
+    local, chunk_object = blocked_rows(ids[keep], gb.n_objects)
+    rows = np.where(local >= 0, keep[np.maximum(local, 0)], -1)
     # Kept compacted (hit samples only): a batch holds every member until it is padded.
-    fields = {k: np.asarray(getattr(gb, k))[:, perm] for k in ("ndotl", "rdote")}
-    tgt = {k: np.asarray(getattr(target, k)).reshape(-1, 3)[perm].T for k in ("image", "weight", "clipped")}
-    return _Member(perm, ids[perm], fields, tgt, rms_scale(target))
+    fields = {k: take_rows(np.asarray(getattr(gb, k)), rows) for k in ("ndotl", "rdote")}
+    for k in ("image", "weight", "clipped"):
+        fields[k] = take_rows(np.asarray(getattr(target, k)).reshape(-1, 3).T, rows)
+    return _Member(chunk_object, fields, rms_scale(target))
 
 
 def stack_problems(scenes, targets, *, free=("ci", "cs", "es"), common_scale=False):
-    """Trace every member once and pad them to one layout: ``(problem, layout)``, where
-    `problem` is a `Problem` whose array leaves have a leading member axis.
+    """Trace every member once and stack their compacted problems: ``(problem, layout)``,
+    where `problem` is a `Problem` whose array leaves have a leading member axis.
 
     `scenes`: one `Scene` for all targets, or one per target (all of one structure).
     `common_scale`: divide every member's residual by the rms of all targets together
     (joint fits: one noise level for every view) instead of each by its own.
-    The leaves are numpy arrays (one host copy; fits move chunks of it to the devices).
-    The stacked G-buffer keeps what shading reads (object ids, N.L with shadows folded
-    in, R.E); its positions, normals and visibility are empty.
+    Each member keeps its own blocked layout (`fitting._residual.compact`), padded with
+    empty chunks (weight 0) to the most chunks of any member. The leaves are numpy
+    arrays (one host copy; fits move chunks of it to the devices). The stacked G-buffer
+    keeps what shading reads (N.L with shadows folded in, R.E); its positions, normals
+    and visibility are empty.
     """
     scenes, targets = _as_members(scenes, targets)
     for s in _distinct(scenes):
@@ -146,35 +148,26 @@ def stack_problems(scenes, targets, *, free=("ci", "cs", "es"), common_scale=Fal
             traced[id(s)] = dt.trace(s, effects=fx)
         members.append(_member(traced[id(s)], t))
     n_obj = len(scenes[0].objects)
-    counts = np.array([np.bincount(m.ids, minlength=n_obj) for m in members])  # (B, objects)
-    width = counts.max(axis=0)
-    bounds, lo = [], 0
-    for o in range(n_obj):
-        if width[o]:
-            bounds.append((o, lo, lo + int(width[o])))
-            lo += int(width[o])
-    M = max(lo, 1)
-    seg_ids = np.full(M, n_obj, np.int32)
-    for o, a, b in bounds:
-        seg_ids[a:b] = o
+    n_chunks = max(len(m.chunk_object) for m in members)
+    M = n_chunks * CHUNK
     if common_scale:
         num = sum(float(np.sum(np.asarray(t.image)[np.asarray(t.weight) > 0] ** 2)) for t in targets)
         den = sum(int(np.sum(np.asarray(t.weight) > 0)) for t in targets)
         joint = np.sqrt(num / max(den, 1))
     dtype = scenes[0].dtype
     B = len(members)
-    first = {**members[0].gb, **members[0].target}
+    first = members[0].fields
     stacked = {k: np.zeros((B, v.shape[0], M), v.dtype) for k, v in first.items()}  # padding: 0
+    chunk_object = np.zeros((B, n_chunks), np.int32)  # padding chunks: object 0, weight 0
     scales = []
     for i, m in enumerate(members):
-        for o, a, _ in bounds:
-            mine = np.flatnonzero(m.ids == o)  # columns of the member's compacted arrays
-            for k, v in list(m.gb.items()) + list(m.target.items()):
-                stacked[k][i, :, a : a + len(mine)] = v[:, mine]
+        for k, v in m.fields.items():
+            stacked[k][i, :, : v.shape[1]] = v
+        chunk_object[i, : len(m.chunk_object)] = m.chunk_object
         scales.append((joint if joint > 0 else 1.0) if common_scale else m.scale)
         members[i] = None  # done with it
     cgb = dt.GBuffer(
-        np.ascontiguousarray(np.broadcast_to(seg_ids, (B, M))),
+        np.repeat(chunk_object, CHUNK, axis=1),
         np.zeros((B, 3, 0), dtype),  # positions and normals: shading never reads them
         np.zeros((B, 3, 0), dtype),
         stacked["ndotl"].astype(dtype),
@@ -193,7 +186,8 @@ def stack_problems(scenes, targets, *, free=("ci", "cs", "es"), common_scale=Fal
         stacked["image"].astype(dtype),
         stacked["weight"].astype(dtype),
         stacked["clipped"],
-        tuple(bounds),
+        chunk_object,
+        CHUNK,
     )
     scene = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *scenes)
     problem = Problem(scene, None, None, compact, np.asarray(scales, dtype), layout)

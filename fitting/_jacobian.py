@@ -70,26 +70,28 @@ def coloured_jacobian(fn, z, problem: Problem):
     return r, Jc.reshape(k, 3, -1)
 
 
-def assemble(problem: Problem, blocks, dtype, matrix: bool):
-    """θ's dense ``(n, n)`` matrix from per-object, per-channel blocks ``(k, k, 3)``
-    (sums over one object's rows of one channel), or its n-vector from ``(k, 3)``
-    blocks, in `problem.compact.bounds` order: element (i, j) sums the channels both
-    touch of its object's block at their colours; absent objects give 0."""
+def assemble(problem: Problem, blocks, matrix: bool):
+    """θ's dense ``(n, n)`` matrix from per-object, per-channel blocks ``(k, k, 3, o)``
+    (sums over each object's rows of one channel), or its n-vector from ``(k, 3, o)``
+    blocks: element (i, j) sums the channels both touch of its object's block at their
+    colours; elements of different objects are 0."""
     objs, colour, mask, _ = _colours(problem)
-    n = len(objs)
-    if not blocks:
-        return jnp.zeros((n, n) if matrix else (n,), dtype)
-    present = {o: i for i, (o, _, _) in enumerate(problem.compact.bounds)}
-    has = np.array([o in present for o in objs])
-    bi = np.array([present.get(o, 0) for o in objs])
-    B = jnp.stack(blocks)
-    m = jnp.asarray(mask, B.dtype)
-    if not matrix:  # (objects, k, 3) blocks
-        return jnp.where(has, jnp.einsum("ic,ic->i", B[bi, colour], m), 0)
+    m = jnp.asarray(mask, blocks.dtype)
+    if not matrix:
+        return jnp.einsum("ic,ic->i", blocks[colour, :, objs], m)
     both = m[:, None, :] * m[None, :, :]  # (n, n, 3)
-    vals = jnp.einsum("ijc,ijc->ij", B[bi[:, None], colour[:, None], colour[None, :]], both)
-    same = (objs[:, None] == objs[None, :]) & has[:, None] & has[None, :]
-    return jnp.where(same, vals, 0)
+    vals = jnp.einsum("ijc,ijc->ij", blocks[colour[:, None], colour[None, :], :, objs[:, None]], both)
+    return jnp.where(objs[:, None] == objs[None, :], vals, 0)
+
+
+def blocks(problem: Problem, Jc, r=None):
+    """Per-object blocks of J^T J ``(k, k, 3, o)`` and, given r, of J^T r ``(k, 3, o)``,
+    from the coloured Jacobian ``Jc (k, 3, m)``: chunk reductions, no loop over objects."""
+    c = problem.compact
+    H = c.object_sums(Jc[:, None] * Jc[None])
+    if r is None:
+        return H
+    return H, c.object_sums(Jc * r.reshape(3, -1))
 
 
 def grad_and_matrix(theta, problem: Problem, scale=None):
@@ -103,14 +105,9 @@ def grad_and_matrix(theta, problem: Problem, scale=None):
         J, r = jax.jacfwd(lambda z_: (fn(z_), fn(z_)), has_aux=True)(z)
         return 0.5 * jnp.sum(r * r), J.T @ r, J.T @ J
     r, Jc = coloured_jacobian(fn, z, problem)
-    r3 = r.reshape(3, -1)
-    blocks_g, blocks_h = [], []
-    for _, lo, hi in problem.compact.bounds:
-        Jo = Jc[:, :, lo:hi]
-        blocks_g.append(jnp.einsum("kcm,cm->kc", Jo, r3[:, lo:hi]))
-        blocks_h.append(jnp.einsum("kcm,lcm->klc", Jo, Jo))
-    g = assemble(problem, blocks_g, theta.dtype, matrix=False)
-    H = assemble(problem, blocks_h, theta.dtype, matrix=True)
+    blocks_h, blocks_g = blocks(problem, Jc, r)
+    g = assemble(problem, blocks_g, matrix=False)
+    H = assemble(problem, blocks_h, matrix=True)
     return 0.5 * jnp.sum(r * r), g, H
 
 

@@ -16,6 +16,7 @@ the top back to es ~ 1e3. A fit that ends on an end of the range is reported.
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -85,34 +86,50 @@ class Layout:
         p = jnp.asarray(p)
         return jnp.where(is_es, jnp.log(jnp.clip(jnp.where(is_es, p, 1.0), *ES_RANGE)), p)
 
+    def _index(self):
+        """Where each θ element sits in ``concat(ci.T.ravel(), cs, es)`` of per-object
+        tables (numpy, static): one gather reads, one scatter writes every entry."""
+        n = self.n_objects
+        out = []
+        for o, k, _ in self.entries:
+            out += [3 * o, 3 * o + 1, 3 * o + 2] if k == "ci" else [(3 if k == "cs" else 4) * n + o]
+        return np.array(out, np.int32)
+
+    def vector(self, ci, cs, es):
+        """The free entries (θ order) of per-object tables ``ci (3, o)``, ``cs (o,)``, ``es (o,)``."""
+        return jnp.concatenate([ci.T.reshape(-1), cs, es])[self._index()]
+
     def read(self, scene: dt.Scene):
         """The physical values of the free parameters in `scene`."""
-        vals = []
-        for o, k, _ in self.entries:
-            m = scene.objects[o].material
-            vals.append(jnp.atleast_1d(getattr(m, k)))
-        return jnp.concatenate(vals) if vals else jnp.zeros((0,), scene.dtype)
+        return self.vector(*scene_tables(scene))
 
     def tables(self, p, scene: dt.Scene):
         """Material tables ``ci (3, o)``, ``cs (o,)``, ``es (o,)`` with the free entries
         taken from the physical vector `p` and the rest from `scene`."""
-        ci = jnp.stack([o.material.ci for o in scene.objects], axis=-1)
-        cs = jnp.stack([o.material.cs for o in scene.objects])
-        es = jnp.stack([o.material.es for o in scene.objects])
-        for o, k, off in self.entries:
-            if k == "ci":
-                ci = ci.at[:, o].set(p[off : off + 3])
-            elif k == "cs":
-                cs = cs.at[o].set(p[off])
-            else:
-                es = es.at[o].set(p[off])
-        return ci, cs, es
+        n = self.n_objects
+        ci, cs, es = scene_tables(scene)
+        flat = jnp.concatenate([ci.T.reshape(-1), cs, es]).at[self._index()].set(jnp.asarray(p, ci.dtype))
+        return flat[: 3 * n].reshape(n, 3).T, flat[3 * n : 4 * n], flat[4 * n :]
 
     def apply(self, p, scene: dt.Scene) -> dt.Scene:
         """`scene` with the free materials set from the physical vector `p`."""
         ci, cs, es = self.tables(p, scene)
+        if not any(isinstance(x, jax.core.Tracer) for x in (ci, cs, es)):
+            # Outside a trace, slice on the host: 3 device operations per object cost
+            # 2 ms each (64 spheres: 130 ms for a report).
+            ci, cs, es = np.asarray(ci), np.asarray(cs), np.asarray(es)
         mats = [dt.Material(ci[:, i], cs[i], es[i]) for i in range(len(scene.objects))]
         return scene.with_materials(mats)
+
+
+def scene_tables(scene: dt.Scene):
+    """The scene's materials as tables ``ci (3, o)``, ``cs (o,)``, ``es (o,)``."""
+    mats = [o.material for o in scene.objects]
+    return (
+        jnp.stack([m.ci for m in mats], axis=-1),
+        jnp.stack([m.cs for m in mats]),
+        jnp.stack([m.es for m in mats]),
+    )
 
 
 def make_layout(scene: dt.Scene, free) -> Layout:

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ._jacobian import assemble, coloured_jacobian
+from ._jacobian import assemble, blocks, coloured_jacobian
 from ._params import ES_RANGE
 from ._residual import Problem, residual_physical, row_weights
 from ._result import FitResult
@@ -35,33 +35,22 @@ def stats(problem: Problem, p) -> Stats:
     n_obj = problem.layout.n_objects
     r = residual_physical(p, problem)
     used = row_weights(problem) > 0
-    rows = jnp.zeros((n_obj,), jnp.int32)
-    visible = jnp.zeros((n_obj,), bool)
     c = problem.compact
     if c is not None:
         _, Jc = coloured_jacobian(lambda q: residual_physical(q, problem), p, problem)
-        blocks_h, blocks_nz = [], []
-        for o, lo, hi in c.bounds:
-            Jo = Jc[:, :, lo:hi]
-            nz = Jo != 0
-            blocks_h.append(jnp.einsum("kcm,lcm->klc", Jo, Jo))
-            blocks_nz.append(jnp.sum(nz, axis=2, dtype=jnp.int32))
-            rows = rows.at[o].set(jnp.sum(jnp.any(nz, axis=0), dtype=jnp.int32))
-            visible = visible.at[o].set(jnp.any(c.weight[:, lo:hi] > 0))
-        H = assemble(problem, blocks_h, p.dtype, matrix=True)
-        nonzero = assemble(problem, blocks_nz, jnp.int32, matrix=False)
+        nz = Jc != 0  # (k, 3, m)
+        H = assemble(problem, blocks(problem, Jc), matrix=True)
+        nonzero = assemble(problem, c.object_sums(nz.astype(jnp.int32)), matrix=False)
+        rows = jnp.sum(c.object_sums(jnp.any(nz, axis=0).astype(jnp.int32)), axis=0)
+        visible = c.object_sums(jnp.any(c.weight > 0, axis=0).astype(jnp.int32)) > 0
     else:
         J = jax.jacfwd(residual_physical)(p, problem)
         nz = J != 0
         H = J.T @ J
         nonzero = jnp.sum(nz, axis=0, dtype=jnp.int32)
-        objs = problem.layout.objects()
-        ids = problem.gbuffer.object_id
-        for o in range(n_obj):
-            cols = np.flatnonzero(objs == o)
-            if len(cols):
-                rows = rows.at[o].set(jnp.sum(jnp.any(nz[:, cols], axis=1), dtype=jnp.int32))
-            visible = visible.at[o].set(jnp.any(ids == o))
+        owner = jnp.asarray(problem.layout.objects()[:, None] == np.arange(n_obj))  # (n, objects)
+        rows = jnp.sum((nz.astype(jnp.int32) @ owner.astype(jnp.int32)) > 0, axis=0, dtype=jnp.int32)
+        visible = jnp.zeros((n_obj + 1,), bool).at[problem.gbuffer.object_id].set(True)[:n_obj]
     return Stats(jnp.sum(r * r), jnp.sum(used, dtype=jnp.int32), H, nonzero, rows, visible)
 
 

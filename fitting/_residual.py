@@ -1,13 +1,22 @@
 """The residual of a fit: shade the kept G-buffer with the current materials, compare.
 
 Only the shading pass runs here (deferred shading): the geometry was traced once.
-With one sample per pixel the problem is *compacted* once: the pixels that hit an object
-and carry weight, sorted by object. The residual is then per sample (no image, no
-background rows), and each object's rows are contiguous, which `fitting._jacobian`
-uses to build J^T J block by block.
+With one sample per pixel the problem is *compacted* once into a blocked layout: the
+pixels that hit an object and carry weight, sorted by object, each object's run padded
+with weight-0 rows to a whole number of chunks of `CHUNK` rows. Every chunk then
+belongs to one object (`Compact.chunk_object`, an array: the compiled program depends
+on the number of chunks, not on how they divide among the objects), so
+
+- a sample's material is its chunk's, broadcast over the chunk (no per-sample lookup
+  through a chain of selects over the objects);
+- a per-object sum (J^T J blocks, the normal equations of variable projection, the
+  report's counts) is a reduction over each chunk and a small segment sum over chunks.
+
+Neither unrolls a loop over objects, so compile time does not grow with their number.
 """
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -16,41 +25,92 @@ import difftrace as dt
 from ._params import Layout
 from ._target import Target
 
+#: Rows per chunk of the blocked layout (padding per object: at most CHUNK - 1 rows).
+CHUNK = 128
+
 
 class Compact(eqx.Module):
-    """Hit, weighted samples sorted by object: G-buffer, target, weight, censoring."""
+    """Hit, weighted samples in the blocked layout: G-buffer, target, weight, censoring.
+
+    Rows ``[j * chunk, (j + 1) * chunk)`` belong to object ``chunk_object[j]``; padding
+    rows have weight 0 (and zero N.L, R.E and target), so they add nothing to any sum.
+    """
 
     gbuffer: dt.GBuffer
     image: jnp.ndarray  # (3, m)
     weight: jnp.ndarray  # (3, m)
     clipped: jnp.ndarray  # (3, m)
-    bounds: tuple[tuple[int, int, int], ...] = eqx.field(static=True)  # (object, lo, hi)
+    chunk_object: jnp.ndarray  # (m // chunk,) int32
+    chunk: int = eqx.field(static=True)
+
+    @property
+    def n_objects(self) -> int:
+        return self.gbuffer.n_objects
+
+    def per_chunk(self, x):
+        """``x (..., m)`` -> ``(..., chunks, 1)``: broadcastable against `blocked` rows."""
+        return x[..., self.chunk_object, None]
+
+    def blocked(self, x):
+        """``x (..., m)`` -> ``(..., chunks, chunk)``."""
+        return x.reshape(x.shape[:-1] + (self.chunk_object.shape[0], self.chunk))
+
+    def object_sums(self, x):
+        """Sums of ``x (..., m)`` over each object's rows: ``(..., n_objects)`` (0 for an
+        object with no rows)."""
+        per = jnp.sum(self.blocked(x), axis=-1)
+        out = jax.ops.segment_sum(
+            jnp.moveaxis(per, -1, 0), self.chunk_object, num_segments=self.n_objects, indices_are_sorted=True
+        )
+        return jnp.moveaxis(out, 0, -1)
 
 
-def compact(gb: dt.GBuffer, target: Target) -> Compact | None:
+def blocked_rows(ids: np.ndarray, n_objects: int, chunk: int = CHUNK):
+    """The blocked layout of samples with object ids `ids` (numpy, any order):
+    ``(rows, chunk_object)``, where ``rows[i]`` is the index into `ids` of row i (-1 for
+    padding) and ``chunk_object[j]`` the object of chunk j (at least one chunk)."""
+    counts = np.bincount(ids, minlength=n_objects)
+    chunks = -(-counts // chunk)
+    chunk_object = np.repeat(np.arange(n_objects, dtype=np.int32), chunks)
+    if not len(chunk_object):
+        chunk_object = np.zeros(1, np.int32)
+    order = np.argsort(ids, kind="stable")
+    first_row = np.concatenate([[0], np.cumsum(chunks)[:-1]]) * chunk  # each object's first row
+    first_sorted = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    s = ids[order]
+    rows = np.full(len(chunk_object) * chunk, -1, np.int64)
+    rows[first_row[s] + np.arange(len(ids)) - first_sorted[s]] = order
+    return rows, chunk_object
+
+
+def take_rows(x, rows: np.ndarray):
+    """``x[..., rows]`` with 0 where ``rows == -1`` (numpy or jax arrays)."""
+    valid = rows >= 0
+    idx = np.where(valid, rows, 0)
+    if isinstance(x, np.ndarray):
+        return np.where(valid, x[..., idx], np.zeros((), x.dtype))
+    return jnp.where(jnp.asarray(valid), x[..., jnp.asarray(idx)], jnp.zeros((), x.dtype))
+
+
+def compact(gb: dt.GBuffer, target: Target, chunk: int = CHUNK) -> Compact | None:
     """The compacted problem for a 1-sample-per-pixel G-buffer (None otherwise)."""
     if gb.samples != 1 or gb.adaptive:
         return None
     ids = np.asarray(gb.object_id)
     w = np.asarray(target.weight).reshape(-1, 3)
     keep = np.flatnonzero((ids < gb.n_objects) & (w.sum(-1) > 0))
-    perm = keep[np.argsort(ids[keep], kind="stable")]
-    sorted_ids = ids[perm]
-    bounds = []
-    for o in np.unique(sorted_ids):
-        lo, hi = np.searchsorted(sorted_ids, o), np.searchsorted(sorted_ids, o, side="right")
-        bounds.append((int(o), int(lo), int(hi)))
-    p = jnp.asarray(perm)
+    local, chunk_object = blocked_rows(ids[keep], gb.n_objects, chunk)
+    rows = np.where(local >= 0, keep[np.maximum(local, 0)], -1)
     cgb = dt.GBuffer(
-        gb.object_id[p],
-        gb.position[:, p],
-        gb.normal[:, p],
-        gb.ndotl[:, p],
-        gb.rdote[:, p],
-        gb.visible[:, p],
+        jnp.asarray(np.repeat(chunk_object, chunk)),
+        take_rows(gb.position, rows),
+        take_rows(gb.normal, rows),
+        take_rows(gb.ndotl, rows),
+        take_rows(gb.rdote, rows),
+        jnp.where(jnp.asarray(rows >= 0), gb.visible[:, jnp.asarray(np.maximum(rows, 0))], True),
         gb.edge_pixels,
         height=1,
-        width=len(perm),
+        width=len(rows),
         samples=1,
         adaptive=False,
         n_objects=gb.n_objects,
@@ -58,9 +118,33 @@ def compact(gb: dt.GBuffer, target: Target) -> Compact | None:
     )
 
     def col(x):
-        return x.reshape(-1, 3)[p].T
+        return take_rows(x.reshape(-1, 3).T, rows)
 
-    return Compact(cgb, col(target.image), col(target.weight), col(target.clipped), tuple(bounds))
+    return Compact(
+        cgb, col(target.image), col(target.weight), col(target.clipped), jnp.asarray(chunk_object), chunk
+    )
+
+
+def shade_compact(c: Compact, ci, cs, es, scene: dt.Scene):
+    """Linear brightness ``(3, m)`` of the compacted samples for per-object material
+    tables ``ci (3, o)``, ``cs (o,)``, ``es (o,)`` (lights and ambient from `scene`)."""
+    gb = c.gbuffer
+    fx = gb.effects
+    k = len(scene.lights)
+    dtype = gb.ndotl.dtype
+    intensity = (
+        jnp.stack([light.intensity for light in scene.lights], axis=-1) if k else jnp.zeros((3, 0), dtype)
+    )
+    values = dt.brightness(
+        c.per_chunk(ci),
+        c.per_chunk(cs),
+        c.per_chunk(es),
+        scene.ambient if fx.ambient else None,
+        intensity,
+        c.blocked(gb.ndotl),
+        c.blocked(gb.rdote) if fx.specular else None,
+    )
+    return values.reshape(values.shape[:-2] + (-1,))
 
 
 class Problem(eqx.Module):
@@ -95,13 +179,13 @@ def residual_physical(p, problem: Problem):
     Compacted problems give per-sample rows ``(channel, sample)``; others the image's
     ``(row, column, channel)``.
     """
-    scene = problem.layout.apply(p, problem.scene)
     c = problem.compact
     if c is not None:
-        diff = (dt.shade_samples(c.gbuffer, scene) - c.image) / problem.scale
+        ci, cs, es = problem.layout.tables(p, problem.scene)
+        diff = (shade_compact(c, ci, cs, es, problem.scene) - c.image) / problem.scale
         return (jnp.sqrt(c.weight) * _censor(diff, c.clipped)).reshape(-1)
     t = problem.target
-    diff = (dt.shade(problem.gbuffer, scene) - t.image) / problem.scale
+    diff = (dt.shade(problem.gbuffer, problem.layout.apply(p, problem.scene)) - t.image) / problem.scale
     return (jnp.sqrt(t.weight) * _censor(diff, t.clipped)).reshape(-1)
 
 

@@ -23,9 +23,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import difftrace as dt
-from difftrace._ops import select
 
-from ._params import Layout
+from ._params import Layout, scene_tables
+from ._residual import Compact
 
 _COMBOS = np.array(list(itertools.product((0, 1, 2), repeat=4)), np.int32)  # 0 free, 1 at 0, 2 at 1
 
@@ -59,58 +59,59 @@ def box_lsq(G, b, pinned, pinned_value):
 
 
 class Features(eqx.Module):
-    """Per-sample quantities of a compacted problem (hit samples sorted by object)."""
+    """Per-sample quantities of a compacted problem (the blocked layout of
+    `fitting._residual.compact`: each chunk of rows belongs to one object)."""
 
-    ids: jnp.ndarray
+    compact: Compact
     intensity: jnp.ndarray
-    ndotl: jnp.ndarray
-    rdote: jnp.ndarray
     diffuse: jnp.ndarray  # (3, m): what ci multiplies
     t: jnp.ndarray  # (3, m) target
     w: jnp.ndarray  # (3, m) weight (0 on censored channels)
-    bounds: tuple = eqx.field(static=True)
-    n_objects: int = eqx.field(static=True)
 
     def __init__(self, scene: dt.Scene, compact, scale=1.0):
         if compact is None:
             raise ValueError("variable projection needs a 1-sample-per-pixel G-buffer")
-        gb = compact.gbuffer
-        self.ids = gb.object_id
+        self.compact = compact
         # Everything in units of `scale` (the target's rms): (ci, cs) are unchanged by it.
         self.intensity = jnp.stack([light.intensity for light in scene.lights], axis=-1) / scale
-        self.ndotl, self.rdote = gb.ndotl, gb.rdote
-        self.diffuse = dt.diffuse_light(scene.ambient / scale, self.intensity, gb.ndotl)
+        self.diffuse = dt.diffuse_light(scene.ambient / scale, self.intensity, compact.gbuffer.ndotl)
         self.t = compact.image / scale
         self.w = jnp.where(compact.clipped, 0, compact.weight)
-        self.bounds = compact.bounds
-        self.n_objects = len(scene.objects)
 
     def specular(self, es_per_object):
-        es = select(self.ids, es_per_object[None])[0]
-        return dt.specular_light(self.intensity, self.ndotl, self.rdote, es)
+        c = self.compact
+        gb = c.gbuffer
+        spec = dt.specular_light(
+            self.intensity, c.blocked(gb.ndotl), c.blocked(gb.rdote), c.per_chunk(es_per_object)
+        )
+        return spec.reshape(spec.shape[:-2] + (-1,))
+
+    def model(self, x, spec):
+        """The brightness ``(3, m)`` for per-object ``x (o, 4)`` = (ci, cs) and `spec`."""
+        c = self.compact
+        ci = c.per_chunk(x[:, :3].T)
+        cs = c.per_chunk(x[:, 3])
+        out = ci * c.blocked(self.diffuse) + cs[None] * c.blocked(spec)
+        return out.reshape(out.shape[:-2] + (-1,))
 
     def normal_equations(self, spec):
         """Per object: the 4 x 4 Gram matrix and right-hand side of (ci_r, ci_g, ci_b, cs),
         and the constant sum of w t^2. Objects with no sample get zeros."""
-        o = self.n_objects
-        dtype = spec.dtype
-        G = jnp.zeros((o, 4, 4), dtype)
-        b = jnp.zeros((o, 4), dtype)
-        const = jnp.zeros((o,), dtype)
-        for obj, lo, hi in self.bounds:  # contiguous per object: dot products, no masks
-            D, S = self.diffuse[:, lo:hi], spec[:, lo:hi]
-            t, w = self.t[:, lo:hi], self.w[:, lo:hi]
-            wD, wS = w * D, w * S
-            dd = jnp.einsum("cm,cm->c", wD, D)
-            ds = jnp.einsum("cm,cm->c", wD, S)
-            ss = jnp.einsum("cm,cm->", wS, S)
-            dt_ = jnp.einsum("cm,cm->c", wD, t)
-            st = jnp.einsum("cm,cm->", wS, t)
-            Go = jnp.diag(jnp.concatenate([dd, ss[None]]))
-            Go = Go.at[:3, 3].set(ds).at[3, :3].set(ds)
-            G = G.at[obj].set(Go)
-            b = b.at[obj].set(jnp.concatenate([dt_, st[None]]))
-            const = const.at[obj].set(jnp.einsum("cm,cm->", w * t, t))
+        sums = self.compact.object_sums
+        D, S, t, w = self.diffuse, spec, self.t, self.w
+        wD, wS = w * D, w * S
+        dd = sums(wD * D)  # (3, o)
+        ds = sums(wD * S)
+        ss = jnp.sum(sums(wS * S), axis=0)  # (o,)
+        dt_ = sums(wD * t)
+        st = jnp.sum(sums(wS * t), axis=0)
+        o = dd.shape[-1]
+        eye3 = jnp.eye(3, dtype=spec.dtype)
+        G = jnp.zeros((o, 4, 4), spec.dtype)
+        G = G.at[:, :3, :3].set(dd.T[:, :, None] * eye3)
+        G = G.at[:, :3, 3].set(ds.T).at[:, 3, :3].set(ds.T).at[:, 3, 3].set(ss)
+        b = jnp.concatenate([dt_.T, st[:, None]], axis=1)
+        const = jnp.sum(sums(w * t * t), axis=0)
         return G, b, const
 
 
@@ -132,8 +133,8 @@ def _pins(layout: Layout, scene: dt.Scene):
             pinned[o, :3] = False
         elif k == "cs":
             pinned[o, 3] = False
-    value = jnp.stack([jnp.concatenate([ob.material.ci, ob.material.cs[None]]) for ob in scene.objects])
-    return jnp.asarray(pinned), value
+    ci, cs, _ = scene_tables(scene)
+    return jnp.asarray(pinned), jnp.concatenate([ci.T, cs[:, None]], axis=1)
 
 
 def _es_free(layout: Layout, n: int) -> np.ndarray:
@@ -193,22 +194,11 @@ def projected(feat: Features, layout: Layout, scene: dt.Scene):
 
     def residual(v, _args):
         x, es, spec = solve_x(v)
-        ci = select(feat.ids, x[:, :3].T)
-        cs = select(feat.ids, x[:, 3][None])[0]
-        model = ci * feat.diffuse + cs[None] * spec
-        return (jnp.sqrt(feat.w) * (model - feat.t)).reshape(-1)
+        return (jnp.sqrt(feat.w) * (feat.model(x, spec) - feat.t)).reshape(-1)
 
     return residual, solve_x, idx
 
 
 def to_vector(layout: Layout, x, es):
     """The physical parameter vector (layout order) from per-object (ci, cs) and es."""
-    out = []
-    for o, k, _ in layout.entries:
-        if k == "ci":
-            out.append(x[o, :3])
-        elif k == "cs":
-            out.append(x[o, 3:4])
-        else:
-            out.append(es[o : o + 1])
-    return jnp.concatenate(out)
+    return layout.vector(x[:, :3].T, x[:, 3], es)

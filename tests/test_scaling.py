@@ -1,0 +1,123 @@
+"""Many objects: the blocked layout of a fit, and programs that do not grow with the objects."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import difftrace as dt
+import fitting
+from difftrace import _gbuffer, _ops
+from fitting import _jacobian, _residual
+from helpers import _equations
+
+
+def many_spheres(n, size=24, dtype=jnp.float64):
+    """n small spheres in a row over a plane, one point light: every sphere visible."""
+    rng = np.random.default_rng(n)
+    objects = [dt.Plane((0.0, -1.0, 0.0), (0.0, 1.0, 0.0), dt.Material((0.5, 0.55, 0.5), 0.2, 4.0))]
+    for i in range(n):
+        x = (i + 0.5) / n * 4.0 - 2.0
+        mat = dt.Material(rng.uniform(0.2, 0.8, 3), rng.uniform(0.3, 0.6), rng.uniform(8.0, 30.0))
+        objects.append(dt.Sphere((x, -0.7, 0.3 * (i % 2)), 0.9 / n + 0.1, mat))
+    cam = dt.Camera(eye=(0.0, 1.0, 5.0), look_at=(0.0, -0.7, 0.0), fov=40.0, width=size, height=size)
+    return dt.Scene(cam, objects, [dt.PointLight((1.0, 4.0, 4.0), 1.0)], ambient=0.1).astype(dtype)
+
+
+def test_blocked_rows_cover_every_sample_once_one_object_a_chunk():
+    rng = np.random.default_rng(0)
+    ids = rng.integers(0, 5, 1000)
+    ids[ids == 3] = 4  # an object with no sample
+    rows, chunk_object = _residual.blocked_rows(ids, 5, chunk=16)
+    assert sorted(rows[rows >= 0].tolist()) == list(range(1000))
+    owner = np.repeat(chunk_object, 16)
+    valid = rows >= 0
+    np.testing.assert_array_equal(ids[rows[valid]], owner[valid])
+    counts = np.bincount(ids, minlength=5)
+    assert 3 not in chunk_object.tolist()
+    np.testing.assert_array_equal(np.bincount(chunk_object, minlength=5), -(-counts // 16))
+    # Within each object, samples keep their order (a stable sort).
+    for o in range(5):
+        mine = rows[(owner == o) & valid]
+        assert (np.diff(mine) > 0).all()
+
+
+def test_object_sums_equal_bincount():
+    scene = many_spheres(12)
+    pb = fitting.make_problem(scene, dt.render(scene))
+    c = pb.compact
+    assert c.chunk_object.shape[0] * c.chunk == c.weight.shape[1]
+    w = np.asarray(c.weight)
+    sums = np.asarray(c.object_sums(c.weight))  # (3, objects)
+    ids = np.asarray(pb.gbuffer.object_id)
+    tw = np.asarray(pb.target.weight).reshape(-1, 3)
+    hit = ids < len(scene.objects)
+    for ch in range(3):
+        ref = np.bincount(ids[hit], weights=tw[hit, ch], minlength=len(scene.objects))
+        np.testing.assert_allclose(sums[ch], ref)
+    assert w.sum() == tw[hit].sum()
+
+
+def test_many_objects_gather_path_equals_select_chain(monkeypatch):
+    # Beyond SELECT_CHAIN_MAX objects, lookups are gathers and the nearest hit is its own
+    # program; the image must be the chained, one-program one's, and each hit the
+    # nearest sphere by a plain numpy ray cast.
+    scene = many_spheres(12, size=20)
+    assert len(scene.objects) > _ops.SELECT_CHAIN_MAX
+    gb = dt.trace(scene)
+    img = dt.render(scene)
+    monkeypatch.setattr(_ops, "SELECT_CHAIN_MAX", 100)
+    monkeypatch.setattr(_gbuffer, "SELECT_CHAIN_MAX", 100)
+    np.testing.assert_array_equal(np.asarray(dt.trace(scene).object_id), np.asarray(gb.object_id))
+    np.testing.assert_allclose(np.asarray(dt.render(scene)), np.asarray(img), rtol=1e-13, atol=1e-14)
+
+    eye = np.asarray(scene.camera.eye)
+    ids, pos = np.asarray(gb.object_id), np.asarray(gb.position)
+    checked = 0
+    for s in np.flatnonzero(ids < len(scene.objects)):
+        d = pos[:, s] - eye
+        d /= np.linalg.norm(d)
+        ts = []
+        for ob in scene.objects:
+            if isinstance(ob, dt.Sphere):
+                oc = eye - np.asarray(ob.center)
+                b = d @ oc
+                disc = b * b - (oc @ oc - float(ob.radius) ** 2)
+                t = -b - np.sqrt(disc) if disc >= 0 else np.inf
+                ts.append(t if t > 0 else np.inf)
+            else:
+                n = np.asarray(ob.normal)
+                t = (np.asarray(ob.point) - eye) @ n / (d @ n)
+                ts.append(t if t > 0 else np.inf)
+        best = int(np.argmin(ts))
+        if sorted(ts)[1] - ts[best] > 1e-9:  # skip near-ties at silhouettes
+            assert ids[s] == best
+            checked += 1
+    assert checked > 200 and len(np.unique(ids)) > 10
+
+
+def _derivative_equations(n):
+    scene = many_spheres(n, size=16)
+    pb = fitting.make_problem(scene, dt.render(scene))
+    theta = pb.layout.from_physical(pb.layout.read(scene))
+    jaxpr = jax.make_jaxpr(lambda t, p: _jacobian.grad_and_matrix(t, p))(theta, pb)
+    return sum(1 for _ in _equations(jaxpr))
+
+
+def test_fit_derivatives_do_not_unroll_over_objects():
+    # The structured f, J^T r, J^T J (every solver step) come from a program whose size
+    # does not depend on how many objects there are (304 equations for 2 spheres and for
+    # 18). Per-object loops of slices and sums, as before the blocked layout, added about
+    # 80 equations per object (459 and 1747).
+    small, large = _derivative_equations(2), _derivative_equations(18)
+    assert large - small <= 16, (small, large)
+
+
+@pytest.mark.slow
+def test_fit_of_many_objects_recovers_the_truth():
+    truth = many_spheres(12, size=32)
+    # ci and cs of 13 objects (52 parameters), es known: small spheres at 32 x 32 show
+    # too little of their highlights to pin es down.
+    guess = truth.with_materials([dt.Material(0.5, 0.2, o.material.es) for o in truth.objects])
+    r = fitting.fit(guess, dt.render(truth), truth=truth, free=("ci", "cs"), start="scene")
+    assert r.success and r.max_relative_error() < 1e-8, r.summary()
