@@ -140,6 +140,10 @@ def stack_problems(scenes, targets, *, free=("ci", "cs", "es"), common_scale=Fal
     for s in _distinct(scenes):
         dt.check_scene(s)
     layout = make_layout(scenes[0], free)
+    if layout.has_lighting:
+        raise ValueError(
+            "fit_batch and fit_joint fit materials only; free light intensities or ambient with fitting.fit"
+        )
     fx = _union_effects(scenes)
     traced = {}
     members = []
@@ -201,10 +205,10 @@ def _take(tree, i):
 def _start_vector(layout: Layout, start: str, scene, feat):
     if start == "varpro":
         x, es = _varpro.grid_start(feat, layout, scene)
-        return _varpro.to_vector(layout, x, es)
+        return _varpro.to_vector(layout, x, es, scene)
     if start == "project":
         x, es = _varpro.project_start(feat, layout, scene)
-        return _varpro.to_vector(layout, x, es)
+        return _varpro.to_vector(layout, x, es, scene)
     return layout.read(scene)
 
 
@@ -644,7 +648,7 @@ class _joint_fit(eqx.Module):
             x, es = (_varpro.grid_start if self.start == "varpro" else _varpro.project_start)(
                 feats, layout, scene0
             )
-            p0 = _varpro.to_vector(layout, x, es)
+            p0 = _varpro.to_vector(layout, x, es, scene0)
         theta0 = layout.from_physical(_interior(layout, p0))
         scale = scale_from_matrix(_joint_derivatives()(theta0, (problems, jnp.ones_like(theta0)))[2])
         s = StructuredGaussNewton(_joint_derivatives(), kind=self.solver, rtol=self.rtol, atol=self.atol)

@@ -12,7 +12,8 @@ scene's materials are the start when --start scene is given.
 
 
 def _free(specs):
-    """--free ci,cs,es (every object) or --free 1:ci,cs (one object), repeatable."""
+    """--free ci,cs,es (every object) or --free 1:ci,cs (one object), repeatable; the
+    lighting kinds intensity (every light) and ambient combine with either."""
     if not specs:
         return ("ci", "cs", "es")
     per, every = {}, None
@@ -24,9 +25,15 @@ def _free(specs):
             except ValueError:
                 raise ValueError(f"--free {spec!r}: the object index must be an integer") from None
         else:
-            every = tuple(k.strip() for k in spec.split(",") if k.strip())
+            every = (every or ()) + tuple(k.strip() for k in spec.split(",") if k.strip())
     if per and every is not None:
-        raise ValueError("--free: give either kinds for every object or per-object specs, not both")
+        lighting = ("intensity", "ambient")
+        if any(k not in lighting for k in every):
+            raise ValueError(
+                "--free: give either material kinds for every object or per-object specs, not both "
+                "(intensity and ambient combine with either)"
+            )
+        per.update({k: True for k in every})
     return per or every
 
 
@@ -58,7 +65,10 @@ def _parser():
         action="append",
         metavar="SPEC",
         help="free parameters: 'ci,cs,es' for every object (default), or 'INDEX:KINDS' for one "
-        "object (repeat for several), e.g. --free 0:ci --free 2:ci,cs,es",
+        "object (repeat for several), e.g. --free 0:ci --free 2:ci,cs,es; 'intensity' frees every "
+        "light's RGB intensity and 'ambient' the ambient light (e.g. --free ci,cs,es,intensity); "
+        "freeing both with every ci and cs leaves the brightness scale undetermined, which the "
+        "result reports",
     )
     f.add_argument(
         "--solver",

@@ -42,7 +42,8 @@ def make_problem(scene: dt.Scene, target, *, free=("ci", "cs", "es"), samples=1,
             target = load_target(target, scene)
         else:
             target = make_target(target, scene)
-    fx = dt.effects(scene, specular=True, channels=3)
+    # Where the ambient light is free, its term stays in the program even if it starts at 0.
+    fx = dt.effects(scene, specular=True, channels=3, ambient=True if layout.ambient else None)
     gb = dt.trace(scene, samples=samples, adaptive=adaptive, effects=fx)
     scale = jnp.asarray(rms_scale(target), target.image.dtype)
     return Problem(scene, gb, target, compact(gb, target), scale, layout)
@@ -140,11 +141,17 @@ def _timed(key, f, *args):
 
 
 def _interior(layout: Layout, p):
-    """Start values nudged off the bounds (the reflection's slope is undefined there)."""
-    kinds = layout.kinds()
-    is_unit = np.array([k != "es" for k in kinds])
+    """Start values nudged off the bounds (the reflection's slope is undefined there,
+    and |u|'s derivative at 0 is 0): ci, cs into (0, 1), es inside `ES_RANGE`, a zero
+    light intensity or ambient channel to 1e-6 of the largest free one."""
+    kinds = np.array(layout.kinds())
+    is_unit = (kinds == "ci") | (kinds == "cs")
+    is_light = (kinds == "intensity") | (kinds == "ambient")
     lo, hi = ES_RANGE
-    return jnp.where(is_unit, jnp.clip(p, 1e-6, 1 - 1e-6), jnp.clip(p, lo * (1 + 1e-6), hi * (1 - 1e-6)))
+    top = jnp.max(jnp.where(is_light, p, 0), initial=0.0)
+    light = jnp.where(p > 0, p, 1e-6 * jnp.where(top > 0, top, 1.0))
+    es = jnp.clip(p, lo * (1 + 1e-6), hi * (1 - 1e-6))
+    return jnp.where(is_unit, jnp.clip(p, 1e-6, 1 - 1e-6), jnp.where(is_light, light, es))
 
 
 def fit(
@@ -167,7 +174,11 @@ def fit(
     """Recover the free material coefficients of `scene` from `target`.
 
     - `free`: kinds free for every object (``("ci", "cs", "es")``), or
-      ``{object index: kinds}``; the rest stay at the scene's values.
+      ``{object index: kinds}``; the rest stay at the scene's values. "intensity" (every
+      light's RGB intensity; in a dict, ``"intensity": True`` or a list of light
+      indices) and "ambient" free the lighting too: their columns touch every object's
+      pixels, so J is then dense (forward mode over every parameter), and a brightness
+      scale left free (see `FitResult.warnings`) is reported, not fitted.
     - `solver`: one of ``fitting.SOLVERS``: "lm" (default), "gn", "dogleg" (optimistix
       least squares), "bfgs", "adam" (minimisers of the sum of squares), or "varpro"
       (exact bounded linear solve of ci, cs inside LM on log es).
@@ -191,6 +202,10 @@ def fit(
         raise ValueError(f"noise must be > 0, got {noise!r}")
     problem = make_problem(scene, target, free=free, samples=samples, adaptive=adaptive)
     layout = problem.layout
+    if solver == "varpro" and layout.has_lighting:
+        raise ValueError(
+            "solver 'varpro' fits materials only; free light intensities or ambient need lm, gn or dogleg"
+        )
     p_scene = layout.read(scene)
     feat = None
     t_start = 0.0
@@ -201,10 +216,10 @@ def fit(
     t_compile0 = 0.0
     if start == "varpro":
         (x, es), t_compile0, t_start = _timed(("grid", layout), _grid_start(layout), feat, scene)
-        p0 = _varpro.to_vector(layout, x, es)
+        p0 = _varpro.to_vector(layout, x, es, scene)
     elif start == "project":
         (x, es), t_compile0, t_start = _timed(("project", layout), _project_start(layout), feat, scene)
-        p0 = _varpro.to_vector(layout, x, es)
+        p0 = _varpro.to_vector(layout, x, es, scene)
     else:
         p0 = p_scene
 
@@ -277,4 +292,4 @@ class _run_varpro(eqx.Module):
             res_v, lm, jnp.log(es0[idx]), options={"jac": "fwd"}, max_steps=self.max_steps, throw=False
         )
         xv, esv, _ = solve_x(sol.value)
-        return _varpro.to_vector(self.layout, xv, esv), sol.result, sol.stats["num_steps"]
+        return _varpro.to_vector(self.layout, xv, esv, scene), sol.result, sol.stats["num_steps"]

@@ -39,8 +39,10 @@ def _colours(problem: Problem):
 
 
 def structured(problem: Problem) -> bool:
-    """Whether the coloured computation is exact for this problem (compacted: 1 spp)."""
-    return problem.compact is not None
+    """Whether the coloured computation is exact for this problem: compacted (1 spp),
+    and only materials free (a light's intensity or the ambient light touches every
+    object's pixels, so its column shares rows with all the others)."""
+    return problem.compact is not None and not problem.layout.has_lighting
 
 
 def _seeds(problem: Problem, n: int, dtype):

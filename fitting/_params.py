@@ -16,15 +16,18 @@ the top back to es ~ 1e3. A fit that ends on an end of the range is reported.
 
 import dataclasses
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import difftrace as dt
 
-__all__ = ["Layout", "make_layout", "KINDS"]
+__all__ = ["Layout", "make_layout", "KINDS", "LIGHTING"]
 
 KINDS = ("ci", "cs", "es")
+#: Lighting parameters a fit may free besides the materials.
+LIGHTING = ("intensity", "ambient")
 
 #: The range of es a fit can reach (a fit that ends on either end reports it).
 ES_RANGE = (1e-30, 1e30)
@@ -39,87 +42,126 @@ def reflect(u):
 
 @dataclasses.dataclass(frozen=True)
 class Layout:
-    """Which (object, kind) pairs are free, in θ order (static, hashable).
+    """Which parameters are free, in θ order (static, hashable).
 
-    `entries[i] = (object index, kind, offset into θ)`.
+    `entries[i] = (object index, kind, offset into θ)` for the materials; then, after
+    them in θ, the RGB intensity of each light in `lights` and, if `ambient`, the
+    ambient light (the *lighting* parameters: they touch every object's pixels).
     """
 
     n_objects: int
     entries: tuple[tuple[int, str, int], ...]
+    n_lights: int = 0
+    lights: tuple[int, ...] = ()
+    ambient: bool = False
+
+    @property
+    def n_materials(self) -> int:
+        """How many elements of θ are material coefficients (they come first)."""
+        return sum(_SIZE[k] for _, k, _ in self.entries)
 
     @property
     def size(self) -> int:
-        return sum(_SIZE[k] for _, k, _ in self.entries)
+        return self.n_materials + 3 * len(self.lights) + 3 * self.ambient
+
+    @property
+    def has_lighting(self) -> bool:
+        """Whether a light intensity or the ambient light is free."""
+        return bool(self.lights) or self.ambient
 
     def names(self) -> list[str]:
-        """One name per element of θ, e.g. ``objects[1].ci[2]``."""
+        """One name per element of θ, e.g. ``objects[1].ci[2]``, ``lights[0].intensity[1]``."""
         out = []
         for o, k, _ in self.entries:
             if k == "ci":
                 out += [f"objects[{o}].ci[{c}]" for c in range(3)]
             else:
                 out.append(f"objects[{o}].{k}")
+        for j in self.lights:
+            out += [f"lights[{j}].intensity[{c}]" for c in range(3)]
+        if self.ambient:
+            out += [f"ambient[{c}]" for c in range(3)]
         return out
 
     def kinds(self) -> list[str]:
         out = []
         for _, k, _ in self.entries:
             out += [k] * _SIZE[k]
-        return out
+        return out + ["intensity"] * (3 * len(self.lights)) + ["ambient"] * (3 * self.ambient)
 
     def objects(self) -> np.ndarray:
+        """Each θ element's object (-1 for the lighting parameters)."""
         out = []
         for o, k, _ in self.entries:
             out += [o] * _SIZE[k]
-        return np.array(out, int)
+        return np.array(out + [-1] * (self.size - self.n_materials), int)
 
     def to_physical(self, theta):
-        """θ -> physical values (same order): reflected ci, cs; exp of clipped log es."""
-        kinds = self.kinds()
-        is_es = np.array([k == "es" for k in kinds])
+        """θ -> physical values (same order): reflected ci, cs; exp of clipped log es;
+        |u| for intensities and the ambient light (>= 0, reaching 0 with slope ±1)."""
+        kinds = np.array(self.kinds())
+        is_es = kinds == "es"
+        is_light = (kinds == "intensity") | (kinds == "ambient")
         log_es = jnp.clip(theta, *_LOG_ES)
-        return jnp.where(is_es, jnp.exp(jnp.where(is_es, log_es, 0.0)), reflect(theta))
+        unit = jnp.where(is_light, jnp.abs(theta), reflect(theta))
+        return jnp.where(is_es, jnp.exp(jnp.where(is_es, log_es, 0.0)), unit)
 
     def from_physical(self, p):
-        kinds = self.kinds()
-        is_es = np.array([k == "es" for k in kinds])
+        is_es = np.array([k == "es" for k in self.kinds()])
         p = jnp.asarray(p)
         return jnp.where(is_es, jnp.log(jnp.clip(jnp.where(is_es, p, 1.0), *ES_RANGE)), p)
 
     def _index(self):
-        """Where each θ element sits in ``concat(ci.T.ravel(), cs, es)`` of per-object
-        tables (numpy, static): one gather reads, one scatter writes every entry."""
+        """Where each θ element sits in the flat vector of every parameter
+        ``concat(ci.T.ravel(), cs, es, intensity.T.ravel(), ambient)`` (numpy, static):
+        one gather reads, one scatter writes every entry."""
         n = self.n_objects
         out = []
         for o, k, _ in self.entries:
             out += [3 * o, 3 * o + 1, 3 * o + 2] if k == "ci" else [(3 if k == "cs" else 4) * n + o]
+        for j in self.lights:
+            out += [5 * n + 3 * j + c for c in range(3)]
+        if self.ambient:
+            out += [5 * n + 3 * self.n_lights + c for c in range(3)]
         return np.array(out, np.int32)
 
-    def vector(self, ci, cs, es):
-        """The free entries (θ order) of per-object tables ``ci (3, o)``, ``cs (o,)``, ``es (o,)``."""
-        return jnp.concatenate([ci.T.reshape(-1), cs, es])[self._index()]
+    def vector(self, ci, cs, es, intensity, ambient):
+        """The free entries (θ order) of the tables ``ci (3, o)``, ``cs (o,)``, ``es (o,)``,
+        ``intensity (3, k)``, ``ambient (3,)``."""
+        return _flat(ci, cs, es, intensity, ambient)[self._index()]
 
     def read(self, scene: dt.Scene):
         """The physical values of the free parameters in `scene`."""
-        return self.vector(*scene_tables(scene))
+        return self.vector(*scene_tables(scene), *lighting_tables(scene))
 
     def tables(self, p, scene: dt.Scene):
-        """Material tables ``ci (3, o)``, ``cs (o,)``, ``es (o,)`` with the free entries
-        taken from the physical vector `p` and the rest from `scene`."""
-        n = self.n_objects
-        ci, cs, es = scene_tables(scene)
-        flat = jnp.concatenate([ci.T.reshape(-1), cs, es]).at[self._index()].set(jnp.asarray(p, ci.dtype))
-        return flat[: 3 * n].reshape(n, 3).T, flat[3 * n : 4 * n], flat[4 * n :]
+        """``(ci (3, o), cs (o,), es (o,), intensity (3, k), ambient (3,))`` with the free
+        entries taken from the physical vector `p` and the rest from `scene`."""
+        n, k = self.n_objects, self.n_lights
+        flat = _flat(*scene_tables(scene), *lighting_tables(scene))
+        flat = flat.at[self._index()].set(jnp.asarray(p, flat.dtype))
+        ci, cs, es = flat[: 3 * n].reshape(n, 3).T, flat[3 * n : 4 * n], flat[4 * n : 5 * n]
+        return ci, cs, es, flat[5 * n : 5 * n + 3 * k].reshape(k, 3).T, flat[5 * n + 3 * k :]
 
     def apply(self, p, scene: dt.Scene) -> dt.Scene:
         """`scene` with the free materials set from the physical vector `p`."""
-        ci, cs, es = self.tables(p, scene)
-        if not any(isinstance(x, jax.core.Tracer) for x in (ci, cs, es)):
+        tabs = self.tables(p, scene)
+        if not any(isinstance(x, jax.core.Tracer) for x in tabs):
             # Outside a trace, slice on the host: 3 device operations per object cost
             # 2 ms each (64 spheres: 130 ms for a report).
-            ci, cs, es = np.asarray(ci), np.asarray(cs), np.asarray(es)
+            tabs = tuple(np.asarray(x) for x in tabs)
+        ci, cs, es, intensity, ambient = tabs
         mats = [dt.Material(ci[:, i], cs[i], es[i]) for i in range(len(scene.objects))]
-        return scene.with_materials(mats)
+        out = scene.with_materials(mats)
+        if self.lights:
+            out = eqx.tree_at(
+                lambda s: [s.lights[j].intensity for j in self.lights],
+                out,
+                [jnp.asarray(intensity[:, j]) for j in self.lights],
+            )
+        if self.ambient:
+            out = eqx.tree_at(lambda s: s.ambient, out, jnp.asarray(ambient))
+        return out
 
 
 def scene_tables(scene: dt.Scene):
@@ -132,32 +174,68 @@ def scene_tables(scene: dt.Scene):
     )
 
 
+def lighting_tables(scene: dt.Scene):
+    """The scene's light intensities ``(3, k)`` and ambient light ``(3,)``."""
+    k = len(scene.lights)
+    dtype = scene.ambient.dtype
+    intensity = (
+        jnp.stack([light.intensity for light in scene.lights], axis=-1) if k else jnp.zeros((3, 0), dtype)
+    )
+    return intensity, scene.ambient
+
+
+def _flat(ci, cs, es, intensity, ambient):
+    return jnp.concatenate([ci.T.reshape(-1), cs, es, intensity.T.reshape(-1), ambient])
+
+
 def make_layout(scene: dt.Scene, free) -> Layout:
     """Build a `Layout` from a free-parameter spec.
 
-    `free` is a sequence of kinds applied to every object (``("ci", "cs", "es")``, the
-    default), or a dict ``{object index: kinds}``; a string ``"ci,es"`` is split on commas.
+    `free` is a sequence of kinds: material kinds (ci, cs, es) apply to every object,
+    "intensity" frees every light's RGB intensity and "ambient" the ambient light;
+    or a dict ``{object index: kinds}``, with optional keys ``"intensity"`` (True, or
+    a list of light indices) and ``"ambient"`` (True). A string ``"ci,es"`` is split on
+    commas.
     """
-    n = len(scene.objects)
+    n, k = len(scene.objects), len(scene.lights)
     if isinstance(free, str):
         free = [f.strip() for f in free.split(",") if f.strip()]
+    lights, ambient = [], False
     if isinstance(free, dict):
         spec = {}
         for o, kinds in free.items():
+            if o == "intensity":
+                lights = list(range(k)) if kinds is True else list(kinds)
+                continue
+            if o == "ambient":
+                ambient = bool(kinds)
+                continue
             if not isinstance(o, (int, np.integer)) or not 0 <= o < n:
-                raise ValueError(f"free: object index must be in [0, {n}), got {o!r}")
+                raise ValueError(
+                    f"free: object index must be in [0, {n}) (or the key 'intensity' or 'ambient'), got {o!r}"
+                )
             spec[int(o)] = [kinds] if isinstance(kinds, str) else list(kinds)
     else:
-        spec = {o: list(free) for o in range(n)}
+        free = list(free)
+        lights = list(range(k)) if "intensity" in free else []
+        ambient = "ambient" in free
+        mats = [f for f in free if f not in LIGHTING]
+        spec = {o: mats for o in range(n)} if mats else {}
+    for j in lights:
+        if not isinstance(j, (int, np.integer)) or not 0 <= j < k:
+            raise ValueError(f"free: light index must be in [0, {k}), got {j!r}")
     entries, off = [], 0
     for o in sorted(spec):
-        for k in KINDS:
-            if k in spec[o]:
-                entries.append((o, k, off))
-                off += _SIZE[k]
-        for k in spec[o]:
-            if k not in KINDS:
-                raise ValueError(f"free: unknown parameter kind {k!r} for objects[{o}] (use ci, cs, es)")
-    if not entries:
+        for kind in KINDS:
+            if kind in spec[o]:
+                entries.append((o, kind, off))
+                off += _SIZE[kind]
+        for kind in spec[o]:
+            if kind not in KINDS:
+                raise ValueError(
+                    f"free: unknown parameter kind {kind!r} for objects[{o}] (use ci, cs, es; "
+                    "'intensity' and 'ambient' are the lights')"
+                )
+    if not entries and not lights and not ambient:
         raise ValueError("free: no parameter is free")
-    return Layout(n, tuple(entries))
+    return Layout(n, tuple(entries), k, tuple(sorted({int(j) for j in lights})), ambient)

@@ -6,13 +6,15 @@ the solver's steps. `build_result` turns it into a `FitResult` on the host (a fe
 n x n numpy operations and the warnings, in words).
 """
 
+import re
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ._jacobian import assemble, blocks, coloured_jacobian
+from ._jacobian import assemble, blocks, coloured_jacobian, structured
 from ._params import ES_RANGE
 from ._residual import Problem, residual_physical, row_weights
 from ._result import FitResult
@@ -36,13 +38,12 @@ def stats(problem: Problem, p) -> Stats:
     r = residual_physical(p, problem)
     used = row_weights(problem) > 0
     c = problem.compact
-    if c is not None:
+    if structured(problem):
         _, Jc = coloured_jacobian(lambda q: residual_physical(q, problem), p, problem)
         nz = Jc != 0  # (k, 3, m)
         H = assemble(problem, blocks(problem, Jc), matrix=True)
         nonzero = assemble(problem, c.object_sums(nz.astype(jnp.int32)), matrix=False)
         rows = jnp.sum(c.object_sums(jnp.any(nz, axis=0).astype(jnp.int32)), axis=0)
-        visible = c.object_sums(jnp.any(c.weight > 0, axis=0).astype(jnp.int32)) > 0
     else:
         J = jax.jacfwd(residual_physical)(p, problem)
         nz = J != 0
@@ -50,8 +51,31 @@ def stats(problem: Problem, p) -> Stats:
         nonzero = jnp.sum(nz, axis=0, dtype=jnp.int32)
         owner = jnp.asarray(problem.layout.objects()[:, None] == np.arange(n_obj))  # (n, objects)
         rows = jnp.sum((nz.astype(jnp.int32) @ owner.astype(jnp.int32)) > 0, axis=0, dtype=jnp.int32)
+    if c is not None:
+        visible = c.object_sums(jnp.any(c.weight > 0, axis=0).astype(jnp.int32)) > 0
+    else:
         visible = jnp.zeros((n_obj + 1,), bool).at[problem.gbuffer.object_id].set(True)[:n_obj]
     return Stats(jnp.sum(r * r), jnp.sum(used, dtype=jnp.int32), H, nonzero, rows, visible)
+
+
+def _ambiguities(H, keep, dtype):
+    """Groups of parameters (indices) along which J^T J is singular: each eigenvector
+    of the column-normalised J^T J (kept parameters) with an eigenvalue below sqrt(eps)
+    of the largest, as the parameters it involves (|component| > 1e-3 of the largest)."""
+    idx = np.flatnonzero(keep)
+    if len(idx) < 2:
+        return []
+    Hk = H[np.ix_(idx, idx)]
+    d = np.sqrt(np.diag(Hk))
+    if not np.all(d > 0):
+        return []
+    lam, vec = np.linalg.eigh(Hk / np.outer(d, d))
+    tol = np.sqrt(np.finfo(dtype).eps) * lam[-1]
+    groups = []
+    for j in np.flatnonzero(lam < tol):
+        v = vec[:, j] / np.max(np.abs(vec[:, j]))
+        groups.append(idx[np.abs(v) > 1e-3])
+    return groups
 
 
 def result_name(code) -> str:
@@ -83,11 +107,16 @@ def build_result(
     at_bound = [
         names[i]
         for i in range(n)
-        if (kinds[i] != "es" and (vals[i] <= _BOUND_TOL or vals[i] >= 1 - _BOUND_TOL))
+        if (kinds[i] in ("ci", "cs") and (vals[i] <= _BOUND_TOL or vals[i] >= 1 - _BOUND_TOL))
         or (kinds[i] == "es" and (vals[i] <= lo * (1 + 1e-5) or vals[i] >= hi * (1 - 1e-5)))
+        or (kinds[i] in ("intensity", "ambient") and vals[i] <= _BOUND_TOL * max(1.0, float(np.max(vals))))
     ]
     unident = set()
-    for o in sorted(set(objs.tolist())):
+    for i in np.flatnonzero(objs < 0):
+        if nonzero[i] == 0:
+            unident.add(int(i))
+            warnings.append(f"{names[i]} is not identifiable: no used pixel depends on it in this image")
+    for o in sorted(set(objs[objs >= 0].tolist())):
         cols = np.flatnonzero(objs == o)
         if not visible[o]:
             warnings.append(
@@ -128,6 +157,23 @@ def build_result(
         warnings.append(f"{nme} ended on its bound ({vals[names.index(nme)]:.3g})")
 
     keep = np.array([i not in unident and names[i] not in at_bound for i in range(n)], bool)
+    for group in _ambiguities(H, keep, np.asarray(st.H).dtype):
+        involved = list(dict.fromkeys(re.sub(r"\[\d\]$", "", names[i]) for i in group))
+        lighting = any(kinds[i] in ("intensity", "ambient") for i in group)
+        warnings.append(
+            f"{', '.join(involved)} are not identifiable from this image one by one: a combination of "
+            "them leaves the image unchanged"
+            + (
+                " (the brightness scale: multiplying the free light intensities and ambient by s and "
+                "ci, cs by 1/s gives the same image; fix the scale by keeping one of them fixed, "
+                "e.g. one light's intensity or the ambient light)"
+                if lighting
+                else ""
+            )
+            + "; their values are one of many fits and get no standard error"
+        )
+        keep[group] = False
+        unident.update(int(i) for i in group)
     dof = m - int(keep.sum())
     scale = float(problem.scale)
     sigma = (

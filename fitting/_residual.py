@@ -125,21 +125,17 @@ def compact(gb: dt.GBuffer, target: Target, chunk: int = CHUNK) -> Compact | Non
     )
 
 
-def shade_compact(c: Compact, ci, cs, es, scene: dt.Scene):
+def shade_compact(c: Compact, ci, cs, es, intensity, ambient):
     """Linear brightness ``(3, m)`` of the compacted samples for per-object material
-    tables ``ci (3, o)``, ``cs (o,)``, ``es (o,)`` (lights and ambient from `scene`)."""
+    tables ``ci (3, o)``, ``cs (o,)``, ``es (o,)``, light intensities ``(3, k)`` and the
+    ambient light ``(3,)``."""
     gb = c.gbuffer
     fx = gb.effects
-    k = len(scene.lights)
-    dtype = gb.ndotl.dtype
-    intensity = (
-        jnp.stack([light.intensity for light in scene.lights], axis=-1) if k else jnp.zeros((3, 0), dtype)
-    )
     values = dt.brightness(
         c.per_chunk(ci),
         c.per_chunk(cs),
         c.per_chunk(es),
-        scene.ambient if fx.ambient else None,
+        ambient if fx.ambient else None,
         intensity,
         c.blocked(gb.ndotl),
         c.blocked(gb.rdote) if fx.specular else None,
@@ -181,8 +177,7 @@ def residual_physical(p, problem: Problem):
     """
     c = problem.compact
     if c is not None:
-        ci, cs, es = problem.layout.tables(p, problem.scene)
-        diff = (shade_compact(c, ci, cs, es, problem.scene) - c.image) / problem.scale
+        diff = (shade_compact(c, *problem.layout.tables(p, problem.scene)) - c.image) / problem.scale
         return (jnp.sqrt(c.weight) * _censor(diff, c.clipped)).reshape(-1)
     t = problem.target
     diff = (dt.shade(problem.gbuffer, problem.layout.apply(p, problem.scene)) - t.image) / problem.scale

@@ -24,7 +24,7 @@ import numpy as np
 
 import difftrace as dt
 
-from ._params import Layout, scene_tables
+from ._params import Layout, lighting_tables, scene_tables
 from ._residual import Compact
 
 _COMBOS = np.array(list(itertools.product((0, 1, 2), repeat=4)), np.int32)  # 0 free, 1 at 0, 2 at 1
@@ -199,6 +199,7 @@ def projected(feat: Features, layout: Layout, scene: dt.Scene):
     return residual, solve_x, idx
 
 
-def to_vector(layout: Layout, x, es):
-    """The physical parameter vector (layout order) from per-object (ci, cs) and es."""
-    return layout.vector(x[:, :3].T, x[:, 3], es)
+def to_vector(layout: Layout, x, es, scene: dt.Scene):
+    """The physical parameter vector (layout order) from per-object (ci, cs) and es, and
+    the lighting of `scene` (where the layout frees it)."""
+    return layout.vector(x[:, :3].T, x[:, 3], es, *lighting_tables(scene))

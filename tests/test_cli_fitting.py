@@ -5,6 +5,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from fitting._cli import main
 
 HERE = os.path.join(os.path.dirname(__file__), "..", "data_synthetic")
@@ -37,3 +39,12 @@ def test_help_explains_every_option():
     assert r.returncode == 0
     for opt in ("--free", "--solver", "--start", "--samples", "--noise", "--truth", "--max-steps", "--out"):
         assert opt in r.stdout
+
+
+def test_free_option_parses_lighting():
+    from fitting._cli import _free
+
+    assert _free(["ci,cs", "intensity"]) == ("ci", "cs", "intensity")
+    assert _free(["0:ci", "intensity,ambient"]) == {0: ("ci",), "intensity": True, "ambient": True}
+    with pytest.raises(ValueError, match="not both"):
+        _free(["0:ci", "ci,intensity"])

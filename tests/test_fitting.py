@@ -284,3 +284,66 @@ def test_a_fit_that_runs_out_of_steps_says_so(truth, target):
     assert r.result != "successful"
     assert any("did not converge" in w for w in r.warnings), r.warnings
     assert "NOT converged" in r.summary()
+
+
+def lit_differently(scene, intensities, ambient):
+    lights = [
+        type(light)(light.position if isinstance(light, dt.PointLight) else light.direction, i)
+        for light, i in zip(scene.lights, intensities, strict=True)
+    ]
+    return dt.Scene(scene.camera, scene.objects, lights, ambient=ambient, background=scene.background).astype(
+        scene.dtype
+    )
+
+
+def test_free_light_intensities_and_ambient_are_recovered(truth, target):
+    # Materials known: the image is linear in the intensities and the ambient light,
+    # recovered exactly, from a start whose ambient is 0 (its term must stay compiled).
+    guess = lit_differently(truth, [0.5, 0.5], 0.0)
+    r = fitting.fit(guess, target, free=("intensity", "ambient"), start="scene", truth=truth)
+    assert r.success and r.max_relative_error() < 1e-10, r.summary()
+    assert "lights[1].intensity[2]" in r.names and "ambient[0]" in r.names
+    assert np.all(np.isfinite(r.stderr))
+    # Materials and intensities together, the ambient light held: the ambient term fixes
+    # the brightness scale, so everything is identifiable. This needs a start near the
+    # lights (here 80% of them; from 60%, or from grey 0.5 lights, LM ended in another
+    # minimum with a plane of es = 1e-30).
+    near = [0.8 * np.asarray(light.intensity) for light in truth.lights]
+    both = fitting.fit(
+        poor_start(lit_differently(truth, near, truth.ambient)),
+        target,
+        free=("ci", "cs", "es", "intensity"),
+        truth=truth,
+    )
+    assert both.success and both.max_relative_error() < 1e-8, both.summary()
+    assert not any("not identifiable from this image one by one" in w for w in both.warnings), both.warnings
+
+
+def test_brightness_scale_ambiguity_is_reported(truth, target):
+    # Every ci, cs, intensity and the ambient free: scaling the light up and the
+    # coefficients down leaves the image unchanged. The fit matches the image, and says
+    # that those parameters are one of many fits (no standard errors), not the truth.
+    r = fitting.fit(
+        poor_start(lit_differently(truth, [0.5, 0.5], 0.2)),
+        target,
+        free=("ci", "cs", "es", "intensity", "ambient"),
+        truth=truth,
+    )
+    assert r.success and r.rms < 1e-10 * float(jnp.max(target)), r.summary()
+    [w] = [w for w in r.warnings if "not identifiable from this image one by one" in w]
+    assert "brightness scale" in w and "lights[1].intensity" in w and "objects[2].cs" in w
+    names = np.array(r.names)
+    scaled = np.array([not n.endswith(".es") for n in r.names])
+    assert np.all(np.isnan(r.stderr[scaled])), dict(zip(names[scaled], r.stderr[scaled]))
+    assert np.all(np.isfinite(r.stderr[~scaled]))
+    # A fit along the ambiguity: the image is reproduced, the coefficients are not.
+    assert r.max_relative_error() > 1e-6
+
+
+def test_free_lighting_bad_inputs(truth, target):
+    with pytest.raises(ValueError, match=r"light index must be in \[0, 2\), got 5"):
+        fitting.fit(truth, target, free={"intensity": [5]})
+    with pytest.raises(ValueError, match="'varpro' fits materials only"):
+        fitting.fit(truth, target, free=("ci", "intensity"), solver="varpro")
+    with pytest.raises(ValueError, match="fit materials only"):
+        fitting.fit_batch(truth, [target], free=("ci", "intensity"))
