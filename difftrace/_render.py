@@ -1,10 +1,11 @@
 """`render(scene) = box_filter(shade(trace(scene)))`: the geometry pass, then shading."""
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._effects import Effects
+from ._effects import Effects, effects as decide_effects
 from ._filter import box_filter
 from ._gbuffer import GBuffer, trace
 from ._ops import select
@@ -90,6 +91,9 @@ def render(
     bad value raises `difftrace.SceneError` naming the field.
     """
     if is_concrete(scene):
-        check_scene(scene)
+        host = jax.device_get(scene)  # one transfer for the checks and the effects
+        check_scene(host)
+        if effects is None:
+            effects = decide_effects(host)
     gb = trace(scene, samples=samples, adaptive=adaptive, effects=effects, capacity=capacity)
     return shade(gb, scene)
