@@ -175,7 +175,9 @@ _MULTI = textwrap.dedent(
     starts = [poor(s) for s in truths]
     kw = dict(truths=truths, noise=0.01)  # a given sigma: standard errors not from rounding
     one = fitting.fit_batch(starts, targets, mesh=Mesh(np.array(jax.devices()[:1]), ("batch",)), **kw)
-    for mode in ("vmap", "map"):
+    # One mode: both share the multi-device path (chunks round-robin over the devices);
+    # "map" against single fits is test_each_member_equals_its_own_fit[map].
+    for mode in ("vmap",):
         four = fitting.fit_batch(starts, targets, mode=mode, **kw)  # the default mesh: all 4 devices
         assert four.devices == 4 and one.devices == 1
         assert four.chunk == 2  # 6 members over 4 devices: at most 2 per program call
@@ -200,4 +202,3 @@ def test_four_host_devices_give_the_single_device_answers():
     )
     assert out.returncode == 0, out.stdout + out.stderr
     assert "ok 6 fits on 4 device(s) (vmap)" in out.stdout, out.stdout
-    assert "ok 6 fits on 4 device(s) (map)" in out.stdout, out.stdout
