@@ -20,6 +20,11 @@ from ._residual import Problem, residual_physical, row_weights
 from ._result import FitResult
 
 _BOUND_TOL = 1e-7
+# A standard error above this fraction of its value is flagged: the linearisation behind
+# it does not hold (three_spheres' plane cs, s.e. 70% of 0.15 at 128x128: over 400 noise
+# draws the spread was 1.8x the Cramer-Rao bound, 20 draws beyond 5 bounds; at 256x256,
+# s.e. 35%, 1.13x and 2 draws).
+_WEAK = 0.3
 
 
 class Stats(eqx.Module):
@@ -191,6 +196,13 @@ def build_result(
             c = cov / np.outer(se, se)
         ki = np.flatnonzero(keep)
         corr[np.ix_(ki, ki)] = c
+        for i in ki:
+            if stderr[i] > _WEAK * abs(vals[i]):
+                warnings.append(
+                    f"{names[i]} is weakly determined (± {stderr[i]:.2g}, {100 * stderr[i] / abs(vals[i]):.0f}% "
+                    "of its value): its error bar is a linear approximation, and the spread over noise "
+                    "draws can be wider (more pixels, or less noise, narrow it)"
+                )
         for o in sorted(set(objs.tolist())):
             a, b = f"objects[{o}].cs", f"objects[{o}].es"
             if a in names and b in names:

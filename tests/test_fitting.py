@@ -347,3 +347,15 @@ def test_free_lighting_bad_inputs(truth, target):
         fitting.fit(truth, target, free=("ci", "intensity"), solver="varpro")
     with pytest.raises(ValueError, match="fit materials only"):
         fitting.fit_batch(truth, [target], free=("ci", "intensity"))
+
+
+def test_weakly_determined_parameters_are_flagged():
+    # The plane of three_spheres at 64x64, noise 0.01: its cs has a standard error larger
+    # than its value, where the Gaussian error bar is not to be trusted (the noise study
+    # in benchmarks/fit_speed.py measured such a parameter's spread at 1.8x its bound).
+    truth = dt.example_scene("three_spheres", size=64).astype(jnp.float64)
+    noisy = np.asarray(dt.render(truth)) + 0.01 * np.random.default_rng(0).normal(size=(64, 64, 3))
+    r = fitting.fit(truth, noisy, noise=0.01)
+    weak = [w for w in r.warnings if "weakly determined" in w]
+    assert any(w.startswith("objects[0].cs is weakly determined") for w in weak), r.warnings
+    assert not any(w.startswith("objects[1]") for w in weak), weak
