@@ -1,6 +1,6 @@
 """Fit speed and accuracy (prints markdown tables).
 
-    python benchmarks/fit_speed.py [--size 256] [--draws 100]
+    python benchmarks/fit_speed.py [--size 256] [--draws 400] [--noise-size 128] [--only speed|noise]
 
 1. Speed: three spheres on a plane, two lights, 20 free parameters, float64, from
    ci = 0.5, cs = 0.2, es = 10 as it is ("scene"), or with its ci, cs solved exactly
@@ -122,10 +122,20 @@ def noise(draws, size):
             f"| {np.nanmin(b):.3f} | {np.nanmax(b):.3f} |"
         )
         names = pb.layout.names()
+        v, t = batch.values, np.asarray(p_true)
+        robust = 1.4826 * np.median(np.abs(v - np.median(v, axis=0)), axis=0) / crb  # MAD: tails apart
+        tail = np.sum(np.abs(v - t) > 5 * crb, axis=0)
         for i in np.argsort(-np.abs(a - 1))[:3]:
-            worst.append(f"| {name} | {names[i]} | {a[i]:.3f} | {b[i]:.3f} |")
-    print("\nThe parameters farthest from the bound:\n")
-    print("| scene | parameter | spread / CRB | reported s.e. / spread |\n|---|---|---:|---:|")
+            worst.append(
+                f"| {name} | {names[i]} | {crb[i] / abs(t[i]):.1%} | {a[i]:.3f} | {robust[i]:.3f} | {tail[i]} "
+                f"| {b[i]:.3f} |"
+            )
+    print("\nThe parameters farthest from the bound (CRB / |truth|: how weakly determined; robust")
+    print("spread: 1.4826 x median absolute deviation; tail: draws farther than 5 CRB from the truth):\n")
+    print(
+        "| scene | parameter | CRB / truth | spread / CRB | robust spread / CRB | tail | reported s.e. / spread |"
+    )
+    print("|---|---|---:|---:|---:|---:|---:|")
     print("\n".join(worst))
 
 
@@ -135,15 +145,20 @@ def main():
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--draws", type=int, default=400)
     ap.add_argument("--noise-size", type=int, default=128)
+    ap.add_argument(
+        "--only", choices=("speed", "noise"), help="run only the speed and accuracy parts, or the noise study"
+    )
     args = ap.parse_args()
     kept = dt.keep_freed_memory()
     print(
         f"# fit_speed: jax {jax.__version__}, {jax.devices()[0].device_kind}, {os.cpu_count()} cores, "
         f"{platform.machine()}, keep_freed_memory={kept}\n"
     )
-    speed(args.size, args.repeat)
-    accuracy(args.size)
-    noise(args.draws, args.noise_size)
+    if args.only != "noise":
+        speed(args.size, args.repeat)
+        accuracy(args.size)
+    if args.only != "speed":
+        noise(args.draws, args.noise_size)
 
 
 if __name__ == "__main__":
