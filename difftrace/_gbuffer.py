@@ -7,6 +7,8 @@ Values are differentiable w.r.t. light positions (the smooth part); which object
 hits and whether a light is visible are discrete and carry no gradient.
 """
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -157,7 +159,7 @@ def _surface(scene: Scene, where: str, samples: int, edge_pixels, t, which):
     return object_id, position, normal.astype(dtype), eye
 
 
-@eqx.filter_jit
+@functools.partial(jax.jit, static_argnames=("where", "samples"))
 def _hits_fused(scene: Scene, where: str, samples: int, edge_pixels):
     if not scene.objects:
         u, v = _coords(scene, where, samples, edge_pixels)
@@ -167,8 +169,8 @@ def _hits_fused(scene: Scene, where: str, samples: int, edge_pixels):
     return _surface(scene, where, samples, edge_pixels, t, which)
 
 
-_nearest_jit = eqx.filter_jit(_nearest)
-_surface_jit = eqx.filter_jit(_surface)
+_nearest_jit = jax.jit(_nearest, static_argnames=("where", "samples"))
+_surface_jit = jax.jit(_surface, static_argnames=("where", "samples"))
 
 
 def _hits(scene: Scene, where: str, samples: int, edge_pixels):
@@ -185,7 +187,7 @@ def _hits(scene: Scene, where: str, samples: int, edge_pixels):
     return _surface_jit(scene, where, samples, edge_pixels, t, which)
 
 
-@eqx.filter_jit
+@functools.partial(jax.jit, static_argnames=("fx",))
 def _lighting(scene: Scene, fx: Effects, object_id, position, normal, eye):
     """Per light: N.L (0 where shadowed or missed), R.E, and visibility."""
     m = object_id.shape[0]
@@ -241,7 +243,7 @@ def _keys(object_id, visible):
     return key
 
 
-@eqx.filter_jit
+@functools.partial(jax.jit, static_argnames=("height", "width"))
 def _edges(height: int, width: int, centre_keys, corner_keys):
     """Pixels whose corners disagree with their centre on object or shadow state.
 

@@ -1,6 +1,5 @@
 """`render(scene) = box_filter(shade(trace(scene)))`: the geometry pass, then shading."""
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
@@ -48,7 +47,7 @@ def shade_samples(gbuffer: GBuffer, scene: Scene) -> Float[Array, "c n"]:
     return jnp.where(gbuffer.hit[None], values, scene.background[:c, None])
 
 
-@eqx.filter_jit
+@jax.jit
 def shade(gbuffer: GBuffer, scene: Scene) -> Float[Array, "height width 3"]:
     """The shading pass: the brightness equation on a kept G-buffer, box-filtered.
 
