@@ -6,11 +6,12 @@ Directions and positions are world-space; colours and intensities are linear RGB
 """
 
 import abc
+from collections.abc import Sequence
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, ArrayLike as _ArrayLike, Float
 
 __all__ = [
     "Material",
@@ -23,6 +24,10 @@ __all__ = [
     "Camera",
     "Scene",
 ]
+
+
+#: What the constructors accept for a number or a vector: arrays, scalars, and sequences.
+ArrayLike = _ArrayLike | Sequence[float] | Sequence[int]
 
 
 def _float(x: ArrayLike) -> Array:

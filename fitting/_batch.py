@@ -170,20 +170,36 @@ def stack_problems(scenes, targets, *, free=("ci", "cs", "es"), common_scale=Fal
         chunk_object[i, : len(m.chunk_object)] = m.chunk_object
         scales.append((joint if joint > 0 else 1.0) if common_scale else m.scale)
         members[i] = None  # done with it
-    cgb = dt.GBuffer(
-        np.repeat(chunk_object, CHUNK, axis=1),
-        np.zeros((B, 3, 0), dtype),  # positions and normals: shading never reads them
-        np.zeros((B, 3, 0), dtype),
-        stacked["ndotl"].astype(dtype),
-        stacked["rdote"].astype(dtype),
-        np.zeros((B, stacked["ndotl"].shape[1], 0), bool),  # folded into N.L already
-        np.zeros((B, 0), np.int32),
+    # A batch of G-buffers is a G-buffer whose leaves have a leading member axis: built
+    # from a template's structure (as `vmap` would return it), not through `__init__`,
+    # whose shapes describe one member.
+    k = stacked["ndotl"].shape[1]
+    template = dt.GBuffer(
+        jnp.zeros((0,), jnp.int32),
+        jnp.zeros((3, 0), dtype),
+        jnp.zeros((3, 0), dtype),
+        jnp.zeros((k, 0), dtype),
+        jnp.zeros((k, 0), dtype),
+        jnp.zeros((k, 0), bool),
+        jnp.zeros((0,), jnp.int32),
         height=1,
         width=M,
         samples=1,
         adaptive=False,
         n_objects=n_obj,
         effects=fx,
+    )
+    cgb = jax.tree.unflatten(
+        jax.tree.structure(template),
+        [
+            np.repeat(chunk_object, CHUNK, axis=1),
+            np.zeros((B, 3, 0), dtype),  # positions and normals: shading never reads them
+            np.zeros((B, 3, 0), dtype),
+            stacked["ndotl"].astype(dtype),
+            stacked["rdote"].astype(dtype),
+            np.zeros((B, k, 0), bool),  # folded into N.L already
+            np.zeros((B, 0), np.int32),
+        ],
     )
     compact = Compact(
         cgb,
@@ -594,8 +610,8 @@ def fit_batch(
     results = []
     for i in range(B):
         p, code, st = _take(outs, i)
-        pb = Problem(None, None, None, None, host.scale[i], layout)
         scene_i = jax.tree.map(lambda x: jnp.asarray(x[i]), fitted)
+        pb = Problem(scene_i, None, None, None, host.scale[i], layout)
         results.append(
             _report.build_result(
                 st,

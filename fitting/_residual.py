@@ -19,6 +19,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import ArrayLike
 
 import difftrace as dt
 
@@ -37,10 +38,10 @@ class Compact(eqx.Module):
     """
 
     gbuffer: dt.GBuffer
-    image: jnp.ndarray  # (3, m)
-    weight: jnp.ndarray  # (3, m)
-    clipped: jnp.ndarray  # (3, m)
-    chunk_object: jnp.ndarray  # (m // chunk,) int32
+    image: ArrayLike  # (3, m); numpy in a stacked problem on the host
+    weight: ArrayLike  # (3, m)
+    clipped: ArrayLike  # (3, m)
+    chunk_object: ArrayLike  # (m // chunk,) int32
     chunk: int = eqx.field(static=True)
 
     @property
@@ -152,10 +153,10 @@ class Problem(eqx.Module):
     """
 
     scene: dt.Scene
-    gbuffer: dt.GBuffer
-    target: Target
+    gbuffer: dt.GBuffer | None  # None in a stacked problem (only `compact` is kept)
+    target: Target | None
     compact: Compact | None
-    scale: jnp.ndarray
+    scale: ArrayLike
     layout: Layout = eqx.field(static=True)
 
 
