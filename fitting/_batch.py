@@ -33,7 +33,7 @@ import difftrace as dt
 from . import _jacobian, _report, _varpro
 from ._fit import STARTS, _interior, marquardt_scale, scale_from_matrix
 from ._params import Layout, make_layout
-from ._residual import CHUNK, Compact, Problem, blocked_rows, take_rows
+from ._residual import CHUNK, Compact, Problem, compact_rows, take_rows
 from ._result import FitResult
 from ._solvers import StructuredGaussNewton, make_solver
 from ._target import Target, load_target, make_target, rms_scale
@@ -111,11 +111,7 @@ class _Member(eqx.Module):
 
 
 def _member(gb: dt.GBuffer, target: Target) -> _Member:
-    ids = np.asarray(gb.object_id)
-    w = np.asarray(target.weight).reshape(-1, 3)
-    keep = np.flatnonzero((ids < gb.n_objects) & (w.sum(-1) > 0))
-    local, chunk_object = blocked_rows(ids[keep], gb.n_objects)
-    rows = np.where(local >= 0, keep[np.maximum(local, 0)], -1)
+    rows, chunk_object = compact_rows(gb, target)
     # Kept compacted (hit samples only): a batch holds every member until it is padded.
     fields = {k: take_rows(np.asarray(getattr(gb, k)), rows) for k in ("ndotl", "rdote")}
     for k in ("image", "weight", "clipped"):

@@ -56,6 +56,10 @@ class Compact(eqx.Module):
         """``x (..., m)`` -> ``(..., chunks, chunk)``."""
         return x.reshape(x.shape[:-1] + (self.chunk_object.shape[0], self.chunk))
 
+    def unblocked(self, x):
+        """``x (..., chunks, chunk)`` -> ``(..., m)``: the inverse of `blocked`."""
+        return x.reshape(x.shape[:-2] + (-1,))
+
     def object_sums(self, x):
         """Sums of ``x (..., m)`` over each object's rows: ``(..., n_objects)`` (0 for an
         object with no rows)."""
@@ -93,15 +97,21 @@ def take_rows(x, rows: np.ndarray):
     return jnp.where(jnp.asarray(valid), x[..., jnp.asarray(idx)], jnp.zeros((), x.dtype))
 
 
-def compact(gb: dt.GBuffer, target: Target, chunk: int = CHUNK) -> Compact | None:
-    """The compacted problem for a 1-sample-per-pixel G-buffer (None otherwise)."""
-    if gb.samples != 1 or gb.adaptive:
-        return None
+def compact_rows(gb: dt.GBuffer, target: Target, chunk: int = CHUNK):
+    """``(rows, chunk_object)`` of `blocked_rows` for the samples of a 1-sample-per-pixel
+    G-buffer that hit an object and carry weight; `rows` index the G-buffer's samples."""
     ids = np.asarray(gb.object_id)
     w = np.asarray(target.weight).reshape(-1, 3)
     keep = np.flatnonzero((ids < gb.n_objects) & (w.sum(-1) > 0))
     local, chunk_object = blocked_rows(ids[keep], gb.n_objects, chunk)
-    rows = np.where(local >= 0, keep[np.maximum(local, 0)], -1)
+    return np.where(local >= 0, keep[np.maximum(local, 0)], -1), chunk_object
+
+
+def compact(gb: dt.GBuffer, target: Target, chunk: int = CHUNK) -> Compact | None:
+    """The compacted problem for a 1-sample-per-pixel G-buffer (None otherwise)."""
+    if gb.samples != 1 or gb.adaptive:
+        return None
+    rows, chunk_object = compact_rows(gb, target, chunk)
     cgb = dt.GBuffer(
         jnp.asarray(np.repeat(chunk_object, chunk)),
         take_rows(gb.position, rows),
@@ -141,7 +151,7 @@ def shade_compact(c: Compact, ci, cs, es, intensity, ambient):
         c.blocked(gb.ndotl),
         c.blocked(gb.rdote) if fx.specular else None,
     )
-    return values.reshape(values.shape[:-2] + (-1,))
+    return c.unblocked(values)
 
 
 class Problem(eqx.Module):

@@ -73,7 +73,7 @@ class Features(eqx.Module):
             raise ValueError("variable projection needs a 1-sample-per-pixel G-buffer")
         self.compact = compact
         # Everything in units of `scale` (the target's rms): (ci, cs) are unchanged by it.
-        self.intensity = jnp.stack([light.intensity for light in scene.lights], axis=-1) / scale
+        self.intensity = lighting_tables(scene)[0] / scale
         self.diffuse = dt.diffuse_light(scene.ambient / scale, self.intensity, compact.gbuffer.ndotl)
         self.t = compact.image / scale
         self.w = jnp.where(compact.clipped, 0, compact.weight)
@@ -84,7 +84,7 @@ class Features(eqx.Module):
         spec = dt.specular_light(
             self.intensity, c.blocked(gb.ndotl), c.blocked(gb.rdote), c.per_chunk(es_per_object)
         )
-        return spec.reshape(spec.shape[:-2] + (-1,))
+        return c.unblocked(spec)
 
     def model(self, x, spec):
         """The brightness ``(3, m)`` for per-object ``x (o, 4)`` = (ci, cs) and `spec`."""
@@ -92,7 +92,7 @@ class Features(eqx.Module):
         ci = c.per_chunk(x[:, :3].T)
         cs = c.per_chunk(x[:, 3])
         out = ci * c.blocked(self.diffuse) + cs[None] * c.blocked(spec)
-        return out.reshape(out.shape[:-2] + (-1,))
+        return c.unblocked(out)
 
     def normal_equations(self, spec):
         """Per object: the 4 x 4 Gram matrix and right-hand side of (ci_r, ci_g, ci_b, cs),
