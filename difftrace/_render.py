@@ -4,13 +4,14 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._effects import Effects, effects as decide_effects
+from ._effects import Effects
 from ._filter import box_filter
 from ._gbuffer import GBuffer, trace
 from ._ops import select
+from ._prepare import prepare
 from ._scene import Scene
 from ._shading import brightness
-from ._validate import check_scene, is_concrete
+from ._validate import is_concrete
 
 __all__ = ["render", "shade", "shade_samples"]
 
@@ -90,9 +91,8 @@ def render(
     bad value raises `difftrace.SceneError` naming the field.
     """
     if is_concrete(scene):
-        host = jax.device_get(scene)  # one transfer for the checks and the effects
-        check_scene(host)
+        decided = prepare(scene)  # checks (once per distinct scene) and the effects
         if effects is None:
-            effects = decide_effects(host)
+            effects = decided
     gb = trace(scene, samples=samples, adaptive=adaptive, effects=effects, capacity=capacity)
     return shade(gb, scene)

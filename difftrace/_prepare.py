@@ -1,0 +1,65 @@
+"""What `render` does with a concrete scene before tracing: check it and decide its effects.
+
+Both read the scene's numbers on the host. Fetched leaf by leaf (`jax.device_get` of the
+pytree), three spheres and two lights took 0.7 ms, and the checks and the decision
+another 1.5 ms: more than shading the image. Here the leaves come over in one transfer
+(one compiled concatenation), and the outcome is remembered for the last few distinct
+scenes, keyed by the scene's structure and the exact bytes of its numbers: rendering an
+unchanged scene again (a sweep over sample counts, a benchmark, an animation of the
+camera's image size) repeats neither. A changed number is a new key, checked afresh.
+"""
+
+import collections
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._effects import Effects, effects as decide_effects
+from ._scene import Scene
+from ._validate import check_scene
+
+__all__ = ["prepare"]
+
+_REMEMBERED = 32
+_seen: collections.OrderedDict = collections.OrderedDict()
+
+
+@jax.jit
+def _ravel(leaves):
+    dtype = jnp.result_type(*leaves)
+    return jnp.concatenate([jnp.ravel(x).astype(dtype) for x in leaves])
+
+
+def _host_scene(scene: Scene) -> tuple[tuple, Scene]:
+    """(a key naming the scene's structure and values, the scene with numpy leaves)."""
+    leaves, treedef = jax.tree.flatten(scene)
+    if not leaves:
+        return (treedef,), scene
+    flat = np.asarray(_ravel(leaves))
+    shapes = tuple(np.shape(x) for x in leaves)
+    dtypes = tuple(np.dtype(x.dtype) if hasattr(x, "dtype") else np.result_type(x) for x in leaves)
+    key = (treedef, shapes, dtypes, flat.tobytes())
+    parts, start = [], 0
+    for shape, dtype in zip(shapes, dtypes):
+        size = math.prod(shape)
+        parts.append(flat[start : start + size].reshape(shape).astype(dtype, copy=False))
+        start += size
+    return key, jax.tree.unflatten(treedef, parts)
+
+
+def prepare(scene: Scene) -> Effects:
+    """Check a concrete `scene` (raise `SceneError` naming a bad field) and return
+    `difftrace.effects(scene)`; both remembered for the last few distinct scenes."""
+    key, host = _host_scene(scene)
+    fx = _seen.get(key)
+    if fx is None:
+        check_scene(host)
+        fx = decide_effects(host)
+        _seen[key] = fx
+        if len(_seen) > _REMEMBERED:
+            _seen.popitem(last=False)
+    else:
+        _seen.move_to_end(key)
+    return fx
