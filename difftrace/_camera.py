@@ -9,8 +9,10 @@ an n x n grid of equal cells and averages them with equal weights.
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from . import _vec
 from ._safe import safe_normalise
 from ._scene import Camera
+from ._vec import Vec3
 
 
 def subpixel_offsets(n: int, dtype) -> tuple[Float[Array, " m"], Float[Array, " m"]]:
@@ -39,10 +41,9 @@ def corner_grid(height: int, width: int, dtype) -> tuple[Float[Array, " m"], Flo
     return u.reshape(-1), v.reshape(-1)
 
 
-def primary_rays(
-    camera: Camera, u: Float[Array, " m"], v: Float[Array, " m"]
-) -> tuple[Float[Array, "3 m"], Float[Array, "3 m"]]:
-    """Origins and unit directions of the rays through image coordinates ``(u, v)``."""
+def primary_rays(camera: Camera, u: Float[Array, " m"], v: Float[Array, " m"]) -> tuple[Vec3, Vec3]:
+    """Origins and unit directions of the rays through image coordinates ``(u, v)``, as
+    3-vector fields (tuples of ``(m,)`` component arrays, see `_vec`)."""
     forward, _ = safe_normalise(camera.look_at - camera.eye)
     right, _ = safe_normalise(jnp.cross(forward, camera.up))
     up = jnp.cross(right, forward)
@@ -50,7 +51,7 @@ def primary_rays(
     aspect = camera.width / camera.height
     x = (2 * u / camera.width - 1) * tan_half * aspect
     y = (1 - 2 * v / camera.height) * tan_half
-    d = forward[:, None] + x[None, :] * right[:, None] + y[None, :] * up[:, None]
-    d, _ = safe_normalise(d)
-    o = jnp.broadcast_to(camera.eye[:, None], d.shape)
+    d = tuple(forward[i] + x * right[i] + y * up[i] for i in range(3))
+    d, _ = _vec.normalise(d)
+    o = tuple(jnp.broadcast_to(camera.eye[i], x.shape) for i in range(3))
     return o, d

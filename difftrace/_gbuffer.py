@@ -12,12 +12,13 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from . import _intersect
+from . import _intersect, _vec
 from ._camera import corner_grid, pixel_grid, primary_rays
 from ._effects import Effects, effects as decide_effects
-from ._ops import SELECT_CHAIN_MAX, dot3, fold_any_below, fold_nearest, select
+from ._ops import SELECT_CHAIN_MAX, fold_any_below, fold_nearest, select_row, select_rows
 from ._safe import safe_normalise
 from ._scene import PointLight, Scene, Sphere
 
@@ -98,23 +99,35 @@ def _pack(scene: Scene) -> _Packed:
     return _Packed(s_c, s_r, p_p, p_n, center, inv_r, flat, tuple(sph + pln), (True,) * ns + (False,) * npl)
 
 
-def _distances(packed: _Packed, o, d) -> Float[Array, "o ..."]:
-    """Distance to every object along every ray, in stacked order."""
+def _distances(packed: _Packed, o: _vec.Vec3, d: _vec.Vec3) -> list | Float[Array, "o ..."]:
+    """Distance to every object along every ray, in stacked order: a list of per-object
+    arrays for up to `SELECT_CHAIN_MAX` objects (unrolled: each fuses into its fold),
+    one ``(objects, ...)`` array, vectorised over each kind, beyond."""
+    n_s, n_p = packed.sphere_radius.shape[0], packed.plane_point.shape[1]
+    if n_s + n_p <= SELECT_CHAIN_MAX:
+        ts = [
+            _intersect.ray_sphere(o, d, packed.sphere_center[:, i], packed.sphere_radius[i])
+            for i in range(n_s)
+        ]
+        return ts + [
+            _intersect.ray_plane(o, d, packed.plane_point[:, i], packed.plane_normal[:, i])
+            for i in range(n_p)
+        ]
     ts = []
-    if packed.sphere_radius.shape[0]:
+    if n_s:
         ts.append(_intersect.spheres(o, d, packed.sphere_center, packed.sphere_radius))
-    if packed.plane_point.shape[1]:
+    if n_p:
         ts.append(_intersect.planes(o, d, packed.plane_point, packed.plane_normal))
     return jnp.concatenate(ts, axis=0)
 
 
-def _towards(light, position) -> tuple[Float[Array, "3 n"], Float[Array, " n"]]:
+def _towards(light, position: _vec.Vec3) -> tuple[_vec.Vec3, Float[Array, " n"]]:
     """Unit vectors from each sample towards `light`, and the distance (inf: directional)."""
     if isinstance(light, PointLight):
-        return safe_normalise(light.position[:, None] - position)
+        return _vec.normalise(_vec.sub(_vec.split(light.position), position))
     unit, _ = safe_normalise(-light.direction)
-    n = position.shape[1]
-    return jnp.broadcast_to(unit[:, None], (3, n)), jnp.full((n,), jnp.inf, position.dtype)
+    n = position[0].shape
+    return tuple(jnp.broadcast_to(unit[i], n) for i in range(3)), jnp.full(n, jnp.inf, position[0].dtype)
 
 
 def _coords(scene: Scene, where: str, samples: int, edge_pixels):
@@ -133,85 +146,63 @@ def _coords(scene: Scene, where: str, samples: int, edge_pixels):
 
 
 def _nearest(scene: Scene, where: str, samples: int, edge_pixels):
-    """Primary rays (see `_coords`): distance to the nearest hit (inf: none) and its
-    stacked object index."""
+    """Primary rays (see `_coords`): distance to the nearest hit (inf: none), its
+    stacked object index, and the rays' unit directions (a 3-vector field)."""
     u, v = _coords(scene, where, samples, edge_pixels)
+    extra = -u.shape[0] % _ALIGN
+    if extra:  # see `_ALIGN`; the padding repeats the last sample and is cut off at the end
+        u, v = jnp.pad(u, (0, extra), mode="edge"), jnp.pad(v, (0, extra), mode="edge")
     o, d = primary_rays(scene.camera, u, v)
-    return fold_nearest(_distances(_pack(scene), o, d))
+    t, which = fold_nearest(_distances(_pack(scene), o, d))
+    return t, which, d
 
 
-def _surface(scene: Scene, where: str, samples: int, edge_pixels, t, which):
-    """Object hit, hit point, normal and eye direction of the primary rays."""
-    dtype = scene.dtype
+def _surface(scene: Scene, t, which, direction):
+    """Object hit, hit point and unit normal (turned towards the eye) of the primary
+    rays with nearest hits `t`, `which` and directions `direction`."""
     n_obj = len(scene.objects)
-    u, v = _coords(scene, where, samples, edge_pixels)
-    o, d = primary_rays(scene.camera, u, v)
-    eye = -d
+    d = _vec.split(direction)
+    eye = _vec.neg(d)
     packed = _pack(scene)
     hit = jnp.isfinite(t)
-    ids = jnp.asarray(packed.object_id, jnp.int32)[None]
-    object_id = jnp.where(hit, select(which, ids)[0], n_obj)
-    position = o + jnp.where(hit, t, 0)[None] * d
-    sphere_n = (position - select(which, packed.center)) * select(which, packed.inv_radius[None])
-    is_sphere = select(which, jnp.asarray(packed.is_sphere)[None])
-    normal = jnp.where(is_sphere, sphere_n, select(which, packed.flat_normal))
-    normal = jnp.where(dot3(normal, eye) < 0, -normal, normal)
-    return object_id, position, normal.astype(dtype), eye
+    ids = jnp.asarray(packed.object_id, jnp.int32)
+    object_id = jnp.where(hit, select_row(which, ids), n_obj)
+    position = _vec.add(_vec.split(scene.camera.eye), _vec.scale(d, jnp.where(hit, t, 0)))
+    sphere_n = _vec.scale(
+        _vec.sub(position, select_rows(which, packed.center)), select_row(which, packed.inv_radius)
+    )
+    is_sphere = select_row(which, jnp.asarray(packed.is_sphere))
+    normal = _vec.where(is_sphere, sphere_n, select_rows(which, packed.flat_normal))
+    normal = _vec.where(_vec.dot(normal, eye) < 0, _vec.neg(normal), normal)
+    return object_id, position, normal
 
 
-@functools.partial(jax.jit, static_argnames=("where", "samples"))
-def _hits_fused(scene: Scene, where: str, samples: int, edge_pixels):
-    if not scene.objects:
-        u, v = _coords(scene, where, samples, edge_pixels)
-        o, d = primary_rays(scene.camera, u, v)
-        return jnp.zeros(u.shape, jnp.int32), jnp.zeros_like(o), jnp.zeros_like(o), -d
-    t, which = _nearest(scene, where, samples, edge_pixels)
-    return _surface(scene, where, samples, edge_pixels, t, which)
-
-
-_nearest_jit = jax.jit(_nearest, static_argnames=("where", "samples"))
-_surface_jit = jax.jit(_surface, static_argnames=("where", "samples"))
-
-
-def _hits(scene: Scene, where: str, samples: int, edge_pixels):
-    """Primary rays (see `_coords`): object hit, hit point, normal, eye direction.
-
-    One program for up to `SELECT_CHAIN_MAX` objects; beyond, the nearest hit is its own
-    program: in one, XLA's CPU fusion recomputed the fold over every object inside each
-    consumer of the hit (64 spheres, 128 x 128: 50 ms against 4.9 ms split; 4 spheres:
-    1.07 ms in one program against 1.28 split).
-    """
-    if len(scene.objects) <= SELECT_CHAIN_MAX:
-        return _hits_fused(scene, where, samples, edge_pixels)
-    t, which = _nearest_jit(scene, where, samples, edge_pixels)
-    return _surface_jit(scene, where, samples, edge_pixels, t, which)
-
-
-@functools.partial(jax.jit, static_argnames=("fx",))
-def _lighting(scene: Scene, fx: Effects, object_id, position, normal, eye):
+def _lighting(scene: Scene, fx: Effects, object_id, position: _vec.Vec3, normal: _vec.Vec3, eye: _vec.Vec3):
     """Per light: N.L (0 where shadowed or missed), R.E, and visibility."""
-    m = object_id.shape[0]
+    m = object_id.shape
     k = len(scene.lights)
     if k == 0 or not scene.objects:
-        zk = jnp.zeros((k, m), position.dtype)
-        return zk, zk, jnp.ones((k, m), bool)
+        zk = jnp.zeros((k,) + m, position[0].dtype)
+        return zk, zk, jnp.ones((k,) + m, bool)
     hit = object_id < len(scene.objects)
     packed = _pack(scene)
     # Lights are unrolled (a handful, each a few fused element-wise loops): XLA on the
     # CPU ran the (3, k, n) layout of all lights at once about twice as slowly.
-    ndote = dot3(normal, eye)
+    ndote = _vec.dot(normal, eye)
     if any(fx.shadows):
-        pos_ng = jax.lax.stop_gradient(position)
+        pos_ng = tuple(jax.lax.stop_gradient(x) for x in position)
         scale = 1 + jnp.maximum(jnp.maximum(jnp.abs(pos_ng[0]), jnp.abs(pos_ng[1])), jnp.abs(pos_ng[2]))
-        origin = pos_ng + (1e-4 * scale)[None] * jax.lax.stop_gradient(normal)
+        nrm_ng = tuple(jax.lax.stop_gradient(x) for x in normal)
+        origin = _vec.add(pos_ng, _vec.scale(nrm_ng, 1e-4 * scale))
     ndotls, rdotes, visibles = [], [], []
     for light, shadowed in zip(scene.lights, fx.shadows):
         to_light, dist = _towards(light, position)
-        ndotl = dot3(normal, to_light)
-        rdote = 2 * ndotl * ndote - dot3(to_light, eye)  # R.E with R = 2N(N.L) - L
-        visible = jnp.ones((m,), bool)
+        ndotl = _vec.dot(normal, to_light)
+        rdote = 2 * ndotl * ndote - _vec.dot(to_light, eye)  # R.E with R = 2N(N.L) - L
+        visible = jnp.ones(m, bool)
         if shadowed:
-            ts = _distances(packed, origin, jax.lax.stop_gradient(to_light))
+            towards_ng = tuple(jax.lax.stop_gradient(x) for x in to_light)
+            ts = _distances(packed, origin, towards_ng)
             blocked = fold_any_below(ts, jax.lax.stop_gradient(dist))
             # Only a light in front of the surface can be shadowed (behind, N.L <= 0).
             visible = ~(blocked & (ndotl > 0))
@@ -221,20 +212,59 @@ def _lighting(scene: Scene, fx: Effects, object_id, position, normal, eye):
     return jnp.stack(ndotls), jnp.stack(rdotes), jnp.stack(visibles)
 
 
+#: The geometry programs run on a multiple of this many samples (the last one repeated):
+#: XLA's CPU loops over an odd count ran 5 to 7 times slower (the 257 x 257 pixel corners
+#: of adaptive sampling, three spheres: 5.3 ms for the nearest hit, 0.75 ms for one more).
+_ALIGN = 64
+
+_nearest_jit = jax.jit(_nearest, static_argnames=("where", "samples"))
+_surface_jit = jax.jit(_surface)
+
+
+@functools.partial(jax.jit, static_argnames=("fx", "n"))
+def _lighting_jit(scene: Scene, fx: Effects, n: int, object_id, position, normal, direction):
+    """`_lighting`, and every G-buffer field cut to the first `n` samples."""
+    ndotl, rdote, visible = _lighting(scene, fx, object_id, position, normal, _vec.neg(direction))
+    return (
+        object_id[:n],
+        _vec.stack(position)[:, :n],
+        _vec.stack(normal)[:, :n],
+        ndotl[:, :n],
+        rdote[:, :n],
+        visible[:, :n],
+    )
+
+
+@functools.partial(jax.jit, static_argnames=("where", "samples"))
+def _no_objects(scene: Scene, where: str, samples: int, edge_pixels):
+    u, _ = _coords(scene, where, samples, edge_pixels)
+    k = len(scene.lights)
+    zero3, zk = jnp.zeros((3,) + u.shape, u.dtype), jnp.zeros((k,) + u.shape, u.dtype)
+    return jnp.zeros(u.shape, jnp.int32), zero3, zero3, zk, zk, jnp.ones((k,) + u.shape, bool)
+
+
 def _trace_samples(scene: Scene, fx: Effects, where: str, samples: int = 1, edge_pixels=None):
     """The geometry pass for the samples named by `where` (see `_coords`).
 
-    Two compiled programs, on purpose: in one, XLA's CPU fusion recomputes the whole
-    nearest-hit chain inside every consumer (each light's N.L, R.E and shadow ray) and
-    the pass ran about 3x slower; optimisation barriers do not survive its pipeline.
-    Under an outer `jit` the two are inlined (correct, slower): keep the G-buffer.
+    Three compiled programs, on purpose: the nearest hit (and the ray directions), the
+    surface there (object, point, normal), and the lighting (N.L, R.E, shadow rays). In fewer,
+    XLA's CPU fusion recomputes the producers' chains inside every consumer (three
+    spheres on a plane, two lights, 256 x 256: 4.2 ms in three programs, 16 ms with the
+    first two as one, 88 ms with the last two; 64 spheres, 128 x 128: the nearest hit in
+    the surface's program took 50 ms against 4.9 ms). Optimisation barriers do not
+    survive its pipeline. Under an outer `jit` they are inlined (correct, slower): keep
+    the G-buffer.
     """
-    object_id, position, normal, eye = _hits(scene, where, samples, edge_pixels)
-    ndotl, rdote, visible = _lighting(scene, fx, object_id, position, normal, eye)
-    return object_id, position, normal, ndotl, rdote, visible
+    if not scene.objects:
+        return _no_objects(scene, where, samples, edge_pixels)
+    h, w = scene.camera.height, scene.camera.width
+    n = {"grid": h * w * samples**2, "corners": (h + 1) * (w + 1)}.get(where)
+    n = edge_pixels.shape[0] * samples**2 if n is None else n
+    t, which, direction = _nearest_jit(scene, where, samples, edge_pixels)
+    object_id, position, normal = _surface_jit(scene, t, which, direction)
+    return _lighting_jit(scene, fx, n, object_id, position, normal, direction)
 
 
-@jax.jit
 def _keys(object_id, visible):
     """One integer per sample naming its object and which lights it sees."""
     key = object_id
@@ -244,17 +274,37 @@ def _keys(object_id, visible):
 
 
 @functools.partial(jax.jit, static_argnames=("height", "width"))
-def _edges(height: int, width: int, centre_keys, corner_keys):
+def _edges(height: int, width: int, centres, corners):
     """Pixels whose corners disagree with their centre on object or shadow state.
 
     A straight edge that crosses a pixel separates at least one of its corners from
     another, so comparing corners (shared by neighbours) and centre finds every such
     pixel; features smaller than a pixel can still slip between the corners.
     """
-    ck = corner_keys.reshape(height + 1, width + 1)
-    mid = centre_keys.reshape(height, width)
+    ck = _keys(corners[0], corners[5]).reshape(height + 1, width + 1)
+    mid = _keys(centres[0], centres[5]).reshape(height, width)
     edge = (ck[:-1, :-1] != mid) | (ck[:-1, 1:] != mid) | (ck[1:, :-1] != mid) | (ck[1:, 1:] != mid)
-    return edge.reshape(-1), jnp.sum(edge)
+    return edge.reshape(-1)
+
+
+@functools.cache
+def _no_edge_pixels() -> Int[Array, " 0"]:
+    """The empty `edge_pixels` of a plain G-buffer (made once: a new one per trace cost
+    0.18 ms, 4% of tracing three spheres at 256 x 256)."""
+    return jnp.zeros((0,), jnp.int32)
+
+
+@functools.partial(jax.jit, static_argnames=("capacity",))
+def _edge_list(edge, capacity: int):
+    """The flat indices of the edge pixels, padded with ``edge.size`` to `capacity`."""
+    (pixels,) = jnp.nonzero(edge, size=capacity, fill_value=edge.shape[0])
+    return pixels.astype(jnp.int32)
+
+
+@jax.jit
+def _join(centres, refined):
+    """The adaptive G-buffer's fields: the centres' samples, then the refined ones."""
+    return [jnp.concatenate([a, b], axis=-1) for a, b in zip(centres, refined)]
 
 
 def _capacity(count: int, total: int) -> int:
@@ -294,15 +344,18 @@ def trace(
     common = dict(height=h, width=w, samples=samples, n_objects=len(scene.objects), effects=fx)
     if not adaptive:
         fields = _trace_samples(scene, fx, "grid", samples)
-        return GBuffer(*fields, jnp.zeros((0,), jnp.int32), adaptive=False, **common)
+        return GBuffer(*fields, _no_edge_pixels(), adaptive=False, **common)
 
     centres = _trace_samples(scene, fx, "grid", 1)
     corners = _trace_samples(scene, fx, "corners")
-    edge, count = _edges(h, w, _keys(centres[0], centres[5]), _keys(corners[0], corners[5]))
-    if capacity is None:
-        capacity = h * w if isinstance(count, jax.core.Tracer) else _capacity(int(count), h * w)
-    (edge_pixels,) = jnp.nonzero(edge, size=capacity, fill_value=h * w)
-    edge_pixels = edge_pixels.astype(jnp.int32)
+    edge = _edges(h, w, centres, corners)
+    if isinstance(edge, jax.core.Tracer):
+        edge_pixels = _edge_list(edge, h * w if capacity is None else capacity)
+    else:  # on the host: 0.1 ms, where jnp.nonzero's cumulative sum and scatter took 1 ms
+        found = np.flatnonzero(np.asarray(edge)).astype(np.int32)
+        size = _capacity(found.size, h * w) if capacity is None else capacity
+        padded = np.full(size, h * w, np.int32)
+        padded[: min(size, found.size)] = found[:size]
+        edge_pixels = jnp.asarray(padded)
     refined = _trace_samples(scene, fx, "refined", samples, edge_pixels)
-    fields = [jnp.concatenate([a, b], axis=-1) for a, b in zip(centres, refined)]
-    return GBuffer(*fields, edge_pixels, adaptive=True, **common)
+    return GBuffer(*_join(centres, refined), edge_pixels, adaptive=True, **common)

@@ -21,40 +21,57 @@ def dot3(a: Float[Array, "3 ..."], b: Float[Array, "3 ..."]) -> Float[Array, "..
 SELECT_CHAIN_MAX = 8
 
 
-def select(which: Int[Array, "..."], table: Shaped[Array, "c m"]) -> Shaped[Array, "c ..."]:
-    """``table[:, which]`` as a chain of selects (fuses; a gather does not) for up to
-    `SELECT_CHAIN_MAX` columns, as a gather beyond (64 objects, 65536 samples: the
+def select_row(which: Int[Array, "..."], values: Shaped[Array, " m"]) -> Shaped[Array, "..."]:
+    """``values[which]`` as a chain of selects (fuses; a gather does not) for up to
+    `SELECT_CHAIN_MAX` values, as a gather beyond (64 objects, 65536 samples: the
     chain's consumers recomputed its input inside each fusion, 64 ms for the primary
     hits against 1.6 ms with gathers, and 4 s to compile against 0.7 s).
 
-    Entries of `which` outside ``[0, m)`` get column 0.
+    Entries of `which` outside ``[0, m)`` get ``values[0]``.
     """
+    (m,) = values.shape
+    if m > SELECT_CHAIN_MAX:
+        return jnp.take(values, jnp.where((which >= 0) & (which < m), which, 0))
+    out = jnp.broadcast_to(values[0], which.shape)
+    for i in range(1, m):
+        out = jnp.where(which == i, values[i], out)
+    return out
+
+
+def select_rows(which: Int[Array, "..."], table: Shaped[Array, "c m"]) -> tuple[Shaped[Array, "..."], ...]:
+    """`select_row` of each row of `table`: the tuple of ``table[r, which]`` (a 3-vector
+    field for a ``(3, m)`` table; see `_vec` on why not a ``(3, ...)`` array)."""
+    return tuple(select_row(which, row) for row in table)
+
+
+def select(which: Int[Array, "..."], table: Shaped[Array, "c m"]) -> Shaped[Array, "c ..."]:
+    """``table[:, which]`` as one ``(c, ...)`` array (`select_row` on every row at once),
+    for consumers that are element-wise over the rows (shading's colour channels)."""
     c, m = table.shape
     if m > SELECT_CHAIN_MAX:
-        idx = jnp.where((which >= 0) & (which < m), which, 0)
-        return jnp.take(table, idx, axis=1)
+        return jnp.take(table, jnp.where((which >= 0) & (which < m), which, 0), axis=1)
     out = jnp.broadcast_to(table[:, :1].reshape((c,) + (1,) * which.ndim), (c,) + which.shape)
     for i in range(1, m):
         out = jnp.where(which == i, table[:, i].reshape((c,) + (1,) * which.ndim), out)
     return out
 
 
-def fold_nearest(ts: Float[Array, "m ..."]) -> tuple[Float[Array, "..."], Int[Array, "..."]]:
-    """``(min, argmin)`` over the leading axis as a fold (ties keep the first).
+def fold_nearest(ts: Float[Array, "m ..."] | list) -> tuple[Float[Array, "..."], Int[Array, "..."]]:
+    """``(min, argmin)`` over the leading axis (or a list) as a fold (ties keep the first).
 
     65536 rays: 0.46 ms against 1.2 ms for 4 objects, 2.4 against 30 ms for 64.
     """
-    best, which = ts[0], jnp.zeros(ts.shape[1:], jnp.int32)
-    for i in range(1, ts.shape[0]):
+    best, which = ts[0], jnp.zeros(ts[0].shape, jnp.int32)
+    for i in range(1, len(ts)):
         closer = ts[i] < best
         best = jnp.where(closer, ts[i], best)
         which = jnp.where(closer, i, which)
     return best, which
 
 
-def fold_any_below(ts: Float[Array, "m ..."], limit: Float[Array, "..."]) -> Array:
-    """``jnp.any(ts < limit, 0)`` as a fold."""
+def fold_any_below(ts: Float[Array, "m ..."] | list, limit: Float[Array, "..."]) -> Array:
+    """``jnp.any(ts < limit, 0)`` as a fold (over the leading axis or a list)."""
     out = ts[0] < limit
-    for i in range(1, ts.shape[0]):
+    for i in range(1, len(ts)):
         out = out | (ts[i] < limit)
     return out

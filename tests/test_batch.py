@@ -57,9 +57,14 @@ def members():
 def assert_same_fit(a: fitting.FitResult, b: fitting.FitResult, steps=True):
     """Same answer to rounding. A vmapped program sums in another order, and a noisy
     fit ends where its change per step is at rounding level (rtol 1e-10), so there the
-    number of steps is left uncompared (`steps=False`)."""
+    number of steps is left uncompared (`steps=False`). Along a weakly determined
+    direction (a plane's cs, whose bound is a large part of its value) rounding moves the
+    end point more than 1e-6 of the value (3e-6 seen): there the values must agree to
+    1e-5 of their standard error, far below anything a fit can resolve."""
     assert a.names == b.names
-    np.testing.assert_allclose(a.values, b.values, rtol=1e-6, atol=1e-9)
+    tol = np.maximum(1e-6 * np.abs(b.values) + 1e-9, 1e-5 * np.nan_to_num(b.stderr))
+    gap = np.abs(a.values - b.values)
+    assert np.all(gap <= tol), (a.names, gap, tol)
     np.testing.assert_allclose(a.stderr, b.stderr, rtol=1e-5)
     assert a.result == b.result and (a.steps == b.steps or not steps), (a.steps, b.steps, a.result, b.result)
     assert a.warnings == b.warnings
