@@ -18,7 +18,8 @@ from jaxtyping import Array, Bool, Float, Int
 from . import _intersect, _vec
 from ._camera import corner_grid, pixel_grid, primary_rays
 from ._effects import Effects, effects as decide_effects
-from ._ops import SELECT_CHAIN_MAX, fold_any_below, fold_nearest, select_row, select_rows
+from ._ops import SELECT_CHAIN_MAX, fold_any_below, fold_nearest, padding, select_row, select_rows
+from ._program import flatten, scene_program
 from ._safe import safe_normalise
 from ._scene import PointLight, Scene, Sphere
 
@@ -145,12 +146,12 @@ def _coords(scene: Scene, where: str, samples: int, edge_pixels):
     return u, v
 
 
-def _nearest(scene: Scene, where: str, samples: int, edge_pixels):
+def _nearest(scene: Scene, edge_pixels, *, where: str, samples: int):
     """Primary rays (see `_coords`): distance to the nearest hit (inf: none), its
     stacked object index, and the rays' unit directions (a 3-vector field)."""
     u, v = _coords(scene, where, samples, edge_pixels)
-    extra = -u.shape[0] % _ALIGN
-    if extra:  # see `_ALIGN`; the padding repeats the last sample and is cut off at the end
+    extra = padding(u.shape[0])
+    if extra:  # see `ALIGN`; the padding repeats the last sample and is cut off at the end
         u, v = jnp.pad(u, (0, extra), mode="edge"), jnp.pad(v, (0, extra), mode="edge")
     o, d = primary_rays(scene.camera, u, v)
     t, which = fold_nearest(_distances(_pack(scene), o, d))
@@ -212,17 +213,12 @@ def _lighting(scene: Scene, fx: Effects, object_id, position: _vec.Vec3, normal:
     return jnp.stack(ndotls), jnp.stack(rdotes), jnp.stack(visibles)
 
 
-#: The geometry programs run on a multiple of this many samples (the last one repeated):
-#: XLA's CPU loops over an odd count ran 5 to 7 times slower (the 257 x 257 pixel corners
-#: of adaptive sampling, three spheres: 5.3 ms for the nearest hit, 0.75 ms for one more).
-_ALIGN = 64
-
-_nearest_jit = jax.jit(_nearest, static_argnames=("where", "samples"))
-_surface_jit = jax.jit(_surface)
+_nearest_program = scene_program(_nearest, static_argnames=("where", "samples"))
+_surface_program = scene_program(_surface)
 
 
-@functools.partial(jax.jit, static_argnames=("fx", "n"))
-def _lighting_jit(scene: Scene, fx: Effects, n: int, object_id, position, normal, direction):
+@functools.partial(scene_program, static_argnames=("fx", "n"))
+def _lighting_program(scene: Scene, object_id, position, normal, direction, *, fx: Effects, n: int):
     """`_lighting`, and every G-buffer field cut to the first `n` samples."""
     ndotl, rdote, visible = _lighting(scene, fx, object_id, position, normal, _vec.neg(direction))
     return (
@@ -235,15 +231,15 @@ def _lighting_jit(scene: Scene, fx: Effects, n: int, object_id, position, normal
     )
 
 
-@functools.partial(jax.jit, static_argnames=("where", "samples"))
-def _no_objects(scene: Scene, where: str, samples: int, edge_pixels):
+@functools.partial(scene_program, static_argnames=("where", "samples"))
+def _no_objects(scene: Scene, edge_pixels, *, where: str, samples: int):
     u, _ = _coords(scene, where, samples, edge_pixels)
     k = len(scene.lights)
     zero3, zk = jnp.zeros((3,) + u.shape, u.dtype), jnp.zeros((k,) + u.shape, u.dtype)
     return jnp.zeros(u.shape, jnp.int32), zero3, zero3, zk, zk, jnp.ones((k,) + u.shape, bool)
 
 
-def _trace_samples(scene: Scene, fx: Effects, where: str, samples: int = 1, edge_pixels=None):
+def _trace_samples(scene: Scene, fx: Effects, where: str, samples: int = 1, edge_pixels=None, flat=None):
     """The geometry pass for the samples named by `where` (see `_coords`).
 
     Three compiled programs, on purpose: the nearest hit (and the ray directions), the
@@ -255,14 +251,15 @@ def _trace_samples(scene: Scene, fx: Effects, where: str, samples: int = 1, edge
     survive its pipeline. Under an outer `jit` they are inlined (correct, slower): keep
     the G-buffer.
     """
+    flat = flatten(scene) if flat is None else flat
     if not scene.objects:
-        return _no_objects(scene, where, samples, edge_pixels)
+        return _no_objects(flat, edge_pixels, where=where, samples=samples)
     h, w = scene.camera.height, scene.camera.width
     n = {"grid": h * w * samples**2, "corners": (h + 1) * (w + 1)}.get(where)
     n = edge_pixels.shape[0] * samples**2 if n is None else n
-    t, which, direction = _nearest_jit(scene, where, samples, edge_pixels)
-    object_id, position, normal = _surface_jit(scene, t, which, direction)
-    return _lighting_jit(scene, fx, n, object_id, position, normal, direction)
+    t, which, direction = _nearest_program(flat, edge_pixels, where=where, samples=samples)
+    object_id, position, normal = _surface_program(flat, t, which, direction)
+    return _lighting_program(flat, object_id, position, normal, direction, fx=fx, n=n)
 
 
 def _keys(object_id, visible):
@@ -332,6 +329,13 @@ def trace(
     - `capacity`: for adaptive sampling under `jit`, where the number of edge pixels is
       not known while tracing: the most edge pixels refined (default: every pixel).
     """
+    return trace_flat(
+        scene, flatten(scene), samples=samples, adaptive=adaptive, effects=effects, capacity=capacity
+    )
+
+
+def trace_flat(scene: Scene, flat, *, samples=1, adaptive=False, effects=None, capacity=None) -> GBuffer:
+    """`trace`, given also the scene flattened (`_program.flatten`), as `render` has it."""
     samples = int(samples)
     if samples < 1:
         raise ValueError(f"samples must be >= 1, got {samples}")
@@ -343,11 +347,11 @@ def trace(
     h, w = scene.camera.height, scene.camera.width
     common = dict(height=h, width=w, samples=samples, n_objects=len(scene.objects), effects=fx)
     if not adaptive:
-        fields = _trace_samples(scene, fx, "grid", samples)
+        fields = _trace_samples(scene, fx, "grid", samples, flat=flat)
         return GBuffer(*fields, _no_edge_pixels(), adaptive=False, **common)
 
-    centres = _trace_samples(scene, fx, "grid", 1)
-    corners = _trace_samples(scene, fx, "corners")
+    centres = _trace_samples(scene, fx, "grid", 1, flat=flat)
+    corners = _trace_samples(scene, fx, "corners", flat=flat)
     edge = _edges(h, w, centres, corners)
     if isinstance(edge, jax.core.Tracer):
         edge_pixels = _edge_list(edge, h * w if capacity is None else capacity)
@@ -357,5 +361,5 @@ def trace(
         padded = np.full(size, h * w, np.int32)
         padded[: min(size, found.size)] = found[:size]
         edge_pixels = jnp.asarray(padded)
-    refined = _trace_samples(scene, fx, "refined", samples, edge_pixels)
+    refined = _trace_samples(scene, fx, "refined", samples, edge_pixels, flat)
     return GBuffer(*_join(centres, refined), edge_pixels, adaptive=True, **common)

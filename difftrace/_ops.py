@@ -17,6 +17,18 @@ def dot3(a: Float[Array, "3 ..."], b: Float[Array, "3 ..."]) -> Float[Array, "..
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
+#: Per-sample programs run on a multiple of this many samples (padded, then cut): XLA's
+#: CPU loops over an odd count ran 3 to 7 times slower (the 257 x 257 pixel corners of
+#: adaptive sampling, three spheres: the nearest hit 5.3 ms, 0.75 ms for one sample more;
+#: shading 255 x 255 pixels 2.0 ms, padded 0.87 ms).
+ALIGN = 64
+
+
+def padding(n: int) -> int:
+    """How many samples to add to `n` for a multiple of `ALIGN`."""
+    return -n % ALIGN
+
+
 #: Up to this many columns `select` is a chain of selects; beyond, a gather.
 SELECT_CHAIN_MAX = 8
 

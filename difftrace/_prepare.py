@@ -32,9 +32,9 @@ def _ravel(leaves):
     return jnp.concatenate([jnp.ravel(x).astype(dtype) for x in leaves])
 
 
-def _host_scene(scene: Scene) -> tuple[tuple, Scene]:
+def _host_scene(scene: Scene, flat=None) -> tuple[tuple, Scene]:
     """(a key naming the scene's structure and values, the scene with numpy leaves)."""
-    leaves, treedef = jax.tree.flatten(scene)
+    leaves, treedef = jax.tree.flatten(scene) if flat is None else flat
     if not leaves:
         return (treedef,), scene
     flat = np.asarray(_ravel(leaves))
@@ -49,10 +49,11 @@ def _host_scene(scene: Scene) -> tuple[tuple, Scene]:
     return key, jax.tree.unflatten(treedef, parts)
 
 
-def prepare(scene: Scene) -> Effects:
+def prepare(scene: Scene, flat=None) -> Effects:
     """Check a concrete `scene` (raise `SceneError` naming a bad field) and return
-    `difftrace.effects(scene)`; both remembered for the last few distinct scenes."""
-    key, host = _host_scene(scene)
+    `difftrace.effects(scene)`; both remembered for the last few distinct scenes.
+    `flat`: the scene already flattened (`jax.tree.flatten`), if at hand."""
+    key, host = _host_scene(scene, flat)
     fx = _seen.get(key)
     if fx is None:
         check_scene(host)

@@ -1,14 +1,14 @@
 """`render(scene) = box_filter(shade(trace(scene)))`: the geometry pass, then shading."""
 
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._effects import Effects
 from ._filter import box_filter
-from ._gbuffer import GBuffer, trace
-from ._ops import select
+from ._gbuffer import GBuffer, trace_flat
+from ._ops import padding, select
 from ._prepare import prepare
+from ._program import flatten, scene_program
 from ._scene import Scene
 from ._shading import brightness
 from ._validate import is_concrete
@@ -31,30 +31,39 @@ def shade_samples(gbuffer: GBuffer, scene: Scene) -> Float[Array, "c n"]:
     ci_tab = jnp.stack([m.ci[:c] for m in mats], axis=-1)
     cs_tab = jnp.stack([m.cs for m in mats])[None]
     es_tab = jnp.stack([m.es for m in mats])[None]
-    ids = gbuffer.object_id  # misses select object 0's material; masked below
+    ids, ndotl, rdote = gbuffer.object_id, gbuffer.ndotl, gbuffer.rdote
+    n, extra = ids.shape[0], padding(ids.shape[0])
+    if extra:  # see `ALIGN`: padded with misses, cut off below
+        ids = jnp.pad(ids, (0, extra), constant_values=len(mats))
+        ndotl, rdote = (jnp.pad(x, ((0, 0), (0, extra))) for x in (ndotl, rdote))
     k = len(scene.lights)
     intensity = (
         jnp.stack([light.intensity[:c] for light in scene.lights], axis=-1) if k else jnp.zeros((c, 0), dtype)
     )
     values = brightness(
-        select(ids, ci_tab),
+        select(ids, ci_tab),  # misses select object 0's material; masked below
         select(ids, cs_tab)[0],
         select(ids, es_tab)[0],
         scene.ambient[:c] if fx.ambient else None,
         intensity,
-        gbuffer.ndotl,
-        gbuffer.rdote if fx.specular else None,
+        ndotl,
+        rdote if fx.specular else None,
     )
-    return jnp.where(gbuffer.hit[None], values, scene.background[:c, None])
+    return jnp.where((ids < len(mats))[None], values, scene.background[:c, None])[:, :n]
 
 
-@jax.jit
 def shade(gbuffer: GBuffer, scene: Scene) -> Float[Array, "height width 3"]:
     """The shading pass: the brightness equation on a kept G-buffer, box-filtered.
 
     Differentiable w.r.t. every material, light intensity, the ambient light and the
-    background. Returns linear brightness, shape ``(height, width, 3)``.
+    background. Returns linear brightness, shape ``(height, width, 3)``. Compiled (one
+    program per G-buffer layout and scene structure).
     """
+    return _shade_program(flatten(scene), gbuffer)
+
+
+@scene_program
+def _shade_program(scene: Scene, gbuffer: GBuffer) -> Float[Array, "height width 3"]:
     values = shade_samples(gbuffer, scene)
     img = box_filter(
         values,
@@ -90,9 +99,10 @@ def render(
     visibility edges are not differentiated). Concrete scenes are checked first and a
     bad value raises `difftrace.SceneError` naming the field.
     """
-    if is_concrete(scene):
-        decided = prepare(scene)  # checks (once per distinct scene) and the effects
+    flat = flatten(scene)  # once, for the checks and every program (see `_program`)
+    if is_concrete(flat[0]):
+        decided = prepare(scene, flat)  # checks (once per distinct scene) and the effects
         if effects is None:
             effects = decided
-    gb = trace(scene, samples=samples, adaptive=adaptive, effects=effects, capacity=capacity)
-    return shade(gb, scene)
+    gb = trace_flat(scene, flat, samples=samples, adaptive=adaptive, effects=effects, capacity=capacity)
+    return _shade_program(flat, gb)
