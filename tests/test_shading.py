@@ -72,14 +72,17 @@ def test_specular_uses_r_dot_e_not_r_dot_l():
     assert r == 15 and c > 18
 
 
-def test_matches_numpy_reference_pixel_by_pixel():
-    scene = sphere_on_plane(size=24)
+@pytest.mark.parametrize("size", [24, 23])
+def test_matches_numpy_reference_pixel_by_pixel(size):
+    # 23 x 23 = 529 samples: the passes pad to a multiple of 64 and cut the padding off.
+    scene = sphere_on_plane(size=size)
     gb = dt.trace(scene)
+    assert gb.object_id.shape == (size * size,)
     got = np.asarray(dt.shade_samples(gb, scene))
     ref = numpy_shading(scene, gb)
     np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-14)
     img = np.asarray(dt.render(scene))
-    np.testing.assert_allclose(img, ref.T.reshape(24, 24, 3), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(img, ref.T.reshape(size, size, 3), rtol=1e-12, atol=1e-14)
 
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
