@@ -175,38 +175,47 @@ def _surface(scene: Scene, t, which, direction):
     is_sphere = select_row(which, jnp.asarray(packed.is_sphere))
     normal = _vec.where(is_sphere, sphere_n, select_rows(which, packed.flat_normal))
     normal = _vec.where(_vec.dot(normal, eye) < 0, _vec.neg(normal), normal)
-    return object_id, position, normal
+    return object_id, _vec.stack(position), _vec.stack(normal)
 
 
-def _lighting(scene: Scene, fx: Effects, object_id, position: _vec.Vec3, normal: _vec.Vec3, eye: _vec.Vec3):
-    """Per light: N.L (0 where shadowed or missed), R.E, and visibility."""
+def _occlusion(scene: Scene, fx: Effects, position: _vec.Vec3, normal: _vec.Vec3):
+    """Per light with shadow rays (``fx.shadows``): whether an object lies between each
+    sample and the light (``(k_shadowed, n)``; no gradient: visibility is discrete)."""
+    position = tuple(jax.lax.stop_gradient(x) for x in position)
+    normal = tuple(jax.lax.stop_gradient(x) for x in normal)
+    packed = _pack(scene)
+    scale = 1 + jnp.maximum(jnp.maximum(jnp.abs(position[0]), jnp.abs(position[1])), jnp.abs(position[2]))
+    origin = _vec.add(position, _vec.scale(normal, 1e-4 * scale))
+    blocked = []
+    for light, shadowed in zip(scene.lights, fx.shadows):
+        if shadowed:
+            to_light, dist = _towards(light, position)
+            blocked.append(fold_any_below(_distances(packed, origin, to_light), dist))
+    return jnp.stack(blocked)
+
+
+def _lighting(
+    scene: Scene, fx: Effects, object_id, position: _vec.Vec3, normal: _vec.Vec3, eye: _vec.Vec3, blocked
+):
+    """Per light: N.L (0 where shadowed or missed), R.E, and visibility, given the
+    occlusion of the shadowed lights (`_occlusion`)."""
     m = object_id.shape
     k = len(scene.lights)
     if k == 0 or not scene.objects:
         zk = jnp.zeros((k,) + m, position[0].dtype)
         return zk, zk, jnp.ones((k,) + m, bool)
     hit = object_id < len(scene.objects)
-    packed = _pack(scene)
     # Lights are unrolled (a handful, each a few fused element-wise loops): XLA on the
     # CPU ran the (3, k, n) layout of all lights at once about twice as slowly.
     ndote = _vec.dot(normal, eye)
-    if any(fx.shadows):
-        pos_ng = tuple(jax.lax.stop_gradient(x) for x in position)
-        scale = 1 + jnp.maximum(jnp.maximum(jnp.abs(pos_ng[0]), jnp.abs(pos_ng[1])), jnp.abs(pos_ng[2]))
-        nrm_ng = tuple(jax.lax.stop_gradient(x) for x in normal)
-        origin = _vec.add(pos_ng, _vec.scale(nrm_ng, 1e-4 * scale))
     ndotls, rdotes, visibles = [], [], []
-    for light, shadowed in zip(scene.lights, fx.shadows):
-        to_light, dist = _towards(light, position)
+    shadowed = iter(range(len(scene.lights)))
+    for light, has_shadow in zip(scene.lights, fx.shadows):
+        to_light, _ = _towards(light, position)
         ndotl = _vec.dot(normal, to_light)
         rdote = 2 * ndotl * ndote - _vec.dot(to_light, eye)  # R.E with R = 2N(N.L) - L
-        visible = jnp.ones(m, bool)
-        if shadowed:
-            towards_ng = tuple(jax.lax.stop_gradient(x) for x in to_light)
-            ts = _distances(packed, origin, towards_ng)
-            blocked = fold_any_below(ts, jax.lax.stop_gradient(dist))
-            # Only a light in front of the surface can be shadowed (behind, N.L <= 0).
-            visible = ~(blocked & (ndotl > 0))
+        # Only a light in front of the surface can be shadowed (behind, N.L <= 0).
+        visible = ~(blocked[next(shadowed)] & (ndotl > 0)) if has_shadow else jnp.ones(m, bool)
         ndotls.append(jnp.where(visible & hit, ndotl, 0))
         rdotes.append(jnp.where(hit, rdote, 0))
         visibles.append(visible)
@@ -217,18 +226,21 @@ _nearest_program = scene_program(_nearest, static_argnames=("where", "samples"))
 _surface_program = scene_program(_surface)
 
 
+@functools.partial(scene_program, static_argnames=("fx",))
+def _occlusion_program(scene: Scene, position, normal, *, fx: Effects):
+    return _occlusion(scene, fx, _vec.split(position), _vec.split(normal))
+
+
 @functools.partial(scene_program, static_argnames=("fx", "n"))
-def _lighting_program(scene: Scene, object_id, position, normal, direction, *, fx: Effects, n: int):
-    """`_lighting`, and every G-buffer field cut to the first `n` samples."""
-    ndotl, rdote, visible = _lighting(scene, fx, object_id, position, normal, _vec.neg(direction))
-    return (
-        object_id[:n],
-        _vec.stack(position)[:, :n],
-        _vec.stack(normal)[:, :n],
-        ndotl[:, :n],
-        rdote[:, :n],
-        visible[:, :n],
+def _lighting_program(scene: Scene, object_id, position, normal, direction, blocked, *, fx: Effects, n: int):
+    """`_lighting`; with padding (more than `n` samples), also the surface cut to `n`."""
+    eye = _vec.neg(direction)
+    ndotl, rdote, visible = _lighting(
+        scene, fx, object_id, _vec.split(position), _vec.split(normal), eye, blocked
     )
+    lit = ndotl[:, :n], rdote[:, :n], visible[:, :n]
+    # Without padding the surface arrays are the G-buffer's as they are (not copied).
+    return lit if object_id.shape[0] == n else (object_id[:n], position[:, :n], normal[:, :n]) + lit
 
 
 @functools.partial(scene_program, static_argnames=("where", "samples"))
@@ -259,7 +271,9 @@ def _trace_samples(scene: Scene, fx: Effects, where: str, samples: int = 1, edge
     n = edge_pixels.shape[0] * samples**2 if n is None else n
     t, which, direction = _nearest_program(flat, edge_pixels, where=where, samples=samples)
     object_id, position, normal = _surface_program(flat, t, which, direction)
-    return _lighting_program(flat, object_id, position, normal, direction, fx=fx, n=n)
+    blocked = _occlusion_program(flat, position, normal, fx=fx) if any(fx.shadows) else None
+    out = _lighting_program(flat, object_id, position, normal, direction, blocked, fx=fx, n=n)
+    return (object_id, position, normal) + out if len(out) == 3 else out
 
 
 def _keys(object_id, visible):

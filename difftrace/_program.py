@@ -31,9 +31,11 @@ def scene_program(fn=None, *, static_argnames: tuple[str, ...] = ()):
     if fn is None:
         return functools.partial(scene_program, static_argnames=static_argnames)
 
-    @functools.partial(jax.jit, static_argnames=("treedef",) + tuple(static_argnames))
     def compiled(leaves, *args, treedef, **kwargs):
         return fn(jax.tree.unflatten(treedef, leaves), *args, **kwargs)
+
+    compiled.__name__ = compiled.__qualname__ = fn.__name__  # the program's name in jaxprs
+    compiled = jax.jit(compiled, static_argnames=("treedef",) + tuple(static_argnames))
 
     @functools.wraps(fn)
     def program(flat: Flat, *args, **kwargs):

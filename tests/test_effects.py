@@ -9,7 +9,7 @@ import pytest
 
 import difftrace as dt
 from difftrace import _gbuffer
-from helpers import count_primitives, one_sphere, primitive_elements, sphere_on_plane
+from helpers import _equations, count_primitives, one_sphere, primitive_elements, sphere_on_plane
 
 
 def test_single_sphere_needs_no_shadows():
@@ -111,28 +111,36 @@ def _shade_jaxpr(scene, fx):
     return jax.make_jaxpr(dt.shade)(gb, scene)
 
 
+def _programs(jaxpr):
+    return {e.params.get("name") for e in _equations(jaxpr)} - {None}
+
+
 def test_pruned_program_traces_no_shadow_rays():
     s = one_sphere()
     off = dt.effects(s)
     on = dt.effects(s, shadows=True)
-    # One sqrt per sphere intersection call site (plus normalisations): the shadow pass
-    # adds another intersection, so the pruned program has strictly fewer.
-    n_off = count_primitives(_trace_jaxpr(s, off), "sqrt")
-    n_on = count_primitives(_trace_jaxpr(s, on), "sqrt")
-    assert n_on == n_off + 1
-    # The same with the shadow of one of two lights pruned.
+    # Shadow rays are a program of their own, compiled only where some light needs them.
+    assert "_occlusion_program" in _programs(_trace_jaxpr(s, on))
+    assert "_occlusion_program" not in _programs(_trace_jaxpr(s, off))
+    # One sqrt per sphere intersection call site and per normalisation: the shadow pass
+    # adds an intersection with the sphere and the direction to the light, one sqrt each
+    # per sample, and nothing else.
+    n_pix = 16 * 16
+    jon, joff = _trace_jaxpr(s, on), _trace_jaxpr(s, off)
+    assert count_primitives(jon, "sqrt") == count_primitives(joff, "sqrt") + 2
+    assert primitive_elements(jon, "sqrt") - primitive_elements(joff, "sqrt") == 2 * n_pix
+    # The same with the shadow of one of two lights pruned: the directional light's
+    # shadow rays (its direction is one vector, no per-sample sqrt) cost one
+    # intersection per sphere and sample, and pruning them saves exactly that.
     s2 = sphere_on_plane()
     both = dt.effects(s2)
     one = dt.effects(s2, shadows=(True, False))
     assert both.shadows == (True, True)
-    # Shadow rays of the lights that need them are traced together (vectorised over
-    # lights): pruning one light's shadows halves the shadow intersection work.
-    n_pix = 16 * 16
     n_spheres = 2
     saved = primitive_elements(_trace_jaxpr(s2, both), "sqrt") - primitive_elements(
         _trace_jaxpr(s2, one), "sqrt"
     )
-    assert saved == n_spheres * n_pix
+    assert saved == n_spheres * n_pix + 1  # + 1: normalising the light's direction
 
 
 def test_pruned_program_has_no_specular_or_ambient_work():
