@@ -19,6 +19,7 @@ import sys
 import jax
 
 sys.path.insert(0, os.path.dirname(__file__))
+from _reference import reference  # noqa: E402
 from _timing import ms, timeit  # noqa: E402
 
 
@@ -44,12 +45,26 @@ def main():
         total = jnp.sum(gb.object_id) + jnp.sum(gb.ndotl) + jnp.sum(gb.rdote)
         return jnp.broadcast_to(total.astype(gb.ndotl.dtype), (gb.height, gb.width, 3))
 
-    print("| scene | dtype | samples | render ms | shade ms | stream ms | shade / stream | trace compile s |")
-    print("|---|---|---|---:|---:|---:|---:|---:|")
+    import equinox as eqx
+    import numpy as np
+
+    cols = "render ms | new scene ms | shade ms | stream ms | shade / stream | ref render ms | ref shade ms"
+    print(f"| scene | dtype | samples | {cols} | render / ref | shade / ref | trace compile s |")
+    print("|---|---|---|" + "---:|" * 10)
+    diffs = []
     for name in ("one_sphere", "three_spheres"):
         for dtype in (jnp.float32, jnp.float64):
             scene = dt.example_scene(name, size=args.size, dtype=dtype)
             fx = dt.effects(scene)
+            others = [
+                eqx.tree_at(lambda s: s.ambient, scene, scene.ambient * (1 + 1e-3 * (i + 1)))
+                for i in range(64)
+            ]
+            geometry, ref_shade, geo_args, mat_args = reference(scene, fx.shadows)
+            _, t_ref_geo = timeit(lambda g=geometry, a=geo_args: g(*a))
+            ref_gb = geometry(*geo_args)
+            _, t_ref_shade = timeit(lambda f=ref_shade, g=ref_gb, m=mat_args: f(*g, *m))
+            ref_img = np.asarray(ref_shade(*ref_gb, *mat_args))
             for label, kw in (
                 ("1", dict(samples=1)),
                 ("4x4", dict(samples=4)),
@@ -60,14 +75,25 @@ def main():
                     return dt.render(s, effects=fx, **kw)
 
                 first, t_render = timeit(run, scene)
+                turn = iter(range(10**9))
+                _, t_new = timeit(lambda kw=kw: dt.render(others[next(turn) % 64], **kw))
                 gb = dt.trace(scene, effects=fx, **kw)
                 _, t_shade = timeit(dt.shade, gb, scene)
                 _, t_stream = timeit(stream, gb)
+                if label == "1":
+                    ref = f"{ms(t_ref_geo + t_ref_shade)} | {ms(t_ref_shade)}"
+                    ratios = f"{t_render / (t_ref_geo + t_ref_shade):5.2f} | {t_shade / t_ref_shade:5.2f}"
+                else:
+                    ref, ratios = "  | ", "  | "
                 print(
-                    f"| {name} | {jnp.dtype(dtype).name} | {label} | {ms(t_render)} | {ms(t_shade)} "
-                    f"| {ms(t_stream)} | {t_shade / t_stream:5.2f} | {first:6.2f} |",
+                    f"| {name} | {jnp.dtype(dtype).name} | {label} | {ms(t_render)} | {ms(t_new)} | {ms(t_shade)} "
+                    f"| {ms(t_stream)} | {t_shade / t_stream:5.2f} | {ref} | {ratios} | {first:6.2f} |",
                     flush=True,
                 )
+            ref_diff = np.abs(ref_img - np.asarray(dt.render(scene))).max()
+            diffs.append(f"{name} {jnp.dtype(dtype).name} {ref_diff:.1e}")
+    print()
+    print("Reference image against `render`, largest difference:", "; ".join(diffs))
 
 
 if __name__ == "__main__":

@@ -94,8 +94,8 @@ def pruning(size):
         ambient=0.0,
     ).astype(jnp.float32)
     cases = [
-        ("one_sphere", dt.example_scene("one_sphere", size=size)),
-        ("three_spheres", dt.example_scene("three_spheres", size=size)),
+        ("one_sphere", dt.example_scene("one_sphere", size=size, dtype=jnp.float32)),
+        ("three_spheres", dt.example_scene("three_spheres", size=size, dtype=jnp.float32)),
         ("grey matte sphere", grey),
         ("16 spheres, 8 lights", scene(16, 8, size)),
     ]

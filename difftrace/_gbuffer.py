@@ -254,14 +254,16 @@ def _no_objects(scene: Scene, edge_pixels, *, where: str, samples: int):
 def _trace_samples(scene: Scene, fx: Effects, where: str, samples: int = 1, edge_pixels=None, flat=None):
     """The geometry pass for the samples named by `where` (see `_coords`).
 
-    Three compiled programs, on purpose: the nearest hit (and the ray directions), the
-    surface there (object, point, normal), and the lighting (N.L, R.E, shadow rays). In fewer,
-    XLA's CPU fusion recomputes the producers' chains inside every consumer (three
-    spheres on a plane, two lights, 256 x 256: 4.2 ms in three programs, 16 ms with the
-    first two as one, 88 ms with the last two; 64 spheres, 128 x 128: the nearest hit in
-    the surface's program took 50 ms against 4.9 ms). Optimisation barriers do not
-    survive its pipeline. Under an outer `jit` they are inlined (correct, slower): keep
-    the G-buffer.
+    Four compiled programs, on purpose: the nearest hit (and the ray directions), the
+    surface there (object, point, normal), the shadow rays (where `fx` has any), and the
+    lighting (N.L, R.E, visibility). In fewer, XLA's CPU fusion recomputes producers'
+    chains inside every consumer, or materialises every per-object distance (three
+    spheres on a plane, two lights, 256 x 256: 4.2 ms as three programs with the shadow
+    rays in the lighting, 16 ms with the first two as one, 88 ms with the last two; the
+    shadow rays apart then took the render from 4.9 to 3.9 ms; 64 spheres, 128 x 128:
+    the nearest hit in the surface's program took 50 ms against 4.9 ms). Optimisation
+    barriers do not survive its pipeline. Under an outer `jit` they are inlined
+    (correct, slower): keep the G-buffer. `flat`: the scene flattened, if at hand.
     """
     flat = flatten(scene) if flat is None else flat
     if not scene.objects:
@@ -369,7 +371,7 @@ def trace_flat(scene: Scene, flat, *, samples=1, adaptive=False, effects=None, c
     edge = _edges(h, w, centres, corners)
     if isinstance(edge, jax.core.Tracer):
         edge_pixels = _edge_list(edge, h * w if capacity is None else capacity)
-    else:  # on the host: 0.1 ms, where jnp.nonzero's cumulative sum and scatter took 1 ms
+    else:  # on the host: 0.14 ms, where a compiled jnp.nonzero (cumulative sum, scatter) took 0.9
         found = np.flatnonzero(np.asarray(edge)).astype(np.int32)
         size = _capacity(found.size, h * w) if capacity is None else capacity
         padded = np.full(size, h * w, np.int32)
