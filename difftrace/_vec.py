@@ -14,7 +14,7 @@ they are inputs and outputs and slicing them costs nothing.
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-__all__ = ["Vec3", "split", "stack", "add", "sub", "scale", "neg", "dot", "cross", "where", "normalise"]
+__all__ = ["Vec3", "split", "stack", "add", "sub", "scale", "neg", "dot", "where", "normalise"]
 
 #: A 3-vector field: three arrays of one shape (or broadcastable, scalars included).
 Vec3 = tuple[Float[Array, "..."], Float[Array, "..."], Float[Array, "..."]]
@@ -51,10 +51,6 @@ def neg(a: Vec3) -> Vec3:
 
 def dot(a: Vec3, b: Vec3) -> Float[Array, "..."]:
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-def cross(a: Vec3, b: Vec3) -> Vec3:
-    return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
 
 
 def where(cond: Bool[Array, "..."], a: Vec3, b: Vec3) -> Vec3:

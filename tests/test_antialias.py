@@ -77,3 +77,18 @@ def test_bad_sample_counts():
         dt.render(s, samples=0)
     with pytest.raises(ValueError, match="adaptive sampling needs samples >= 2"):
         dt.render(s, samples=1, adaptive=True)
+
+
+def test_given_capacity_keeps_the_first_edge_pixels():
+    # A concrete capacity below the number of edge pixels refines the first ones in
+    # raster order (as jnp.nonzero with a size would); a larger one pads with h * w.
+    s = sphere_on_plane(size=12)
+    every = np.asarray(dt.trace(s, samples=2, adaptive=True).edge_pixels)
+    every = every[every < 144]
+    few = dt.trace(s, samples=2, adaptive=True, capacity=5)
+    np.testing.assert_array_equal(np.asarray(few.edge_pixels), every[:5])
+    room = dt.trace(s, samples=2, adaptive=True, capacity=len(every) + 3)
+    np.testing.assert_array_equal(np.asarray(room.edge_pixels), np.r_[every, [144] * 3])
+    full = np.asarray(dt.render(s, samples=2)).reshape(-1, 3)
+    ada = np.asarray(dt.shade(few, s)).reshape(-1, 3)
+    np.testing.assert_allclose(ada[every[:5]], full[every[:5]], rtol=1e-11, atol=1e-14)
