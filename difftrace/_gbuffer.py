@@ -209,13 +209,13 @@ def _lighting(
     # CPU ran the (3, k, n) layout of all lights at once about twice as slowly.
     ndote = _vec.dot(normal, eye)
     ndotls, rdotes, visibles = [], [], []
-    shadowed = iter(range(len(scene.lights)))
+    rows = iter(range(len(scene.lights)))  # `blocked` has a row per shadowed light, in order
     for light, has_shadow in zip(scene.lights, fx.shadows):
         to_light, _ = _towards(light, position)
         ndotl = _vec.dot(normal, to_light)
         rdote = 2 * ndotl * ndote - _vec.dot(to_light, eye)  # R.E with R = 2N(N.L) - L
         # Only a light in front of the surface can be shadowed (behind, N.L <= 0).
-        visible = ~(blocked[next(shadowed)] & (ndotl > 0)) if has_shadow else jnp.ones(m, bool)
+        visible = ~(blocked[next(rows)] & (ndotl > 0)) if has_shadow else jnp.ones(m, bool)
         ndotls.append(jnp.where(visible & hit, ndotl, 0))
         rdotes.append(jnp.where(hit, rdote, 0))
         visibles.append(visible)
