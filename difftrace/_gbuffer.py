@@ -188,7 +188,7 @@ def _occlusion(scene: Scene, fx: Effects, position: _vec.Vec3, normal: _vec.Vec3
     origin = _vec.add(position, _vec.scale(normal, 1e-4 * scale))
     blocked = []
     for light, shadowed in zip(scene.lights, fx.shadows):
-        if shadowed:
+        if shadowed:  # the lighting program recomputes these directions: cheaper than storing them
             to_light, dist = _towards(light, position)
             blocked.append(fold_any_below(_distances(packed, origin, to_light), dist))
     return jnp.stack(blocked)
@@ -200,10 +200,9 @@ def _lighting(
     """Per light: N.L (0 where shadowed or missed), R.E, and visibility, given the
     occlusion of the shadowed lights (`_occlusion`)."""
     m = object_id.shape
-    k = len(scene.lights)
-    if k == 0 or not scene.objects:
-        zk = jnp.zeros((k,) + m, position[0].dtype)
-        return zk, zk, jnp.ones((k,) + m, bool)
+    if not scene.lights:
+        zk = jnp.zeros((0,) + m, position[0].dtype)
+        return zk, zk, jnp.ones((0,) + m, bool)
     hit = object_id < len(scene.objects)
     # Lights are unrolled (a handful, each a few fused element-wise loops): XLA on the
     # CPU ran the (3, k, n) layout of all lights at once about twice as slowly.
@@ -275,7 +274,7 @@ def _trace_samples(scene: Scene, fx: Effects, where: str, samples: int = 1, edge
     object_id, position, normal = _surface_program(flat, t, which, direction)
     blocked = _occlusion_program(flat, position, normal, fx=fx) if any(fx.shadows) else None
     out = _lighting_program(flat, object_id, position, normal, direction, blocked, fx=fx, n=n)
-    return (object_id, position, normal) + out if len(out) == 3 else out
+    return (object_id, position, normal) + out if object_id.shape[0] == n else out
 
 
 def _keys(object_id, visible):

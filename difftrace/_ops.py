@@ -10,13 +10,6 @@ element-wise forms.
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int, Shaped
 
-
-def dot3(a: Float[Array, "3 ..."], b: Float[Array, "3 ..."]) -> Float[Array, "..."]:
-    """Dot product over the leading component axis, written out (65536 rays: 60x faster
-    than ``jnp.sum(a * b, 0)`` here)."""
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
 #: Per-sample programs run on a multiple of this many samples (padded, then cut): XLA's
 #: CPU loops over an odd count ran 3 to 7 times slower (the 257 x 257 pixel corners of
 #: adaptive sampling, three spheres: the nearest hit 5.3 ms, 0.75 ms for one sample more;

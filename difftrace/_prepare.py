@@ -39,7 +39,7 @@ def _host_scene(scene: Scene, flat=None) -> tuple[tuple, Scene]:
         return (treedef,), scene
     flat = np.asarray(_ravel(leaves))
     shapes = tuple(np.shape(x) for x in leaves)
-    dtypes = tuple(np.dtype(x.dtype) if hasattr(x, "dtype") else np.result_type(x) for x in leaves)
+    dtypes = tuple(np.dtype(x.dtype) for x in leaves)  # a scene's leaves are arrays
     key = (treedef, shapes, dtypes, flat.tobytes())
     parts, start = [], 0
     for shape, dtype in zip(shapes, dtypes):

@@ -8,7 +8,7 @@ then selects the output, so that neither the value nor the derivative is NaN or 
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._ops import dot3
+from . import _vec
 
 
 def safe_pow(x: Float[Array, "..."], e: Float[Array, "..."]) -> Float[Array, "..."]:
@@ -29,15 +29,12 @@ def safe_sqrt(x: Float[Array, "..."]) -> Float[Array, "..."]:
 
 
 def safe_normalise(v: Float[Array, "3 ..."]) -> tuple[Float[Array, "3 ..."], Float[Array, "..."]]:
-    """Unit vector along ``v`` (component axis first) and its length.
+    """Unit vector along ``v`` (component axis first) and its length (`_vec.normalise`).
 
     A zero vector gives the zero vector and length 0, with finite derivatives.
     """
-    n2 = dot3(v, v)
-    ok = n2 > 0
-    n = jnp.sqrt(jnp.where(ok, n2, jnp.ones_like(n2)))
-    unit = jnp.where(ok, v / n, jnp.zeros_like(v))
-    return unit, jnp.where(ok, n, jnp.zeros_like(n))
+    unit, length = _vec.normalise(_vec.split(v))
+    return jnp.stack(unit), length
 
 
 def safe_divide(a: Float[Array, "..."], b: Float[Array, "..."], fallback) -> Float[Array, "..."]:
