@@ -356,6 +356,10 @@ def trace_flat(scene: Scene, flat, *, samples=1, adaptive=False, effects=None, c
         raise ValueError(f"samples must be >= 1, got {samples}")
     if adaptive and samples < 2:
         raise ValueError(f"adaptive sampling needs samples >= 2, got {samples}")
+    if capacity is not None and (
+        isinstance(capacity, bool) or not isinstance(capacity, (int, np.integer)) or capacity < 1
+    ):
+        raise ValueError(f"capacity must be an integer >= 1 (edge pixels refined), got {capacity!r}")
     fx = decide_effects(scene) if effects is None else effects
     if len(fx.shadows) != len(scene.lights):
         raise ValueError(f"effects.shadows has {len(fx.shadows)} flags for {len(scene.lights)} lights")

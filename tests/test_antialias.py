@@ -77,6 +77,9 @@ def test_bad_sample_counts():
         dt.render(s, samples=0)
     with pytest.raises(ValueError, match="adaptive sampling needs samples >= 2"):
         dt.render(s, samples=1, adaptive=True)
+    for bad in (0, -3, 2.5):
+        with pytest.raises(ValueError, match=f"capacity must be an integer >= 1 .*, got {bad}"):
+            dt.render(s, samples=2, adaptive=True, capacity=bad)
 
 
 def test_given_capacity_keeps_the_first_edge_pixels():
