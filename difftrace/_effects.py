@@ -13,7 +13,7 @@ import numpy as np
 
 from ._scene import Plane, PointLight, Scene, Sphere
 
-__all__ = ["Effects", "effects"]
+__all__ = ["Effects", "effects", "for_any_materials", "missing_for"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,23 +104,40 @@ def _plane_hides_what_it_could_shadow(plane: Plane, light, eye) -> bool:
     return _side_of_light(plane, light) * eye_side > 0
 
 
-def _occluders(scene: Scene, k: int) -> tuple[tuple[int, ...], str]:
-    """The objects that may stand between another object and light `k`, and why.
+def _may_shadow_itself(obj, eye) -> bool:
+    """Whether `obj` may stand between a visible point of its own and a light. A convex
+    object seen from outside cannot (a lit point's segment to the light leaves it); seen
+    from inside (the eye within a sphere), it shadows its own inside from every light
+    outside it. A plane never shadows itself."""
+    if not isinstance(obj, Sphere):
+        return False
+    if not _concrete(obj, eye):
+        return True
+    oc = np.asarray(eye, np.float64) - np.asarray(obj.center, np.float64)
+    r = float(obj.radius)
+    return float(np.dot(oc, oc)) <= r * r * (1 + 1e-6)
 
-    Objects are convex, so none shadows itself; an object none of whose pairs with a
-    receiver may occlude (`_cannot_occlude`), or a plane with the eye and the light on
-    one side (`_plane_hides_what_it_could_shadow`), is left out of light `k`'s shadow
-    rays.
+
+def _occluders(scene: Scene, k: int) -> tuple[tuple[int, ...], str]:
+    """The objects that may stand between a visible point and light `k`, and why.
+
+    Objects are convex: none shadows itself unless the eye is inside it
+    (`_may_shadow_itself`); an object none of whose pairs with another receiver may
+    occlude (`_cannot_occlude`), or a plane with the eye and the light on one side
+    (`_plane_hides_what_it_could_shadow`), is left out of light `k`'s shadow rays.
     """
     light = scene.lights[k]
     objs = scene.objects
-    if len(objs) < 2:
-        return (), "one convex object or none cannot shadow itself"
+    eye = scene.camera.eye
+    if not objs:
+        return (), "no objects"
     occluders, first = [], None
     for j, occluder in enumerate(objs):
-        if isinstance(occluder, Plane) and _plane_hides_what_it_could_shadow(
-            occluder, light, scene.camera.eye
-        ):
+        if isinstance(occluder, Plane) and _plane_hides_what_it_could_shadow(occluder, light, eye):
+            continue
+        if _may_shadow_itself(occluder, eye):
+            occluders.append(j)
+            first = first or f"objects[{j}] ({occluder.kind}) may shadow its own inside (the eye may be in it)"
             continue
         for i, receiver in enumerate(objs):
             if i != j and not _cannot_occlude(occluder, receiver, light):
@@ -128,7 +145,9 @@ def _occluders(scene: Scene, k: int) -> tuple[tuple[int, ...], str]:
                 first = first or f"objects[{j}] ({occluder.kind}) may shadow objects[{i}] ({receiver.kind})"
                 break
     if not occluders:
-        return (), "no object can stand between another and this light"
+        if len(objs) == 1:
+            return (), "one convex object seen from outside cannot shadow itself"
+        return (), "no object can stand between a visible point and this light"
     left_out = [j for j in range(len(objs)) if j not in occluders]
     why = first + f"; shadow rays test objects {occluders}"
     if left_out:
@@ -242,3 +261,48 @@ def effects(
         reasons.append(f"channels: {channels}: forced")
 
     return Effects(shadow_flags, bool(specular), bool(ambient), int(channels), tuple(reasons), occluders)
+
+
+def for_any_materials(fx: Effects, scene: Scene) -> Effects:
+    """`fx` with every effect that shading some materials, light intensities or ambient
+    light may need kept on: the specular term (where the scene has lights and objects),
+    the ambient term (where it has objects) and three channels. Only the geometry's
+    choices (the shadow rays) stay pruned: a G-buffer traced with these shades and
+    differentiates exactly for any values of what shading reads."""
+    has = bool(scene.objects)
+    specular = fx.specular or (has and bool(scene.lights))
+    ambient = fx.ambient or has
+    if (specular, ambient, fx.channels) == (fx.specular, fx.ambient, 3):
+        return fx
+    reasons = tuple(r for r in fx.reasons if r.startswith("shadows") or r.startswith("occluders"))
+    reasons += (
+        f"specular: {'on' if specular else 'off'}: kept for any materials (a G-buffer for shading)",
+        f"ambient: {'on' if ambient else 'off'}: kept for any ambient light (a G-buffer for shading)",
+        "channels: 3: kept for any colours (a G-buffer for shading)",
+    )
+    return dataclasses.replace(fx, specular=specular, ambient=ambient, channels=3, reasons=reasons)
+
+
+def missing_for(fx: Effects, scene: Scene) -> str | None:
+    """Why shading concrete `scene` needs an effect that `fx` pruned (None if it needs
+    none): a material with cs != 0 without the specular term, a nonzero ambient light
+    without the ambient term, a colour that is not grey with one channel."""
+    if fx.specular and fx.ambient and fx.channels == 3:
+        return None
+    if not _concrete(scene):
+        return None
+    scene = jax.device_get(scene)
+    if not fx.specular and scene.lights:
+        for i, o in enumerate(scene.objects):
+            if float(o.material.cs) != 0:
+                return f"objects[{i}].material.cs = {float(o.material.cs):g} needs the specular term"
+    if not fx.ambient and scene.objects and np.any(np.asarray(scene.ambient) != 0):
+        return f"ambient = {np.asarray(scene.ambient).tolist()} needs the ambient term"
+    if fx.channels == 1:
+        named = [("ambient", scene.ambient), ("background", scene.background)]
+        named += [(f"objects[{i}].material.ci", o.material.ci) for i, o in enumerate(scene.objects)]
+        named += [(f"lights[{k}].intensity", light.intensity) for k, light in enumerate(scene.lights)]
+        for name, c in named:
+            if not _is_grey(c):
+                return f"{name} = {np.asarray(c).tolist()} is not grey, and the G-buffer has one channel"
+    return None

@@ -17,7 +17,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from . import _intersect, _vec
 from ._camera import corner_grid, pixel_grid, primary_rays
-from ._effects import Effects, effects as decide_effects
+from ._effects import Effects, effects as decide_effects, for_any_materials
 from ._ops import SELECT_CHAIN_MAX, fold_any, fold_nearest, padding, select_row, select_rows
 from ._prepare import checked_effects
 from ._program import flatten, scene_program
@@ -104,20 +104,24 @@ def _pack(scene: Scene, which: tuple[int, ...] | None = None) -> _Packed:
 
 
 def _per_object(packed: _Packed, sphere, plane) -> list | Array:
-    """``sphere(center, radius)`` and ``plane(point, unit_normal)`` of every stacked
-    object, in stacked order: a list of per-object arrays for up to `SELECT_CHAIN_MAX`
-    objects (unrolled: each fuses into the fold that consumes it), one ``(objects, ...)``
-    array, vectorised over each kind, beyond."""
+    """``sphere(center, radius, index)`` and ``plane(point, unit_normal, index)`` of every
+    stacked object, in stacked order (`index`: the object's index into `scene.objects`):
+    a list of per-object arrays for up to `SELECT_CHAIN_MAX` objects (unrolled: each fuses
+    into the fold that consumes it; `index` a Python int), one ``(objects, ...)`` array,
+    vectorised over each kind, beyond (`index` traced)."""
     n_s, n_p = packed.sphere_radius.shape[0], packed.plane_point.shape[1]
+    ids = packed.object_id
     if n_s + n_p <= SELECT_CHAIN_MAX:
-        return [sphere(packed.sphere_center[:, i], packed.sphere_radius[i]) for i in range(n_s)] + [
-            plane(packed.plane_point[:, i], packed.plane_normal[:, i]) for i in range(n_p)
+        return [sphere(packed.sphere_center[:, i], packed.sphere_radius[i], ids[i]) for i in range(n_s)] + [
+            plane(packed.plane_point[:, i], packed.plane_normal[:, i], ids[n_s + i]) for i in range(n_p)
         ]
     parts = []
     if n_s:
-        parts.append(jax.vmap(sphere, in_axes=(1, 0))(packed.sphere_center, packed.sphere_radius))
+        index = jnp.asarray(ids[:n_s], jnp.int32)
+        parts.append(jax.vmap(sphere, in_axes=(1, 0, 0))(packed.sphere_center, packed.sphere_radius, index))
     if n_p:
-        parts.append(jax.vmap(plane, in_axes=(1, 1))(packed.plane_point, packed.plane_normal))
+        index = jnp.asarray(ids[n_s:], jnp.int32)
+        parts.append(jax.vmap(plane, in_axes=(1, 1, 0))(packed.plane_point, packed.plane_normal, index))
     return jnp.concatenate(parts, axis=0)
 
 
@@ -125,8 +129,8 @@ def _distances(packed: _Packed, o: _vec.Vec3, d: _vec.Vec3) -> list | Float[Arra
     """Distance to every object along every ray (`_per_object`)."""
     return _per_object(
         packed,
-        lambda center, radius: _intersect.ray_sphere(o, d, center, radius),
-        lambda point, normal: _intersect.ray_plane(o, d, point, normal),
+        lambda center, radius, _: _intersect.ray_sphere(o, d, center, radius),
+        lambda point, normal, _: _intersect.ray_plane(o, d, point, normal),
     )
 
 
@@ -215,38 +219,50 @@ def _surface(scene: Scene, t, which, direction):
     return object_id, _vec.stack(position), _vec.stack(normal)
 
 
-def _blocked(packed: _Packed, origin: _vec.Vec3, delta: _vec.Vec3, bounded: bool) -> Bool[Array, "..."]:
+def _blocked(
+    packed: _Packed, origin, delta: _vec.Vec3, bounded: bool, object_id, lift: _vec.Vec3
+) -> Bool[Array, "..."]:
     """Whether any object meets the shadow rays ``origin + s*delta`` (``0 < s < 1``, or
-    ``s > 0`` where not `bounded`; see `_intersect.sphere_blocks`)."""
+    ``s > 0`` where not `bounded`; see `_intersect.sphere_blocks`). Each ray starts
+    `lift` off its surface in the test against the object it lies on, and on the
+    surface itself in the tests against the others (see `_occlusion`)."""
+
+    def start(index):
+        on_it = (object_id == index).astype(lift[0].dtype)
+        return _vec.add(origin, _vec.scale(lift, on_it))
+
     return fold_any(
         _per_object(
             packed,
-            lambda center, radius: _intersect.sphere_blocks(origin, delta, center, radius, bounded),
-            lambda point, normal: _intersect.plane_blocks(origin, delta, point, normal, bounded),
+            lambda center, radius, i: _intersect.sphere_blocks(start(i), delta, center, radius, bounded),
+            lambda point, normal, i: _intersect.plane_blocks(start(i), delta, point, normal, bounded),
         )
     )
 
 
-def _occlusion(scene: Scene, fx: Effects, position: _vec.Vec3, normal: _vec.Vec3):
+def _occlusion(scene: Scene, fx: Effects, object_id, position: _vec.Vec3, normal: _vec.Vec3):
     """Per light with shadow rays (``fx.shadows``): whether one of its occluders
     (``fx.occluders``) lies between each sample and the light (a tuple of ``(n,)``
     arrays; no gradient: visibility is discrete).
 
-    A shadow ray starts off the surface and ends as far off the light, `delta` being
-    the unnormalised vector from the sample to the light: the segment test needs no
-    normalisation and no division (three spheres on a plane, two lights, 256 x 256: the
-    occlusion program's kernels 0.53 to 0.57 -> 0.46 to 0.48 ms with the plane left out
-    as no occluder, `benchmarks/profile_render.py`). One output a light, not stacked: the
-    lighting program reads them as they are."""
+    `delta` is the unnormalised vector from the sample to the light: the segment tests
+    need no normalisation and no division. Against the object a sample lies on, the
+    segment starts a little off the surface along the normal (its own surface at s = 0
+    is not a crossing); against every other object it starts on the surface, so that it
+    never steps through a plane it is near (where two planes meet at an acute angle,
+    an offset along one normal crossed the other, and the pruned and unpruned programs
+    disagreed). One output a light, not stacked: the lighting program reads them as
+    they are."""
     position = tuple(jax.lax.stop_gradient(x) for x in position)
     normal = tuple(jax.lax.stop_gradient(x) for x in normal)
     scale = 1 + jnp.maximum(jnp.maximum(jnp.abs(position[0]), jnp.abs(position[1])), jnp.abs(position[2]))
-    origin = _vec.add(position, _vec.scale(normal, 1e-4 * scale))
+    lift = _vec.scale(normal, 1e-4 * scale)
     blocked = []
     for k, light in enumerate(scene.lights):
         if fx.shadows[k]:
             packed = _pack(scene, fx.occluders_of(k, len(scene.objects)))  # see `difftrace.effects`
-            blocked.append(_blocked(packed, origin, *_to_light(light, position)))
+            delta, bounded = _to_light(light, position)
+            blocked.append(_blocked(packed, position, delta, bounded, object_id, lift))
     return tuple(blocked)
 
 
@@ -288,8 +304,8 @@ _surface_program = scene_program(_surface)
 
 
 @functools.partial(scene_program, static_argnames=("fx",))
-def _occlusion_program(scene: Scene, position, normal, *, fx: Effects):
-    return _occlusion(scene, fx, _vec.split(position), _vec.split(normal))
+def _occlusion_program(scene: Scene, object_id, position, normal, *, fx: Effects):
+    return _occlusion(scene, fx, object_id, _vec.split(position), _vec.split(normal))
 
 
 @functools.partial(scene_program, static_argnames=("fx", "n"))
@@ -335,7 +351,7 @@ def _trace_samples(scene: Scene, fx: Effects, where: str, samples: int = 1, edge
     n = edge_pixels.shape[0] * samples**2 if n is None else n
     t, which, direction = _nearest_program(flat, edge_pixels, where=where, samples=samples)
     object_id, position, normal = _surface_program(flat, t, which, direction)
-    blocked = _occlusion_program(flat, position, normal, fx=fx) if any(fx.shadows) else None
+    blocked = _occlusion_program(flat, object_id, position, normal, fx=fx) if any(fx.shadows) else None
     out = _lighting_program(flat, object_id, position, normal, direction, blocked, fx=fx, n=n)
     return (object_id, position, normal) + out if object_id.shape[0] == n else out
 
@@ -364,9 +380,11 @@ def _edges(height: int, width: int, centres, corners):
 
 @functools.cache
 def _no_edge_pixels() -> Int[Array, " 0"]:
-    """The empty `edge_pixels` of a plain G-buffer (made once: a new one per trace cost
-    0.18 ms, 4% of tracing three spheres at 256 x 256)."""
-    return jnp.zeros((0,), jnp.int32)
+    """The empty `edge_pixels` of a plain G-buffer, made once. Made concrete even when the
+    first call comes while tracing under `jax.jit`: a cached tracer would leak into every
+    later trace."""
+    with jax.ensure_compile_time_eval():
+        return jnp.zeros((0,), jnp.int32)
 
 
 @functools.partial(jax.jit, static_argnames=("capacity",))
@@ -403,7 +421,12 @@ def trace(
     - `samples`: n for an n x n box filter per pixel (1: one ray through each centre).
     - `adaptive`: trace one ray per pixel, and n x n only where a pixel's corners and
       centre disagree on the object hit or on shadow state (requires `samples >= 2`).
-    - `effects`: which effects to compile (default: `difftrace.effects(scene)`).
+    - `effects`: which effects to compile. Default: `difftrace.effects(scene)` for the
+      shadow rays (pure geometry), with the specular term, the ambient term and three
+      channels kept whatever this scene's values are, so that `shade(gbuffer, other)`
+      is exact, and differentiable, for any materials, intensities and ambient light.
+      Pass `difftrace.effects(scene)` to prune those too (then `shade` refuses a scene
+      whose values need a pruned effect).
     - `capacity`: for adaptive sampling under `jit`, where the number of edge pixels is
       not known while tracing: the most edge pixels refined (default: every pixel).
 
@@ -412,7 +435,10 @@ def trace(
     remembered per distinct scene (`_prepare`).
     """
     flat = flatten(scene)
+    given = effects
     effects = checked_effects(scene, flat, effects)
+    if given is None:
+        effects = for_any_materials(decide_effects(scene) if effects is None else effects, scene)
     return trace_flat(scene, flat, samples=samples, adaptive=adaptive, effects=effects, capacity=capacity)
 
 

@@ -3,7 +3,7 @@
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._effects import Effects
+from ._effects import Effects, missing_for
 from ._filter import box_filter
 from ._gbuffer import GBuffer, trace_flat
 from ._ops import padding, select
@@ -58,7 +58,18 @@ def shade(gbuffer: GBuffer, scene: Scene) -> Float[Array, "height width 3"]:
     Differentiable w.r.t. every material, light intensity, the ambient light and the
     background. Returns linear brightness, shape ``(height, width, 3)``. Compiled (one
     program per G-buffer layout and scene structure).
+
+    A G-buffer from `trace`'s default keeps every effect shading may need. One traced
+    with pruned effects (`trace(scene, effects=difftrace.effects(scene))`) shades only
+    scenes that need no more: a concrete `scene` needing a pruned effect (cs != 0
+    without the specular term, say) raises `ValueError`.
     """
+    why = missing_for(gbuffer.effects, scene)
+    if why is not None:
+        raise ValueError(
+            f"shade: {why}, which this G-buffer was traced without (its effects were pruned for "
+            "other values); trace it with the default effects (difftrace.trace(scene))"
+        )
     return _shade_program(flatten(scene), gbuffer)
 
 

@@ -239,3 +239,114 @@ def test_grey_scene_shades_one_channel():
     jaxpr = jax.make_jaxpr(dt.shade_samples)(gb, s_bg)
     out = jaxpr.jaxpr.outvars[0].aval.shape
     assert out[0] == 1
+
+
+def _eye_inside_sphere():
+    return dt.Scene(
+        dt.Camera(eye=(0.0, 0.0, 0.2), look_at=(0.0, 0.0, -1.0), fov=60.0, width=16, height=16),
+        [dt.Sphere((0.0, 0.0, 0.0), 1.0, dt.Material((0.8, 0.5, 0.3), 0.3, 10.0))],
+        [dt.PointLight((0.0, 0.0, 5.0), 1.0)],
+        ambient=0.1,
+    ).astype(jnp.float64)
+
+
+def _planes_at_an_acute_crease():
+    # A wall leaning over a floor (59 degrees between them on the visible side), the eye
+    # and the light on the visible side of both, the camera zoomed onto the crease: an
+    # offset along the floor's normal stepped through the wall.
+    return dt.Scene(
+        dt.Camera(eye=(3.0, 1.0, 4.0), look_at=(0.0, 0.0, 0.0), fov=0.01, width=32, height=32),
+        [
+            dt.Plane((0.0, 0.0, 0.0), (0.0, 1.0, 0.0), dt.Material(0.7, 0.0, 1.0)),
+            dt.Plane((0.0, 0.0, 0.0), (1.0, -0.6, 0.0), dt.Material(0.5, 0.0, 1.0)),
+        ],
+        [dt.PointLight((4.0, 3.0, 2.0), 1.0)],
+        ambient=0.05,
+    ).astype(jnp.float64)
+
+
+def _agree(s, **kw):
+    """pruned == every effect forced == under jax.jit, to rounding."""
+    forced = np.asarray(dt.render(s, effects=dt.effects(s, shadows=True, specular=True, ambient=True, channels=3), **kw))
+    pruned = np.asarray(dt.render(s, **kw))
+    jitted = np.asarray(jax.jit(lambda sc: dt.render(sc, **kw))(s))
+    np.testing.assert_allclose(pruned, forced, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(jitted, forced, rtol=1e-12, atol=1e-12)
+    return forced
+
+
+def test_a_sphere_shadows_its_own_inside_seen_from_within():
+    s = _eye_inside_sphere()
+    fx = dt.effects(s)
+    assert fx.shadows == (True,) and fx.occluders == ((0,),)
+    assert "its own inside" in str(fx)
+    img = _agree(s)
+    # Inside a closed sphere with the light outside, every visible point is dark but for
+    # the ambient term: A * Ci.
+    np.testing.assert_allclose(img, np.broadcast_to(0.1 * np.array([0.8, 0.5, 0.3]), img.shape), atol=1e-12)
+
+
+def test_pruning_agrees_with_shadow_rays_at_an_acute_crease_of_two_planes():
+    s = _planes_at_an_acute_crease()
+    assert dt.effects(s).shadows == (False,)
+    img = _agree(s)
+    # Both planes lit everywhere: no pixel is at the ambient level alone.
+    assert img.min() > 0.05 * 0.7 + 1e-3
+
+
+def test_trace_keeps_what_shading_any_materials_needs():
+    # Traced at cs = 0, A = 0 and grey colours: shading other values is exact, and the
+    # derivatives for cs, A and each channel of ci are those of render.
+    s = one_sphere(ci=0.5, cs=0.0, ambient=0.0, intensity=1.0)
+    gb = dt.trace(s)
+    assert gb.effects.specular and gb.effects.ambient and gb.effects.channels == 3
+    other = eqx.tree_at(lambda t: (t.objects[0].material.cs, t.ambient), s, (jnp.asarray(0.4), jnp.full(3, 0.2)))
+    other = eqx.tree_at(lambda t: t.objects[0].material.ci, other, jnp.asarray([0.9, 0.1, 0.5]))
+    np.testing.assert_allclose(np.asarray(dt.shade(gb, other)), np.asarray(dt.render(other)), rtol=1e-13, atol=1e-14)
+    w = jnp.asarray(np.random.default_rng(0).random((16, 16, 3)))
+    g_shade = jax.grad(lambda sc: jnp.sum(w * dt.shade(gb, sc)))(s)
+    g_render = jax.grad(lambda sc: jnp.sum(w * dt.render(sc)))(s)
+    m_s, m_r = g_shade.objects[0].material, g_render.objects[0].material
+    assert float(m_r.cs) != 0 and abs(float(m_s.cs) - float(m_r.cs)) < 1e-9 * abs(float(m_r.cs))
+    np.testing.assert_allclose(np.asarray(g_shade.ambient), np.asarray(g_render.ambient), rtol=1e-10)
+    assert np.all(np.asarray(g_shade.ambient) != 0)
+    np.testing.assert_allclose(np.asarray(m_s.ci), np.asarray(m_r.ci), rtol=1e-10)
+    assert len(set(np.asarray(m_s.ci).round(6).tolist())) == 3  # not all in channel 0
+
+
+def test_shade_refuses_a_scene_that_needs_a_pruned_effect():
+    s = one_sphere(ci=0.5, cs=0.0, ambient=0.0, intensity=1.0)
+    s = eqx.tree_at(lambda t: t.background, s, jnp.full(3, 0.1))
+    gb = dt.trace(s, effects=dt.effects(s))
+    assert not gb.effects.specular and not gb.effects.ambient and gb.effects.channels == 1
+    dt.shade(gb, s)  # the scene it was pruned for is fine
+    cases = {
+        "cs = 0.3 needs the specular term": eqx.tree_at(lambda t: t.objects[0].material.cs, s, jnp.asarray(0.3)),
+        "ambient = .* needs the ambient term": eqx.tree_at(lambda t: t.ambient, s, jnp.full(3, 0.1)),
+        r"ci = \[0.5, 0.2, 0.5\] is not grey": eqx.tree_at(
+            lambda t: t.objects[0].material.ci, s, jnp.asarray([0.5, 0.2, 0.5])
+        ),
+    }
+    for msg, bad in cases.items():
+        with pytest.raises(ValueError, match=msg):
+            dt.shade(gb, bad)
+
+
+def test_jit_first_in_a_fresh_process():
+    # A process whose first render runs under jax.jit (a cached tracer broke every later
+    # render of that process).
+    import subprocess
+    import sys
+
+    code = (
+        "import jax, numpy as np, difftrace as dt\n"
+        "s = dt.example_scene('one_sphere')\n"
+        "a = jax.jit(dt.render)(s)\n"
+        "b = dt.render(s)\n"
+        "c = dt.render(s, samples=2, adaptive=True)\n"
+        "d = jax.jit(lambda t: dt.shade(dt.trace(t), t))(s)\n"
+        "assert np.allclose(a, b) and np.allclose(b, d) and np.isfinite(c).all()\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]

@@ -141,3 +141,42 @@ def test_random_scenes_gradient_through_geometry_is_finite(scene):
     for light in g.lights:
         for leaf in jax.tree.leaves(light):
             assert np.isfinite(np.asarray(leaf)).all()
+
+
+@st.composite
+def scenes_with_eye_anywhere(draw):
+    """`scenes`, and sometimes the eye moved inside the first sphere or near a plane."""
+    scene = draw(scenes())
+    where = draw(st.sampled_from(["as drawn", "inside a sphere", "near a plane"]))
+    obj = scene.objects[0] if where == "inside a sphere" else scene.objects[-1]
+    if where == "inside a sphere":
+        eye = np.asarray(obj.center) + draw(st.floats(0.0, 0.9)) * float(obj.radius) * np.array([0.0, 0.0, 1.0])
+    elif where == "near a plane" and isinstance(obj, dt.Plane):
+        n = np.asarray(obj.normal) / np.linalg.norm(np.asarray(obj.normal))
+        eye = np.asarray(obj.point) + draw(st.floats(-1.0, 1.0)) * n + np.array([0.3, 0.2, 0.1])
+    else:
+        return scene
+    look = eye + np.array([draw(coord), draw(coord), draw(coord)]) + np.array([0.0, 0.0, -1e-2])
+    cam = dt.Camera(eye=tuple(eye), look_at=tuple(look), fov=60.0, width=SIZE, height=SIZE)
+    return dt.Scene(cam, scene.objects, scene.lights, ambient=scene.ambient, background=scene.background).astype(
+        jnp.float64
+    )
+
+
+_jit_render = jax.jit(dt.render)
+
+
+@settings(
+    max_examples=min(settings().max_examples, 15)
+    if os.environ.get("HYPOTHESIS_PROFILE", "ci") == "ci"
+    else settings().max_examples
+)
+@given(scenes_with_eye_anywhere())
+def test_random_scenes_pruned_equals_forced_equals_jit(scene):
+    # Pruning is exact: the image the effects decision gives equals the image with every
+    # effect forced on and the image under jax.jit (where values are unknown), to rounding.
+    forced = np.asarray(dt.render(scene, effects=_everything(scene)))
+    pruned = np.asarray(dt.render(scene))
+    jitted = np.asarray(_jit_render(scene))
+    np.testing.assert_allclose(pruned, forced, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(jitted, forced, rtol=1e-9, atol=1e-9)
