@@ -6,6 +6,7 @@ from ._examples import EXAMPLE_SCENES as EXAMPLE_SCENES, example_scene as exampl
 from ._gbuffer import GBuffer as GBuffer, trace as trace
 from ._image import (
     ImageError as ImageError,
+    check_writable as check_writable,
     read_image as read_image,
     srgb_decode as srgb_decode,
     srgb_encode as srgb_encode,

@@ -1,12 +1,11 @@
 """The ``difftrace`` command: render a scene file to an image, or explain its effects."""
 
 import argparse
-import os
 import sys
 
 from ._allocator import keep_freed_memory
 from ._effects import effects
-from ._image import ImageError, write_image
+from ._image import ImageError, _kind, check_writable, write_image
 from ._render import render
 from ._scene_file import load_scene
 from ._validate import SceneError
@@ -74,9 +73,8 @@ def main(argv=None) -> int:
             raise SceneError(f"--samples must be >= 1, got {args.samples}")
         if args.adaptive and args.samples < 2:
             raise SceneError(f"--adaptive needs --samples >= 2, got {args.samples}")
-        out_dir = os.path.dirname(os.path.abspath(args.output))
-        if not os.path.isdir(out_dir):
-            raise ImageError(f"output folder {out_dir!r} does not exist")
+        check_writable(args.output, "output image", error=ImageError)
+        _kind(args.output)  # a known extension, before the work
         image = render(scene, samples=args.samples, adaptive=args.adaptive)
         write_image(args.output, image, bits=args.bits)
     except (SceneError, ImageError) as err:

@@ -69,6 +69,7 @@ def write_image(path: str, image, *, bits: int = 8) -> None:
         data = img.astype(np.float32)
     else:
         data = img
+    check_writable(path, "output image", error=ImageError)
     folder = os.path.dirname(os.path.abspath(path))
     fd, tmp = tempfile.mkstemp(dir=folder, suffix=os.path.splitext(path)[1])
     os.close(fd)
@@ -86,6 +87,30 @@ def write_image(path: str, image, *, bits: int = 8) -> None:
         if os.path.exists(tmp):
             os.remove(tmp)
         raise
+
+
+def _first_line(err: BaseException) -> str:
+    return (str(err).strip().splitlines() or [type(err).__name__])[0]
+
+
+def check_writable(path, what: str = "output", *, error=ValueError) -> None:
+    """Raise `error` naming `path` unless a file can be written there: not a folder, its
+    folder exists, and a file can be created in that folder (tried, then removed). Run
+    before the work, so that a bad output path fails in a second, not after a fit."""
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        raise error(f"{what} {path!r} is a folder; give a file name")
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise error(f"{what} {path!r}: folder {folder!r} does not exist")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".difftrace-check-")
+    except OSError as e:
+        raise error(f"{what} {path!r} cannot be written: {e.strerror or _first_line(e)}") from None
+    os.close(fd)
+    os.remove(tmp)
+    if os.path.exists(path) and not os.access(path, os.W_OK):
+        raise error(f"{what} {path!r} exists and cannot be overwritten (no write permission)")
 
 
 def _read_png(path: str) -> np.ndarray:
@@ -108,26 +133,41 @@ def read_image(path: str) -> tuple[np.ndarray, np.ndarray]:
     kind = _kind(path)
     if not os.path.exists(path):
         raise ImageError(f"image {path!r} does not exist")
+    if os.path.isdir(path):
+        raise ImageError(f"image {path!r} is a folder, not an image file")
     try:
         if kind == "npy":
-            data = np.load(path)
+            data = np.load(path, allow_pickle=False)
         elif kind == "png":
             data = _read_png(path)
         else:
             data = iio.imread(path)
-    except Exception as e:  # imageio raises many types; the message is what matters
-        raise ImageError(f"image {path!r} could not be read: {e}") from None
+    except ValueError as e:
+        if kind == "npy":
+            raise ImageError(f"image {path!r} is not a NumPy array file (.npy written by numpy.save)") from None
+        raise ImageError(f"image {path!r} could not be read: {_first_line(e)}") from None
+    except Exception as e:  # imageio raises many types; the message's first line is what matters
+        raise ImageError(f"image {path!r} could not be read: {_first_line(e)}") from None
     data = np.asarray(data)
+    if data.dtype.kind not in "fiub" or data.dtype.kind == "b":
+        raise ImageError(f"image {path!r} holds {data.dtype} values, not numbers of an image")
+    if kind != "png" and data.dtype.kind in "iu":
+        raise ImageError(
+            f"image {path!r} holds integers ({data.dtype}, 0..{np.iinfo(data.dtype).max}): {kind.upper()} "
+            "targets are read as linear brightness in floating point; save it as float (divided by "
+            f"{np.iinfo(data.dtype).max} if its codes are linear), or as a PNG if they are sRGB"
+        )
     if data.ndim == 2:
         data = data[..., None]
     if data.ndim != 3:
         raise ImageError(f"image {path!r} must be 2-D with channels, got shape {data.shape}")
-    if data.shape[-1] == 4:
+    if data.shape[-1] == 4 and kind == "png":  # RGBA: the alpha channel is dropped
         data = data[..., :3]
     if data.shape[-1] == 1:
         data = np.repeat(data, 3, axis=-1)
     if data.shape[-1] != 3:
-        raise ImageError(f"image {path!r} must have 1, 3 or 4 channels, got {data.shape[-1]}")
+        allowed = "1, 3 or 4 (RGBA)" if kind == "png" else "1 or 3"
+        raise ImageError(f"image {path!r} must have {allowed} channels, got {data.shape[-1]}")
     if kind == "png":
         if data.dtype == np.uint8:
             top = 255

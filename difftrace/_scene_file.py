@@ -13,6 +13,7 @@ import tempfile
 import jax.numpy as jnp
 import numpy as np
 
+from ._image import check_writable
 from ._scene import Camera, DirectionalLight, Material, Plane, PointLight, Scene, Sphere
 from ._validate import SceneError, check_scene
 
@@ -210,6 +211,10 @@ def load_scene(path, *, dtype=None) -> Scene:
             text = f.read()
     except OSError as e:
         raise SceneError(f"scene file {path!r} could not be read: {e.strerror}") from None
+    except UnicodeDecodeError:
+        raise SceneError(
+            f"scene file {path!r} is not a text file (not UTF-8; an image given as the scene?)"
+        ) from None
     try:
         d = json.loads(text)
     except json.JSONDecodeError as e:
@@ -223,6 +228,7 @@ def save_scene(scene: Scene, path) -> None:
     """Write `scene` to a JSON file (whole or not at all)."""
     path = os.fspath(path)
     text = json.dumps(scene_to_dict(scene), indent=2) + "\n"
+    check_writable(path, "scene file", error=SceneError)
     fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".json")
     with os.fdopen(fd, "w", encoding="utf-8") as f:
         f.write(text)

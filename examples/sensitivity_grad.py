@@ -6,7 +6,6 @@ unrolling of the solver's steps). Here: d(recovered es)/d(target pixel values), 
 the pixels that matter most, checked against a finite difference.
 """
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,7 +14,6 @@ jax.config.update("jax_enable_x64", True)
 
 import difftrace as dt  # noqa: E402
 import fitting  # noqa: E402
-from fitting._residual import compact  # noqa: E402
 
 truth = dt.Scene(
     dt.Camera(eye=(0.0, 0.0, 5.0), fov=30.0, width=32, height=32),
@@ -29,8 +27,7 @@ i_es = problem.layout.names().index("objects[0].es")
 
 
 def recovered_es(image):
-    p = eqx.tree_at(lambda q: q.target.image, problem, image)
-    p = eqx.tree_at(lambda q: q.compact, p, compact(p.gbuffer, p.target))
+    p = fitting.make_problem(truth, image)  # a traced target under jax.grad
     return jnp.exp(fitting.solve(p, theta0).value[i_es])
 
 

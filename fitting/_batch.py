@@ -31,7 +31,8 @@ from jax.sharding import Mesh
 import difftrace as dt
 
 from . import _jacobian, _report, _varpro
-from ._fit import STARTS, _interior, marquardt_scale, scale_from_matrix
+from ._fit import STARTS, _interior, goodness_of, marquardt_scale, scale_from_matrix
+from ._options import check_options
 from ._params import Layout, make_layout
 from ._residual import CHUNK, Compact, Problem, compact_rows, take_rows
 from ._result import FitResult
@@ -459,16 +460,16 @@ class BatchResult:
         )
 
 
-def _check_options(solver, start, noise):
+def _check_options(solver, start, noise, max_steps, rtol, atol):
     if solver not in _BATCH_SOLVERS:
         raise ValueError(
             f"batched and joint fits use the structured least-squares solvers {', '.join(_BATCH_SOLVERS)}; "
             f"got solver={solver!r} (use fitting.fit for the others)"
         )
-    if start not in STARTS:
-        raise ValueError(f"start must be one of {', '.join(STARTS)}, got {start!r}")
-    if noise is not None and not noise > 0:
-        raise ValueError(f"noise must be > 0, got {noise!r}")
+    check_options(
+        solver=solver, solvers=_BATCH_SOLVERS, start=start, starts=STARTS, noise=noise, max_steps=max_steps,
+        rtol=rtol, atol=atol,
+    )
 
 
 def fit_batch(
@@ -509,10 +510,11 @@ def fit_batch(
       cache misses. "auto" (default): "vmap", except on CPU devices for members of more
       than `_MAP_ABOVE` hit samples (measured here: docs/benchmarks.md).
     """
-    _check_options(solver, start, noise)
+    _check_options(solver, start, noise, max_steps, rtol, atol)
     if mode not in ("auto", "map", "vmap"):
         raise ValueError(f"mode must be 'auto', 'map' or 'vmap', got {mode!r}")
     t0 = time.perf_counter()
+    scenes, targets = _as_members(scenes, targets)
     problem, layout = stack_problems(scenes, targets, free=free)
     B = problem.scale.shape[0]
     mesh = default_mesh() if mesh is None else mesh
@@ -614,10 +616,15 @@ def fit_batch(
     else:
         truth_vecs = list(np.asarray(_read_all(layout, _as_stack(truths, B)), np.float64))
     results = []
+    geometry = {}  # each distinct scene's full G-buffer, for the goodness of fit
+    fx = problem.compact.gbuffer.effects
     for i in range(B):
         p, code, st = _take(outs, i)
         scene_i = jax.tree.map(lambda x: jnp.asarray(x[i]), fitted)
         pb = Problem(scene_i, None, None, None, host.scale[i], layout)
+        if id(scenes[i]) not in geometry:
+            geometry[id(scenes[i])] = dt.trace(scenes[i], effects=fx)
+        good = goodness_of(geometry[id(scenes[i])], targets[i], scene_i, noise, layout.size)
         results.append(
             _report.build_result(
                 st,
@@ -632,6 +639,7 @@ def fit_batch(
                 noise,
                 truth_vecs[i],
                 fitted=scene_i,
+                goodness=good,
             )
         )
     t3 = time.perf_counter()
@@ -711,14 +719,24 @@ def fit_joint(
     views are weighted alike, as for one noise level. The result's `scene` is
     `scenes[0]` with the fitted materials; its standard errors use every view.
     """
-    _check_options(solver, start, noise)
+    _check_options(solver, start, noise, max_steps, rtol, atol)
     t0 = time.perf_counter()
+    scenes, targets = _as_members(scenes, targets)
     problems, layout = stack_problems(scenes, targets, free=free, common_scale=True)
     fn = _joint_fit(solver, start, max_steps, rtol, atol)
     from ._fit import _timed
 
     (p, p0, code, steps, st), t_compile, t_run = _timed(("joint", fn), fn, problems)
-    first = scenes[0] if not isinstance(scenes, dt.Scene) else scenes
+    first = scenes[0]
     pb = Problem(first, None, None, None, problems.scale[0], layout)
     del t0
-    return _report.build_result(st, pb, p, p0, code, int(steps), solver, t_compile, t_run, noise, truth)
+    fx = problems.compact.gbuffer.effects
+    views = []
+    for k, (s, t) in enumerate(zip(scenes, targets, strict=True)):
+        g = goodness_of(dt.trace(s, effects=fx), t, layout.apply(jnp.asarray(p), s), noise, layout.size)
+        views.append(dataclasses.replace(g, cause=f"in view {k}, {g.cause}"))
+    # The view that fits worst speaks for the fit (a misfit first, then the largest ratio).
+    worst = max(views, key=lambda g: (g.verdict == "misfit", np.nan_to_num(g.ratio, nan=-1.0)))
+    return _report.build_result(
+        st, pb, p, p0, code, int(steps), solver, t_compile, t_run, noise, truth, goodness=worst
+    )

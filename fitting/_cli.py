@@ -1,7 +1,6 @@
 """The ``fitting`` command: fit materials to a target image, or run the demo."""
 
 import argparse
-import os
 import sys
 
 DESCRIPTION = """\
@@ -151,8 +150,8 @@ def main(argv=None) -> int:
             return 0
         if args.samples < 1:
             raise ValueError(f"--samples must be >= 1, got {args.samples}")
-        if args.out and not os.path.isdir(os.path.dirname(os.path.abspath(args.out))):
-            raise ValueError(f"--out: folder {os.path.dirname(os.path.abspath(args.out))!r} does not exist")
+        if args.out:
+            dt.check_writable(args.out, "--out")
         scene = dt.load_scene(args.scene)
         truth = dt.load_scene(args.truth) if args.truth else None
         r = fit(

@@ -15,7 +15,9 @@ import optimistix as optx
 import difftrace as dt
 
 from . import _jacobian, _report, _solvers, _varpro
+from ._goodness import Goodness, assess
 from ._jacobian import gauss_newton_matrix
+from ._options import check_options
 from ._params import ES_RANGE, Layout, make_layout
 from ._residual import Problem, compact, residual
 from ._result import FitResult
@@ -47,6 +49,22 @@ def make_problem(scene: dt.Scene, target, *, free=("ci", "cs", "es"), samples=1,
     gb = dt.trace(scene, samples=samples, adaptive=adaptive, effects=fx)
     scale = jnp.asarray(rms_scale(target), target.image.dtype)
     return Problem(scene, gb, target, compact(gb, target), scale, layout)
+
+
+def check_truth(truth, scene: dt.Scene) -> None:
+    """A `truth` scene must have the structure of `scene` (its objects and lights, in
+    order): its values are read by the same layout."""
+    if truth is None or isinstance(truth, np.ndarray):
+        return
+    if not isinstance(truth, dt.Scene):
+        raise ValueError(f"truth must be a difftrace.Scene, got {type(truth).__name__}")
+    kinds = [type(o).__name__ for o in scene.objects]
+    true_kinds = [type(o).__name__ for o in truth.objects]
+    if kinds != true_kinds or len(truth.lights) != len(scene.lights):
+        raise ValueError(
+            f"truth has objects {true_kinds} and {len(truth.lights)} lights; the scene has {kinds} and "
+            f"{len(scene.lights)}: the true values must describe the same objects, in the same order"
+        )
 
 
 def _is_least_squares(name):
@@ -170,6 +188,7 @@ def fit(
     truth=None,
     progress: bool = False,
     structured: bool = True,
+    restart: bool = True,
 ) -> FitResult:
     """Recover the free material coefficients of `scene` from `target`.
 
@@ -193,13 +212,18 @@ def fit(
       longer than a second.
     - `structured=False`: optimistix's stock least-squares solvers instead of the
       structured Jacobian (for comparison; see `solve`).
+    - `restart`: where a fit from the scene's or a projected start ends in a misfit
+      (`FitResult.goodness`), fit again from the "varpro" start and keep the lower cost
+      (the result's warnings say so).
+
+    The result's `goodness` says whether the fitted model explains the target down to
+    its noise; a misfit adds a warning naming where the residual lies.
     """
-    if solver not in SOLVERS:
-        raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
-    if start not in STARTS:
-        raise ValueError(f"start must be one of {', '.join(STARTS)}, got {start!r}")
-    if noise is not None and not noise > 0:
-        raise ValueError(f"noise must be > 0, got {noise!r}")
+    check_options(
+        solver=solver, solvers=SOLVERS, start=start, starts=STARTS, noise=noise, max_steps=max_steps,
+        rtol=rtol, atol=atol,
+    )
+    check_truth(truth, scene)
     problem = make_problem(scene, target, free=free, samples=samples, adaptive=adaptive)
     layout = problem.layout
     if solver == "varpro" and layout.has_lighting:
@@ -238,8 +262,57 @@ def fit(
         )
 
     st, _, _ = _timed(("stats",), _report.stats, problem, p)
-    return _report.build_result(
-        st, problem, p, p0, code, int(steps), solver, t_compile0 + t_compile, t_start + t_run, noise, truth
+    fitted = layout.apply(jnp.asarray(p), scene)
+    good = goodness_of(problem.gbuffer, problem.target, fitted, noise, layout.size)
+    result = _report.build_result(
+        st,
+        problem,
+        p,
+        p0,
+        code,
+        int(steps),
+        solver,
+        t_compile0 + t_compile,
+        t_start + t_run,
+        noise,
+        truth,
+        fitted=fitted,
+        goodness=good,
+    )
+    if good.verdict == "misfit" and start != "varpro" and restart:
+        # A start of the user's that ends in a misfit may be a local minimum: try the
+        # start that needs no guess, and keep the better of the two.
+        again = fit(
+            scene, problem.target, free=free, solver=solver, start="varpro", samples=samples,
+            adaptive=adaptive, max_steps=max_steps, rtol=rtol, atol=atol, noise=noise, truth=truth,
+            progress=progress, structured=structured, restart=False,
+        )
+        if again.cost < result.cost:
+            again.warnings.insert(
+                0,
+                f"start={start!r} ended in a misfit (cost {result.cost:.3g}); restarted from "
+                f"start='varpro', which reached cost {again.cost:.3g}",
+            )
+            again.compile_s += result.compile_s
+            again.run_s += result.run_s
+            return again
+        result.warnings.append(
+            f"a restart from start='varpro' reached no lower cost ({again.cost:.3g} against {result.cost:.3g})"
+        )
+    return result
+
+
+def goodness_of(gbuffer: dt.GBuffer, target: Target, fitted: dt.Scene, noise, n_free: int) -> Goodness:
+    """`Goodness` of `fitted` against `target`: its image shaded from `gbuffer` (the
+    fit's own geometry pass: every pixel, background included)."""
+    return assess(
+        target,
+        dt.shade(gbuffer, fitted),
+        gbuffer,
+        noise=noise,
+        n_free=n_free,
+        n_objects=len(fitted.objects),
+        dtype=np.dtype(target.image.dtype),
     )
 
 

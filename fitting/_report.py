@@ -63,35 +63,114 @@ def stats(problem: Problem, p) -> Stats:
     return Stats(jnp.sum(r * r), jnp.sum(used, dtype=jnp.int32), H, nonzero, rows, visible)
 
 
-def _ambiguities(H, keep, dtype):
-    """Groups of parameters (indices) along which J^T J is singular: each eigenvector
-    of the column-normalised J^T J (kept parameters) with an eigenvalue below sqrt(eps)
-    of the largest, as the parameters it involves (|component| > 1e-3 of the largest)."""
-    idx = np.flatnonzero(keep)
-    if len(idx) < 2:
-        return []
+def _scaled_eigh(H, idx):
+    """Eigen-decomposition of J^T J over parameters `idx`, its columns scaled to a unit
+    diagonal (``D^-1 H D^-1``, D = sqrt(diag H)): ``(eigenvalues, eigenvectors, D)``.
+    Scaling first makes a relative threshold on the eigenvalues mean "this direction is
+    determined to a relative precision", whatever the parameters' units."""
     Hk = H[np.ix_(idx, idx)]
     d = np.sqrt(np.diag(Hk))
-    if not np.all(d > 0):
-        return []
     lam, vec = np.linalg.eigh(Hk / np.outer(d, d))
-    tol = np.sqrt(np.finfo(dtype).eps) * lam[-1]
+    return lam, vec, d
+
+
+def _tolerance(dtype) -> float:
+    """Eigenvalues of the scaled J^T J below this fraction of the largest are numerically
+    zero: the image does not determine that direction (in `dtype`'s precision)."""
+    return float(np.sqrt(np.finfo(dtype).eps))
+
+
+def _feasible(v, lower, upper) -> bool:
+    """Whether moving along `v` or along `-v` keeps parameters at a lower bound from
+    going down and those at an upper bound from going up (a one-sided direction the
+    bounds allow is still one the image does not determine)."""
+    small = 1e-3 * np.max(np.abs(v))
+    for sign in (1.0, -1.0):
+        w = sign * v
+        if np.all(w[lower] >= -small) and np.all(w[upper] <= small):
+            return True
+    return False
+
+
+def _ambiguities(H, cand, lower, upper, dtype):
+    """Groups of parameters (indices) along which J^T J is singular and which the bounds
+    do not pin: each eigenvector of the column-scaled J^T J over the candidate
+    parameters `cand` (bounded ones included) with an eigenvalue below `_tolerance` of
+    the largest, as the parameters it involves (|component| > 1e-3 of the largest)."""
+    idx = np.flatnonzero(cand)
+    if len(idx) < 2:
+        return []
+    lam, vec, _ = _scaled_eigh(H, idx)
     groups = []
-    for j in np.flatnonzero(lam < tol):
+    for j in np.flatnonzero(lam < _tolerance(dtype) * lam[-1]):
         v = vec[:, j] / np.max(np.abs(vec[:, j]))
-        groups.append(idx[np.abs(v) > 1e-3])
+        if _feasible(v, lower[idx], upper[idx]):
+            groups.append(idx[np.abs(v) > 1e-3])
     return groups
 
 
+def _covariance(H, keep, sigma, dtype):
+    """``sigma^2 (J^T J)^-1`` over the `keep` parameters, inverted in the column-scaled
+    form; and the kept parameters in a direction still below `_tolerance` (NaN variance
+    for them, not the 0 a pseudo-inverse would give)."""
+    idx = np.flatnonzero(keep)
+    lam, vec, d = _scaled_eigh(H, idx)
+    ok = lam >= _tolerance(dtype) * lam[-1]
+    weak = np.zeros(len(idx), bool)
+    for j in np.flatnonzero(~ok):
+        v = np.abs(vec[:, j]) / np.max(np.abs(vec[:, j]))
+        weak |= v > 1e-3
+    inv = (vec[:, ok] / lam[ok]) @ vec[:, ok].T
+    cov = sigma**2 * inv / np.outer(d, d)
+    cov[weak, :] = np.nan
+    cov[:, weak] = np.nan
+    return cov, idx[weak]
+
+
+def _bound_sides(vals, kinds):
+    """Which parameters sit on their lower and on their upper bound."""
+    lo, hi = ES_RANGE
+    kinds = np.asarray(kinds)
+    unit = (kinds == "ci") | (kinds == "cs")
+    light = (kinds == "intensity") | (kinds == "ambient")
+    es = kinds == "es"
+    top = max(1.0, float(np.max(vals))) if len(vals) else 1.0
+    lower = (unit & (vals <= _BOUND_TOL)) | (es & (vals <= lo * (1 + 1e-5))) | (light & (vals <= _BOUND_TOL * top))
+    upper = (unit & (vals >= 1 - _BOUND_TOL)) | (es & (vals >= hi * (1 - 1e-5)))
+    return lower, upper
+
+
+def _percent(se, value) -> str:
+    """``se`` as a percentage of ``|value|``, in words where that is not a number."""
+    if value == 0:
+        return "an unbounded share"
+    return f"{100 * se / abs(value):.3g}%"
+
+
 def result_name(code) -> str:
-    for name in ("successful", "max_steps_reached", "nonlinear_divergence", "nonlinear_max_steps_reached"):
-        if hasattr(optx.RESULTS, name) and code == getattr(optx.RESULTS, name):
+    """optimistix's name for a result code ("successful", "nonlinear_max_steps_reached",
+    "nonfinite", ...: every code has one), never its whole multi-line message."""
+    table = getattr(optx.RESULTS, "_name_to_item", {})
+    for name, item in table.items():
+        if code == item:
             return name
-    return str(code)
+    return (str(code).strip().splitlines() or ["unknown"])[0][:120]
 
 
 def build_result(
-    st: Stats, problem: Problem, p, p0, code, steps, solver, t_compile, t_run, noise, truth, fitted=None
+    st: Stats,
+    problem: Problem,
+    p,
+    p0,
+    code,
+    steps,
+    solver,
+    t_compile,
+    t_run,
+    noise,
+    truth,
+    fitted=None,
+    goodness=None,
 ) -> FitResult:
     """The `FitResult` of one fit from its `Stats` (numpy; no device work but `apply`).
 
@@ -108,14 +187,8 @@ def build_result(
     n = len(vals)
     warnings = []
 
-    lo, hi = ES_RANGE
-    at_bound = [
-        names[i]
-        for i in range(n)
-        if (kinds[i] in ("ci", "cs") and (vals[i] <= _BOUND_TOL or vals[i] >= 1 - _BOUND_TOL))
-        or (kinds[i] == "es" and (vals[i] <= lo * (1 + 1e-5) or vals[i] >= hi * (1 - 1e-5)))
-        or (kinds[i] in ("intensity", "ambient") and vals[i] <= _BOUND_TOL * max(1.0, float(np.max(vals))))
-    ]
+    lower, upper = _bound_sides(vals, kinds)
+    at_bound = [names[i] for i in np.flatnonzero(lower | upper)]
     unident = set()
     for i in np.flatnonzero(objs < 0):
         if nonzero[i] == 0:
@@ -161,8 +234,14 @@ def build_result(
     for nme in at_bound:
         warnings.append(f"{nme} ended on its bound ({vals[names.index(nme)]:.3g})")
 
-    keep = np.array([i not in unident and names[i] not in at_bound for i in range(n)], bool)
-    for group in _ambiguities(H, keep, np.asarray(st.H).dtype):
+    dtype = np.asarray(st.H).dtype
+    diag = np.diag(H)
+    for i in range(n):
+        if i not in unident and not (np.isfinite(diag[i]) and diag[i] > 0):
+            unident.add(i)
+            warnings.append(f"{names[i]} is not identifiable: the image does not depend on it numerically")
+    cand = np.array([i not in unident for i in range(n)], bool)
+    for group in _ambiguities(H, cand, lower, upper, dtype):
         involved = list(dict.fromkeys(re.sub(r"\[\d\]$", "", names[i]) for i in group))
         lighting = any(kinds[i] in ("intensity", "ambient") for i in group)
         warnings.append(
@@ -177,8 +256,8 @@ def build_result(
             )
             + "; their values are one of many fits and get no standard error"
         )
-        keep[group] = False
         unident.update(int(i) for i in group)
+    keep = np.array([i not in unident and names[i] not in at_bound for i in range(n)], bool)
     dof = m - int(keep.sum())
     scale = float(problem.scale)
     sigma = (
@@ -188,8 +267,13 @@ def build_result(
     )
     stderr = np.full(n, np.nan)
     corr = np.full((n, n), np.nan)
-    if keep.any():
-        cov = sigma**2 * np.linalg.pinv(H[np.ix_(keep, keep)])
+    if keep.any() and np.isfinite(sigma):
+        cov, undetermined = _covariance(H, keep, sigma, dtype)
+        for i in undetermined:
+            warnings.append(
+                f"{names[i]} is not determined by this image to the precision of the arithmetic "
+                "(J^T J is numerically singular along it): it gets no standard error"
+            )
         se = np.sqrt(np.maximum(np.diag(cov), 0))
         stderr[keep] = se
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -197,9 +281,9 @@ def build_result(
         ki = np.flatnonzero(keep)
         corr[np.ix_(ki, ki)] = c
         for i in ki:
-            if stderr[i] > _WEAK * abs(vals[i]):
+            if np.isfinite(stderr[i]) and stderr[i] > _WEAK * abs(vals[i]):
                 warnings.append(
-                    f"{names[i]} is weakly determined (± {stderr[i]:.2g}, {100 * stderr[i] / abs(vals[i]):.0f}% "
+                    f"{names[i]} is weakly determined (± {stderr[i]:.2g}, {_percent(stderr[i], vals[i])} "
                     "of its value): its error bar is a linear approximation, and the spread over noise "
                     "draws can be wider (more pixels, or less noise, narrow it)"
                 )
@@ -207,15 +291,18 @@ def build_result(
             a, b = f"objects[{o}].cs", f"objects[{o}].es"
             if a in names and b in names:
                 ia, ib = names.index(a), names.index(b)
-                if keep[ia] and keep[ib] and abs(corr[ia, ib]) > 0.95:
+                r = corr[ia, ib]
+                if keep[ia] and keep[ib] and np.isfinite(r) and abs(r) > 0.95:
                     warnings.append(
-                        f"objects[{o}].cs and objects[{o}].es are strongly correlated (r = {corr[ia, ib]:.3f}): "
+                        f"objects[{o}].cs and objects[{o}].es are strongly correlated (r = {r:.3f}): "
                         "the image barely tells them apart"
                     )
     success = bool(code == optx.RESULTS.successful)
     result = "successful" if success else result_name(code)
     if not success:
         warnings.append(f"the solver did not converge: {result}")
+    if goodness is not None and goodness.warning() is not None:
+        warnings.append(goodness.warning())
     if truth is None or isinstance(truth, np.ndarray):
         truth_vec = truth
     else:
@@ -239,4 +326,5 @@ def build_result(
         solver=solver,
         start=np.asarray(p0, np.float64),
         truth=truth_vec,
+        goodness=goodness,
     )

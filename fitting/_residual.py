@@ -170,11 +170,6 @@ class Problem(eqx.Module):
     layout: Layout = eqx.field(static=True)
 
 
-def model_image(p, problem: Problem):
-    """The rendered image for the physical parameter vector `p`."""
-    return dt.shade(problem.gbuffer, problem.layout.apply(p, problem.scene))
-
-
 def _censor(diff, clipped):
     return jnp.where(clipped, jnp.minimum(diff, 0), diff)
 

@@ -7,6 +7,8 @@ import numpy as np
 
 import difftrace as dt
 
+from ._goodness import Goodness
+
 __all__ = ["FitResult"]
 
 
@@ -27,6 +29,10 @@ class FitResult:
     - `cost`: 0.5 * sum of squared weighted residuals; `rms`: their root mean square.
     - `compile_s`, `run_s`: compile time of the solve, and its run time once compiled.
     - `start`, `truth`: the starting values, and the true ones where known.
+    - `goodness`: whether the fitted model explains the target to its noise
+      (`fitting.Goodness`: verdict "consistent", "misfit" or "unknown", with the chi^2
+      test or the noise estimated from the target, and where the residual lies); a
+      misfit also adds a warning. None where the driver had no image to compare.
     """
 
     scene: dt.Scene
@@ -47,6 +53,7 @@ class FitResult:
     solver: str
     start: np.ndarray
     truth: np.ndarray | None = None
+    goodness: Goodness | None = None
 
     def value(self, name: str) -> float:
         return float(self.values[self.names.index(name)])
@@ -68,10 +75,14 @@ class FitResult:
             lines.append(f"{n:<18} {true} {self.start[i]:10.5g} {self.values[i]:12.7g} {se}{mark}")
         lines.append("")
         status = "converged" if self.success else "NOT converged"
+        if self.goodness is not None and self.goodness.verdict == "misfit":
+            status += " to a MISFIT"
         lines.append(
             f"solver {self.solver}: {status} ({self.result}), {self.steps} steps, rms residual {self.rms:.3g}, "
             f"compile {self.compile_s:.2f} s, run {1e3 * self.run_s:.1f} ms"
         )
+        if self.goodness is not None:
+            lines.append(str(self.goodness))
         if self.truth is not None:
             lines.append(f"max relative error against the truth: {self.max_relative_error():.3g}")
         for w in self.warnings:
@@ -104,6 +115,7 @@ class FitResult:
             "run_s": self.run_s,
             "parameters": params,
             "correlation": [[num(v) for v in row] for row in self.correlation],
+            "goodness": None if self.goodness is None else self.goodness.to_dict(),
             "warnings": list(self.warnings),
             "scene": dt.scene_to_dict(self.scene),
         }
@@ -115,8 +127,14 @@ class FitResult:
             import os
             import tempfile
 
+            dt.check_writable(path, "result file")
             fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".json")
-            with os.fdopen(fd, "w") as f:
-                f.write(text)
-            os.replace(tmp, path)
+            try:
+                with os.fdopen(fd, "w") as f:
+                    f.write(text)
+                os.replace(tmp, path)
+            except BaseException:
+                if os.path.exists(tmp):
+                    os.remove(tmp)
+                raise
         return text

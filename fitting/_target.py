@@ -7,6 +7,7 @@ penalised, a darker one is.
 """
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
@@ -36,8 +37,10 @@ def make_target(image, scene: dt.Scene, *, mask=None, weights=None, clipped=None
     `mask`: boolean ``(height, width)`` or ``(height, width, 3)``, True where used.
     `weights`: non-negative, same shapes as `mask`. `clipped`: censored channels.
     """
-    img = np.asarray(image, np.float64)
     h, w = scene.camera.height, scene.camera.width
+    if isinstance(image, jax.core.Tracer):
+        return _traced_target(image, scene, mask=mask, weights=weights, clipped=clipped, name=name)
+    img = np.asarray(image, np.float64)
     if img.ndim == 2:
         img = np.repeat(img[..., None], 3, axis=-1)
     if img.ndim != 3 or img.shape[-1] != 3:
@@ -53,6 +56,11 @@ def make_target(image, scene: dt.Scene, *, mask=None, weights=None, clipped=None
         )
     if not np.any(img != 0):
         raise TargetError(f"{name} is all black (every value 0): there is nothing to fit")
+    if not np.any(img > 0):
+        raise TargetError(
+            f"{name} has no value > 0 (largest {img.max():.3g}): brightness is never negative, "
+            "so there is nothing to fit (a target with an offset subtracted?)"
+        )
 
     def per_channel(x, what):
         x = np.asarray(x)
@@ -76,9 +84,27 @@ def make_target(image, scene: dt.Scene, *, mask=None, weights=None, clipped=None
     return Target(jnp.asarray(img, dtype), jnp.asarray(wt, dtype), jnp.asarray(cl))
 
 
-def rms_scale(target: Target) -> float:
+def _traced_target(image, scene: dt.Scene, *, mask, weights, clipped, name) -> Target:
+    """`make_target` of an image traced under a JAX transformation (`jax.grad` of a fit
+    with respect to its target): the shape is checked, the values cannot be; the
+    weights, mask and censoring stay concrete (they decide which pixels are fitted)."""
+    h, w = scene.camera.height, scene.camera.width
+    img = image if image.ndim == 3 else jnp.repeat(image[..., None], 3, axis=-1)
+    if img.ndim != 3 or img.shape != (h, w, 3):
+        raise TargetError(f"{name} must have shape ({h}, {w}, 3) for this scene's camera, got {image.shape}")
+    ones = np.ones((h, w), np.float64)
+    shape = make_target(ones, scene, mask=mask, weights=weights, clipped=clipped, name=name)
+    return Target(img.astype(scene.dtype), shape.weight, shape.clipped)
+
+
+def rms_scale(target: Target):
     """The root-mean-square target value over the used (weight > 0) channels, or 1
-    where that is 0: the unit in which a fit measures residuals."""
+    where that is 0: the unit in which a fit measures residuals (a traced value for a
+    traced target)."""
+    if isinstance(target.image, jax.core.Tracer):
+        used = np.asarray(target.weight) > 0
+        s = jnp.sqrt(jnp.sum(jnp.where(used, target.image**2, 0)) / max(int(used.sum()), 1))
+        return jnp.where(s > 0, s, 1.0)
     img = np.asarray(target.image, np.float64)
     used = np.asarray(target.weight) > 0
     s = float(np.sqrt(np.sum(img[used] ** 2) / max(int(used.sum()), 1)))

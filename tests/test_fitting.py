@@ -8,6 +8,7 @@ import pytest
 
 import difftrace as dt
 import fitting
+from helpers import one_sphere
 
 
 def scene3(size=24):
@@ -128,10 +129,14 @@ def test_plain_lm_from_cs_zero_cannot_move_es_and_the_varpro_start_fixes_it(trut
     # At cs = 0 the image does not depend on es: its gradient is exactly 0, so plain LM
     # never moves es off its start.
     bad = poor_start(truth, cs=0.0, es=3.0)
-    plain = fitting.fit(bad, target, start="scene", truth=truth, max_steps=60)
+    plain = fitting.fit(bad, target, start="scene", truth=truth, max_steps=60, restart=False)
     es_names = [n for n in plain.names if n.endswith(".es")]
     moved = [abs(plain.value(n) - 3.0) for n in es_names]
     assert plain.max_relative_error() > 1e-3 or max(moved) < 1e-2
+    # Left there, the result says it is a misfit; by default the fit restarts itself.
+    assert plain.goodness.verdict == "misfit" and any("does not explain" in w for w in plain.warnings)
+    restarted = fitting.fit(bad, target, start="scene", truth=truth, max_steps=60)
+    assert restarted.max_relative_error() <= 1e-8 and "restarted from start='varpro'" in restarted.warnings[0]
     fixed = fitting.fit(bad, target, start="varpro", truth=truth)
     assert fixed.max_relative_error() <= 1e-8, fixed.summary()
 
@@ -359,3 +364,26 @@ def test_weakly_determined_parameters_are_flagged():
     weak = [w for w in r.warnings if "weakly determined" in w]
     assert any(w.startswith("objects[0].cs is weakly determined") for w in weak), r.warnings
     assert not any(w.startswith("objects[1]") for w in weak), weak
+
+
+def test_make_problem_under_grad_of_the_target():
+    # The documented path: make_problem with a traced target inside jax.grad, public
+    # names only; d(fitted ci) / d(target pixel) against finite differences of the fit.
+    truth = one_sphere(16, ci=(0.9, 0.5, 0.2), cs=0.4, es=25.0, ambient=0.05, light=(-3.0, 3.0, 4.0))
+    image = dt.render(truth)
+    layout = fitting.make_layout(truth, ("ci", "cs", "es"))
+    theta0 = layout.from_physical(layout.read(truth))
+    i = layout.names().index("objects[0].ci[0]")
+
+    def fitted_ci(img):
+        return layout.to_physical(fitting.solve(fitting.make_problem(truth, img), theta0).value)[i]
+
+    g = jax.grad(fitted_ci)(image)
+    r, c = 8, 6
+    h = 1e-5
+    bump = jnp.zeros_like(image).at[r, c, 0].set(h)
+    fd = (fitted_ci(image + bump) - fitted_ci(image - bump)) / (2 * h)
+    assert float(g[r, c, 0]) != 0
+    np.testing.assert_allclose(float(g[r, c, 0]), float(fd), rtol=1e-5)
+    with pytest.raises(fitting.TargetError, match="must have shape"):
+        jax.grad(lambda img: fitted_ci(img[:8]))(image)

@@ -1,0 +1,271 @@
+"""Goodness of fit: does the fitted model explain the target down to its noise?
+
+A fit's standard errors say how precisely the *model's* parameters are pinned down; they
+say nothing of whether the model explains the image at all. A misplaced sphere, a target
+rendered with antialiasing that the fit does not model, or a local minimum all leave a
+residual far above the noise, and their "converged" values are then wrong by far more
+than their error bars. This module compares the residual with the noise:
+
+- with the noise given: chi^2 over every used channel of the image (background pixels
+  included: a model that sees background where the target shows an object is wrong
+  there too) against its distribution with ``used - free`` degrees of freedom;
+- without it: a noise level estimated from the target alone, independent of the model:
+  the median absolute response of the 3 x 3 mask ``[[1,-2,1],[-2,4,-2],[1,-2,1]]``
+  (Immerkaer, "Fast noise variance estimation", 1996), which cancels locally linear
+  shading, taken only inside objects (never across a silhouette or shadow border).
+
+Where the residual concentrates says why: on silhouettes and shadow borders (geometry
+or antialiasing of the model differs from the target's), on pixels the model sees as
+background, or spread over the objects (a local minimum, or light the equation cannot
+produce).
+"""
+
+import dataclasses
+import math
+
+import numpy as np
+
+__all__ = ["Goodness", "assess", "estimate_noise"]
+
+# The mask's L2 norm is 6; the median of |N(0, 1)| is 0.6745.
+_MASK_GAIN = 6.0 * 0.6744897501960817
+# Without a given noise, a residual rms above this multiple of the estimated noise is a
+# misfit (the estimate is biased up by the shading's curvature, never down).
+_RATIO = 1.5
+# With a given noise, chi^2 this improbable (upper tail) is a misfit.
+_P_MISFIT = 1e-4
+# Where the squared residual near edges is this many times their share of pixels (or
+# 90% of it), and at least half of it, the residual is "at the edges".
+_EDGE_FACTOR = 2.0
+# Pixels within this distance of a silhouette or shadow border count as "at the edges".
+_BAND = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class Goodness:
+    """How well the fitted model explains the target.
+
+    - `verdict`: "consistent" (residual at the noise level), "misfit" (well above it:
+      the values are the best fit of a model that does not explain the image), or
+      "unknown" (no noise given and too few smooth pixels to estimate it).
+    - `rms`: root mean square of the weighted residual over every used channel of the
+      image (linear brightness), background pixels included.
+    - `noise`, `noise_source`: the noise level compared against, and where it came from
+      ("given", "estimated from the target", "unavailable").
+    - `ratio`: ``rms / noise``.
+    - `chi2`, `dof`, `p_value`: with the noise given, ``sum(r^2) / noise^2``, its
+      degrees of freedom (used channels minus free parameters) and the probability of
+      a chi^2 at least this large if the model were right (NaN without a given noise).
+    - `edge_fraction`, `edge_share`: the share of used pixels within two pixels of a
+      silhouette or shadow border of the model, and the share of the squared residual
+      there.
+    - `background_share`: the share of the squared residual on pixels the model shows
+      as background, away from the silhouettes.
+    - `cause`: in words, where the residual concentrates and what that points at.
+    """
+
+    verdict: str
+    rms: float
+    noise: float
+    noise_source: str
+    ratio: float
+    chi2: float
+    dof: int
+    p_value: float
+    edge_fraction: float
+    edge_share: float
+    background_share: float
+    cause: str
+
+    def to_dict(self) -> dict:
+        """The fields as JSON values (None for a number that is not finite)."""
+        out = dataclasses.asdict(self)
+        for k, v in out.items():
+            if isinstance(v, float) and not math.isfinite(v):
+                out[k] = None
+        return out
+
+    def __str__(self) -> str:
+        noise = f"{self.noise:.3g} ({self.noise_source})" if math.isfinite(self.noise) else "unavailable"
+        line = f"goodness of fit: {self.verdict}: image residual rms {self.rms:.3g}, noise {noise}"
+        if math.isfinite(self.ratio):
+            line += f", ratio {self.ratio:.3g}"
+        if math.isfinite(self.p_value):
+            line += f", chi^2/dof {self.chi2 / max(self.dof, 1):.4g} (p = {self.p_value:.2g})"
+        return line
+
+    def warning(self) -> str | None:
+        """The warning a misfit gives (None otherwise)."""
+        if self.verdict != "misfit":
+            return None
+        how = (
+            f"; chi^2/dof = {self.chi2 / max(self.dof, 1):.3g}, p = {self.p_value:.2g}"
+            if math.isfinite(self.p_value)
+            else ""
+        )
+        return (
+            f"the fitted model does not explain the target: the residual (rms {self.rms:.3g}) is "
+            f"{self.ratio:.3g}x the noise ({self.noise:.3g}, {self.noise_source}{how}); {self.cause}. "
+            "The values and standard errors describe the best fit of a model that is wrong here"
+        )
+
+
+def _chi2_sf(x: float, k: int) -> float:
+    """P(chi^2_k >= x), Wilson and Hilferty's normal approximation (relative error of
+    the tail well under 1% for k >= 30, the sizes of an image's residual)."""
+    if k <= 0:
+        return float("nan")
+    z = ((x / k) ** (1 / 3) - (1 - 2 / (9 * k))) / math.sqrt(2 / (9 * k))
+    return 0.5 * math.erfc(z / math.sqrt(2))
+
+
+def estimate_noise(image, usable) -> float:
+    """The noise standard deviation of `image` ``(h, w, 3)``, linear, from its own
+    pixel-to-pixel variation: the median absolute 3 x 3 second-difference response over
+    the pixels whose whole neighbourhood is `usable` ``(h, w, 3)`` (inside one object's
+    smooth shading), divided by the mask's gain. NaN with fewer than 64 such values."""
+    img = np.asarray(image, np.float64)
+    ok = np.asarray(usable, bool)
+    h, w = img.shape[:2]
+    if h < 3 or w < 3:
+        return float("nan")
+    mask = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float64)
+    resp = np.zeros((h - 2, w - 2, img.shape[2]))
+    good = np.ones((h - 2, w - 2, img.shape[2]), bool)
+    for dy in range(3):
+        for dx in range(3):
+            resp += mask[dy, dx] * img[dy : dy + h - 2, dx : dx + w - 2]
+            good &= ok[dy : dy + h - 2, dx : dx + w - 2]
+    vals = np.abs(resp[good])
+    if vals.size < 64:
+        return float("nan")
+    return float(np.median(vals) / _MASK_GAIN)
+
+
+def _dilate(mask, r: int):
+    """`mask` grown by `r` pixels (a square neighbourhood)."""
+    out = mask.copy()
+    h, w = mask.shape
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            src = mask[max(0, -dy) : h - max(0, dy), max(0, -dx) : w - max(0, dx)]
+            out[max(0, dy) : h - max(0, -dy), max(0, dx) : w - max(0, -dx)] |= src
+    return out
+
+
+def _edges(object_id, visible, within=None):
+    """Pixels on a silhouette or shadow border: a 4-neighbour with another object or
+    another light's visibility, or (supersampled) samples in the pixel that disagree."""
+    key = object_id.astype(np.int64)
+    for k in range(visible.shape[0]):
+        key = key * 2 + visible[k]
+    e = np.zeros(key.shape, bool)
+    d = key[1:, :] != key[:-1, :]
+    e[1:, :] |= d
+    e[:-1, :] |= d
+    d = key[:, 1:] != key[:, :-1]
+    e[:, 1:] |= d
+    e[:, :-1] |= d
+    return e if within is None else e | within
+
+
+def pixel_geometry(gbuffer):
+    """``(object id (h, w), edge pixels (h, w))`` of a G-buffer (numpy): the pixel
+    centres' object and visibility, edges between them, and for supersampling the
+    pixels whose samples disagree."""
+    h, w, s = gbuffer.height, gbuffer.width, gbuffer.samples
+    ids = np.asarray(gbuffer.object_id)
+    vis = np.asarray(gbuffer.visible)
+    within = None
+    if gbuffer.adaptive:
+        centre_ids, centre_vis = ids[: h * w], vis[:, : h * w]
+        within = np.zeros(h * w, bool)
+        pix = np.asarray(gbuffer.edge_pixels)
+        within[pix[pix < h * w]] = True
+        within = within.reshape(h, w)
+    elif s > 1:
+        blocks = ids.reshape(h * w, s * s)
+        vblocks = vis.reshape(vis.shape[0], h * w, s * s)
+        centre_ids, centre_vis = blocks[:, 0], vblocks[:, :, 0]
+        within = np.any(blocks != blocks[:, :1], axis=1) | np.any(vblocks != vblocks[:, :, :1], axis=(0, 2))
+        within = within.reshape(h, w)
+    else:
+        centre_ids, centre_vis = ids, vis
+    oid = centre_ids.reshape(h, w)
+    edges = _edges(oid, centre_vis.reshape(-1, h, w), within)
+    return oid, edges
+
+
+def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodness:
+    """The `Goodness` of a fit whose model image is `model` ``(h, w, 3)`` (linear) for
+    `target` (a `fitting.Target`), with the geometry of `gbuffer`; `noise`: the noise
+    standard deviation if known; `n_free`: the parameters fitted."""
+    img = np.asarray(target.image, np.float64)
+    weight = np.asarray(target.weight, np.float64)
+    clipped = np.asarray(target.clipped, bool)
+    model = np.asarray(model, np.float64)
+    diff = model - img
+    diff = np.where(clipped, np.minimum(diff, 0), diff)
+    used = weight > 0
+    r2 = np.where(used, weight * diff * diff, 0.0)
+    m = int(used.sum())
+    total = float(r2.sum())
+    rms = math.sqrt(total / m) if m else float("nan")
+    oid, edges = pixel_geometry(gbuffer)
+    hit = oid < n_objects
+
+    used_px = used.any(-1)
+    per_px = r2.sum(-1)
+    n_used = max(int(used_px.sum()), 1)
+    band = _dilate(edges, _BAND)  # a silhouette off by a pixel or two, or blended by a filter
+    edge_fraction = float((band & used_px).sum()) / n_used
+    if total > 0:
+        edge_share = float(per_px[band & used_px].sum()) / total
+        background_share = float(per_px[~hit & ~band & used_px].sum()) / total
+    else:
+        edge_share = background_share = 0.0
+
+    if noise is not None:
+        sigma, source = float(noise), "given"
+    else:
+        # Inside objects only: `edges` marks every pixel next to another object or shadow state.
+        smooth = used & ~clipped & (hit & ~edges)[..., None]
+        sigma, source = estimate_noise(img, smooth), "estimated from the target"
+        if not math.isfinite(sigma):
+            source = "unavailable"
+    # Rounding: a residual at the arithmetic's precision is no misfit, whatever the noise.
+    scale = math.sqrt(float(np.sum(np.where(used, img * img, 0.0))) / m) if m else 1.0
+    floor = 1e-2 * math.sqrt(float(np.finfo(dtype).eps)) * (scale if scale > 0 else 1.0)
+    ref = max(sigma, floor) if math.isfinite(sigma) else float("nan")
+    ratio = rms / ref if math.isfinite(ref) and ref > 0 else float("nan")
+
+    dof = m - int(n_free)
+    if noise is not None and dof > 0:
+        chi2 = total / sigma**2
+        p = _chi2_sf(chi2, dof)
+        misfit = p < _P_MISFIT and rms > floor
+    else:
+        chi2, p = float("nan"), float("nan")
+        misfit = math.isfinite(ratio) and ratio > _RATIO
+    verdict = "misfit" if misfit else ("consistent" if math.isfinite(ratio) else "unknown")
+
+    if edge_share >= 0.5 and edge_share >= min(0.9, _EDGE_FACTOR * edge_fraction):
+        cause = (
+            f"{100 * edge_share:.0f}% of it lies within {_BAND} pixels of silhouettes and shadow borders "
+            f"({100 * edge_fraction:.0f}% of the pixels): the model's geometry or antialiasing differs from the "
+            "target's (fit with the samples and adaptive setting the target was rendered with; check the "
+            "camera, object and light positions)"
+        )
+    elif background_share >= 0.5:
+        cause = (
+            f"{100 * background_share:.0f}% of it lies on pixels the model shows as background: the target "
+            "has objects where the model has none (check the camera and the objects' positions and sizes)"
+        )
+    else:
+        cause = (
+            "it is spread over the objects' surfaces: a local minimum (try start='varpro'), or light the "
+            "model does not produce (other lights, materials or effects in the target)"
+        )
+    return Goodness(
+        verdict, rms, sigma, source, ratio, chi2, dof, p, edge_fraction, edge_share, background_share, cause
+    )

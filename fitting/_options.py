@@ -1,0 +1,29 @@
+"""The options every fitting driver takes, checked once: a bad one is a `ValueError`
+naming it and its value, before any tracing or compiling."""
+
+import math
+import numbers
+
+__all__ = ["check_options"]
+
+
+def check_options(*, solver, solvers, start, starts, noise=None, max_steps=256, rtol=1e-10, atol=1e-10):
+    if solver not in solvers:
+        raise ValueError(f"solver must be one of {', '.join(solvers)}, got {solver!r}")
+    if start not in starts:
+        raise ValueError(f"start must be one of {', '.join(starts)}, got {start!r}")
+    if noise is not None and not (
+        isinstance(noise, numbers.Real) and math.isfinite(float(noise)) and float(noise) > 0
+    ):
+        raise ValueError(f"noise must be a finite number > 0 (a standard deviation), got {noise!r}")
+    if isinstance(max_steps, bool) or not isinstance(max_steps, numbers.Integral) or max_steps < 1:
+        raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
+    for name, tol in (("rtol", rtol), ("atol", atol)):
+        if (
+            isinstance(tol, bool)
+            or not isinstance(tol, numbers.Real)
+            or not (math.isfinite(tol) and tol >= 0)
+        ):
+            raise ValueError(f"{name} must be a finite number >= 0, got {tol!r}")
+    if rtol == 0 and atol == 0:
+        raise ValueError("rtol and atol are both 0: the solver could never stop on its tolerance")

@@ -1,0 +1,129 @@
+"""Inputs that must be refused: one line naming the input and the value, exit status 2
+from the command lines, and no output written or overwritten."""
+
+import os
+
+import numpy as np
+import pytest
+
+import difftrace as dt
+import fitting
+from difftrace._cli import main as render_main
+from fitting._cli import main as fit_main
+
+HERE = os.path.join(os.path.dirname(__file__), "..", "data_synthetic")
+SCENE = os.path.join(HERE, "one_sphere.json")
+TARGET = os.path.join(HERE, "one_sphere.npy")
+
+
+def one_line_error(capsys, prefix):
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith(prefix), err
+    return err[0]
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return dt.load_scene(SCENE)
+
+
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        ({"noise": float("inf")}, "noise must be a finite number > 0"),
+        ({"noise": float("nan")}, "noise must be a finite number > 0"),
+        ({"noise": -1.0}, "noise must be a finite number > 0"),
+        ({"max_steps": 0}, "max_steps must be an integer >= 1, got 0"),
+        ({"max_steps": -3}, "max_steps must be an integer >= 1, got -3"),
+        ({"rtol": -1e-3}, "rtol must be a finite number >= 0"),
+        ({"atol": float("nan")}, "atol must be a finite number >= 0"),
+        ({"rtol": 0.0, "atol": 0.0}, "both 0"),
+    ],
+)
+def test_fit_options_are_checked_before_any_work(scene, kw, match):
+    with pytest.raises(ValueError, match=match):
+        fitting.fit(scene, TARGET, **kw)
+    with pytest.raises(ValueError, match=match):
+        fitting.fit_batch([scene], [TARGET], **kw)
+
+
+def test_all_negative_target_and_truth_of_another_structure(scene):
+    with pytest.raises(fitting.TargetError, match="no value > 0"):
+        fitting.fit(scene, -np.ones((64, 64, 3)))
+    other = dt.example_scene("three_spheres")
+    with pytest.raises(ValueError, match="truth has objects"):
+        fitting.fit(scene, TARGET, truth=other)
+
+
+def test_cli_bad_steps_leave_an_existing_output_untouched(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    out.write_text("keep me")
+    assert fit_main(["fit", SCENE, TARGET, "--max-steps", "0", "--out", str(out)]) == 2
+    assert "max_steps must be an integer >= 1, got 0" in one_line_error(capsys, "fitting: error:")
+    assert out.read_text() == "keep me"
+    truth = os.path.join(HERE, "..", "difftrace", "scenes", "three_spheres.json")
+    assert fit_main(["fit", SCENE, TARGET, "--truth", truth, "--out", str(out)]) == 2
+    assert "truth has objects" in one_line_error(capsys, "fitting: error:")
+    assert out.read_text() == "keep me"
+
+
+def test_cli_output_paths_are_checked_first(tmp_path, capsys):
+    before = set(os.listdir(tmp_path))
+    assert fit_main(["fit", SCENE, TARGET, "--out", str(tmp_path)]) == 2
+    assert "is a folder" in one_line_error(capsys, "fitting: error:")
+    assert render_main(["render", SCENE, "-o", str(tmp_path)]) == 2
+    assert "is a folder" in one_line_error(capsys, "difftrace: error:")
+    assert render_main(["render", SCENE, "-o", "/proc/x.png"]) == 2
+    assert "cannot be written" in one_line_error(capsys, "difftrace: error:")
+    assert render_main(["render", SCENE, "-o", str(tmp_path / "missing" / "x.png")]) == 2
+    assert "does not exist" in one_line_error(capsys, "difftrace: error:")
+    assert set(os.listdir(tmp_path)) == before  # no stray temp file
+    assert not any(n.startswith(".difftrace-check-") or n.endswith(".json") for n in os.listdir("."))
+
+
+def test_unreadable_targets_and_scenes_get_one_line(tmp_path, capsys):
+    import imageio.v3 as iio
+
+    png = tmp_path / "image.png"
+    dt.write_image(str(png), np.full((4, 4, 3), 0.5))
+    assert fit_main(["fit", str(png), TARGET]) == 2
+    assert "is not a text file" in one_line_error(capsys, "fitting: error: scene file")
+
+    empty = tmp_path / "empty.tif"
+    empty.write_bytes(b"")
+    assert fit_main(["fit", SCENE, str(empty)]) == 2
+    one_line_error(capsys, "fitting: error:")
+
+    text = tmp_path / "text.npy"
+    text.write_text("not an array\n")
+    assert fit_main(["fit", SCENE, str(text)]) == 2
+    msg = one_line_error(capsys, "fitting: error:")
+    assert "not a NumPy array file" in msg and "allow_pickle" not in msg
+
+    four = tmp_path / "four.npy"
+    np.save(four, np.ones((64, 64, 4)))
+    assert fit_main(["fit", SCENE, str(four)]) == 2
+    assert "must have 1 or 3 channels, got 4" in one_line_error(capsys, "fitting: error:")
+
+    counts = tmp_path / "counts.tif"
+    iio.imwrite(counts, np.full((64, 64, 3), 30000, np.uint16))
+    assert fit_main(["fit", SCENE, str(counts)]) == 2
+    assert "holds integers (uint16, 0..65535)" in one_line_error(capsys, "fitting: error:")
+
+
+def test_result_names_are_names():
+    import jax.numpy as jnp
+    import optimistix as optx
+
+    from fitting._report import result_name
+
+    for name in (
+        "successful",
+        "nonfinite",
+        "singular",
+        "nonlinear_max_steps_reached",
+        "nonlinear_divergence",
+    ):
+        code = optx.RESULTS.where(jnp.asarray(True), getattr(optx.RESULTS, name), optx.RESULTS.successful)
+        assert result_name(code) == name

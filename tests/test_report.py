@@ -1,0 +1,162 @@
+"""A fit's report never claims more than the image supports: standard errors of
+undetermined parameters, ambiguities with parameters on a bound, goodness of fit."""
+
+import re
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import difftrace as dt
+import fitting
+from fitting._goodness import _chi2_sf, estimate_noise
+
+SIZE = 48
+
+
+def sphere(ci=(0.8, 0.5, 0.3), cs=0.5, es=20.0, center=(0.0, 0.0, 0.0), size=SIZE):
+    return dt.Scene(
+        dt.Camera(eye=(0.0, 0.0, 5.0), look_at=(0.0, 0.0, 0.0), fov=30.0, width=size, height=size),
+        [dt.Sphere(center, 1.0, dt.Material(ci, cs, es))],
+        [dt.PointLight((-2.0, 3.0, 5.0), 1.0)],
+        ambient=0.1,
+    ).astype(jnp.float64)
+
+
+def noisy(scene, sigma, seed, **kw):
+    img = np.asarray(dt.render(scene, **kw))
+    return img + sigma * np.random.default_rng(seed).normal(size=img.shape)
+
+
+def no_number_words(result):
+    for w in result.warnings:
+        assert not re.search(r"\b(nan|inf)\b", w, re.IGNORECASE), w
+
+
+def test_a_barely_visible_highlight_gets_no_tiny_error_bar():
+    # cs = 1e-6 under noise 0.01: the image says next to nothing of es (the Cramer-Rao
+    # bound is about +-5e4). Its error bar is either absent, with a warning naming it, or
+    # honestly huge; never the 1e-11 a pseudo-inverse of the unscaled J^T J gave.
+    truth = sphere(cs=1e-6, es=20.0)
+    r = fitting.fit(truth, noisy(truth, 0.01, 0), noise=0.01)
+    i = r.names.index("objects[0].es")
+    se = r.stderr[i]
+    if np.isfinite(se):
+        assert se > 0.3 * r.values[i], r.summary()
+        assert any("objects[0].es is weakly determined" in w for w in r.warnings), r.summary()
+    else:
+        assert any("objects[0].es" in w for w in r.warnings), r.summary()
+    no_number_words(r)
+
+
+def test_a_far_start_on_an_undetermined_exponent_is_not_reported_precise():
+    truth = sphere(cs=1e-6, es=7.0)
+    far = eqx.tree_at(lambda s: s.objects[0].material.es, truth, jnp.asarray(500.0))
+    r = fitting.fit(far, noisy(truth, 0.01, 1), noise=0.01, solver="bfgs", start="scene")
+    i = r.names.index("objects[0].es")
+    assert not (np.isfinite(r.stderr[i]) and r.stderr[i] < 0.3 * r.values[i]), r.summary()
+    assert any("objects[0].es" in w for w in r.warnings), r.summary()
+    no_number_words(r)
+
+
+@pytest.mark.parametrize("start_scale", [1.0, 1.3])
+def test_the_brightness_scale_is_found_with_a_coefficient_on_its_bound(start_scale):
+    # ci[0] = 1 sits on its bound; every scale >= 1 of the lights (coefficients / s)
+    # fits exactly: a one-sided direction the bound allows is still an ambiguity.
+    truth = sphere(ci=(1.0, 0.5, 0.2))
+    start = eqx.tree_at(lambda s: s.lights[0].intensity, truth, start_scale * truth.lights[0].intensity)
+    r = fitting.fit(start, dt.render(truth), free=("ci", "cs", "es", "intensity", "ambient"), start="scene")
+    assert any("brightness scale" in w for w in r.warnings), r.summary()
+    for k in range(3):
+        assert np.isnan(r.stderr[r.names.index(f"lights[0].intensity[{k}]")]), r.summary()
+    no_number_words(r)
+
+
+def test_a_fit_consistent_with_its_noise_says_so():
+    truth = sphere()
+    target = noisy(truth, 0.01, 2)
+    given = fitting.fit(truth, target, noise=0.01)
+    assert given.goodness.verdict == "consistent", given.summary()
+    assert 0.9 < given.goodness.chi2 / given.goodness.dof < 1.1
+    assert given.goodness.p_value > 1e-3
+    estimated = fitting.fit(truth, target)
+    assert estimated.goodness.verdict == "consistent", estimated.summary()
+    assert estimated.goodness.noise_source == "estimated from the target"
+    assert 0.008 < estimated.goodness.noise < 0.012  # noise estimated independently of the model
+    exact = fitting.fit(truth, dt.render(truth))
+    assert exact.goodness.verdict == "consistent", exact.summary()
+    for r in (given, estimated, exact):
+        assert not any("does not explain" in w for w in r.warnings)
+    d = given.to_dict()["goodness"]
+    assert d["verdict"] == "consistent" and d["dof"] == given.goodness.dof
+
+
+def test_a_misplaced_sphere_is_a_misfit_at_its_silhouette():
+    truth = sphere()
+    pixel = 2 * 5 * np.tan(np.radians(15)) / SIZE
+    target = noisy(sphere(center=(2 * pixel, 0.0, 0.0)), 0.01, 3)
+    for noise in (0.01, None):
+        r = fitting.fit(truth, target, noise=noise)
+        g = r.goodness
+        assert g.verdict == "misfit", r.summary()
+        assert g.ratio > 3
+        assert g.edge_share > max(0.5, 2 * g.edge_fraction)
+        assert any("does not explain the target" in w and "silhouettes" in w for w in r.warnings), r.summary()
+        assert "MISFIT" in r.summary()
+        no_number_words(r)
+
+
+def test_an_antialiased_target_fitted_without_antialiasing_is_a_misfit():
+    truth = sphere()
+    target = dt.render(truth, samples=4, adaptive=True)
+    r = fitting.fit(truth, target)
+    assert r.goodness.verdict == "misfit", r.summary()
+    assert any("antialiasing" in w for w in r.warnings)
+    matched = fitting.fit(truth, target, samples=4, adaptive=True)
+    assert matched.goodness.verdict == "consistent", matched.summary()
+    assert abs(matched.value("objects[0].es") - 20.0) < 1e-8
+
+
+def test_a_local_minimum_from_a_far_start_restarts_from_varpro():
+    truth = dt.example_scene("three_spheres", size=64).astype(jnp.float64)
+    target = dt.render(truth)
+    far = truth.with_materials([dt.Material((0.2, 0.9, 0.1), 0.02, 300.0)] * len(truth.objects))
+    stuck = fitting.fit(far, target, start="scene", truth=truth, restart=False)
+    assert stuck.goodness.verdict == "misfit", stuck.summary()
+    assert any("local minimum" in w for w in stuck.warnings)
+    assert stuck.max_relative_error() > 0.1
+    no_number_words(stuck)
+    fixed = fitting.fit(far, target, start="scene", truth=truth)
+    assert fixed.goodness.verdict == "consistent", fixed.summary()
+    assert fixed.max_relative_error() < 1e-8
+    assert any("restarted from start='varpro'" in w for w in fixed.warnings)
+
+
+def test_noise_estimate_and_chi2_tail():
+    rng = np.random.default_rng(4)
+    yy, xx = np.mgrid[0:64, 0:64] / 64.0
+    smooth = np.stack([0.3 + 0.2 * xx + 0.1 * yy, 0.5 - 0.1 * xx * yy, 0.2 + 0.05 * yy], -1)
+    usable = np.ones(smooth.shape, bool)
+    assert estimate_noise(smooth, usable) < 1e-3  # shading alone: next to no response
+    est = estimate_noise(smooth + 0.02 * rng.normal(size=smooth.shape), usable)
+    assert 0.018 < est < 0.022
+    assert np.isnan(estimate_noise(smooth, np.zeros_like(usable)))  # nothing usable
+    # Wilson-Hilferty against known quantiles of chi^2 with 100 dof.
+    assert abs(_chi2_sf(100.0, 100) - 0.4812) < 2e-3
+    assert abs(_chi2_sf(135.807, 100) - 0.01) < 1e-3
+
+
+def test_batch_members_and_joint_views_get_their_own_verdict():
+    truth = sphere()
+    pixel = 2 * 5 * np.tan(np.radians(15)) / SIZE
+    good = noisy(truth, 0.01, 5)
+    bad = noisy(sphere(center=(2 * pixel, 0.0, 0.0)), 0.01, 6)
+    batch = fitting.fit_batch(truth, [good, bad], noise=0.01)
+    verdicts = [r.goodness.verdict for r in batch.results]
+    assert verdicts == ["consistent", "misfit"], [r.summary() for r in batch.results]
+    alone = fitting.fit(truth, good, noise=0.01)
+    assert abs(batch.results[0].goodness.chi2 - alone.goodness.chi2) < 1e-6 * alone.goodness.chi2
+    joint = fitting.fit_joint([truth, truth], [good, bad], noise=0.01)
+    assert joint.goodness.verdict == "misfit" and "in view 1" in joint.goodness.cause
+    assert any("does not explain" in w for w in joint.warnings)
