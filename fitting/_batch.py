@@ -31,6 +31,7 @@ from jax.sharding import Mesh
 import difftrace as dt
 
 from . import _jacobian, _report, _varpro
+from ._compile import CompileCache
 from ._fit import STARTS, _interior, goodness_of, marquardt_scale, scale_from_matrix
 from ._options import check_options
 from ._params import Layout, make_layout
@@ -378,7 +379,7 @@ class _finish(eqx.Module):
         return p, result, _report.stats(problem, p)
 
 
-_COMPILED: dict = {}
+_COMPILED = CompileCache()
 
 
 def _compiled(name, fn, device, *args):
@@ -390,13 +391,11 @@ def _compiled(name, fn, device, *args):
     dyn = jax.device_put(dyn, device)
     leaves, treedef = jax.tree.flatten(dyn)
     key = (name, device, treedef, tuple((x.shape, x.dtype) for x in leaves), jax.tree.structure(static))
-    if key not in _COMPILED:
 
-        def run(d):
-            return fn(*eqx.combine(d, static))
+    def run(d):
+        return fn(*eqx.combine(d, static))
 
-        _COMPILED[key] = jax.jit(run).lower(dyn).compile()
-    return _COMPILED[key], dyn
+    return _COMPILED.get(key, lambda: jax.jit(run).lower(dyn).compile()), dyn
 
 
 def default_mesh() -> Mesh:

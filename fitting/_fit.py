@@ -15,6 +15,7 @@ import optimistix as optx
 import difftrace as dt
 
 from . import _jacobian, _report, _solvers, _varpro
+from ._compile import CompileCache
 from ._goodness import Goodness, assess
 from ._jacobian import gauss_newton_matrix
 from ._options import check_options
@@ -134,7 +135,7 @@ def scale_from_matrix(H0):
     return jax.lax.stop_gradient(1 / d)
 
 
-_COMPILED: dict = {}
+_COMPILED = CompileCache()
 
 
 def _timed(key, f, *args):
@@ -149,10 +150,7 @@ def _timed(key, f, *args):
     s_leaves, s_treedef = jax.tree.flatten(static)
     cache_key = (key, treedef, tuple((x.shape, x.dtype) for x in leaves), s_treedef, tuple(s_leaves))
     t0 = time.perf_counter()
-    compiled = _COMPILED.get(cache_key)
-    if compiled is None:
-        compiled = eqx.filter_jit(f).lower(*args).compile()
-        _COMPILED[cache_key] = compiled
+    compiled = _COMPILED.get(cache_key, lambda: eqx.filter_jit(f).lower(*args).compile())
     t1 = time.perf_counter()
     out = jax.block_until_ready(compiled(*args))
     return out, t1 - t0, time.perf_counter() - t1

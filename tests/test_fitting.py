@@ -387,3 +387,14 @@ def test_make_problem_under_grad_of_the_target():
     np.testing.assert_allclose(float(g[r, c, 0]), float(fd), rtol=1e-5)
     with pytest.raises(fitting.TargetError, match="must have shape"):
         jax.grad(lambda img: fitted_ci(img[:8]))(image)
+
+
+def test_compiled_programs_are_kept_least_recently_used_and_bounded():
+    from fitting._compile import CompileCache
+
+    built = []
+    cache = CompileCache(size=2)
+    for key in ("a", "b", "a", "c", "b"):
+        cache.get(key, lambda k=key: built.append(k) or k)
+    # "a" was used again before "c" came, so "b" went first and was built again.
+    assert built == ["a", "b", "c", "b"] and len(cache) == 2
