@@ -173,6 +173,14 @@ def _checked_occluders(occluders, n_lights: int, n_objects: int) -> tuple[tuple[
     return tuple(tuple(int(j) for j in occ) for occ in occluders)
 
 
+def _colours(scene: Scene) -> list[tuple[str, object]]:
+    """Every RGB value of the scene, with its field path: what one channel must fit."""
+    named = [("ambient", scene.ambient), ("background", scene.background)]
+    named += [(f"objects[{i}].material.ci", o.material.ci) for i, o in enumerate(scene.objects)]
+    named += [(f"lights[{k}].intensity", light.intensity) for k, light in enumerate(scene.lights)]
+    return named
+
+
 def _is_grey(x) -> bool:
     x = np.asarray(x)
     return bool(np.all(x[..., 0] == x[..., 1]) and np.all(x[..., 1] == x[..., 2]))
@@ -247,9 +255,7 @@ def effects(
         reasons.append(f"ambient: {'on' if ambient else 'off'}: forced")
 
     if channels is None:
-        colours = [scene.ambient, scene.background]
-        colours += [o.material.ci for o in scene.objects]
-        colours += [light.intensity for light in scene.lights]
+        colours = [c for _, c in _colours(scene)]
         if not _concrete(colours):
             channels, why = 3, "colours are traced"
         elif all(_is_grey(c) for c in colours):
@@ -299,10 +305,7 @@ def missing_for(fx: Effects, scene: Scene) -> str | None:
     if not fx.ambient and scene.objects and np.any(np.asarray(scene.ambient) != 0):
         return f"ambient = {np.asarray(scene.ambient).tolist()} needs the ambient term"
     if fx.channels == 1:
-        named = [("ambient", scene.ambient), ("background", scene.background)]
-        named += [(f"objects[{i}].material.ci", o.material.ci) for i, o in enumerate(scene.objects)]
-        named += [(f"lights[{k}].intensity", light.intensity) for k, light in enumerate(scene.lights)]
-        for name, c in named:
+        for name, c in _colours(scene):
             if not _is_grey(c):
                 return f"{name} = {np.asarray(c).tolist()} is not grey, and the G-buffer has one channel"
     return None

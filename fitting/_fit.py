@@ -228,28 +228,60 @@ def fit(
         raise ValueError(
             "solver 'varpro' fits materials only; free light intensities or ambient need lm, gn or dogleg"
         )
-    p_scene = layout.read(scene)
-    feat = None
-    t_start = 0.0
-    if start != "scene" or solver == "varpro":
-        one = problem if problem.compact is not None else make_problem(scene, problem.target, free=free)
-        feat = _varpro.Features(scene, one.compact, one.scale)
+    found = {}
 
+    def features():
+        """The variable-projection features, computed once (a start and a restart share them)."""
+        if "feat" not in found:
+            one = problem if problem.compact is not None else make_problem(scene, problem.target, free=free)
+            found["feat"] = _varpro.Features(scene, one.compact, one.scale)
+        return found["feat"]
+
+    options = dict(
+        solver=solver, max_steps=max_steps, rtol=rtol, atol=atol, noise=noise, truth=truth,
+        progress=progress, structured=structured,
+    )
+    result = _fit_problem(problem, scene, features, start=start, **options)
+    if result.goodness.verdict == "misfit" and start != "varpro" and restart:
+        # A start of the user's that ends in a misfit may be a local minimum: try the
+        # start that needs no guess (same problem, same trace), and keep the better.
+        again = _fit_problem(problem, scene, features, start="varpro", **options)
+        if again.cost < result.cost:
+            again.warnings.insert(
+                0,
+                f"start={start!r} ended in a misfit (cost {result.cost:.3g}); restarted from "
+                f"start='varpro', which reached cost {again.cost:.3g}",
+            )
+            again.compile_s += result.compile_s
+            again.run_s += result.run_s
+            return again
+        result.warnings.append(
+            f"a restart from start='varpro' reached no lower cost ({again.cost:.3g} against {result.cost:.3g})"
+        )
+    return result
+
+
+def _fit_problem(
+    problem: Problem, scene, features, *, start, solver, max_steps, rtol, atol, noise, truth, progress, structured
+) -> FitResult:
+    """One fit of a made problem from one start: the start, the solve, the report."""
+    layout = problem.layout
+    t_start = 0.0
     t_compile0 = 0.0
     if start == "varpro":
-        (x, es), t_compile0, t_start = _timed(("grid", layout), _grid_start(layout), feat, scene)
+        (x, es), t_compile0, t_start = _timed(("grid", layout), _grid_start(layout), features(), scene)
         p0 = _varpro.to_vector(layout, x, es, scene)
     elif start == "project":
-        (x, es), t_compile0, t_start = _timed(("project", layout), _project_start(layout), feat, scene)
+        (x, es), t_compile0, t_start = _timed(("project", layout), _project_start(layout), features(), scene)
         p0 = _varpro.to_vector(layout, x, es, scene)
     else:
-        p0 = p_scene
+        p0 = layout.read(scene)
 
     if solver == "varpro":
         es0 = jnp.stack([o.material.es for o in scene.objects]) if start == "scene" else es
         config = ("varpro", layout, max_steps, rtol, atol)
         (p, code, steps), t_compile, t_run = _timed(
-            config, _run_varpro(layout, max_steps, rtol, atol), feat, scene, es0
+            config, _run_varpro(layout, max_steps, rtol, atol), features(), scene, es0
         )
     else:
         theta0 = layout.from_physical(_interior(layout, p0))
@@ -262,7 +294,7 @@ def fit(
     st, _, _ = _timed(("stats",), _report.stats, problem, p)
     fitted = layout.apply(jnp.asarray(p), scene)
     good = goodness_of(problem.gbuffer, problem.target, fitted, noise, layout.size)
-    result = _report.build_result(
+    return _report.build_result(
         st,
         problem,
         p,
@@ -277,27 +309,6 @@ def fit(
         fitted=fitted,
         goodness=good,
     )
-    if good.verdict == "misfit" and start != "varpro" and restart:
-        # A start of the user's that ends in a misfit may be a local minimum: try the
-        # start that needs no guess, and keep the better of the two.
-        again = fit(
-            scene, problem.target, free=free, solver=solver, start="varpro", samples=samples,
-            adaptive=adaptive, max_steps=max_steps, rtol=rtol, atol=atol, noise=noise, truth=truth,
-            progress=progress, structured=structured, restart=False,
-        )
-        if again.cost < result.cost:
-            again.warnings.insert(
-                0,
-                f"start={start!r} ended in a misfit (cost {result.cost:.3g}); restarted from "
-                f"start='varpro', which reached cost {again.cost:.3g}",
-            )
-            again.compile_s += result.compile_s
-            again.run_s += result.run_s
-            return again
-        result.warnings.append(
-            f"a restart from start='varpro' reached no lower cost ({again.cost:.3g} against {result.cost:.3g})"
-        )
-    return result
 
 
 def goodness_of(gbuffer: dt.GBuffer, target: Target, fitted: dt.Scene, noise, n_free: int) -> Goodness:

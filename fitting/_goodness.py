@@ -25,6 +25,8 @@ import math
 
 import numpy as np
 
+from ._target import rms_scale
+
 __all__ = ["Goodness", "assess", "estimate_noise"]
 
 # The mask's L2 norm is 6; the median of |N(0, 1)| is 0.6745.
@@ -234,8 +236,7 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
         if not math.isfinite(sigma):
             source = "unavailable"
     # Rounding: a residual at the arithmetic's precision is no misfit, whatever the noise.
-    scale = math.sqrt(float(np.sum(np.where(used, img * img, 0.0))) / m) if m else 1.0
-    floor = 1e-2 * math.sqrt(float(np.finfo(dtype).eps)) * (scale if scale > 0 else 1.0)
+    floor = 1e-2 * math.sqrt(float(np.finfo(dtype).eps)) * rms_scale(target)
     ref = max(sigma, floor) if math.isfinite(sigma) else float("nan")
     ratio = rms / ref if math.isfinite(ref) and ref > 0 else float("nan")
 
