@@ -139,9 +139,8 @@ def _to_light(light, position: _vec.Vec3) -> tuple[_vec.Vec3, bool]:
     there: ``(light.position - position, True)`` for a point light, ``(-unit direction,
     False)`` for a directional one. Shadow rays are the segments themselves; lighting
     scales its dot products by the reciprocal length (one array a light, where three
-    normalised components were three materialised arrays: three spheres on a plane, two
-    lights, 256 x 256, the lighting program's kernels 0.87 to 1.01 -> 0.55 to 0.59 ms,
-    `benchmarks/profile_render.py`)."""
+    normalised components would be three materialised arrays; the lighting program's
+    kernel time: `benchmarks/profile_render.py`)."""
     if isinstance(light, PointLight):
         return _vec.sub(_vec.split(light.position), position), True
     return _vec.split(safe_normalise(-light.direction)[0]), False
@@ -189,9 +188,7 @@ def _surface(scene: Scene, t, which, direction):
     one sign per object, not a test per sample: a sphere's outward normal faces the eye
     at the first crossing ahead of it unless the eye is inside (then every hit is an
     exit), a plane's faces the eye's side. The signs are folded into the per-object
-    tables: no dot product and select per sample, the same images bit for bit (three
-    spheres on a plane, 256 x 256, the surface program's kernels under `jax.profiler`:
-    0.40 to 0.55 ms before over seven runs, 0.25 to 0.47 ms after over five)."""
+    tables: no dot product and select per sample."""
     n_obj = len(scene.objects)
     d = _vec.split(direction)
     packed = _pack(scene)
@@ -337,8 +334,8 @@ def _trace_samples(scene: Scene, fx: Effects, where: str, samples: int = 1, edge
     lighting (N.L, R.E, visibility). In fewer, XLA's CPU fusion recomputes producers'
     chains inside every consumer, or materialises every per-object distance (three
     spheres on a plane, two lights, 256 x 256: 4.2 ms as three programs with the shadow
-    rays in the lighting, 16 ms with the first two as one, 88 ms with the last two; the
-    shadow rays apart then took the render from 4.9 to 3.9 ms; 64 spheres, 128 x 128:
+    rays in the lighting, 16 ms with the first two as one, 88 ms with the last two, and
+    the shadow rays in the lighting 4.9 ms against 3.9 ms apart; 64 spheres, 128 x 128:
     the nearest hit in the surface's program took 50 ms against 4.9 ms). Optimisation
     barriers do not survive its pipeline. Under an outer `jit` they are inlined
     (correct, slower): keep the G-buffer. `flat`: the scene flattened, if at hand.
@@ -447,8 +444,8 @@ _layouts: dict = {}  # G-buffer tree structure per static layout (see `_gbuffer`
 
 def _gbuffer(fields, edge_pixels, **static) -> GBuffer:
     """`GBuffer(*fields, edge_pixels, **static)`: constructed once per static layout (its
-    checks run then), unflattened from that structure after (0.11 ms -> 5 us a call:
-    equinox's `__init__` is Python work per field)."""
+    checks run then), unflattened from that structure after (5 us a call against 0.11 ms
+    through equinox's `__init__`, which is Python work per field)."""
     key = tuple(sorted(static.items(), key=lambda kv: kv[0]))
     treedef = _layouts.get(key)
     if treedef is None:

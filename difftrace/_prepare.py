@@ -10,7 +10,7 @@ camera's image size) repeats neither. A changed number is a new key, checked afr
 
 The very same scene again (the same leaf objects, all of them immutable JAX arrays) is
 known without the transfer: the outcome is also remembered by the leaves' identities,
-holding the leaves so that their ids stay theirs (three spheres: 0.2 ms -> a few us).
+holding the leaves so that their ids stay theirs (three spheres: a few us against 0.2 ms).
 A leaf that is a numpy array (mutable: `eqx.tree_at` can put one in) always takes the
 byte path.
 """

@@ -67,7 +67,7 @@ class Material(eqx.Module):
 
     - `ci`: coefficient of incident (diffuse) reflection, RGB, each in [0, 1].
     - `cs`: coefficient of specular reflection, a scalar in [0, 1].
-    - `es`: specular exponent, > 0 (the seed suggests 8 to 50).
+    - `es`: specular exponent, > 0 (typically 8 to 50).
     """
 
     ci: Float[Array, "3"] = eqx.field(converter=_rgb)
@@ -140,7 +140,7 @@ class AbstractLight(eqx.Module):
 
 
 class PointLight(AbstractLight):
-    """A point light at `position` with RGB `intensity` (no distance falloff: the seed has none)."""
+    """A point light at `position` with RGB `intensity` (no distance falloff: the 1987 equation has none)."""
 
     position: Float[Array, "3"] = eqx.field(converter=_vec3)
     intensity: Float[Array, "3"] = eqx.field(converter=_rgb)

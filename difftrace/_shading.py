@@ -20,8 +20,7 @@ here with N.L_k = 0. The ambient term is added once, never per light, never shad
 The specular term takes R.E as its logarithm (`log_rdote`, computed once by the geometry
 pass): ``max(0, R.E)**Es = exp(Es * log R.E)``, so a shading step, which runs every
 solver step, takes one exponential per light and sample instead of a logarithm and an
-exponential (`benchmarks/render_speed.py`, three spheres on a plane, two lights,
-256 x 256, float32: shade 0.81 -> 0.59 ms; float64 1.80 -> 0.95 ms).
+exponential (the shading pass's time: `benchmarks/render_speed.py`).
 """
 
 import jax.numpy as jnp
