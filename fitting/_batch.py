@@ -37,7 +37,7 @@ from ._options import check_options
 from ._params import Layout, make_layout
 from ._residual import CHUNK, Compact, Problem, compact_rows, take_rows
 from ._result import FitResult
-from ._solvers import StructuredGaussNewton, make_solver
+from ._solvers import StructuredGaussNewton, judge, make_solver
 from ._target import Target, load_target, make_target, rms_scale
 
 __all__ = ["fit_batch", "fit_joint", "BatchResult", "stack_problems"]
@@ -655,6 +655,12 @@ class _joint_derivatives(eqx.Module):
         return f.sum(), g.sum(0), H.sum(0)
 
 
+def _joint_judge(z, args):
+    problems, scale = args
+    counts, free = jax.vmap(lambda pb: judge(z, (pb, scale)))(problems)
+    return jnp.sum(counts), free[0]
+
+
 def _joint_loss(z, args):
     problems, scale = args
     return jnp.sum(jax.vmap(lambda pb: _jacobian.loss(z, (pb, scale)))(problems))
@@ -680,7 +686,9 @@ class _joint_fit(eqx.Module):
             p0 = _varpro.to_vector(layout, x, es, scene0)
         theta0 = layout.from_physical(_interior(layout, p0))
         scale = scale_from_matrix(_joint_derivatives()(theta0, (problems, jnp.ones_like(theta0)))[2])
-        s = StructuredGaussNewton(_joint_derivatives(), kind=self.solver, rtol=self.rtol, atol=self.atol)
+        s = StructuredGaussNewton(
+            _joint_derivatives(), kind=self.solver, rtol=self.rtol, atol=self.atol, judge=_joint_judge
+        )
         sol = optx.minimise(
             _joint_loss, s, theta0 / scale, args=(problems, scale), max_steps=self.max_steps, throw=False
         )
@@ -690,6 +698,7 @@ class _joint_fit(eqx.Module):
             st.ssq.sum(),
             st.used.sum(),
             st.H.sum(0),
+            st.g.sum(0),
             st.nonzero.sum(0),
             st.rows.sum(0),
             jnp.any(st.visible, axis=0),

@@ -31,6 +31,24 @@ LIGHTING = ("intensity", "ambient")
 
 #: The range of es a fit can reach (a fit that ends on either end reports it).
 ES_RANGE = (1e-30, 1e30)
+#: A ci or cs within this of 0 or 1 (a light's intensity within this fraction of the
+#: largest value of 0) is on its bound.
+BOUND_TOL = 1e-7
+
+
+def bound_sides(p, kinds):
+    """Which parameters sit on their lower and which on their upper bound: ``(lower,
+    upper)`` boolean arrays (jit-able; `kinds` as `Layout.kinds()`)."""
+    lo, hi = ES_RANGE
+    kinds = np.asarray(kinds)
+    unit = (kinds == "ci") | (kinds == "cs")
+    light = (kinds == "intensity") | (kinds == "ambient")
+    es = kinds == "es"
+    p = jnp.asarray(p)
+    top = jnp.maximum(1.0, jnp.max(p, initial=-jnp.inf))
+    lower = (unit & (p <= BOUND_TOL)) | (es & (p <= lo * (1 + 1e-5))) | (light & (p <= BOUND_TOL * top))
+    upper = (unit & (p >= 1 - BOUND_TOL)) | (es & (p >= hi * (1 - 1e-5)))
+    return lower, upper
 _LOG_ES = (float(np.log(ES_RANGE[0])), float(np.log(ES_RANGE[1])))
 _SIZE = {"ci": 3, "cs": 1, "es": 1}
 

@@ -15,11 +15,10 @@ import numpy as np
 import optimistix as optx
 
 from ._jacobian import assemble, blocks, coloured_jacobian, structured
-from ._params import ES_RANGE
+from ._params import BOUND_TOL as _BOUND_TOL, bound_sides
 from ._residual import Problem, residual_physical, row_weights
-from ._result import FitResult
+from ._result import SHORT, FitResult
 
-_BOUND_TOL = 1e-7
 # A standard error above this fraction of its value is flagged: the linearisation behind
 # it does not hold (three_spheres' plane cs, s.e. 70% of 0.15 at 128x128: over 400 noise
 # draws the spread was 1.8x the Cramer-Rao bound, 20 draws beyond 5 bounds; at 256x256,
@@ -33,6 +32,7 @@ class Stats(eqx.Module):
     ssq: jnp.ndarray  # sum of squared weighted residuals, in units of the problem's scale
     used: jnp.ndarray  # how many residual rows have weight > 0
     H: jnp.ndarray  # (n, n) J^T J with respect to the physical parameters
+    g: jnp.ndarray  # (n,) J^T r with respect to the physical parameters
     nonzero: jnp.ndarray  # (n,) rows where each column of J is nonzero
     rows: jnp.ndarray  # (objects,) rows where any of the object's columns is nonzero
     visible: jnp.ndarray  # (objects,) the object covers a used pixel
@@ -46,13 +46,16 @@ def stats(problem: Problem, p) -> Stats:
     if structured(problem):
         _, Jc = coloured_jacobian(lambda q: residual_physical(q, problem), p, problem)
         nz = Jc != 0  # (k, 3, m)
-        H = assemble(problem, blocks(problem, Jc), matrix=True)
+        blocks_h, blocks_g = blocks(problem, Jc, r)
+        H = assemble(problem, blocks_h, matrix=True)
+        g = assemble(problem, blocks_g, matrix=False)
         nonzero = assemble(problem, c.object_sums(nz.astype(jnp.int32)), matrix=False)
         rows = jnp.sum(c.object_sums(jnp.any(nz, axis=0).astype(jnp.int32)), axis=0)
     else:
         J = jax.jacfwd(residual_physical)(p, problem)
         nz = J != 0
         H = J.T @ J
+        g = J.T @ r
         nonzero = jnp.sum(nz, axis=0, dtype=jnp.int32)
         owner = jnp.asarray(problem.layout.objects()[:, None] == np.arange(n_obj))  # (n, objects)
         rows = jnp.sum((nz.astype(jnp.int32) @ owner.astype(jnp.int32)) > 0, axis=0, dtype=jnp.int32)
@@ -60,7 +63,7 @@ def stats(problem: Problem, p) -> Stats:
         visible = c.object_sums(jnp.any(c.weight > 0, axis=0).astype(jnp.int32)) > 0
     else:
         visible = jnp.zeros((n_obj + 1,), bool).at[problem.gbuffer.object_id].set(True)[:n_obj]
-    return Stats(jnp.sum(r * r), jnp.sum(used, dtype=jnp.int32), H, nonzero, rows, visible)
+    return Stats(jnp.sum(r * r), jnp.sum(used, dtype=jnp.int32), H, g, nonzero, rows, visible)
 
 
 def _scaled_eigh(H, idx):
@@ -127,17 +130,29 @@ def _covariance(H, keep, sigma, dtype):
     return cov, idx[weak]
 
 
+def _short_of_minimum(H, g, keep, cov, sigma, vals, dtype):
+    """Each kept parameter's Gauss-Newton step ``-(J^T J)^-1 J^T r`` (from the
+    covariance, which is its inverse times sigma^2) in units of its standard error, 0
+    where the step is within rounding of the value (``1e3 eps``) or has no error bar."""
+    idx = np.flatnonzero(keep)
+    out = np.zeros(len(vals))
+    if not len(idx) or not np.isfinite(sigma) or sigma <= 0:
+        return out
+    sub = cov / sigma**2
+    good = np.all(np.isfinite(sub), axis=1)
+    step = np.zeros(len(idx))
+    step[good] = sub[np.ix_(good, good)] @ g[idx][good]
+    se = np.sqrt(np.maximum(np.diag(cov), 0))
+    resolved = np.abs(step) > 1e3 * np.finfo(dtype).eps * np.maximum(np.abs(vals[idx]), 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out[idx] = np.where(good & resolved & (se > 0), np.abs(step) / se, 0)
+    return np.nan_to_num(out)
+
+
 def _bound_sides(vals, kinds):
-    """Which parameters sit on their lower and on their upper bound."""
-    lo, hi = ES_RANGE
-    kinds = np.asarray(kinds)
-    unit = (kinds == "ci") | (kinds == "cs")
-    light = (kinds == "intensity") | (kinds == "ambient")
-    es = kinds == "es"
-    top = max(1.0, float(np.max(vals))) if len(vals) else 1.0
-    lower = (unit & (vals <= _BOUND_TOL)) | (es & (vals <= lo * (1 + 1e-5))) | (light & (vals <= _BOUND_TOL * top))
-    upper = (unit & (vals >= 1 - _BOUND_TOL)) | (es & (vals >= hi * (1 - 1e-5)))
-    return lower, upper
+    """Which parameters sit on their lower and on their upper bound (numpy)."""
+    lower, upper = bound_sides(vals, kinds)
+    return np.asarray(lower), np.asarray(upper)
 
 
 def _percent(se, value) -> str:
@@ -267,6 +282,7 @@ def build_result(
     )
     stderr = np.full(n, np.nan)
     corr = np.full((n, n), np.nan)
+    remaining = float("nan")
     if keep.any() and np.isfinite(sigma):
         cov, undetermined = _covariance(H, keep, sigma, dtype)
         for i in undetermined:
@@ -276,6 +292,21 @@ def build_result(
             )
         se = np.sqrt(np.maximum(np.diag(cov), 0))
         stderr[keep] = se
+        short = _short_of_minimum(H, np.asarray(st.g, np.float64), keep, cov, sigma, vals, dtype)
+        remaining = float(np.max(short, initial=0.0))
+        if remaining > SHORT:
+            far = [names[i] for i in np.flatnonzero(short > SHORT)]
+            why = (
+                "float32 rounding limits the solve: fit in float64 "
+                "(jax.config.update('jax_enable_x64', True) and scene.astype(jnp.float64))"
+                if np.dtype(dtype) == np.float32
+                else "tighten rtol and atol, or raise max_steps"
+            )
+            warnings.append(
+                f"the solve stopped {remaining:.2g} standard errors short of the least-squares minimum "
+                f"its derivatives point to ({', '.join(far)}): these values are not the fit their error "
+                f"bars describe; {why}"
+            )
         with np.errstate(invalid="ignore", divide="ignore"):
             c = cov / np.outer(se, se)
         ki = np.flatnonzero(keep)
@@ -327,4 +358,5 @@ def build_result(
         start=np.asarray(p0, np.float64),
         truth=truth_vec,
         goodness=goodness,
+        remaining=remaining,
     )

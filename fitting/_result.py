@@ -11,6 +11,10 @@ from ._goodness import Goodness
 
 __all__ = ["FitResult"]
 
+#: A solve that ended more than this many standard errors from the least-squares minimum
+#: its final derivatives point to is flagged (`FitResult.remaining`).
+SHORT = 0.1
+
 
 @dataclasses.dataclass
 class FitResult:
@@ -33,6 +37,10 @@ class FitResult:
       (`fitting.Goodness`: verdict "consistent", "misfit" or "unknown", with the chi^2
       test or the noise estimated from the target, and where the residual lies); a
       misfit also adds a warning. None where the driver had no image to compare.
+    - `remaining`: how far the solve ended from the least-squares minimum its final
+      derivatives point to (the Gauss-Newton step), in standard errors, the largest
+      over the parameters; above 0.1 a warning says so (a float32 solve limited by
+      rounding, or loose `rtol`/`atol`). NaN where no standard error exists.
     """
 
     scene: dt.Scene
@@ -54,6 +62,7 @@ class FitResult:
     start: np.ndarray
     truth: np.ndarray | None = None
     goodness: Goodness | None = None
+    remaining: float = float("nan")
 
     def value(self, name: str) -> float:
         return float(self.values[self.names.index(name)])
@@ -77,6 +86,8 @@ class FitResult:
         status = "converged" if self.success else "NOT converged"
         if self.goodness is not None and self.goodness.verdict == "misfit":
             status += " to a MISFIT"
+        if self.remaining > SHORT:
+            status += f", {self.remaining:.2g} standard errors SHORT of the minimum"
         lines.append(
             f"solver {self.solver}: {status} ({self.result}), {self.steps} steps, rms residual {self.rms:.3g}, "
             f"compile {self.compile_s:.2f} s, run {1e3 * self.run_s:.1f} ms"
@@ -116,6 +127,7 @@ class FitResult:
             "parameters": params,
             "correlation": [[num(v) for v in row] for row in self.correlation],
             "goodness": None if self.goodness is None else self.goodness.to_dict(),
+            "remaining": num(self.remaining),
             "warnings": list(self.warnings),
             "scene": dt.scene_to_dict(self.scene),
         }

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
 
-__all__ = ["SOLVERS", "make_solver", "StructuredGaussNewton"]
+__all__ = ["SOLVERS", "make_solver", "StructuredGaussNewton", "near_minimum", "newton_ratio"]
 
 
 def _quiet(**kwargs):
@@ -72,6 +72,39 @@ def _converged(rtol, atol, y, y_diff, f, f_diff):
     return y_ok & f_ok
 
 
+def newton_ratio(g, H, ssq, dof):
+    """Each parameter's Gauss-Newton step ``-H^+ g`` in units of its standard error
+    ``sqrt(s^2 (H^+)_ii)``, ``s^2 = ssq / dof``: how far the least-squares minimum the
+    derivatives point to lies, measured by how well the data determine each parameter.
+    The pseudo-inverse is taken in the column-scaled form, directions below sqrt(eps)
+    of the largest eigenvalue left out (they do not change the loss). Invariant to a
+    rescaling of the parameters. Parameters the data do not touch give 0."""
+    d = jnp.sqrt(jnp.diag(H))
+    ok = d > 0
+    d = jnp.where(ok, d, 1)
+    Hs = jnp.where(ok[:, None] & ok[None, :], H / (d[:, None] * d[None, :]), 0)
+    lam, u = jnp.linalg.eigh(Hs)
+    tiny = jnp.sqrt(jnp.finfo(H.dtype).eps) * lam[-1]
+    inv = jnp.where(lam > tiny, 1 / jnp.where(lam > tiny, lam, 1), 0)
+    step = u @ (inv * (u.T @ (g / d)))
+    var = ssq / jnp.maximum(dof, 1) * ((u * u) @ inv)
+    return jnp.where(var > 0, jnp.abs(step) / jnp.sqrt(jnp.where(var > 0, var, 1)), 0)
+
+
+def near_minimum(g, H, f, count, free):
+    """Whether every `free` parameter (those not on a bound, where the loss has a
+    corner) lies within ``100 sqrt(eps)`` standard errors of the Gauss-Newton minimum
+    with the others held (1.5e-6 in float64, 0.035 in float32): a further step would
+    change nothing the data resolve. Decided by the derivatives at one point, not by the
+    rounding-level change between two steps, so a fit stops at the same step whichever
+    program (alone, vmapped in a batch) sums its residuals. `count`: residual entries."""
+    tol = 100 * jnp.sqrt(jnp.finfo(H.dtype).eps)
+    both = free[:, None] & free[None, :]
+    dof = count - jnp.sum(free)
+    ratio = newton_ratio(jnp.where(free, g, 0), jnp.where(both, H, 0), 2 * f, dof)
+    return jnp.max(ratio, initial=0.0) <= tol
+
+
 class StructuredGaussNewton(optx.AbstractMinimiser):
     """Optimistix's Gauss-Newton-type solvers on ``0.5 * |r|^2``, fed the exact
     Gauss-Newton matrix from one structured pass per step.
@@ -79,7 +112,11 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
     `derivatives(y, args) -> (f, J^T r, J^T J)` (in `fitting`: the coloured,
     block-diagonal forward pass of `fitting._jacobian`) is called once per step, at
     the trial point; the value decides acceptance, the gradient and matrix feed the
-    next descent. The descent and the search are optimistix's own: Levenberg-Marquardt
+    next descent. `judge(y, args)`, where given, is ``(number of residual entries,
+    which parameters are off their bounds)``: the solve then also stops at an accepted point within rounding of the minimum in
+    standard errors (`near_minimum`), besides optimistix's criterion (a small change
+    of y and f over `rtol`, `atol`), which at rounding level ends noisy fits at a step
+    that depends on the order of the sums. The descent and the search are optimistix's own: Levenberg-Marquardt
     is `DampedNewtonDescent` with `ClassicalTrustRegion`, Gauss-Newton is
     `NewtonDescent` with a backtracking Armijo search (a full Newton step where it
     decreases the loss enough, halved where not: plain unit steps diverge from poor
@@ -95,11 +132,15 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
     search: optx.AbstractSearch
     verbose: Callable
     derivatives: Callable
+    judge: Callable | None
 
-    def __init__(self, derivatives, *, kind: str, rtol: float, atol: float, progress: bool = False):
+    def __init__(
+        self, derivatives, *, kind: str, rtol: float, atol: float, progress: bool = False, judge=None
+    ):
         self.rtol, self.atol, self.norm = rtol, atol, optx.max_norm
         self.verbose = progress_verbose if progress else _quiet
         self.derivatives = derivatives
+        self.judge = judge
         if kind == "lm":
             self.descent, self.search = optx.DampedNewtonDescent(), optx.ClassicalTrustRegion()
         elif kind == "gn":
@@ -122,12 +163,15 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
             jnp.zeros(f_struct.shape, f_struct.dtype), jnp.zeros_like(y), eye
         )
         f_info_struct = eqx.filter_eval_shape(lambda: f_info)
+        # The state as `query` returns it: some descents' `init` makes Python-float (so,
+        # under x64, float64) scalars that their `query` makes in y's dtype.
+        descent_state = self.descent.query(y, f_info, self.descent.init(y, f_info_struct))
         return _State(
             first_step=jnp.array(True),
             y_eval=y,
             search_state=self.search.init(y, f_info_struct),
             f_info=f_info,
-            descent_state=self.descent.init(y, f_info_struct),
+            descent_state=descent_state,
             terminate=jnp.array(False),
             result=optx.RESULTS.successful,
             num_accepted_steps=jnp.array(0),
@@ -149,10 +193,12 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
         queried = self.descent.query(state.y_eval, info, state.descent_state)
         done = _converged(
             self.rtol, self.atol, state.y_eval, state.y_eval - y, f_eval, f_eval - state.f_info.f
-        )
+        ) & ~state.first_step
+        if self.judge is not None:
+            done = done | near_minimum(grad, H, f_eval, *self.judge(state.y_eval, args))
         y, f_info, descent_state, terminate = _select(
             accept,
-            (state.y_eval, info, queried, done & ~state.first_step),
+            (state.y_eval, info, queried, done),
             (y, state.f_info, state.descent_state, jnp.array(False)),
         )
         self.verbose(loss_this_step=("Loss on this step", f_eval))
@@ -160,7 +206,8 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
         result = optx.RESULTS.where(search_result == optx.RESULTS.successful, descent_result, search_result)
         state = _State(
             first_step=jnp.array(False),
-            y_eval=y + y_descent,
+            # The search's step size is a Python float (float64 under x64): keep y's dtype.
+            y_eval=(y + y_descent).astype(y.dtype),
             search_state=search_state,
             f_info=f_info,
             descent_state=descent_state,
@@ -183,6 +230,17 @@ def structured_derivatives(z, args):
 
     problem, scale = args
     return grad_and_matrix(z * scale, problem, scale)
+
+
+def judge(z, args):
+    """``(residual entries that count, parameters off their bounds)`` at z for
+    ``args = (problem, scale)`` (see `near_minimum`)."""
+    from ._params import bound_sides
+    from ._residual import row_weights
+
+    problem, scale = args
+    lower, upper = bound_sides(problem.layout.to_physical(z * scale), problem.layout.kinds())
+    return jnp.sum(row_weights(problem) > 0), ~(lower | upper)
 
 
 #: Least-squares solvers (use the residual vector) and minimisers (use its sum of squares).
@@ -208,7 +266,7 @@ def make_solver(
     normal = lx.Normal(lx.Cholesky())
     if structured and name in ("lm", "gn", "dogleg"):
         return StructuredGaussNewton(
-            structured_derivatives, kind=name, rtol=rtol, atol=atol, progress=progress
+            structured_derivatives, kind=name, rtol=rtol, atol=atol, progress=progress, judge=judge
         )
     if name in ("lm", "varpro"):
         return optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=normal)

@@ -55,9 +55,7 @@ def members():
 
 
 def assert_same_fit(a: fitting.FitResult, b: fitting.FitResult, steps=True):
-    """Same answer to rounding. A vmapped program sums in another order, and a noisy
-    fit ends where its change per step is at rounding level (rtol 1e-10), so there the
-    number of steps is left uncompared (`steps=False`). Along a weakly determined
+    """Same answer to rounding (`steps=False`: the number of steps is left uncompared). Along a weakly determined
     direction (a plane's cs, whose bound is a large part of its value) rounding moves the
     end point more than 1e-6 of the value (3e-6 seen): there the values must agree to
     1e-5 of their standard error, far below anything a fit can resolve."""
@@ -78,7 +76,13 @@ def test_each_member_equals_its_own_fit(members, mode):
     batch = fitting.fit_batch(starts, targets, truths=truths, chunk=4, mode=mode)
     assert len(batch) == 5 and batch.devices >= 1 and batch.mode == mode
     for a, s, t, tr in zip(batch, starts, targets, truths):
-        assert_same_fit(a, fitting.fit(s, t, truth=tr), steps=False)
+        # Mapped, a member runs its own fit's arithmetic: the same steps. Vmapped, its sums
+        # run in another order; the stopping rule is decided by the derivatives at one
+        # point (not by a rounding-level change), so a member stops at its own fit's step
+        # or, where it converges linearly near the threshold, within a few.
+        assert_same_fit(a, fitting.fit(s, t, truth=tr), steps=mode == "map")
+        if mode == "vmap":
+            assert abs(a.steps - fitting.fit(s, t).steps) <= 3
     assert batch.values.shape == (5, 15)
     assert "5 fits" in batch.summary()
 
@@ -207,3 +211,34 @@ def test_four_host_devices_give_the_single_device_answers():
     )
     assert out.returncode == 0, out.stdout + out.stderr
     assert "ok 6 fits on 4 device(s) (vmap)" in out.stdout, out.stdout
+
+
+def test_sixteen_noisy_members_stop_by_their_own_criterion():
+    # Three spheres on a plane at 96x96, sigma = 0.01, each member with its own lights
+    # and materials. Mapped: every member's result, steps and values are its own fit's.
+    # Vmapped: its result and values (members whose plane cs runs to its bound of 1
+    # converge towards that corner at a rate rounding decides, so steps are not compared).
+    rng = np.random.default_rng(5)
+    base = dt.example_scene("three_spheres", size=96, dtype=jnp.float64)
+    truths, targets = [], []
+    for _ in range(16):
+        lights = [
+            dt.PointLight(light.position + jnp.asarray(rng.uniform(-0.3, 0.3, 3)), light.intensity)
+            for light in base.lights
+        ]
+        mats = [dt.Material(rng.uniform(0.2, 0.8, 3), rng.uniform(0.1, 0.3), rng.uniform(4.0, 8.0))] + [
+            dt.Material(rng.uniform(0.2, 0.8, 3), rng.uniform(0.3, 0.6), rng.uniform(8.0, 40.0))
+            for _ in base.objects[1:]
+        ]
+        s = dt.Scene(base.camera, base.objects, lights, ambient=base.ambient).with_materials(mats)
+        truths.append(s)
+        targets.append(np.asarray(dt.render(s)) + 0.01 * rng.normal(size=(96, 96, 3)))
+    starts = [s.with_materials([dt.Material(0.5, 0.2, 10.0)] * 4) for s in truths]
+    singles = [fitting.fit(s, t) for s, t in zip(starts, targets)]
+    mapped = fitting.fit_batch(starts, targets, mode="map")
+    vmapped = fitting.fit_batch(starts, targets, mode="vmap")
+    for a, b, c in zip(mapped, vmapped, singles):
+        assert_same_fit(a, c)
+        assert b.result == c.result
+        scale = np.maximum(np.nan_to_num(c.stderr), 1e-6 * np.abs(c.values))
+        assert np.all(np.abs(b.values - c.values) <= 1e-4 * scale), (b.values - c.values) / scale

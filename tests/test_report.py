@@ -160,3 +160,43 @@ def test_batch_members_and_joint_views_get_their_own_verdict():
     joint = fitting.fit_joint([truth, truth], [good, bad], noise=0.01)
     assert joint.goodness.verdict == "misfit" and "in view 1" in joint.goodness.cause
     assert any("does not explain" in w for w in joint.warnings)
+
+
+def _three_spheres_noisy(size=48, dtype=jnp.float64):
+    s = dt.example_scene("three_spheres", size=size, dtype=jnp.float64)
+    t = np.asarray(dt.render(s)) + 0.01 * np.random.default_rng(0).normal(size=(size, size, 3))
+    start = s.with_materials([dt.Material(0.5, 0.2, 10.0)] * len(s.objects))
+    return start.astype(dtype), t.astype(dtype)
+
+
+def test_a_solve_stopped_short_of_its_minimum_says_how_far():
+    # Loose tolerances end the solve early with "successful": the values are then not the
+    # least-squares fit their error bars describe. The report measures the distance by the
+    # Gauss-Newton step at the end, in standard errors, and it matches the distance to the
+    # fully converged fit (to a factor of 2: the step is a linear prediction).
+    start, t = _three_spheres_noisy()
+    best = fitting.fit(start, t)
+    assert best.remaining < 1e-3 and not any("short of" in w for w in best.warnings)
+    for kw in (dict(rtol=1e-2, atol=1e-2), dict(start="scene", rtol=1e-2, atol=1e-2), dict(max_steps=1)):
+        r = fitting.fit(start, t, restart=False, **kw)
+        actual = np.max(np.abs(r.values - best.values) / best.stderr)
+        assert actual > 0.2, (kw, actual)
+        assert 0.5 * actual <= r.remaining <= 2 * actual, (kw, r.remaining, actual)
+        assert any("standard errors short of the least-squares minimum" in w for w in r.warnings), r.warnings
+        assert "SHORT of the minimum" in r.summary()
+        assert r.to_dict()["remaining"] == pytest.approx(r.remaining)
+        no_number_words(r)
+
+
+@pytest.mark.parametrize("solver", ["lm", "gn", "dogleg"])
+def test_float32_fits_under_x64_end_within_their_error_bars(solver):
+    # A float32 scene in a process with x64 on (the solver's trust-region scalars are
+    # float64 there) fits; it ends within a tenth of its error bars of the float64 fit
+    # (its own geometry pass is float32 too) and reports a distance from its minimum
+    # (float32's stopping rule: 0.035 standard errors) that is below the flag.
+    start, t = _three_spheres_noisy(dtype=jnp.float32)
+    r = fitting.fit(start, t, solver=solver)
+    r64 = fitting.fit(start.astype(jnp.float64), t.astype(np.float64), solver=solver)
+    assert r.success and r.values.dtype == np.float64
+    assert np.max(np.abs(r.values - r64.values) / r64.stderr) < 0.1
+    assert 0 < r.remaining < 0.1 and not any("short of" in w for w in r.warnings), r.remaining
