@@ -34,6 +34,7 @@ from ._shading import (
     log_rdote as log_rdote,
     specular_light as specular_light,
 )
+from ._tiles import MAX_SAMPLES as MAX_SAMPLES
 from ._validate import SceneError as SceneError, check_scene as check_scene
 
 __version__ = "0.1.0"

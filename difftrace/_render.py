@@ -1,9 +1,11 @@
 """`render(scene) = box_filter(shade(trace(scene)))`: the geometry pass, then shading."""
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
-from ._effects import Effects, missing_for
+from ._effects import Effects, effects as decide_effects, missing_for
 from ._filter import box_filter
 from ._gbuffer import GBuffer, trace_flat
 from ._ops import padding, select
@@ -11,6 +13,7 @@ from ._prepare import checked_effects
 from ._program import flatten, scene_program
 from ._scene import Scene
 from ._shading import brightness
+from ._tiles import MAX_SAMPLES, check_size, render_tiled
 
 __all__ = ["render", "shade", "shade_samples"]
 
@@ -95,6 +98,7 @@ def render(
     adaptive: bool = False,
     effects: Effects | None = None,
     capacity: int | None = None,
+    max_samples: int | None = None,
 ) -> Float[Array, "height width 3"]:
     """Render `scene` to a ``(height, width, 3)`` image of linear brightness.
 
@@ -104,6 +108,12 @@ def render(
       keeps only what the scene calls for; pass `effects(scene, shadows=True, ...)` to
       force).
     - `capacity`: see `difftrace.trace`.
+    - `max_samples`: most samples traced in one pass (default `difftrace.MAX_SAMPLES`,
+      2^22). A concrete scene with more renders in tiles of whole pixels, in bounded
+      memory (the same samples; values equal to rounding); under `jax.jit`/`grad`/`vmap` the render is one pass.
+      What cannot be represented (more than 2^31 - 1 pixels, more samples in one pixel
+      than `max_samples`, an image larger than the machine's memory) raises
+      `difftrace.SceneError` in one line.
 
     Works under `jax.jit`, `jax.grad`, `jax.jacfwd` and `jax.vmap` (w.r.t. materials,
     intensities, ambient, background and, through the smooth part, light positions;
@@ -112,5 +122,15 @@ def render(
     """
     flat = flatten(scene)  # once, for the checks and every program (see `_program`)
     effects = checked_effects(scene, flat, effects)  # checks, once per distinct scene
+    budget = MAX_SAMPLES if max_samples is None else max_samples
+    if isinstance(budget, bool) or not isinstance(budget, (int, np.integer)) or budget < 1:
+        raise ValueError(f"max_samples must be an integer >= 1, got {max_samples!r}")
+    samples = int(samples)
+    h, w = scene.camera.height, scene.camera.width
+    check_size(h, w, max(samples, 1), np.dtype(scene.dtype).itemsize, budget)
+    traced = any(isinstance(x, jax.core.Tracer) for x in flat[0])
+    if not traced and scene.objects and h * w * samples * samples > min(budget, 2**31 - 1):
+        fx = decide_effects(scene) if effects is None else effects
+        return render_tiled(scene, flat, samples=samples, adaptive=adaptive, effects=fx, max_samples=budget)
     gb = trace_flat(scene, flat, samples=samples, adaptive=adaptive, effects=effects, capacity=capacity)
     return _shade_program(flat, gb)
