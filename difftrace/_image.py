@@ -122,13 +122,16 @@ def _read_png(path: str) -> np.ndarray:
     return data
 
 
-def read_image(path: str) -> tuple[np.ndarray, np.ndarray]:
+def read_image(path: str, *, steps: bool = False) -> tuple[np.ndarray, ...]:
     """Read `path` as a linear float64 ``(height, width, 3)`` image.
 
     Returns ``(linear, clipped)``: `clipped` is True where a PNG channel sat at its
     maximum code (255 or 65535), i.e. the true value may have been higher (censored).
     PNGs are sRGB-decoded; TIFF and .npy are taken as linear. Grey images are
-    broadcast to three channels; an alpha channel is dropped.
+    broadcast to three channels; an alpha channel is dropped. With ``steps=True``,
+    ``(linear, clipped, step)``: `step` is the linear width of the code each value was
+    rounded to (a PNG's quantisation: its rounding error is uniform over one step), 0
+    for floating-point files.
     """
     kind = _kind(path)
     if not os.path.exists(path):
@@ -176,7 +179,12 @@ def read_image(path: str) -> tuple[np.ndarray, np.ndarray]:
         else:
             raise ImageError(f"image {path!r}: unsupported PNG dtype {data.dtype}")
         clipped = data == top
-        return srgb_decode(data.astype(np.float64) / top), clipped
+        codes = data.astype(np.float64)
+        linear = srgb_decode(codes / top)
+        if not steps:
+            return linear, clipped
+        step = srgb_decode(np.minimum(codes + 0.5, top) / top) - srgb_decode(np.maximum(codes - 0.5, 0) / top)
+        return linear, clipped, step
     linear = data.astype(np.float64)
     if not np.all(np.isfinite(linear)):
         bad = np.argwhere(~np.isfinite(linear))[0]
@@ -184,4 +192,6 @@ def read_image(path: str) -> tuple[np.ndarray, np.ndarray]:
             f"image {path!r} has a non-finite value at pixel (row {bad[0]}, column {bad[1]}): "
             f"{linear[tuple(bad)]}"
         )
+    if steps:
+        return linear, np.zeros(linear.shape, bool), np.zeros(linear.shape)
     return linear, np.zeros(linear.shape, bool)

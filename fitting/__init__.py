@@ -14,8 +14,9 @@ from ._fit import (
     make_problem as make_problem,
     solve as solve,
 )
+from ._goodness import Goodness as Goodness
 from ._params import ES_RANGE as ES_RANGE, KINDS as KINDS, Layout as Layout, make_layout as make_layout
-from ._result import FitResult as FitResult
+from ._result import SHORT as SHORT, FitResult as FitResult
 from ._solvers import SOLVERS as SOLVERS, make_solver as make_solver
 from ._target import (
     Target as Target,

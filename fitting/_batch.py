@@ -32,7 +32,7 @@ import difftrace as dt
 
 from . import _jacobian, _report, _varpro
 from ._compile import CompileCache
-from ._fit import STARTS, _interior, goodness_of, marquardt_scale, scale_from_matrix
+from ._fit import STARTS, _interior, goodness_of, marquardt_scale, polish, scale_from_matrix
 from ._options import check_options
 from ._params import Layout, make_layout
 from ._residual import CHUNK, Compact, Problem, compact_rows, take_rows
@@ -623,24 +623,17 @@ def fit_batch(
         pb = Problem(scene_i, None, None, None, host.scale[i], layout)
         if id(scenes[i]) not in geometry:
             geometry[id(scenes[i])] = dt.trace(scenes[i], effects=fx)
-        good = goodness_of(geometry[id(scenes[i])], targets[i], scene_i, noise, layout.size)
-        results.append(
-            _report.build_result(
-                st,
-                pb,
-                p,
-                p0s[i],
-                code,
-                int(carries.steps[i]),
-                solver,
-                timing["compile"] / B,
-                timing["run"] / B,
-                noise,
-                truth_vecs[i],
-                fitted=scene_i,
-                goodness=good,
+
+        def rebuild(p, st, n, i=i, pb=pb, code=code):
+            fitted_i = layout.apply(jnp.asarray(p), scenes[i]) if n else scene_i
+            good = goodness_of(geometry[id(scenes[i])], targets[i], fitted_i, noise, layout.size)
+            return _report.build_result(
+                st, pb, p, p0s[i], code, int(carries.steps[i]) + n, solver, timing["compile"] / B,
+                timing["run"] / B, noise, truth_vecs[i], fitted=fitted_i, goodness=good,
             )
-        )
+
+        # As `fit` does: a member that stopped short of its minimum is polished.
+        results.append(polish(members(i), p, st, rebuild(p, st, 0), rebuild))
     t3 = time.perf_counter()
     prepare = (t1 - t0) + (t2 - t1 - timing["compile"] - timing["run"])
     return BatchResult(results, prepare, timing["compile"], timing["run"], t3 - t2, n_dev, width, mode)

@@ -21,7 +21,7 @@ from ._jacobian import gauss_newton_matrix
 from ._options import check_options
 from ._params import ES_RANGE, Layout, make_layout
 from ._residual import Problem, compact, residual
-from ._result import FitResult
+from ._result import SHORT, FitResult
 from ._solvers import SOLVERS, make_solver
 from ._target import Target, load_target, make_target, rms_scale
 
@@ -29,6 +29,7 @@ __all__ = ["fit", "make_problem", "solve", "Problem"]
 
 #: Where a fit starts: see `fit`.
 STARTS = ("varpro", "project", "scene")
+_POLISH = 3  # most Gauss-Newton steps after a solve that stopped short of its minimum
 
 
 def make_problem(scene: dt.Scene, target, *, free=("ci", "cs", "es"), samples=1, adaptive=False) -> Problem:
@@ -292,23 +293,36 @@ def _fit_problem(
         )
 
     st, _, _ = _timed(("stats",), _report.stats, problem, p)
-    fitted = layout.apply(jnp.asarray(p), scene)
-    good = goodness_of(problem.gbuffer, problem.target, fitted, noise, layout.size)
-    return _report.build_result(
-        st,
-        problem,
-        p,
-        p0,
-        code,
-        int(steps),
-        solver,
-        t_compile0 + t_compile,
-        t_start + t_run,
-        noise,
-        truth,
-        fitted=fitted,
-        goodness=good,
-    )
+
+    def result(p, st, steps):
+        fitted = layout.apply(jnp.asarray(p), scene)
+        good = goodness_of(problem.gbuffer, problem.target, fitted, noise, layout.size)
+        return _report.build_result(
+            st, problem, p, p0, code, int(steps), solver, t_compile0 + t_compile, t_start + t_run, noise,
+            truth, fitted=fitted, goodness=good,
+        )
+
+    return polish(problem, p, st, result(p, st, steps), lambda p, st, n: result(p, st, int(steps) + n))
+
+
+def polish(problem: Problem, p, st, out: FitResult, rebuild) -> FitResult:
+    """`out` (the result at physical `p`, with its `Stats` `st`), or, where it stopped
+    short of its minimum (`FitResult.remaining` above `SHORT`), the result after up to
+    `_POLISH` Gauss-Newton steps in the parameters with a standard error, each kept
+    only if it lowers the cost: where the solver stalled on a bound (the reflection's
+    corner rejects every step that moves that parameter, or mixes in one the image
+    barely sees), that step in the others still gets there. ``rebuild(p, st, n)``
+    makes the result after `n` such steps."""
+    n = 0
+    while out.remaining > SHORT and n < _POLISH:
+        step = _report.gauss_newton_step(st, p, problem.layout.kinds(), np.isfinite(out.stderr))
+        trial = jnp.asarray(np.asarray(p, np.float64) + step, jnp.asarray(p).dtype)
+        st_trial, _, _ = _timed(("stats",), _report.stats, problem, trial)
+        if not float(st_trial.ssq) < float(st.ssq):
+            break
+        p, st, n = trial, st_trial, n + 1
+        out = rebuild(p, st, n)
+    return out
 
 
 def goodness_of(gbuffer: dt.GBuffer, target: Target, fitted: dt.Scene, noise, n_free: int) -> Goodness:

@@ -54,7 +54,10 @@ class Goodness:
       image (linear brightness), background pixels included.
     - `noise`, `noise_source`: the noise level compared against, and where it came from
       ("given", "estimated from the target", "unavailable").
-    - `ratio`: ``rms / noise``.
+    - `rounding`: the rms rounding error of a quantised target (an 8-bit PNG: one code
+      step over sqrt(12), in linear units), added to the noise in quadrature; 0 for
+      exact targets.
+    - `ratio`: ``rms / sqrt(noise^2 + rounding^2)``.
     - `chi2`, `dof`, `p_value`: with the noise given, ``sum(r^2) / noise^2``, its
       degrees of freedom (used channels minus free parameters) and the probability of
       a chi^2 at least this large if the model were right (NaN without a given noise).
@@ -78,6 +81,7 @@ class Goodness:
     edge_share: float
     background_share: float
     cause: str
+    rounding: float = 0.0
 
     def to_dict(self) -> dict:
         """The fields as JSON values (None for a number that is not finite)."""
@@ -90,6 +94,8 @@ class Goodness:
     def __str__(self) -> str:
         noise = f"{self.noise:.3g} ({self.noise_source})" if math.isfinite(self.noise) else "unavailable"
         line = f"goodness of fit: {self.verdict}: image residual rms {self.rms:.3g}, noise {noise}"
+        if self.rounding > 0:
+            line += f", the target's rounding {self.rounding:.3g}"
         if math.isfinite(self.ratio):
             line += f", ratio {self.ratio:.3g}"
         if math.isfinite(self.p_value):
@@ -107,7 +113,9 @@ class Goodness:
         )
         return (
             f"the fitted model does not explain the target: the residual (rms {self.rms:.3g}) is "
-            f"{self.ratio:.3g}x the noise ({self.noise:.3g}, {self.noise_source}{how}); {self.cause}. "
+            f"{self.ratio:.3g}x the noise ({self.noise:.3g}, {self.noise_source}"
+            + (f", with the target's rounding {self.rounding:.3g}" if self.rounding > 0 else "")
+            + f"{how}); {self.cause}. "
             "The values and standard errors describe the best fit of a model that is wrong here"
         )
 
@@ -235,14 +243,19 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
         sigma, source = estimate_noise(img, smooth), "estimated from the target"
         if not math.isfinite(sigma):
             source = "unavailable"
+    # A quantised target (an 8-bit PNG) carries rounding noise of variance step^2 / 12
+    # per channel besides the noise: structured on smooth shading, so the estimate from
+    # the target's second differences misses it.
+    q2 = np.zeros_like(img) if target.step is None else np.asarray(target.step, np.float64) ** 2 / 12
+    q2_mean = float(q2[used].mean()) if m else 0.0
     # Rounding: a residual at the arithmetic's precision is no misfit, whatever the noise.
     floor = 1e-2 * math.sqrt(float(np.finfo(dtype).eps)) * rms_scale(target)
-    ref = max(sigma, floor) if math.isfinite(sigma) else float("nan")
+    ref = max(math.sqrt(sigma**2 + q2_mean), floor) if math.isfinite(sigma) else float("nan")
     ratio = rms / ref if math.isfinite(ref) and ref > 0 else float("nan")
 
     dof = m - int(n_free)
     if noise is not None and dof > 0:
-        chi2 = total / sigma**2
+        chi2 = float(np.sum(np.where(used, r2 / (sigma**2 + q2), 0.0)))
         p = _chi2_sf(chi2, dof)
         misfit = p < _P_MISFIT and rms > floor
     else:
@@ -268,5 +281,6 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
             "model does not produce (other lights, materials or effects in the target)"
         )
     return Goodness(
-        verdict, rms, sigma, source, ratio, chi2, dof, p, edge_fraction, edge_share, background_share, cause
+        verdict, rms, sigma, source, ratio, chi2, dof, p, edge_fraction, edge_share, background_share, cause,
+        math.sqrt(q2_mean),
     )

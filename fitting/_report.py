@@ -15,7 +15,7 @@ import numpy as np
 import optimistix as optx
 
 from ._jacobian import assemble, blocks, coloured_jacobian, structured
-from ._params import BOUND_TOL as _BOUND_TOL, bound_sides
+from ._params import BOUND_TOL as _BOUND_TOL, ES_RANGE, bound_sides
 from ._residual import Problem, residual_physical, row_weights
 from ._result import SHORT, FitResult
 
@@ -130,10 +130,12 @@ def _covariance(H, keep, sigma, dtype):
     return cov, idx[weak]
 
 
-def _short_of_minimum(H, g, keep, cov, sigma, vals, dtype):
+def _short_of_minimum(H, g, keep, cov, sigma, vals, kinds, dtype):
     """Each kept parameter's Gauss-Newton step ``-(J^T J)^-1 J^T r`` (from the
-    covariance, which is its inverse times sigma^2) in units of its standard error, 0
-    where the step is within rounding of the value (``1e3 eps``) or has no error bar."""
+    covariance, which is its inverse times sigma^2), cut where it would cross the
+    parameter's bound (a minimum on the bound is reached there), in units of its
+    standard error; 0 where the step is within rounding of the value (``1e3 eps``) or
+    has no error bar."""
     idx = np.flatnonzero(keep)
     out = np.zeros(len(vals))
     if not len(idx) or not np.isfinite(sigma) or sigma <= 0:
@@ -141,12 +143,39 @@ def _short_of_minimum(H, g, keep, cov, sigma, vals, dtype):
     sub = cov / sigma**2
     good = np.all(np.isfinite(sub), axis=1)
     step = np.zeros(len(idx))
-    step[good] = sub[np.ix_(good, good)] @ g[idx][good]
+    step[good] = -(sub[np.ix_(good, good)] @ g[idx][good])
+    k = np.asarray(kinds)[idx]
+    v = vals[idx]
+    lo = np.where(k == "es", ES_RANGE[0], 0.0)
+    hi = np.where((k == "ci") | (k == "cs"), 1.0, np.where(k == "es", ES_RANGE[1], np.inf))
+    step = np.clip(v + step, lo, hi) - v
     se = np.sqrt(np.maximum(np.diag(cov), 0))
-    resolved = np.abs(step) > 1e3 * np.finfo(dtype).eps * np.maximum(np.abs(vals[idx]), 1)
+    resolved = np.abs(step) > 1e3 * np.finfo(dtype).eps * np.maximum(np.abs(v), 1)
     with np.errstate(invalid="ignore", divide="ignore"):
         out[idx] = np.where(good & resolved & (se > 0), np.abs(step) / se, 0)
     return np.nan_to_num(out)
+
+
+def gauss_newton_step(st: Stats, p, kinds, free) -> np.ndarray:
+    """The Gauss-Newton step ``-(J^T J)^+ J^T r`` at physical `p` over the `free`
+    parameters (those with a standard error: off their bounds and determined), the
+    others held, cut at the bounds (numpy). A fit that stalls on a corner of the
+    bounds' reflection (a parameter on its bound, or one the image barely sees, whose
+    steps the solver's full step mixes in) can still take this step in the others."""
+    vals = np.asarray(p, np.float64)
+    H = np.asarray(st.H, np.float64)
+    g = np.asarray(st.g, np.float64)
+    free = np.flatnonzero(np.asarray(free, bool))
+    step = np.zeros(len(vals))
+    if not len(free):
+        return step
+    lam, vec, d = _scaled_eigh(H, free)
+    ok = lam >= _tolerance(np.asarray(st.H).dtype) * lam[-1]
+    step[free] = -((vec[:, ok] / lam[ok]) @ (vec[:, ok].T @ (g[free] / d))) / d
+    k = np.asarray(kinds)
+    lo = np.where(k == "es", ES_RANGE[0], 0.0)
+    hi = np.where((k == "ci") | (k == "cs"), 1.0, np.where(k == "es", ES_RANGE[1], np.inf))
+    return np.clip(vals + step, lo, hi) - vals
 
 
 def _bound_sides(vals, kinds):
@@ -292,7 +321,7 @@ def build_result(
             )
         se = np.sqrt(np.maximum(np.diag(cov), 0))
         stderr[keep] = se
-        short = _short_of_minimum(H, np.asarray(st.g, np.float64), keep, cov, sigma, vals, dtype)
+        short = _short_of_minimum(H, np.asarray(st.g, np.float64), keep, cov, sigma, vals, kinds, dtype)
         remaining = float(np.max(short, initial=0.0))
         if remaining > SHORT:
             far = [names[i] for i in np.flatnonzero(short > SHORT)]

@@ -29,7 +29,8 @@ class FitResult:
     - `at_bound`: names of the parameters that ended on a bound (ci, cs at 0 or 1).
     - `warnings`: identifiability and solver warnings, in words.
     - `result`, `success`, `steps`: optimistix's result code, whether it reports success,
-      and the number of solver steps.
+      and the number of solver steps (with the Gauss-Newton steps `fit` takes after a
+      solve that stopped short of its minimum, see `remaining`).
     - `cost`: 0.5 * sum of squared weighted residuals; `rms`: their root mean square.
     - `compile_s`, `run_s`: compile time of the solve, and its run time once compiled.
     - `start`, `truth`: the starting values, and the true ones where known.
@@ -39,8 +40,11 @@ class FitResult:
       misfit also adds a warning. None where the driver had no image to compare.
     - `remaining`: how far the solve ended from the least-squares minimum its final
       derivatives point to (the Gauss-Newton step), in standard errors, the largest
-      over the parameters; above 0.1 a warning says so (a float32 solve limited by
-      rounding, or loose `rtol`/`atol`). NaN where no standard error exists.
+      over the parameters; above `fitting.SHORT` (0.1) `fit` and `fit_batch` take up to
+      three Gauss-Newton steps in the parameters with a standard error (each kept only
+      if it lowers the cost), and where it stays above, a warning says so (a float32
+      solve limited by rounding, or loose `rtol`/`atol`). NaN where no standard error
+      exists.
     """
 
     scene: dt.Scene

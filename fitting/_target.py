@@ -24,18 +24,25 @@ class TargetError(ValueError):
 class Target(eqx.Module):
     """- `image`: linear brightness ``(height, width, 3)``.
     - `weight`: per-channel least-squares weight (0 masks a channel out).
-    - `clipped`: True where the value is censored from above (a saturated PNG code)."""
+    - `clipped`: True where the value is censored from above (a saturated PNG code).
+    - `step`: the linear width of the code each value was rounded to (an 8-bit PNG's
+      quantisation, which the goodness of fit counts as noise of variance step^2/12),
+      or None for exact values."""
 
     image: Float[Array, "height width 3"]
     weight: Float[Array, "height width 3"]
     clipped: Bool[Array, "height width 3"]
+    step: Float[Array, "height width 3"] | None = None
 
 
-def make_target(image, scene: dt.Scene, *, mask=None, weights=None, clipped=None, name="target") -> Target:
+def make_target(
+    image, scene: dt.Scene, *, mask=None, weights=None, clipped=None, step=None, name="target"
+) -> Target:
     """Check `image` against `scene` and build a `Target` (arrays in the scene's dtype).
 
     `mask`: boolean ``(height, width)`` or ``(height, width, 3)``, True where used.
     `weights`: non-negative, same shapes as `mask`. `clipped`: censored channels.
+    `step`: the linear width of each value's code where the image was quantised.
     """
     h, w = scene.camera.height, scene.camera.width
     if isinstance(image, jax.core.Tracer):
@@ -81,7 +88,10 @@ def make_target(image, scene: dt.Scene, *, mask=None, weights=None, clipped=None
         raise TargetError("mask/weights leave no pixel to fit")
     cl = np.zeros(img.shape, bool) if clipped is None else per_channel(clipped, "clipped").astype(bool)
     dtype = scene.dtype
-    return Target(jnp.asarray(img, dtype), jnp.asarray(wt, dtype), jnp.asarray(cl))
+    q = None
+    if step is not None and np.any(np.asarray(step) > 0):
+        q = jnp.asarray(per_channel(step, "step").astype(np.float64), dtype)
+    return Target(jnp.asarray(img, dtype), jnp.asarray(wt, dtype), jnp.asarray(cl), q)
 
 
 def _traced_target(image, scene: dt.Scene, *, mask, weights, clipped, name) -> Target:
@@ -114,7 +124,9 @@ def rms_scale(target: Target):
 def load_target(path, scene: dt.Scene, *, mask=None, weights=None) -> Target:
     """Read a target image (.npy, .tif/.tiff: exact linear; .png: sRGB, clipped censored)."""
     try:
-        img, clipped = dt.read_image(str(path))
+        img, clipped, step = dt.read_image(str(path), steps=True)
     except dt.ImageError as e:
         raise TargetError(str(e)) from None
-    return make_target(img, scene, mask=mask, weights=weights, clipped=clipped, name=f"target {str(path)!r}")
+    return make_target(
+        img, scene, mask=mask, weights=weights, clipped=clipped, step=step, name=f"target {str(path)!r}"
+    )

@@ -170,15 +170,17 @@ def _three_spheres_noisy(size=48, dtype=jnp.float64):
 
 
 def test_a_solve_stopped_short_of_its_minimum_says_how_far():
-    # Loose tolerances end the solve early with "successful": the values are then not the
-    # least-squares fit their error bars describe. The report measures the distance by the
-    # Gauss-Newton step at the end, in standard errors, and it matches the distance to the
-    # fully converged fit (to a factor of 2: the step is a linear prediction).
+    # Loose tolerances or too few steps end the solve early: the values are then not the
+    # least-squares fit their error bars describe. The report measures the distance by
+    # the Gauss-Newton step at the end, in standard errors, and it matches the distance
+    # to the fully converged fit (to a factor of 2: the step is a linear prediction).
+    # `fit_joint` of one view reports without polishing; `fit` then takes up to three
+    # Gauss-Newton steps and gets within the flag.
     start, t = _three_spheres_noisy()
     best = fitting.fit(start, t)
     assert best.remaining < 1e-3 and not any("short of" in w for w in best.warnings)
-    for kw in (dict(rtol=1e-2, atol=1e-2), dict(start="scene", rtol=1e-2, atol=1e-2), dict(max_steps=1)):
-        r = fitting.fit(start, t, restart=False, **kw)
+    for kw in (dict(rtol=1e-2, atol=1e-2), dict(max_steps=1)):
+        r = fitting.fit_joint([start], [t], **kw)
         actual = np.max(np.abs(r.values - best.values) / best.stderr)
         assert actual > 0.2, (kw, actual)
         assert 0.5 * actual <= r.remaining <= 2 * actual, (kw, r.remaining, actual)
@@ -186,6 +188,10 @@ def test_a_solve_stopped_short_of_its_minimum_says_how_far():
         assert "SHORT of the minimum" in r.summary()
         assert r.to_dict()["remaining"] == pytest.approx(r.remaining)
         no_number_words(r)
+        polished = fitting.fit(start, t, restart=False, **kw)
+        assert polished.remaining < fitting.SHORT and not any("short of" in w for w in polished.warnings)
+        assert np.max(np.abs(polished.values - best.values) / best.stderr) < 0.2
+        assert r.steps < polished.steps <= r.steps + 3
 
 
 @pytest.mark.parametrize("solver", ["lm", "gn", "dogleg"])
@@ -200,3 +206,39 @@ def test_float32_fits_under_x64_end_within_their_error_bars(solver):
     assert r.success and r.values.dtype == np.float64
     assert np.max(np.abs(r.values - r64.values) / r64.stderr) < 0.1
     assert 0 < r.remaining < 0.1 and not any("short of" in w for w in r.warnings), r.remaining
+
+
+def _sphere_on_plane(size=64):
+    return dt.Scene(
+        dt.Camera(eye=(0, 0, 5), look_at=(0, 0, 0), fov=30, width=size, height=size),
+        [
+            dt.Sphere((0, 0, 0), 1.0, dt.Material((0.9, 0.5, 0.2), 0.4, 25.0)),
+            dt.Plane((0, -1, 0), (0, 1, 0), dt.Material(0.6, 0.0, 1.0)),
+        ],
+        [dt.PointLight((-3, 3, 4), 1.0), dt.DirectionalLight((0, -1, 0), 0.2)],
+        ambient=0.05,
+    ).astype(jnp.float64)
+
+
+def test_an_8bit_target_of_the_right_model_is_consistent(tmp_path):
+    # An 8-bit PNG rounds every value to its code: on smooth shading that error is
+    # structured, and the noise estimated from the target's second differences misses
+    # it (6.6e-5 against a residual of 1.1e-3: "misfit", ratio 17). Counted as the
+    # target's rounding (one code step over sqrt(12)), the right model is consistent,
+    # a plane's cs = 0 reached on its bound is no "stopped short", and a model without
+    # the target's antialiasing is still a misfit at the silhouettes.
+    s = _sphere_on_plane()
+    path = str(tmp_path / "target.png")
+    dt.write_image(path, dt.render(s, samples=4, adaptive=True))
+    r = fitting.fit(s, path, samples=4, adaptive=True)
+    g = r.goodness
+    assert g.verdict == "consistent" and 0.5 < g.ratio < 1.5 and g.rounding > 1e-4, str(g)
+    assert "rounding" in str(g)
+    assert not any("short of" in w for w in r.warnings), r.warnings
+    truth = fitting.make_layout(s, ("ci", "cs", "es")).read(s)
+    sphere = slice(0, 5)
+    assert np.all(np.abs(r.values[sphere] - np.asarray(truth)[sphere]) <= 5 * r.stderr[sphere]), r.summary()
+    given = fitting.fit(s, path, samples=4, adaptive=True, noise=1e-6)
+    assert given.goodness.verdict == "consistent", str(given.goodness)
+    off = fitting.fit(s, path)
+    assert off.goodness.verdict == "misfit" and off.goodness.edge_share > 0.9, str(off.goodness)
