@@ -24,8 +24,15 @@ _M_MMAP_THRESHOLD = -3
 
 
 def keep_freed_memory(threshold_bytes: int = 1 << 30) -> bool:
-    """Serve allocations below `threshold_bytes` from the heap and keep freed memory.
+    """Serve allocations below `threshold_bytes` from the heap and keep freed memory:
+    an opt-in for scripts that render or fit repeatedly on the CPU.
 
+    It changes the allocator of the whole process (glibc's ``mallopt``), not only
+    difftrace's: every later allocation below the threshold comes from the heap, and
+    memory the process frees stays reserved for it instead of going back to the system
+    (the resident size stays at its peak). In exchange, XLA's CPU programs skip the page
+    faults of fresh output buffers (a 256 x 256 render's primary rays: 1.13 ms against
+    0.41 ms). difftrace never calls it on import; its command lines and benchmarks do.
     Returns True where applied (Linux with glibc), False elsewhere (a no-op).
     """
     if not sys.platform.startswith("linux"):

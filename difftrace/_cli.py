@@ -13,8 +13,22 @@ from ._validate import SceneError
 DESCRIPTION = """\
 Render scenes of the 1987 brightness equation
   B = A*Ci + sum_k [ I_k*Ci*max(0,N.L_k) + I_k*Cs*max(0,R_k.E)**Es ]
-with a differentiable JAX ray tracer. Scene files are JSON (see docs/scene_format.md).
+with a differentiable JAX ray tracer. Scene files are JSON: `difftrace format` prints
+their description.
 """
+
+
+def format_text() -> str:
+    """The scene-file description (docs/scene_format.md): shipped inside the package by
+    the wheel, read from the source tree in a checkout."""
+    import os
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    for path in (os.path.join(here, "scene_format.md"), os.path.join(here, "..", "docs", "scene_format.md")):
+        if os.path.exists(path):
+            with open(path, encoding="utf-8") as f:
+                return f.read()
+    return "The scene-file description is not installed; see docs/scene_format.md in the source.\n"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -54,11 +68,15 @@ def _parser() -> argparse.ArgumentParser:
         "colour channels) the compiled program for SCENE contains, and why.",
     )
     e.add_argument("scene", metavar="SCENE.json", help="the scene file")
+    sub.add_parser("format", help="print the description of the scene-file format")
     return p
 
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
+    if args.command == "format":
+        sys.stdout.write(format_text())
+        return 0
     keep_freed_memory()
     try:
         if getattr(args, "float64", False):

@@ -1,6 +1,6 @@
 """The JSON scene format: `load_scene`, `save_scene`, and the dict forms behind them.
 
-The format is documented in ``docs/scene_format.md``. Loading checks every field and
+The format is documented in ``docs/scene_format.md`` (``difftrace format`` prints it). Loading checks every field and
 raises `SceneError` naming the field path and the bad value; saving writes floats in
 their shortest exact form, so ``load_scene(save_scene(scene))`` gives the same numbers.
 """

@@ -7,7 +7,7 @@ N is the unit surface normal, L_k the unit vector towards light k, E the unit ve
 towards the eye; A the ambient light, I_k light k's RGB intensity; Ci (RGB) and Cs the
 coefficients of incident and specular reflection, Es the specular exponent.
 
-The seed prints the specular term as ``(R.L)**Es``. Its own prose says the opposite:
+The 1987 note prints the specular term as ``(R.L)**Es``. Its own prose says the opposite:
 "If you and the light source are close to the same angle from the surface, the specular
 reflection is bright", i.e. the viewer's angle matters, and R.L = 2(N.L)^2 - 1 does not
 depend on the eye at all. So R.E is meant, and R.E is what is computed here.

@@ -1,7 +1,12 @@
-"""Fit an 8-bit sRGB PNG whose highlights saturate: clipped channels are censored."""
+"""Fit an 8-bit sRGB PNG whose highlights saturate: clipped channels are censored.
+
+    python examples/fit_srgb_clipped.py [OUT_FOLDER]     (default: out/)
+
+Writes the target it fits, target.png, into OUT_FOLDER.
+"""
 
 import os
-import tempfile
+import sys
 
 import jax
 import numpy as np
@@ -17,7 +22,9 @@ truth = dt.Scene(
     [dt.PointLight((-3.0, 3.0, 4.0), 1.4)],
     ambient=0.1,
 )
-path = os.path.join(tempfile.mkdtemp(), "target.png")
+out = sys.argv[1] if len(sys.argv) > 1 else "out"
+os.makedirs(out, exist_ok=True)
+path = os.path.join(out, "target.png")
 dt.write_image(path, dt.render(truth))  # 8-bit sRGB, values above 1 clip to 255
 
 target = fitting.load_target(path, truth)  # decodes sRGB, marks 255 as censored

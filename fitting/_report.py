@@ -363,6 +363,13 @@ def build_result(
         warnings.append(f"the solver did not converge: {result}")
     if goodness is not None and goodness.warning() is not None:
         warnings.append(goodness.warning())
+    if goodness is not None and goodness.rounding > 0 and not goodness.rounding < goodness.noise:
+        warnings.append(
+            f"the target's rounding to its codes ({goodness.rounding:.3g} rms, an 8-bit image's) is most of "
+            "its noise: on smooth shading that error is not independent from pixel to pixel, so the "
+            "standard errors can understate the error (a noise-free 8-bit target was fitted 1 to 4 "
+            "standard errors off); a float image (.npy, .tif) or a 16-bit PNG avoids it"
+        )
     if truth is None or isinstance(truth, np.ndarray):
         truth_vec = truth
     else:
