@@ -1,6 +1,7 @@
 """difftrace: a differentiable JAX ray tracer of the 1987 brightness equation."""
 
 from ._allocator import keep_freed_memory as keep_freed_memory
+from ._cache import cache_folder as cache_folder, use_compilation_cache as use_compilation_cache
 from ._effects import Effects as Effects, effects as effects
 from ._examples import EXAMPLE_SCENES as EXAMPLE_SCENES, example_scene as example_scene
 from ._gbuffer import GBuffer as GBuffer, trace as trace

@@ -4,6 +4,7 @@ import argparse
 import sys
 
 from ._allocator import keep_freed_memory
+from ._cache import use_compilation_cache
 from ._effects import effects
 from ._image import ImageError, _kind, check_writable, write_image
 from ._render import render
@@ -61,6 +62,13 @@ def _parser() -> argparse.ArgumentParser:
     )
     r.add_argument("--bits", type=int, choices=(8, 16), default=8, help="PNG bit depth (default 8)")
     r.add_argument("--float64", action="store_true", help="render in float64 (default float32)")
+    r.add_argument(
+        "--no-cache",
+        action="store_true",
+        help="do not use the compilation cache (default: compiled programs are kept in "
+        "$DIFFTRACE_CACHE_DIR or ~/.cache/difftrace/jax for later runs; DIFFTRACE_NO_CACHE=1 "
+        "also turns it off)",
+    )
     e = sub.add_parser(
         "effects",
         help="print which effects the scene calls for, and why",
@@ -78,6 +86,8 @@ def main(argv=None) -> int:
         sys.stdout.write(format_text())
         return 0
     keep_freed_memory()
+    if not getattr(args, "no_cache", False):
+        use_compilation_cache()
     try:
         if getattr(args, "float64", False):
             import jax

@@ -118,6 +118,19 @@ def _parser():
         metavar="SIGMA",
         help="add Gaussian noise of this standard deviation to the target (default 0)",
     )
+    for sp in (f, d):
+        sp.add_argument("--quiet", action="store_true", help="no progress line on stderr")
+        sp.add_argument(
+            "--steps", action="store_true", help="show each solver step's loss (the solve is then not kept "
+            "in the compilation cache)"
+        )
+        sp.add_argument(
+            "--no-cache",
+            action="store_true",
+            help="do not use the compilation cache (default: compiled programs are kept in "
+            "$DIFFTRACE_CACHE_DIR or ~/.cache/difftrace/jax, so a later run of the same shapes "
+            "compiles little; DIFFTRACE_NO_CACHE=1 also turns it off)",
+        )
     return p
 
 
@@ -134,6 +147,9 @@ def main(argv=None) -> int:
     from ._target import TargetError
 
     dt.keep_freed_memory()
+    if not args.no_cache:
+        dt.use_compilation_cache()
+    progress = False if args.quiet else ("steps" if args.steps else True)
     try:
         if args.command == "demo":
             truth = dt.example_scene("three_spheres", size=args.size)
@@ -145,7 +161,7 @@ def main(argv=None) -> int:
                 f"difftrace demo: three spheres on a plane, two lights, {args.size}x{args.size}, float64; "
                 "fitting ci, cs, es of all 4 objects (20 parameters) with no starting guess"
             )
-            r = fit(start, target, solver=args.solver, truth=truth, progress=True)
+            r = fit(start, target, solver=args.solver, truth=truth, progress=progress)
             print(r.summary())
             return 0
         if args.samples < 1:
@@ -164,7 +180,7 @@ def main(argv=None) -> int:
             noise=args.noise,
             truth=truth,
             max_steps=args.max_steps,
-            progress=True,
+            progress=progress,
         )
         print(r.summary())
         if args.out:

@@ -14,7 +14,7 @@ import optimistix as optx
 
 import difftrace as dt
 
-from . import _jacobian, _report, _solvers, _varpro
+from . import _jacobian, _progress, _report, _varpro
 from ._compile import CompileCache
 from ._goodness import Goodness, assess
 from ._jacobian import gauss_newton_matrix
@@ -151,7 +151,12 @@ def _timed(key, f, *args):
     s_leaves, s_treedef = jax.tree.flatten(static)
     cache_key = (key, treedef, tuple((x.shape, x.dtype) for x in leaves), s_treedef, tuple(s_leaves))
     t0 = time.perf_counter()
-    compiled = _COMPILED.get(cache_key, lambda: eqx.filter_jit(f).lower(*args).compile())
+
+    def build():
+        _progress.phase(f"compiling ({key[0]})")
+        return eqx.filter_jit(f).lower(*args).compile()
+
+    compiled = _COMPILED.get(cache_key, build)
     t1 = time.perf_counter()
     out = jax.block_until_ready(compiled(*args))
     return out, t1 - t0, time.perf_counter() - t1
@@ -185,7 +190,7 @@ def fit(
     atol: float = 1e-10,
     noise: float | None = None,
     truth=None,
-    progress: bool = False,
+    progress: bool | str = False,
     structured: bool = True,
     restart: bool = True,
 ) -> FitResult:
@@ -207,8 +212,11 @@ def fit(
     - `noise`: the noise standard deviation for the standard errors (default: estimated
       from the residual).
     - `truth`: a scene with the true materials, to report errors against.
-    - `progress`: print the step and the loss while a Gauss-Newton-type solve runs
-      longer than a second.
+    - `progress`: True: show what the fit is doing (tracing, compiling, solving) on
+      one updating line of stderr (on a terminal; elsewhere, lines once it has run a
+      second); "steps": also each solver step's loss, from inside the compiled solve
+      (a program with a host callback, which JAX's persistent compilation cache does
+      not keep); False (default): nothing.
     - `structured=False`: optimistix's stock least-squares solvers instead of the
       structured Jacobian (for comparison; see `solve`).
     - `restart`: where a fit from the scene's or a projected start ends in a misfit
@@ -223,6 +231,18 @@ def fit(
         rtol=rtol, atol=atol,
     )
     check_truth(truth, scene)
+    if progress not in (False, True, "steps"):
+        raise ValueError(f"progress must be False, True or 'steps', got {progress!r}")
+    display = _progress.Display() if progress else None
+    with _progress.showing(display):
+        _progress.phase("tracing the scene")
+        return _fit(scene, target, free, solver, start, samples, adaptive, max_steps, rtol, atol, noise,
+                    truth, progress, structured, restart)
+
+
+def _fit(scene, target, free, solver, start, samples, adaptive, max_steps, rtol, atol, noise, truth,
+         progress, structured, restart) -> FitResult:
+    """`fit`'s body, inside its progress display."""
     problem = make_problem(scene, target, free=free, samples=samples, adaptive=adaptive)
     layout = problem.layout
     if solver == "varpro" and layout.has_lighting:
@@ -286,11 +306,13 @@ def _fit_problem(
         )
     else:
         theta0 = layout.from_physical(_interior(layout, p0))
-        config = (solver, max_steps, rtol, atol, progress, structured)
-        _solvers._PRINTER[0] = _solvers._Progress() if progress else None
+        steps_shown = progress == "steps"
+        config = (solver, max_steps, rtol, atol, steps_shown, structured)
+        _progress.phase(f"solving ({solver})")
         (p, code, steps), t_compile, t_run = _timed(
-            config, _run(solver, max_steps, rtol, atol, progress, structured), theta0, problem
+            config, _run(solver, max_steps, rtol, atol, steps_shown, structured), theta0, problem
         )
+    _progress.phase("reporting")
 
     st, _, _ = _timed(("stats",), _report.stats, problem, p)
 

@@ -15,36 +15,13 @@ def _quiet(**kwargs):
     pass
 
 
-class _Progress:
-    """Host-side progress printer: quiet for the first second, then a line every half
-    second with the step count and the loss."""
-
-    def __init__(self):
-        import time
-
-        self.time = time.perf_counter
-        self.t0 = None
-        self.last = 0.0
-        self.step = 0
-
-    def __call__(self, loss):
-        now = self.time()
-        if self.t0 is None:
-            self.t0 = now
-        self.step += 1
-        if now - self.t0 > 1.0 and now - self.last > 0.5:
-            self.last = now
-            print(f"  step {self.step}: 0.5*|r|^2 = {float(loss):.6g}", flush=True)
-
-
 def progress_verbose(**kwargs):
-    """An optimistix `verbose` callable that reports progress from inside the solve."""
-    printer = _PRINTER[0]
-    if printer is not None and "loss_this_step" in kwargs:
-        jax.debug.callback(printer, kwargs["loss_this_step"][1])
+    """An optimistix `verbose` callable that reports each step's loss to the display
+    being shown (`fitting._progress`) from inside the solve."""
+    if "loss_this_step" in kwargs:
+        from . import _progress
 
-
-_PRINTER: list = [None]
+        jax.debug.callback(_progress.step, kwargs["loss_this_step"][1])
 
 
 class _State(eqx.Module):

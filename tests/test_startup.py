@@ -1,0 +1,107 @@
+"""The command lines' start: the compilation cache (on by default, off on request) and
+the progress line (phases; steps on request; nothing with --quiet)."""
+
+import io
+import os
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+
+import difftrace as dt
+import fitting
+from fitting import _progress
+from helpers import sphere_on_plane
+
+
+def _render_cli(tmp_path, *extra, env=None):
+    path = tmp_path / "scene.json"
+    dt.save_scene(sphere_on_plane(16), str(path))
+    code = "import sys; from difftrace._cli import main; sys.exit(main(sys.argv[1:]))"
+    full_env = {k: v for k, v in os.environ.items() if not k.startswith(("DIFFTRACE_", "JAX_"))}
+    full_env.update(env or {})
+    return subprocess.run(
+        [sys.executable, "-c", code, "render", str(path), "-o", str(tmp_path / "x.png"), *extra],
+        env=full_env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+def test_the_command_lines_keep_compiled_programs_unless_told_not_to(tmp_path):
+    cache = tmp_path / "cache"
+    r = _render_cli(tmp_path, env={"DIFFTRACE_CACHE_DIR": str(cache)})
+    assert r.returncode == 0, r.stderr
+    assert cache.is_dir() and len(os.listdir(cache)) > 0
+    off = tmp_path / "off"
+    for extra, env in (((), {"DIFFTRACE_NO_CACHE": "1"}), (("--no-cache",), {})):
+        r = _render_cli(tmp_path, *extra, env={"DIFFTRACE_CACHE_DIR": str(off), **env})
+        assert r.returncode == 0, r.stderr
+        assert not off.exists() or not os.listdir(off)
+
+
+def test_an_unwritable_cache_folder_changes_nothing(tmp_path, monkeypatch):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("DIFFTRACE_CACHE_DIR", str(blocker / "cache"))
+    monkeypatch.delenv("DIFFTRACE_NO_CACHE", raising=False)
+    assert dt.use_compilation_cache() is None
+    monkeypatch.setenv("DIFFTRACE_NO_CACHE", "1")
+    assert dt.use_compilation_cache(str(tmp_path / "c")) is None and not (tmp_path / "c").exists()
+
+
+class _Terminal(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_the_progress_line_rewrites_itself_on_a_terminal_and_prints_lines_elsewhere():
+    term = _Terminal()
+    with _progress.showing(_progress.Display(term)):
+        _progress.phase("tracing the scene")
+        _progress.phase("compiling (lm)")
+    text = term.getvalue()
+    assert text.count("\r\033[K") == 3 and "compiling (lm)" in text and text.endswith("\r\033[K")
+    log = io.StringIO()
+    with _progress.showing(_progress.Display(log, after=0)):
+        _progress.phase("solving (lm)")
+    assert log.getvalue().startswith("solving (lm) (") and log.getvalue().endswith("s)\n")
+    quiet = io.StringIO()
+    with _progress.showing(_progress.Display(quiet, after=60)):
+        _progress.phase("solving (lm)")  # a log line only once a fit has run a second
+    assert quiet.getvalue() == ""
+
+
+def test_fit_shows_its_phases_and_on_request_its_steps(monkeypatch):
+    s = sphere_on_plane(24).astype(jnp.float64)
+    target = np.asarray(dt.render(s))
+    shown = []
+    real = _progress.Display
+
+    def display():
+        d = real(io.StringIO(), after=0)
+        shown.append(d)
+        return d
+
+    monkeypatch.setattr(_progress, "Display", display)
+    fitting.fit(s, target, progress=True)
+    phases = shown[-1].stream.getvalue()
+    assert "tracing the scene" in phases and "solving (lm)" in phases and "reporting" in phases
+    assert "step" not in phases
+    r = fitting.fit(s, target, progress="steps")
+    steps = shown[-1].stream.getvalue()
+    assert "solving: step 1, 0.5*|r|^2 = " in steps and r.success
+    fitting.fit(s, target)
+    assert len(shown) == 2  # progress=False shows nothing
+
+
+def test_quiet_means_nothing_on_stderr(tmp_path, capsys):
+    from fitting._cli import main
+
+    s = sphere_on_plane(16)
+    dt.save_scene(s, str(tmp_path / "s.json"))
+    np.save(tmp_path / "t.npy", np.asarray(dt.render(s.astype(jnp.float64))))
+    assert main(["fit", str(tmp_path / "s.json"), str(tmp_path / "t.npy"), "--quiet", "--no-cache"]) == 0
+    assert capsys.readouterr().err == ""
