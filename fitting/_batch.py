@@ -608,35 +608,48 @@ def fit_batch(
         for (idx, _), out in zip(parts, call("finish", finish, jobs), strict=True):
             outs = store(outs, idx, out)
     t2 = time.perf_counter()
-    values = outs[0]
-    fitted = jax.device_get(_apply_all(layout, values, problem.scene))
+    results = _member_results(
+        outs, p0s, carries.steps, problem.scene, scenes, targets, truths, members, host.scale, layout,
+        problem.compact.gbuffer.effects, solver=solver, noise=noise, compile_s=timing["compile"] / B,
+        run_s=timing["run"] / B,
+    )
+    t3 = time.perf_counter()
+    prepare = (t1 - t0) + (t2 - t1 - timing["compile"] - timing["run"])
+    return BatchResult(results, prepare, timing["compile"], timing["run"], t3 - t2, n_dev, width, mode)
+
+
+def _member_results(
+    outs, p0s, steps, stacked_scene, scenes, targets, truths, member, scales, layout, fx, *, solver, noise,
+    compile_s, run_s,
+) -> list:
+    """Every member's `FitResult` from the batch's arrays (`outs`: values, result codes,
+    `Stats`), with its goodness of fit and, where it stopped short of its minimum, the
+    polishing `fit` does. `member(i)` is member i's own `Problem`."""
+    B = len(scenes)
+    fitted = jax.device_get(_apply_all(layout, outs[0], stacked_scene))
     if truths is None:
         truth_vecs = [None] * B
     else:
         truth_vecs = list(np.asarray(_read_all(layout, _as_stack(truths, B)), np.float64))
     results = []
     geometry = {}  # each distinct scene's full G-buffer, for the goodness of fit
-    fx = problem.compact.gbuffer.effects
     for i in range(B):
         p, code, st = _take(outs, i)
-        scene_i = jax.tree.map(lambda x: jnp.asarray(x[i]), fitted)
-        pb = Problem(scene_i, None, None, None, host.scale[i], layout)
+        scene_i = jax.tree.map(lambda x, i=i: jnp.asarray(x[i]), fitted)
+        pb = Problem(scene_i, None, None, None, scales[i], layout)
         if id(scenes[i]) not in geometry:
             geometry[id(scenes[i])] = dt.trace(scenes[i], effects=fx)
 
-        def rebuild(p, st, n, i=i, pb=pb, code=code):
+        def rebuild(p, st, n, i=i, pb=pb, code=code, scene_i=scene_i):
             fitted_i = layout.apply(jnp.asarray(p), scenes[i]) if n else scene_i
             good = goodness_of(geometry[id(scenes[i])], targets[i], fitted_i, noise, layout.size)
             return _report.build_result(
-                st, pb, p, p0s[i], code, int(carries.steps[i]) + n, solver, timing["compile"] / B,
-                timing["run"] / B, noise, truth_vecs[i], fitted=fitted_i, goodness=good,
+                st, pb, p, p0s[i], code, int(steps[i]) + n, solver, compile_s, run_s, noise, truth_vecs[i],
+                fitted=fitted_i, goodness=good,
             )
 
-        # As `fit` does: a member that stopped short of its minimum is polished.
-        results.append(polish(members(i), p, st, rebuild(p, st, 0), rebuild))
-    t3 = time.perf_counter()
-    prepare = (t1 - t0) + (t2 - t1 - timing["compile"] - timing["run"])
-    return BatchResult(results, prepare, timing["compile"], timing["run"], t3 - t2, n_dev, width, mode)
+        results.append(polish(member(i), p, st, rebuild(p, st, 0), rebuild))
+    return results
 
 
 class _joint_derivatives(eqx.Module):
@@ -721,7 +734,6 @@ def fit_joint(
     `scenes[0]` with the fitted materials; its standard errors use every view.
     """
     _check_options(solver, start, noise, max_steps, rtol, atol)
-    t0 = time.perf_counter()
     scenes, targets = _as_members(scenes, targets)
     problems, layout = stack_problems(scenes, targets, free=free, common_scale=True)
     fn = _joint_fit(solver, start, max_steps, rtol, atol)
@@ -730,7 +742,6 @@ def fit_joint(
     (p, p0, code, steps, st), t_compile, t_run = _timed(("joint", fn), fn, problems)
     first = scenes[0]
     pb = Problem(first, None, None, None, problems.scale[0], layout)
-    del t0
     fx = problems.compact.gbuffer.effects
     views = []
     for k, (s, t) in enumerate(zip(scenes, targets, strict=True)):

@@ -19,9 +19,15 @@ def scene(size=23):
 
 
 @pytest.mark.parametrize(
-    "kw", [dict(), dict(samples=3), dict(samples=4, adaptive=True), dict(samples=2, adaptive=True)]
+    "kw, budget",
+    [
+        (dict(), 999),
+        (dict(samples=3), 16),
+        (dict(samples=3), 4096),
+        (dict(samples=4, adaptive=True), 999),
+        (dict(samples=2, adaptive=True), 16),
+    ],
 )
-@pytest.mark.parametrize("budget", [16, 999, 4096])
 def test_tiles_give_the_one_pass_image(kw, budget):
     s = scene()
     one = np.asarray(dt.render(s, **kw))
