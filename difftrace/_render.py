@@ -1,11 +1,10 @@
 """`render(scene) = box_filter(shade(trace(scene)))`: the geometry pass, then shading."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._effects import Effects, effects as decide_effects, missing_for
+from ._effects import Effects, missing_for
 from ._filter import box_filter
 from ._gbuffer import GBuffer, trace_flat
 from ._ops import padding, select
@@ -14,6 +13,7 @@ from ._program import flatten, scene_program
 from ._scene import Scene
 from ._shading import brightness
 from ._tiles import MAX_SAMPLES, check_size, render_tiled
+from ._validate import is_concrete
 
 __all__ = ["render", "shade", "shade_samples"]
 
@@ -128,9 +128,8 @@ def render(
     samples = int(samples)
     h, w = scene.camera.height, scene.camera.width
     check_size(h, w, max(samples, 1), np.dtype(scene.dtype).itemsize, budget)
-    traced = any(isinstance(x, jax.core.Tracer) for x in flat[0])
-    if not traced and scene.objects and h * w * samples * samples > min(budget, 2**31 - 1):
-        fx = decide_effects(scene) if effects is None else effects
-        return render_tiled(scene, flat, samples=samples, adaptive=adaptive, effects=fx, max_samples=budget)
+    if is_concrete(flat[0]) and scene.objects and h * w * samples * samples > min(budget, 2**31 - 1):
+        # concrete: `checked_effects` has decided the effects
+        return render_tiled(scene, flat, samples=samples, adaptive=adaptive, effects=effects, max_samples=budget)
     gb = trace_flat(scene, flat, samples=samples, adaptive=adaptive, effects=effects, capacity=capacity)
     return _shade_program(flat, gb)

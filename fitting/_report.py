@@ -130,32 +130,6 @@ def _covariance(H, keep, sigma, dtype):
     return cov, idx[weak]
 
 
-def _short_of_minimum(H, g, keep, cov, sigma, vals, kinds, dtype):
-    """Each kept parameter's Gauss-Newton step ``-(J^T J)^-1 J^T r`` (from the
-    covariance, which is its inverse times sigma^2), cut where it would cross the
-    parameter's bound (a minimum on the bound is reached there), in units of its
-    standard error; 0 where the step is within rounding of the value (``1e3 eps``) or
-    has no error bar."""
-    idx = np.flatnonzero(keep)
-    out = np.zeros(len(vals))
-    if not len(idx) or not np.isfinite(sigma) or sigma <= 0:
-        return out
-    sub = cov / sigma**2
-    good = np.all(np.isfinite(sub), axis=1)
-    step = np.zeros(len(idx))
-    step[good] = -(sub[np.ix_(good, good)] @ g[idx][good])
-    k = np.asarray(kinds)[idx]
-    v = vals[idx]
-    lo = np.where(k == "es", ES_RANGE[0], 0.0)
-    hi = np.where((k == "ci") | (k == "cs"), 1.0, np.where(k == "es", ES_RANGE[1], np.inf))
-    step = np.clip(v + step, lo, hi) - v
-    se = np.sqrt(np.maximum(np.diag(cov), 0))
-    resolved = np.abs(step) > 1e3 * np.finfo(dtype).eps * np.maximum(np.abs(v), 1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        out[idx] = np.where(good & resolved & (se > 0), np.abs(step) / se, 0)
-    return np.nan_to_num(out)
-
-
 def gauss_newton_step(st: Stats, p, kinds, free) -> np.ndarray:
     """The Gauss-Newton step ``-(J^T J)^+ J^T r`` at physical `p` over the `free`
     parameters (those with a standard error: off their bounds and determined), the
@@ -176,6 +150,17 @@ def gauss_newton_step(st: Stats, p, kinds, free) -> np.ndarray:
     lo = np.where(k == "es", ES_RANGE[0], 0.0)
     hi = np.where((k == "ci") | (k == "cs"), 1.0, np.where(k == "es", ES_RANGE[1], np.inf))
     return np.clip(vals + step, lo, hi) - vals
+
+
+def _short_of_minimum(st: Stats, vals, kinds, stderr, dtype) -> np.ndarray:
+    """Each parameter's `gauss_newton_step` (over those with a standard error) in units
+    of its standard error; 0 where the step is within rounding of the value
+    (``1e3 eps``) or the parameter has no error bar."""
+    has = np.isfinite(stderr) & (stderr > 0)
+    step = gauss_newton_step(st, vals, kinds, has)
+    resolved = np.abs(step) > 1e3 * np.finfo(dtype).eps * np.maximum(np.abs(vals), 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(has & resolved, np.abs(step) / np.where(has, stderr, 1), 0.0)
 
 
 def _bound_sides(vals, kinds):
@@ -321,7 +306,7 @@ def build_result(
             )
         se = np.sqrt(np.maximum(np.diag(cov), 0))
         stderr[keep] = se
-        short = _short_of_minimum(H, np.asarray(st.g, np.float64), keep, cov, sigma, vals, kinds, dtype)
+        short = _short_of_minimum(st, vals, kinds, stderr, dtype)
         remaining = float(np.max(short, initial=0.0))
         if remaining > SHORT:
             far = [names[i] for i in np.flatnonzero(short > SHORT)]
