@@ -51,6 +51,7 @@ def shade_samples(gbuffer: GBuffer, scene: Scene) -> Float[Array, "c n"]:
         intensity,
         ndotl,
         logs if fx.specular else None,
+        copies=True,  # reverse mode through `render` and `shade`: see `brightness`
     )
     return jnp.where((ids < len(mats))[None], values, scene.background[:c, None])[:, :n]
 

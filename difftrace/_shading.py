@@ -35,11 +35,25 @@ def _column(x: Float[Array, " c"], ndim: int) -> Float[Array, "c ..."]:
     return x.reshape(x.shape + (1,) * ndim)
 
 
+def _per_channel(x: Float[Array, "..."], c: int, copies: bool) -> Float[Array, "c ..."]:
+    """A per-sample factor `x` for each of `c` channels: broadcast (``x[None]``), or, with
+    `copies`, stacked as `c` rows. The values are the same. In reverse mode the copies
+    are summed element-wise, where a broadcast becomes a reduction over the short
+    leading channel axis, which XLA's CPU backend ran about ten times slower than the
+    rest of the shading gradient; in forward mode (the fits' Jacobians) the broadcast is
+    the faster (`benchmarks/grad_speed.py`, `benchmarks/fit_speed.py`)."""
+    return jnp.stack([x] * c) if copies else x[None]
+
+
 def diffuse_light(
-    ambient: Float[Array, " c"] | None, intensity: Float[Array, "c k"], ndotl: Float[Array, "k ..."]
+    ambient: Float[Array, " c"] | None,
+    intensity: Float[Array, "c k"],
+    ndotl: Float[Array, "k ..."],
+    *,
+    copies: bool = False,
 ) -> Float[Array, "c ..."]:
     """``A + sum_k I_k*max(0, N.L_k)``: the light that Ci multiplies (samples may have
-    several trailing axes)."""
+    several trailing axes). `copies`: see `brightness`."""
     shape = (intensity.shape[0],) + ndotl.shape[1:]
     ndim = ndotl.ndim - 1
     out = (
@@ -47,8 +61,9 @@ def diffuse_light(
     )
     # Sums over lights are written out: a (c, k) @ (k, n) product with k of 1 to 8 is
     # slower on the CPU than k fused multiply-adds.
+    c = intensity.shape[0]
     for j in range(ndotl.shape[0]):
-        out = out + _column(intensity[:, j], ndim) * jnp.maximum(ndotl[j], 0)
+        out = out + _column(intensity[:, j], ndim) * _per_channel(jnp.maximum(ndotl[j], 0), c, copies)
     return out
 
 
@@ -59,15 +74,21 @@ def log_rdote(ndotl: Float[Array, "k ..."], rdote: Float[Array, "k ..."]) -> Flo
 
 
 def specular_light(
-    intensity: Float[Array, "c k"], log_rdote: Float[Array, "k ..."], es: Float[Array, "..."]
+    intensity: Float[Array, "c k"],
+    log_rdote: Float[Array, "k ..."],
+    es: Float[Array, "..."],
+    *,
+    copies: bool = False,
 ) -> Float[Array, "c ..."]:
     """``sum_k I_k*max(0, R_k.E)**Es`` over the lights with N.L_k > 0: what Cs multiplies,
     from `log_rdote`. `es` broadcasts against the sample axes (one per sample, or per
-    block of samples)."""
+    block of samples). `copies`: see `brightness`."""
     ndim = log_rdote.ndim - 1
     out = jnp.zeros((intensity.shape[0],) + log_rdote.shape[1:], log_rdote.dtype)
+    shape = jnp.broadcast_shapes(log_rdote.shape[1:], jnp.shape(es))
     for j in range(log_rdote.shape[0]):
-        out = out + _column(intensity[:, j], ndim) * safe_exp_times(es, log_rdote[j])
+        power = jnp.broadcast_to(safe_exp_times(es, log_rdote[j]), shape)
+        out = out + _column(intensity[:, j], ndim) * _per_channel(power, intensity.shape[0], copies)
     return out
 
 
@@ -79,6 +100,8 @@ def brightness(
     intensity: Float[Array, "c k"],
     ndotl: Float[Array, "k ..."],
     log_rdote: Float[Array, "k ..."] | None,
+    *,
+    copies: bool = False,
 ) -> Float[Array, "c ..."]:
     """Brightness of n surface samples in c colour channels (1 or 3), lit by k lights.
 
@@ -91,8 +114,14 @@ def brightness(
     scene does not call for); otherwise this is the equation above, exactly. The power
     is gradient-safe: ``max(0, R.E)**Es`` and its Es-derivative are 0 where R.E <= 0 or
     N.L <= 0, and finite for Es from 1 to 1e4.
+
+    `copies=True` gives the per-sample factors (N.L, the powers, Cs) to the colour
+    channels as copies instead of broadcasts: the same values, a reverse-mode gradient
+    several times faster on the CPU, a forward-mode one slower (`render` and `shade` use
+    it; the fits' Jacobians, in forward mode, do not).
     """
-    out = ci * diffuse_light(ambient, intensity, ndotl)  # A*Ci + sum_k I_k*Ci*(N.L_k)
+    out = ci * diffuse_light(ambient, intensity, ndotl, copies=copies)  # A*Ci + sum_k I_k*Ci*(N.L_k)
     if log_rdote is not None and ndotl.shape[0]:
-        out = out + cs[None] * specular_light(intensity, log_rdote, es)  # sum_k I_k*Cs*(R_k.E)**Es
+        spec = specular_light(intensity, log_rdote, es, copies=copies)  # sum_k I_k*(R_k.E)**Es
+        out = out + _per_channel(jnp.broadcast_to(cs, spec.shape[1:]), spec.shape[0], copies) * spec
     return out

@@ -145,3 +145,32 @@ def test_power_derivatives_finite_down_to_subnormal_r_e(dtype, rdote, es):
     specular = float(value) - 3 * 0.5 * 0.6
     expected = 3 * 0.5 * max(r, 0.0) ** es
     np.testing.assert_allclose(specular, expected, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("layout", [(5,), (4, 6)])
+def test_copies_give_the_same_values_and_derivatives(layout):
+    # `copies=True` (what render's shading uses) only changes how the per-sample factors
+    # reach the channels: the same bits, and the same derivatives in both modes.
+    key = jax.random.split(jax.random.key(4), 6)
+    k = 2
+    ci = jax.random.uniform(key[0], (3,) + layout, jnp.float64)
+    cs = jax.random.uniform(key[1], layout, jnp.float64)
+    es = 1 + 30 * jax.random.uniform(key[2], layout, jnp.float64)
+    ndotl = jax.random.uniform(key[3], (k,) + layout, jnp.float64, -0.5, 1.0)
+    logs = jnp.where(ndotl > 0, jnp.log(jax.random.uniform(key[4], (k,) + layout, jnp.float64)), -jnp.inf)
+    intensity = jax.random.uniform(key[5], (3, k), jnp.float64)
+    ambient = jnp.asarray([0.1, 0.2, 0.05])
+
+    def b(x, copies):
+        ci, cs, es, intensity = x
+        return dt.brightness(ci, cs, es, ambient, intensity, ndotl, logs, copies=copies)
+
+    x = (ci, cs, es, intensity)
+    np.testing.assert_array_equal(np.asarray(b(x, True)), np.asarray(b(x, False)))
+    w = jax.random.uniform(jax.random.key(9), (3,) + layout, jnp.float64)
+    g = [jax.grad(lambda x, c=c: jnp.sum(w * b(x, c)))(x) for c in (True, False)]
+    for a, c in zip(*g):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-13)
+    t = jax.tree.map(jnp.ones_like, x)
+    jv = [jax.jvp(lambda x, c=c: b(x, c), (x,), (t,))[1] for c in (True, False)]
+    np.testing.assert_allclose(np.asarray(jv[0]), np.asarray(jv[1]), rtol=1e-13)
