@@ -7,6 +7,7 @@ operations, which fuse into one loop over the samples. These helpers are those
 element-wise forms.
 """
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, Shaped
 
@@ -80,3 +81,38 @@ def fold_any(bs: Bool[Array, "m ..."] | list) -> Bool[Array, "..."]:
     for i in range(1, len(bs)):
         out = out | bs[i]
     return out
+
+
+def _stored(x: Shaped[Array, "..."], neutral) -> Shaped[Array, "..."]:
+    """`x` through a reduction with a neutral partner (x itself, bit for bit)."""
+    pair = jnp.stack([x, jnp.full_like(x, neutral)], axis=-1)
+    if x.dtype == bool:
+        return jnp.any(pair, axis=-1)
+    return jnp.sum(pair, axis=-1) if neutral == 0 else jnp.max(pair, axis=-1)
+
+
+@jax.custom_jvp
+def materialise(x: Shaped[Array, "..."]) -> Shaped[Array, "..."]:
+    """`x`, computed once and stored, inside a larger program.
+
+    Under an outer `jax.jit` the geometry pass's programs are inlined into one, and
+    XLA's CPU fusion then pulls every element-wise producer into the consumers that
+    read it, recomputing the whole chain per use (three spheres on a plane, 256 x 256:
+    the rendered image took 0.9 s under `jax.jit` against 2 ms as separate programs;
+    `benchmarks/grad_speed.py`). XLA never fuses a reduction into its consumers, so a
+    maximum of `x` and the lowest value of its type stores `x` (the same bits: NaN, -0
+    and -inf included). Derivatives pass through unchanged.
+    """
+    if x.dtype == bool:
+        return _stored(x, False)
+    if jnp.issubdtype(x.dtype, jnp.integer):
+        return _stored(x, jnp.iinfo(x.dtype).min)
+    return _stored(x, -jnp.inf)
+
+
+@materialise.defjvp
+def _materialise_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    if not jnp.issubdtype(x.dtype, jnp.inexact):
+        return materialise(x), dx
+    return materialise(x), _stored(dx, 0)  # linear: a sum with zeros, transposable

@@ -116,10 +116,13 @@ def render(
       than `max_samples`, an image larger than the machine's memory) raises
       `difftrace.SceneError` in one line.
 
-    Works under `jax.jit`, `jax.grad`, `jax.jacfwd` and `jax.vmap` (w.r.t. materials,
-    intensities, ambient, background and, through the smooth part, light positions;
-    visibility edges are not differentiated). Concrete scenes are checked first and a
-    bad value raises `difftrace.SceneError` naming the field.
+    Works under `jax.jit`, `jax.grad`, `jax.jacfwd` and `jax.vmap`. Differentiable w.r.t.
+    materials, intensities, ambient, background and, through the smooth part (N.L and
+    R.E at the traced hits), light positions and directions. The geometry pass is held:
+    derivatives w.r.t. the camera and the objects' shapes are zero (hits, normals and
+    visibility are discrete or held; visibility edges are not differentiated). Concrete
+    scenes are checked first and a bad value raises `difftrace.SceneError` naming the
+    field.
     """
     flat = flatten(scene)  # once, for the checks and every program (see `_program`)
     effects = checked_effects(scene, flat, effects)  # checks, once per distinct scene

@@ -151,3 +151,73 @@ def test_tangent_ray_is_finite():
     g = jax.grad(lambda s: jnp.sum(dt.render(s)))(scene)
     for leaf in jax.tree.leaves(g):
         assert np.isfinite(np.asarray(leaf)).all()
+
+
+def _weights(scene):
+    return jax.random.uniform(jax.random.key(2), (scene.camera.height, scene.camera.width, 3), scene.dtype)
+
+
+def test_geometry_is_held_and_the_lighting_is_not():
+    # The whole scene differentiated at once, eagerly and jitted: the camera and the
+    # objects' shapes get exactly zero, every other leaf what it gets alone.
+    scene = sphere_on_plane(size=12)
+    w = _weights(scene)
+    fx = dt.effects(scene, shadows=True, specular=True, ambient=True)
+
+    def loss(s):
+        return jnp.sum(w * dt.render(s, effects=fx))
+
+    for g in (jax.grad(loss)(scene), jax.jit(jax.grad(loss))(scene)):
+        shapes = [g.camera] + [eqx.tree_at(lambda o: o.material, o, None) for o in g.objects]
+        for leaf in jax.tree.leaves(shapes):
+            assert np.all(np.asarray(leaf) == 0)
+        for name in ("ci0", "es2", "intensity1", "ambient", "background", "position0", "direction1"):
+            get = PARAMS[name]
+            alone = jax.grad(lambda x, get=get: loss(eqx.tree_at(get, scene, x)))(get(scene))
+            np.testing.assert_allclose(np.asarray(get(g)), np.asarray(alone), rtol=1e-12, atol=1e-14)
+        assert np.any(np.asarray(g.lights[0].position) != 0)
+
+
+@pytest.mark.parametrize("kw", [{}, {"samples": 2}, {"samples": 3, "adaptive": True, "capacity": 144}])
+def test_jit_render_is_the_render_bit_for_bit(kw):
+    # Under an outer jit the geometry pass is one program with its nearest hits and its
+    # lighting stored (`_ops.materialise`): the same bits as the separate programs.
+    scene = dt.example_scene("three_spheres", size=12)
+    fx = dt.effects(scene)
+    img = np.asarray(dt.render(scene, effects=fx, **kw))
+    jitted = np.asarray(jax.jit(lambda s: dt.render(s, effects=fx, **kw))(scene))
+    np.testing.assert_array_equal(jitted, img)
+    jaxpr = str(jax.make_jaxpr(lambda s: dt.render(s, effects=fx, **kw))(scene))
+    assert "reduce_max" in jaxpr  # the stored outputs
+
+
+def test_gradient_of_materials_runs_the_geometry_pass_untransformed():
+    # Eagerly, a material's gradient calls the geometry programs with concrete numbers
+    # only (no tracer reaches them), and jitted with the scene closed over, the geometry
+    # is computed once while tracing: the jaxpr has no ray-sphere square root.
+    from difftrace import _gbuffer
+
+    scene = dt.example_scene("three_spheres", size=12)
+    w = _weights(scene)
+    seen = []
+    original = _gbuffer._nearest_program
+
+    def spy(flat, *args, **kw):
+        seen.append(any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((flat[0], args))))
+        return original(flat, *args, **kw)
+
+    def loss(es):
+        return jnp.sum(w * dt.render(eqx.tree_at(lambda s: s.objects[0].material.es, scene, es)))
+
+    es = scene.objects[0].material.es
+    try:
+        _gbuffer._nearest_program = spy
+        g = jax.grad(loss)(es)
+        jaxpr = str(jax.make_jaxpr(jax.grad(loss))(es))
+    finally:
+        _gbuffer._nearest_program = original
+    assert seen and not any(seen)
+    assert "sqrt" not in jaxpr
+    np.testing.assert_allclose(float(g), float(jax.jit(jax.grad(loss))(es)), rtol=1e-12)
+    fd = central_difference(loss, es, eps=1e-6)
+    np.testing.assert_allclose(float(g), float(fd), rtol=1e-6)
