@@ -68,6 +68,43 @@ class GBuffer(eqx.Module):
     def hit(self) -> Bool[Array, " n"]:
         return self.object_id < self.n_objects
 
+    def take(self, rows, *, object_id=None, surface: bool = True) -> "GBuffer":
+        """The samples `rows` (integers, numpy or JAX) as a G-buffer of one row of
+        ``len(rows)`` samples, one a pixel: what shading a chosen set of samples needs
+        (fitting's compacted, blocked layout is built with it).
+
+        A negative entry of `rows` is padding: lit by nothing (N.L 0, no highlight,
+        visible) and hitting no object, unless `object_id` (one object index per row)
+        says which object each row counts for. `surface=False` leaves the hit points,
+        normals and visibility empty (shading reads only the objects, N.L and log R.E;
+        visibility is folded into N.L already).
+        """
+        rows = np.asarray(rows)
+        valid = rows >= 0
+        idx = jnp.asarray(np.where(valid, rows, 0))
+        keep = jnp.asarray(valid)
+
+        def pick(x, fill):
+            return jnp.where(keep, x[..., idx], jnp.asarray(fill, x.dtype))
+
+        ids = pick(self.object_id, self.n_objects) if object_id is None else jnp.asarray(object_id, jnp.int32)
+        m = len(rows)
+        if surface:
+            position, normal, visible = pick(self.position, 0), pick(self.normal, 0), pick(self.visible, True)
+        else:
+            dtype, k = self.position.dtype, self.ndotl.shape[0]
+            position, normal = jnp.zeros((3, 0), dtype), jnp.zeros((3, 0), dtype)
+            visible = jnp.zeros((k, 0), bool)
+        fields = (ids, position, normal, pick(self.ndotl, 0), pick(self.log_rdote, -jnp.inf), visible)
+        static = dict(height=1, width=m, samples=1, n_objects=self.n_objects, effects=self.effects)
+        if surface:
+            return _gbuffer(fields, _no_edge_pixels(), adaptive=False, **static)
+        # Empty surface fields do not match the samples' count that `__init__` checks:
+        # the structure comes from an empty G-buffer of the same static layout.
+        empty = [jnp.zeros(x.shape[:-1] + (0,), x.dtype) for x in fields]
+        structure = jax.tree.structure(GBuffer(*empty, _no_edge_pixels(), adaptive=False, **static))
+        return jax.tree.unflatten(structure, [*fields, _no_edge_pixels()])
+
 
 class _Packed(eqx.Module):
     """The scene's geometry stacked by kind (spheres, then planes), object axis last.

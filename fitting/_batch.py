@@ -112,6 +112,8 @@ def _distinct(scenes):
 class _Member(eqx.Module):
     """One member's pieces on the host (numpy), compacted to its blocked layout."""
 
+    gbuffer: dt.GBuffer
+    rows: np.ndarray
     chunk_object: np.ndarray
     fields: dict
     scale: float
@@ -119,14 +121,11 @@ class _Member(eqx.Module):
 
 def _member(gb: dt.GBuffer, target: Target) -> _Member:
     rows, chunk_object = compact_rows(gb, target)
-    # Kept compacted (hit samples only): a batch holds every member until it is padded.
+    # Kept compacted (hit samples only) until every member is padded to the same size.
     fields = {
-        "ndotl": take_rows(np.asarray(gb.ndotl), rows),
-        "log_rdote": take_rows(np.asarray(gb.log_rdote), rows, fill=-np.inf),
+        k: take_rows(np.asarray(getattr(target, k)).reshape(-1, 3).T, rows) for k in ("image", "weight", "clipped")
     }
-    for k in ("image", "weight", "clipped"):
-        fields[k] = take_rows(np.asarray(getattr(target, k)).reshape(-1, 3).T, rows)
-    return _Member(chunk_object, fields, rms_scale(target))
+    return _Member(gb, rows, chunk_object, fields, rms_scale(target))
 
 
 def stack_problems(scenes, targets, *, free=("ci", "cs", "es"), common_scale=False):
@@ -157,7 +156,6 @@ def stack_problems(scenes, targets, *, free=("ci", "cs", "es"), common_scale=Fal
         if id(s) not in traced:
             traced[id(s)] = dt.trace(s, effects=fx)
         members.append(_member(traced[id(s)], t))
-    n_obj = len(scenes[0].objects)
     n_chunks = max(len(m.chunk_object) for m in members)
     M = n_chunks * CHUNK
     if common_scale:
@@ -166,49 +164,25 @@ def stack_problems(scenes, targets, *, free=("ci", "cs", "es"), common_scale=Fal
         joint = np.sqrt(num / max(den, 1))
     dtype = scenes[0].dtype
     B = len(members)
-    first = members[0].fields
-    # Padding: N.L 0, no highlight (log R.E = -inf).
-    pad = {"log_rdote": -np.inf}
-    stacked = {k: np.full((B, v.shape[0], M), pad.get(k, 0), v.dtype) for k, v in first.items()}
+    stacked = {k: np.zeros((B, 3, M), v.dtype) for k, v in members[0].fields.items()}
     chunk_object = np.zeros((B, n_chunks), np.int32)  # padding chunks: object 0, weight 0
-    scales = []
+    scales, gbuffers = [], []
     for i, m in enumerate(members):
         for k, v in m.fields.items():
             stacked[k][i, :, : v.shape[1]] = v
         chunk_object[i, : len(m.chunk_object)] = m.chunk_object
+        rows = np.full(M, -1, np.int64)
+        rows[: len(m.rows)] = m.rows
+        # What shading reads (objects, N.L with shadows folded in, log R.E); padding rows
+        # are lit by nothing.
+        gb = m.gbuffer.take(rows, object_id=np.repeat(chunk_object[i], CHUNK), surface=False)
+        gbuffers.append(jax.tree.map(np.asarray, gb))
         scales.append((joint if joint > 0 else 1.0) if common_scale else m.scale)
         members[i] = None  # done with it
-    # A batch of G-buffers is a G-buffer whose leaves have a leading member axis: built
-    # from a template's structure (as `vmap` would return it), not through `__init__`,
-    # whose shapes describe one member.
-    k = stacked["ndotl"].shape[1]
-    template = dt.GBuffer(
-        jnp.zeros((0,), jnp.int32),
-        jnp.zeros((3, 0), dtype),
-        jnp.zeros((3, 0), dtype),
-        jnp.zeros((k, 0), dtype),
-        jnp.zeros((k, 0), dtype),
-        jnp.zeros((k, 0), bool),
-        jnp.zeros((0,), jnp.int32),
-        height=1,
-        width=M,
-        samples=1,
-        adaptive=False,
-        n_objects=n_obj,
-        effects=fx,
-    )
-    cgb = jax.tree.unflatten(
-        jax.tree.structure(template),
-        [
-            np.repeat(chunk_object, CHUNK, axis=1),
-            np.zeros((B, 3, 0), dtype),  # positions and normals: shading never reads them
-            np.zeros((B, 3, 0), dtype),
-            stacked["ndotl"].astype(dtype),
-            stacked["log_rdote"].astype(dtype),
-            np.zeros((B, k, 0), bool),  # folded into N.L already
-            np.zeros((B, 0), np.int32),
-        ],
-    )
+    # A batch of G-buffers: the members' G-buffers (one static layout) with their leaves
+    # stacked along a leading member axis, as `vmap` would return them.
+    cgb = jax.tree.map(lambda *xs: np.stack(xs), *gbuffers)
+    del gbuffers
     compact = Compact(
         cgb,
         stacked["image"].astype(dtype),

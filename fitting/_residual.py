@@ -112,21 +112,7 @@ def compact(gb: dt.GBuffer, target: Target, chunk: int = CHUNK) -> Compact | Non
     if gb.samples != 1 or gb.adaptive:
         return None
     rows, chunk_object = compact_rows(gb, target, chunk)
-    cgb = dt.GBuffer(
-        jnp.asarray(np.repeat(chunk_object, chunk)),
-        take_rows(gb.position, rows),
-        take_rows(gb.normal, rows),
-        take_rows(gb.ndotl, rows),
-        take_rows(gb.log_rdote, rows, fill=-np.inf),  # padding: no highlight
-        jnp.where(jnp.asarray(rows >= 0), gb.visible[:, jnp.asarray(np.maximum(rows, 0))], True),
-        gb.edge_pixels,
-        height=1,
-        width=len(rows),
-        samples=1,
-        adaptive=False,
-        n_objects=gb.n_objects,
-        effects=gb.effects,
-    )
+    cgb = gb.take(rows, object_id=np.repeat(chunk_object, chunk))  # padding: no light, no highlight
 
     def col(x):
         return take_rows(x.reshape(-1, 3).T, rows)

@@ -151,3 +151,34 @@ def test_misses_are_background():
     s = one_sphere(size=16)
     img = np.asarray(dt.render(s))
     np.testing.assert_array_equal(img[0, 0], [0.05, 0.0, 0.1])
+
+
+def test_take_gives_the_chosen_samples_and_lit_nothing_padding():
+    s = sphere_on_plane(size=10)
+    gb = dt.trace(s)
+    rows = np.asarray([57, -1, 3, 99, -1, 0])
+    part = gb.take(rows)
+    assert (part.height, part.width, part.samples, part.adaptive) == (1, 6, 1, False)
+    real = rows >= 0
+    for name in ("object_id", "position", "normal", "ndotl", "log_rdote", "visible"):
+        np.testing.assert_array_equal(
+            np.asarray(getattr(part, name))[..., real], np.asarray(getattr(gb, name))[..., rows[real]]
+        )
+    assert np.all(np.asarray(part.object_id)[~real] == len(s.objects))
+    assert np.all(np.asarray(part.ndotl)[:, ~real] == 0) and np.all(
+        np.asarray(part.log_rdote)[:, ~real] == -np.inf
+    )
+    assert np.all(np.asarray(part.visible)[:, ~real])
+    values = np.asarray(dt.shade_samples(gb, s))
+    np.testing.assert_array_equal(np.asarray(dt.shade_samples(part, s))[:, real], values[:, rows[real]])
+    # Padding counted for an object is lit by nothing: only the ambient term remains.
+    ids = np.asarray([0, 1, 0, 0, 2, 0], np.int32)
+    lean = gb.take(rows, object_id=ids, surface=False)
+    assert lean.position.shape == (3, 0) and lean.visible.shape == (len(s.lights), 0)
+    padded = np.asarray(dt.shade_samples(lean, s))
+    np.testing.assert_array_equal(
+        padded[:, real], np.asarray(dt.shade_samples(gb.take(rows, object_id=ids), s))[:, real]
+    )
+    for j in np.flatnonzero(~real):
+        ci = np.asarray(s.objects[ids[j]].material.ci)
+        np.testing.assert_allclose(padded[:, j], ci * np.asarray(s.ambient), rtol=1e-15)
