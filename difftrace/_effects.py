@@ -11,7 +11,7 @@ import dataclasses
 import jax
 import numpy as np
 
-from ._scene import Plane, PointLight, Scene, Sphere
+from ._scene import LIGHT_KINDS, OBJECT_KINDS, Plane, PointLight, Scene, Sphere, kind_error
 
 __all__ = ["Effects", "effects", "for_any_materials", "missing_for"]
 
@@ -204,6 +204,10 @@ def effects(
     `print(difftrace.effects(scene))` explains each decision. Forcing an effect on is
     always exact; forcing one off that the scene needs changes the image (on purpose).
     """
+    for group, kinds in (("objects", OBJECT_KINDS), ("lights", LIGHT_KINDS)):
+        for i, x in enumerate(getattr(scene, group)):
+            if type(x) not in kinds:  # a traced scene is not checked: never guess a kind
+                raise TypeError(kind_error(f"{group}[{i}]", x, kinds))
     reasons = []
     n_lights = len(scene.lights)
     if _concrete(scene):

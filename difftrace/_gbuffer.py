@@ -24,7 +24,7 @@ from ._ops import SELECT_CHAIN_MAX, fold_any, fold_nearest, materialise, padding
 from ._prepare import checked_effects
 from ._program import flatten, scene_program
 from ._safe import safe_normalise
-from ._scene import PointLight, Scene, Sphere
+from ._scene import OBJECT_KINDS, Plane, PointLight, Scene, Sphere, kind_error
 from ._shading import log_rdote
 
 __all__ = ["GBuffer", "trace"]
@@ -127,7 +127,10 @@ def _pack(scene: Scene, which: tuple[int, ...] | None = None) -> _Packed:
     objs = scene.objects
     which = range(len(objs)) if which is None else which
     sph = [i for i in which if isinstance(objs[i], Sphere)]
-    pln = [i for i in which if not isinstance(objs[i], Sphere)]
+    pln = [i for i in which if isinstance(objs[i], Plane)]
+    if len(sph) + len(pln) != len(which):  # never taken for a plane (a traced scene is unchecked)
+        i = next(i for i in which if not isinstance(objs[i], (Sphere, Plane)))
+        raise TypeError(kind_error(f"objects[{i}]", objs[i], OBJECT_KINDS))
 
     def stack(xs, shape):
         return jnp.stack(xs, axis=-1) if xs else jnp.zeros(shape, dtype)

@@ -172,6 +172,18 @@ class DirectionalLight(AbstractLight):
         return "directional"
 
 
+#: The object and light kinds difftrace renders (final classes). Anything else in a scene
+#: is refused where the scene is built or checked, never taken for one of these.
+OBJECT_KINDS: tuple[type, ...] = (Sphere, Plane)
+LIGHT_KINDS: tuple[type, ...] = (PointLight, DirectionalLight)
+
+
+def kind_error(where: str, x, kinds: tuple[type, ...]) -> str:
+    """``where`` is a ``type(x)``, which is not one of `kinds`: the message."""
+    names = " or ".join(k.__name__ for k in kinds)
+    return f"{where} must be a {names}, got {type(x).__name__} (difftrace renders no other kind)"
+
+
 class Camera(eqx.Module):
     """A pinhole camera at `eye` looking at `look_at`, `up` giving the image's up side.
 
@@ -234,13 +246,11 @@ class Scene(eqx.Module):
         self.ambient = ambient
         self.background = background
         for i, o in enumerate(self.objects):
-            if not isinstance(o, AbstractObject):
-                raise TypeError(f"objects[{i}] must be a Sphere or a Plane, got {type(o).__name__}")
+            if type(o) not in OBJECT_KINDS:
+                raise TypeError(kind_error(f"objects[{i}]", o, OBJECT_KINDS))
         for i, light in enumerate(self.lights):
-            if not isinstance(light, AbstractLight):
-                raise TypeError(
-                    f"lights[{i}] must be a PointLight or a DirectionalLight, got {type(light).__name__}"
-                )
+            if type(light) not in LIGHT_KINDS:
+                raise TypeError(kind_error(f"lights[{i}]", light, LIGHT_KINDS))
 
     @property
     def dtype(self):

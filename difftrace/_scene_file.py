@@ -14,7 +14,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._image import check_writable
-from ._scene import Camera, DirectionalLight, Material, Plane, PointLight, Scene, Sphere
+from ._scene import (
+    LIGHT_KINDS,
+    OBJECT_KINDS,
+    Camera,
+    DirectionalLight,
+    Material,
+    Plane,
+    PointLight,
+    Scene,
+    Sphere,
+    kind_error,
+)
 from ._validate import SceneError, check_scene
 
 __all__ = ["load_scene", "save_scene", "scene_from_dict", "scene_to_dict"]
@@ -174,7 +185,9 @@ def scene_to_dict(scene: Scene) -> dict:
         "objects": [],
         "lights": [],
     }
-    for o in scene.objects:
+    for i, o in enumerate(scene.objects):
+        if type(o) not in OBJECT_KINDS:
+            raise SceneError(kind_error(f"objects[{i}]", o, OBJECT_KINDS))
         m = {"ci": _vals(o.material.ci), "cs": float(o.material.cs), "es": float(o.material.es)}
         if isinstance(o, Sphere):
             out["objects"].append(
@@ -184,7 +197,9 @@ def scene_to_dict(scene: Scene) -> dict:
             out["objects"].append(
                 {"type": "plane", "point": _vals(o.point), "normal": _vals(o.normal), "material": m}
             )
-    for light in scene.lights:
+    for k, light in enumerate(scene.lights):
+        if type(light) not in LIGHT_KINDS:
+            raise SceneError(kind_error(f"lights[{k}]", light, LIGHT_KINDS))
         if isinstance(light, PointLight):
             out["lights"].append(
                 {"type": "point", "position": _vals(light.position), "intensity": _vals(light.intensity)}

@@ -6,7 +6,7 @@ Run at the boundary (loading a file, `render` on concrete values), never inside 
 import jax
 import numpy as np
 
-from ._scene import DirectionalLight, Plane, PointLight, Scene, Sphere
+from ._scene import LIGHT_KINDS, OBJECT_KINDS, DirectionalLight, Plane, PointLight, Scene, Sphere, kind_error
 
 __all__ = ["SceneError", "check_scene"]
 
@@ -79,6 +79,8 @@ def check_scene(scene: Scene) -> Scene:
         raise SceneError(f"camera.up must not be parallel to the view direction, got {_fmt(cam.up)}")
     for i, o in enumerate(scene.objects):
         p = f"objects[{i}]"
+        if type(o) not in OBJECT_KINDS:  # put in past the constructor (`eqx.tree_at`)
+            raise SceneError(kind_error(p, o, OBJECT_KINDS))
         if isinstance(o, Sphere):
             _finite(f"{p}.center", o.center)
             _positive(f"{p}.radius", o.radius)
@@ -91,6 +93,8 @@ def check_scene(scene: Scene) -> Scene:
         _positive(f"{p}.material.es", m.es)
     for k, light in enumerate(scene.lights):
         p = f"lights[{k}]"
+        if type(light) not in LIGHT_KINDS:
+            raise SceneError(kind_error(p, light, LIGHT_KINDS))
         if isinstance(light, PointLight):
             _finite(f"{p}.position", light.position)
         elif isinstance(light, DirectionalLight):

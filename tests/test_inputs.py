@@ -127,3 +127,26 @@ def test_result_names_are_names():
     ):
         code = optx.RESULTS.where(jnp.asarray(True), getattr(optx.RESULTS, name), optx.RESULTS.successful)
         assert result_name(code) == name
+
+
+def test_an_object_or_light_of_no_known_kind_is_refused_never_taken_for_a_plane():
+    import equinox as eqx
+    import jax
+
+    scene = dt.example_scene("three_spheres", size=8)
+
+    class Dome(dt.Sphere):  # a kind of its own: difftrace's kinds are final
+        pass
+
+    with pytest.raises(TypeError, match=r"objects\[1\] must be a Sphere or Plane, got Dome"):
+        dt.Scene(scene.camera, [scene.objects[0], Dome((0.0, 0.0, 0.0), 1.0)], scene.lights)
+    with pytest.raises(TypeError, match=r"lights\[0\] must be a PointLight or DirectionalLight, got Material"):
+        dt.Scene(scene.camera, scene.objects, [dt.Material()])
+    # Put in past the constructor: the checks say so in one line; a traced render too.
+    odd = eqx.tree_at(lambda s: s.objects[3], scene, dt.Material())
+    with pytest.raises(dt.SceneError, match=r"objects\[3\] must be a Sphere or Plane, got Material"):
+        dt.render(odd)
+    with pytest.raises(TypeError, match=r"objects\[3\] must be a Sphere or Plane, got Material"):
+        jax.jit(lambda s: dt.render(s))(odd)
+    with pytest.raises(dt.SceneError, match=r"objects\[3\]"):
+        dt.scene_to_dict(odd)
