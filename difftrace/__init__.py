@@ -13,15 +13,14 @@ from ._image import (
     srgb_encode as srgb_encode,
     write_image as write_image,
 )
+from ._plane import Plane as Plane
 from ._render import render as render, shade as shade, shade_samples as shade_samples
 from ._scene import (
     Camera as Camera,
     DirectionalLight as DirectionalLight,
     Material as Material,
-    Plane as Plane,
     PointLight as PointLight,
     Scene as Scene,
-    Sphere as Sphere,
 )
 from ._scene_file import (
     load_scene as load_scene,
@@ -35,6 +34,7 @@ from ._shading import (
     log_rdote as log_rdote,
     specular_light as specular_light,
 )
+from ._sphere import Sphere as Sphere
 from ._tiles import MAX_SAMPLES as MAX_SAMPLES
 from ._validate import SceneError as SceneError, check_scene as check_scene
 

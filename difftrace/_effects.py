@@ -11,7 +11,7 @@ import dataclasses
 import jax
 import numpy as np
 
-from ._scene import LIGHT_KINDS, OBJECT_KINDS, Plane, PointLight, Scene, Sphere, kind_error
+from ._scene import LIGHT_KINDS, OBJECT_KINDS, Scene, kind_error
 
 __all__ = ["Effects", "effects", "for_any_materials", "missing_for"]
 
@@ -66,65 +66,15 @@ def _concrete(*xs) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(xs))
 
 
-def _side_of_light(plane: Plane, light) -> float:
-    """Signed side of `plane` on which `light` lies (0: in the plane)."""
-    n = np.asarray(plane.normal, np.float64)
-    n = n / np.linalg.norm(n)
-    if isinstance(light, PointLight):
-        return float(np.dot(np.asarray(light.position, np.float64) - np.asarray(plane.point), n))
-    return float(-np.dot(np.asarray(light.direction, np.float64), n))
-
-
-def _cannot_occlude(occluder, receiver, light) -> bool:
-    """True where `occluder` provably never stands between `receiver` and `light`."""
-    if isinstance(occluder, Plane) and isinstance(receiver, Sphere):
-        if not _concrete(occluder, receiver, light):
-            return False
-        side = _side_of_light(occluder, light)
-        n = np.asarray(occluder.normal, np.float64)
-        n = n / np.linalg.norm(n)
-        centre = float(np.dot(np.asarray(receiver.center, np.float64) - np.asarray(occluder.point), n))
-        r = float(receiver.radius)
-        # The whole sphere lies on the light's side: every segment from it to the light
-        # stays on that side of the plane.
-        return (side > 0 and centre >= r) or (side < 0 and -centre >= r)
-    return False
-
-
-def _plane_hides_what_it_could_shadow(plane: Plane, light, eye) -> bool:
-    """True where `plane` shadows no visible point: the eye and the light lie strictly on
-    one side of it. A visible point is on the eye's side (a point beyond the plane is
-    hidden by it: every camera ray starts at the eye), and the segment from there to a
-    light on that side stays on it."""
-    if not _concrete(plane, light, eye):
-        return False
-    n = np.asarray(plane.normal, np.float64)
-    n = n / np.linalg.norm(n)
-    eye_side = float(np.dot(np.asarray(eye, np.float64) - np.asarray(plane.point, np.float64), n))
-    return _side_of_light(plane, light) * eye_side > 0
-
-
-def _may_shadow_itself(obj, eye) -> bool:
-    """Whether `obj` may stand between a visible point of its own and a light. A convex
-    object seen from outside cannot (a lit point's segment to the light leaves it); seen
-    from inside (the eye within a sphere), it shadows its own inside from every light
-    outside it. A plane never shadows itself."""
-    if not isinstance(obj, Sphere):
-        return False
-    if not _concrete(obj, eye):
-        return True
-    oc = np.asarray(eye, np.float64) - np.asarray(obj.center, np.float64)
-    r = float(obj.radius)
-    return float(np.dot(oc, oc)) <= r * r * (1 + 1e-6)
-
-
 def _occluders(scene: Scene, k: int) -> tuple[tuple[int, ...], str]:
     """The objects that may stand between a visible point and light `k`, and why.
 
-    Objects are convex: none shadows itself unless the eye is inside it
-    (`_may_shadow_itself`); an object none of whose pairs with another receiver may
-    occlude (`_cannot_occlude`), or a plane with the eye and the light on one side
-    (`_plane_hides_what_it_could_shadow`), is left out of light `k`'s shadow rays.
+    Each kind says what may be assumed of it (`AbstractObject`): whether it may shadow
+    itself (a convex object only with the eye inside it), whether it hides everything it
+    could shadow from this light (a plane with the eye and the light on one side), and
+    whether it can stand between another object and the light. An object that hides
+    what it could shadow, or none of whose pairs with another receiver may occlude, is
+    left out of light `k`'s shadow rays.
     """
     light = scene.lights[k]
     objs = scene.objects
@@ -133,14 +83,14 @@ def _occluders(scene: Scene, k: int) -> tuple[tuple[int, ...], str]:
         return (), "no objects"
     occluders, first = [], None
     for j, occluder in enumerate(objs):
-        if isinstance(occluder, Plane) and _plane_hides_what_it_could_shadow(occluder, light, eye):
+        if occluder.hides_what_it_could_shadow(light, eye):
             continue
-        if _may_shadow_itself(occluder, eye):
+        if occluder.may_shadow_itself(eye):
             occluders.append(j)
             first = first or f"objects[{j}] ({occluder.kind}) may shadow its own inside (the eye may be in it)"
             continue
         for i, receiver in enumerate(objs):
-            if i != j and not _cannot_occlude(occluder, receiver, light):
+            if i != j and not occluder.cannot_occlude(receiver, light):
                 occluders.append(j)
                 first = first or f"objects[{j}] ({occluder.kind}) may shadow objects[{i}] ({receiver.kind})"
                 break
@@ -204,7 +154,7 @@ def effects(
     `print(difftrace.effects(scene))` explains each decision. Forcing an effect on is
     always exact; forcing one off that the scene needs changes the image (on purpose).
     """
-    for group, kinds in (("objects", OBJECT_KINDS), ("lights", LIGHT_KINDS)):
+    for group, kinds in (("objects", tuple(OBJECT_KINDS.values())), ("lights", LIGHT_KINDS)):
         for i, x in enumerate(getattr(scene, group)):
             if type(x) not in kinds:  # a traced scene is not checked: never guess a kind
                 raise TypeError(kind_error(f"{group}[{i}]", x, kinds))

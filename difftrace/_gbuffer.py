@@ -21,11 +21,13 @@ from . import _intersect, _vec
 from ._camera import corner_grid, pixel_grid, primary_rays
 from ._effects import Effects, effects as decide_effects, for_any_materials
 from ._ops import SELECT_CHAIN_MAX, fold_any, fold_nearest, materialise, padding, select_row, select_rows
+from ._plane import Plane
 from ._prepare import checked_effects
 from ._program import flatten, scene_program
 from ._safe import safe_normalise
-from ._scene import OBJECT_KINDS, Plane, PointLight, Scene, Sphere, kind_error
+from ._scene import PointLight, Scene
 from ._shading import log_rdote
+from ._sphere import Sphere
 
 __all__ = ["GBuffer", "trace"]
 
@@ -130,7 +132,10 @@ def _pack(scene: Scene, which: tuple[int, ...] | None = None) -> _Packed:
     pln = [i for i in which if isinstance(objs[i], Plane)]
     if len(sph) + len(pln) != len(which):  # never taken for a plane (a traced scene is unchecked)
         i = next(i for i in which if not isinstance(objs[i], (Sphere, Plane)))
-        raise TypeError(kind_error(f"objects[{i}]", objs[i], OBJECT_KINDS))
+        raise TypeError(
+            f"objects[{i}] is a {type(objs[i]).__name__}, which the geometry pass cannot trace "
+            "(it traces Sphere and Plane)"
+        )
 
     def stack(xs, shape):
         return jnp.stack(xs, axis=-1) if xs else jnp.zeros(shape, dtype)

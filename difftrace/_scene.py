@@ -7,6 +7,7 @@ Directions and positions are world-space; colours and intensities are linear RGB
 
 import abc
 from collections.abc import Sequence
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -16,8 +17,8 @@ from jaxtyping import Array, ArrayLike as _ArrayLike, Float
 __all__ = [
     "Material",
     "AbstractObject",
-    "Sphere",
-    "Plane",
+    "OBJECT_KINDS",
+    "register",
     "AbstractLight",
     "PointLight",
     "DirectionalLight",
@@ -81,51 +82,55 @@ class Material(eqx.Module):
 
 
 class AbstractObject(eqx.Module):
-    """A surface with a material. Concrete kinds: `Sphere`, `Plane` (final)."""
+    """A surface with a material: what every object kind answers.
 
-    material: eqx.AbstractVar[Material]
-
-    @property
-    @abc.abstractmethod
-    def kind(self) -> str:
-        """The object's type name in scene files."""
-
-
-class Sphere(AbstractObject):
-    """A sphere of `radius` around `center`."""
-
-    center: Float[Array, "3"] = eqx.field(converter=_vec3)
-    radius: Float[Array, ""] = eqx.field(converter=_scalar)
-    material: Material
-
-    def __init__(self, center: ArrayLike, radius: ArrayLike, material: Material | None = None):
-        self.center = center
-        self.radius = radius
-        self.material = Material() if material is None else material
-
-    @property
-    def kind(self) -> str:
-        return "sphere"
-
-
-class Plane(AbstractObject):
-    """The infinite plane through `point` with normal `normal` (any length but 0).
-
-    Planes are two-sided: the shading normal is turned towards the eye.
+    A kind is one module (`_sphere.py`, `_plane.py`) with a final subclass, added to
+    `OBJECT_KINDS` by `register`. Validation, the scene file and the effects decision ask
+    the kind (the methods below, `json_fields`); none of them names one.
     """
 
-    point: Float[Array, "3"] = eqx.field(converter=_vec3)
-    normal: Float[Array, "3"] = eqx.field(converter=_vec3)
-    material: Material
+    material: eqx.AbstractVar[Material]
+    #: The object's type name in scene files.
+    kind: ClassVar[str]
+    #: Its fields in scene files besides the material: name -> "vector" or "number", in
+    #: the order of the constructor's arguments.
+    json_fields: ClassVar[dict[str, str]]
 
-    def __init__(self, point: ArrayLike, normal: ArrayLike, material: Material | None = None):
-        self.point = point
-        self.normal = normal
-        self.material = Material() if material is None else material
+    @abc.abstractmethod
+    def check(self, path: str) -> None:
+        """Raise `SceneError` naming ``path.field`` and the value for a bad value of the
+        kind's own fields (the material is checked for every kind alike)."""
 
-    @property
-    def kind(self) -> str:
-        return "plane"
+    @abc.abstractmethod
+    def may_shadow_itself(self, eye) -> bool:
+        """Whether the object may stand between a visible point of its own and a light,
+        seen from `eye` (True where its numbers are traced and it could)."""
+
+    @abc.abstractmethod
+    def hides_what_it_could_shadow(self, light, eye) -> bool:
+        """True where every point the object could shadow from `light` is hidden from
+        `eye` (so its shadow rays can be left out)."""
+
+    @abc.abstractmethod
+    def cannot_occlude(self, receiver: "AbstractObject", light) -> bool:
+        """True where the object provably never stands between `receiver` and `light`."""
+
+    @abc.abstractmethod
+    def bounding_sphere(self):
+        """``(centre, radius)`` (numpy) of a sphere containing the object, or None where it
+        is unbounded; only called with concrete numbers."""
+
+
+#: The object kinds difftrace renders, by their type names in scene files (see `register`).
+OBJECT_KINDS: dict[str, type] = {}
+
+
+def register(kind: type) -> type:
+    """Add an `AbstractObject` subclass to `OBJECT_KINDS` (its module does, on import)."""
+    if not (isinstance(kind, type) and issubclass(kind, AbstractObject)):
+        raise TypeError(f"an object kind must subclass AbstractObject, got {kind!r}")
+    OBJECT_KINDS[kind.kind] = kind
+    return kind
 
 
 class AbstractLight(eqx.Module):
@@ -172,15 +177,14 @@ class DirectionalLight(AbstractLight):
         return "directional"
 
 
-#: The object and light kinds difftrace renders (final classes). Anything else in a scene
-#: is refused where the scene is built or checked, never taken for one of these.
-OBJECT_KINDS: tuple[type, ...] = (Sphere, Plane)
+#: The light kinds difftrace renders (final classes). Anything else in a scene, object or
+#: light, is refused where the scene is built, checked, decided or traced.
 LIGHT_KINDS: tuple[type, ...] = (PointLight, DirectionalLight)
 
 
-def kind_error(where: str, x, kinds: tuple[type, ...]) -> str:
-    """``where`` is a ``type(x)``, which is not one of `kinds`: the message."""
-    names = " or ".join(k.__name__ for k in kinds)
+def kind_error(where: str, x, kinds) -> str:
+    """``where`` is a ``type(x)``, which is not one of `kinds` (classes): the message."""
+    names = " or ".join(sorted(k.__name__ for k in kinds))
     return f"{where} must be a {names}, got {type(x).__name__} (difftrace renders no other kind)"
 
 
@@ -220,7 +224,8 @@ class Scene(eqx.Module):
     """Everything `difftrace.render` needs.
 
     - `camera`: a `Camera`.
-    - `objects`: a tuple of `Sphere` and `Plane`; an object's id is its index here.
+    - `objects`: a tuple of objects (`Sphere`, `Plane`: `OBJECT_KINDS`); an object's id is
+      its index here.
     - `lights`: a tuple of `PointLight` and `DirectionalLight`.
     - `ambient`: the ambient light A (RGB, or a scalar for grey). Never shadowed.
     - `background`: the value of pixels whose ray hits nothing (linear RGB).
@@ -246,8 +251,8 @@ class Scene(eqx.Module):
         self.ambient = ambient
         self.background = background
         for i, o in enumerate(self.objects):
-            if type(o) not in OBJECT_KINDS:
-                raise TypeError(kind_error(f"objects[{i}]", o, OBJECT_KINDS))
+            if type(o) not in OBJECT_KINDS.values():
+                raise TypeError(kind_error(f"objects[{i}]", o, OBJECT_KINDS.values()))
         for i, light in enumerate(self.lights):
             if type(light) not in LIGHT_KINDS:
                 raise TypeError(kind_error(f"lights[{i}]", light, LIGHT_KINDS))

@@ -20,10 +20,8 @@ from ._scene import (
     Camera,
     DirectionalLight,
     Material,
-    Plane,
     PointLight,
     Scene,
-    Sphere,
     kind_error,
 )
 from ._validate import SceneError, check_scene
@@ -123,10 +121,11 @@ def scene_from_dict(d, *, dtype=None) -> Scene:
         if not isinstance(o, dict):
             raise SceneError(f"{p} must be an object ({{...}}), got {o!r}")
         kind = o.get("type")
-        if kind not in ("sphere", "plane"):
-            raise SceneError(f"{p}.type must be 'sphere' or 'plane', got {kind!r}")
-        keys = {"type", "material"} | ({"center", "radius"} if kind == "sphere" else {"point", "normal"})
-        _mapping(o, p, keys)
+        if kind not in OBJECT_KINDS:
+            names = " or ".join(repr(k) for k in sorted(OBJECT_KINDS))
+            raise SceneError(f"{p}.type must be {names}, got {kind!r}")
+        cls = OBJECT_KINDS[kind]
+        _mapping(o, p, {"type", "material"} | set(cls.json_fields))
         if "material" not in o:
             raise SceneError(f"{p}.material: missing key")
         m = _mapping(o["material"], f"{p}.material", {"ci", "cs", "es"})
@@ -136,10 +135,9 @@ def scene_from_dict(d, *, dtype=None) -> Scene:
             cs=arr(_number(m, "cs", mp)),
             es=arr(_number(m, "es", mp)),
         )
-        if kind == "sphere":
-            objects.append(Sphere(arr(_triple(o, "center", p)), arr(_number(o, "radius", p)), material))
-        else:
-            objects.append(Plane(arr(_triple(o, "point", p)), arr(_triple(o, "normal", p)), material))
+        read = {"vector": _triple, "number": _number}
+        fields = [arr(read[how](o, name, p)) for name, how in cls.json_fields.items()]
+        objects.append(cls(*fields, material))
     lights = []
     for k, light in enumerate(_list(d, "lights", "")):
         p = f"lights[{k}]"
@@ -186,17 +184,12 @@ def scene_to_dict(scene: Scene) -> dict:
         "lights": [],
     }
     for i, o in enumerate(scene.objects):
-        if type(o) not in OBJECT_KINDS:
-            raise SceneError(kind_error(f"objects[{i}]", o, OBJECT_KINDS))
+        if type(o) not in OBJECT_KINDS.values():
+            raise SceneError(kind_error(f"objects[{i}]", o, OBJECT_KINDS.values()))
         m = {"ci": _vals(o.material.ci), "cs": float(o.material.cs), "es": float(o.material.es)}
-        if isinstance(o, Sphere):
-            out["objects"].append(
-                {"type": "sphere", "center": _vals(o.center), "radius": float(o.radius), "material": m}
-            )
-        else:
-            out["objects"].append(
-                {"type": "plane", "point": _vals(o.point), "normal": _vals(o.normal), "material": m}
-            )
+        write = {"vector": _vals, "number": float}
+        fields = {name: write[how](getattr(o, name)) for name, how in o.json_fields.items()}
+        out["objects"].append({"type": o.kind, **fields, "material": m})
     for k, light in enumerate(scene.lights):
         if type(light) not in LIGHT_KINDS:
             raise SceneError(kind_error(f"lights[{k}]", light, LIGHT_KINDS))

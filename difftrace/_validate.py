@@ -6,7 +6,7 @@ Run at the boundary (loading a file, `render` on concrete values), never inside 
 import jax
 import numpy as np
 
-from ._scene import LIGHT_KINDS, OBJECT_KINDS, DirectionalLight, Plane, PointLight, Scene, Sphere, kind_error
+from ._scene import LIGHT_KINDS, OBJECT_KINDS, DirectionalLight, PointLight, Scene, kind_error
 
 __all__ = ["SceneError", "check_scene"]
 
@@ -79,14 +79,9 @@ def check_scene(scene: Scene) -> Scene:
         raise SceneError(f"camera.up must not be parallel to the view direction, got {_fmt(cam.up)}")
     for i, o in enumerate(scene.objects):
         p = f"objects[{i}]"
-        if type(o) not in OBJECT_KINDS:  # put in past the constructor (`eqx.tree_at`)
-            raise SceneError(kind_error(p, o, OBJECT_KINDS))
-        if isinstance(o, Sphere):
-            _finite(f"{p}.center", o.center)
-            _positive(f"{p}.radius", o.radius)
-        elif isinstance(o, Plane):
-            _finite(f"{p}.point", o.point)
-            _nonzero_vec(f"{p}.normal", o.normal)
+        if type(o) not in OBJECT_KINDS.values():  # put in past the constructor (`eqx.tree_at`)
+            raise SceneError(kind_error(p, o, OBJECT_KINDS.values()))
+        o.check(p)  # the kind's own fields
         m = o.material
         _range(f"{p}.material.ci", m.ci, 0, 1)
         _range(f"{p}.material.cs", m.cs, 0, 1)

@@ -30,10 +30,8 @@ def test_plane_cannot_shadow_a_sphere_on_the_lights_side_but_the_sphere_can_shad
         [dt.Sphere((0.0, 1.0, 0.0), 0.5), dt.Plane((0.0, 0.0, 0.0), (0.0, 1.0, 0.0))],
         [dt.PointLight((0.0, 5.0, 0.0))],
     )
-    from difftrace._effects import _cannot_occlude
-
-    assert _cannot_occlude(s.objects[1], s.objects[0], s.lights[0])
-    assert not _cannot_occlude(s.objects[0], s.objects[1], s.lights[0])
+    assert s.objects[1].cannot_occlude(s.objects[0], s.lights[0])
+    assert not s.objects[0].cannot_occlude(s.objects[1], s.lights[0])
     assert dt.effects(s).shadows == (True,)
 
 
@@ -45,9 +43,7 @@ def test_sphere_on_the_far_side_of_a_plane_from_the_light():
         [dt.Sphere((0.0, -2.0, 0.0), 0.5), dt.Plane((0.0, 0.0, 0.0), (0.0, 1.0, 0.0))],
         [dt.PointLight((0.0, 5.0, 0.0))],
     )
-    from difftrace._effects import _cannot_occlude
-
-    assert not _cannot_occlude(s.objects[1], s.objects[0], s.lights[0])
+    assert not s.objects[1].cannot_occlude(s.objects[0], s.lights[0])
 
 
 def test_two_spheres_above_a_plane_light_above_still_need_shadows():

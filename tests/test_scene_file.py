@@ -90,7 +90,7 @@ CASES = [
     (
         "unknown type",
         _set(["objects", 1, "type"], "cube"),
-        "objects[1].type must be 'sphere' or 'plane', got 'cube'",
+        "objects[1].type must be 'plane' or 'sphere', got 'cube'",
     ),
     (
         "unknown light",
@@ -165,3 +165,64 @@ def test_documented_example_is_the_shipped_scene_and_loads():
     shipped = pathlib.Path(dt.__file__).parent / "scenes" / "three_spheres.json"
     assert json.loads(block) == json.loads(shipped.read_text())
     dt.scene_from_dict(json.loads(block))
+
+
+def test_validation_the_scene_file_and_effects_ask_the_kind_and_name_none():
+    import ast
+    import pathlib
+
+    import jax.numpy as jnp
+    from jaxtyping import Array, Float
+
+    from difftrace import _scene
+    from difftrace._validate import _finite
+
+    root = pathlib.Path(dt.__file__).parent
+    for module in ("_validate.py", "_scene_file.py", "_effects.py"):
+        names = {n.id for n in ast.walk(ast.parse((root / module).read_text())) if isinstance(n, ast.Name)}
+        assert not names & {"Sphere", "Plane"}, module
+
+    class Dot(_scene.AbstractObject):  # a kind of its own, registered like the shipped ones
+        center: Float[Array, "3"]
+        material: dt.Material
+        kind = "dot"
+        json_fields = {"center": "vector"}
+
+        def __init__(self, center, material):
+            self.center, self.material = jnp.asarray(center, jnp.float64), material
+
+        def check(self, path):
+            _finite(f"{path}.center", self.center)
+
+        def may_shadow_itself(self, eye):
+            return False
+
+        def hides_what_it_could_shadow(self, light, eye):
+            return False
+
+        def cannot_occlude(self, receiver, light):
+            return True
+
+        def bounding_sphere(self):
+            return np.asarray(self.center, np.float64), 0.0
+
+    _scene.register(Dot)
+    try:
+        cam = dt.Camera(eye=(0.0, 0.0, 5.0), width=4, height=4)
+        scene = dt.Scene(cam, [Dot((0.0, 0.0, 0.0), dt.Material(0.5)), dt.Sphere((0.0, 1.0, 0.0), 0.5)])
+        d = dt.scene_to_dict(scene)
+        assert d["objects"][0] == {
+            "type": "dot",
+            "center": [0.0, 0.0, 0.0],
+            "material": d["objects"][0]["material"],
+        }
+        back = dt.scene_from_dict(d)
+        assert type(back.objects[0]) is Dot
+        bad = dict(d, objects=[dict(d["objects"][0], center=[0.0, 1e400, 0.0])])
+        with pytest.raises(dt.SceneError, match=r"objects\[0\].center must be finite"):
+            dt.scene_from_dict(bad)
+        dt.effects(scene, shadows=None)  # asks Dot's methods
+        with pytest.raises(TypeError, match=r"objects\[0\] is a Dot, which the geometry pass cannot trace"):
+            dt.render(scene)
+    finally:
+        _scene.OBJECT_KINDS.pop("dot")
