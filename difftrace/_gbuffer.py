@@ -17,17 +17,15 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from . import _intersect, _vec
+from . import _vec
 from ._camera import corner_grid, pixel_grid, primary_rays
 from ._effects import Effects, effects as decide_effects, for_any_materials
 from ._ops import SELECT_CHAIN_MAX, fold_any, fold_nearest, materialise, padding, select_row, select_rows
-from ._plane import Plane
 from ._prepare import checked_effects
 from ._program import flatten, scene_program
 from ._safe import safe_normalise
-from ._scene import PointLight, Scene
+from ._scene import OBJECT_KINDS, PointLight, Scene, kind_error
 from ._shading import log_rdote
-from ._sphere import Sphere
 
 __all__ = ["GBuffer", "trace"]
 
@@ -109,76 +107,62 @@ class GBuffer(eqx.Module):
 
 
 class _Packed(eqx.Module):
-    """The scene's geometry stacked by kind (spheres, then planes), object axis last.
+    """The scene's geometry stacked by kind (in `AbstractObject.trace_order`), the object
+    axis last: ``params[k]`` is `kinds[k].pack` of that kind's objects.
 
     Intersections are vectorised over each kind beyond `SELECT_CHAIN_MAX` objects
     (`_per_object`); `object_id` gives each stacked entry's object index.
     """
 
-    sphere_center: Float[Array, "3 s"]
-    sphere_radius: Float[Array, " s"]
-    plane_point: Float[Array, "3 p"]
-    plane_normal: Float[Array, "3 p"]
+    params: tuple
+    kinds: tuple[type, ...] = eqx.field(static=True)
+    counts: tuple[int, ...] = eqx.field(static=True)
     object_id: tuple[int, ...] = eqx.field(static=True)
-    is_sphere: tuple[bool, ...] = eqx.field(static=True)
 
 
 def _pack(scene: Scene, which: tuple[int, ...] | None = None) -> _Packed:
     """`_Packed` of the scene's objects (or of the objects `which` only)."""
-    dtype = scene.dtype
     objs = scene.objects
     which = range(len(objs)) if which is None else which
-    sph = [i for i in which if isinstance(objs[i], Sphere)]
-    pln = [i for i in which if isinstance(objs[i], Plane)]
-    if len(sph) + len(pln) != len(which):  # never taken for a plane (a traced scene is unchecked)
-        i = next(i for i in which if not isinstance(objs[i], (Sphere, Plane)))
-        raise TypeError(
-            f"objects[{i}] is a {type(objs[i]).__name__}, which the geometry pass cannot trace "
-            "(it traces Sphere and Plane)"
-        )
-
-    def stack(xs, shape):
-        return jnp.stack(xs, axis=-1) if xs else jnp.zeros(shape, dtype)
-
+    for i in which:
+        if type(objs[i]) not in OBJECT_KINDS.values():  # a traced scene is unchecked
+            raise TypeError(kind_error(f"objects[{i}]", objs[i], OBJECT_KINDS.values()))
+    kinds = sorted({type(objs[i]) for i in which}, key=lambda k: k.trace_order)
+    groups = [[i for i in which if type(objs[i]) is kind] for kind in kinds]
     return _Packed(
-        stack([objs[i].center for i in sph], (3, 0)),
-        stack([objs[i].radius for i in sph], (0,)),
-        stack([objs[i].point for i in pln], (3, 0)),
-        stack([safe_normalise(objs[i].normal)[0] for i in pln], (3, 0)),
-        tuple(sph + pln),
-        (True,) * len(sph) + (False,) * len(pln),
+        tuple(kind.pack([objs[i] for i in group]) for kind, group in zip(kinds, groups)),
+        tuple(kinds),
+        tuple(len(g) for g in groups),
+        tuple(i for g in groups for i in g),
     )
 
 
-def _per_object(packed: _Packed, sphere, plane) -> list | Array:
-    """``sphere(center, radius, index)`` and ``plane(point, unit_normal, index)`` of every
-    stacked object, in stacked order (`index`: the object's index into `scene.objects`):
-    a list of per-object arrays for up to `SELECT_CHAIN_MAX` objects (unrolled: each fuses
-    into the fold that consumes it; `index` a Python int), one ``(objects, ...)`` array,
-    vectorised over each kind, beyond (`index` traced)."""
-    n_s, n_p = packed.sphere_radius.shape[0], packed.plane_point.shape[1]
-    ids = packed.object_id
-    if n_s + n_p <= SELECT_CHAIN_MAX:
-        return [sphere(packed.sphere_center[:, i], packed.sphere_radius[i], ids[i]) for i in range(n_s)] + [
-            plane(packed.plane_point[:, i], packed.plane_normal[:, i], ids[n_s + i]) for i in range(n_p)
-        ]
+def _per_object(packed: _Packed, fn) -> list | Array:
+    """``fn(kind, params, index)`` of every stacked object, in stacked order (`params`:
+    the object's slice of its kind's packed arrays; `index`: its index into
+    `scene.objects`): a list of per-object arrays for up to `SELECT_CHAIN_MAX` objects
+    (unrolled: each fuses into the fold that consumes it; `index` a Python int), one
+    ``(objects, ...)`` array, vectorised over each kind, beyond (`index` traced)."""
+    ids, start = packed.object_id, 0
+    unrolled = len(ids) <= SELECT_CHAIN_MAX
     parts = []
-    if n_s:
-        index = jnp.asarray(ids[:n_s], jnp.int32)
-        parts.append(jax.vmap(sphere, in_axes=(1, 0, 0))(packed.sphere_center, packed.sphere_radius, index))
-    if n_p:
-        index = jnp.asarray(ids[n_s:], jnp.int32)
-        parts.append(jax.vmap(plane, in_axes=(1, 1, 0))(packed.plane_point, packed.plane_normal, index))
-    return jnp.concatenate(parts, axis=0)
+    for kind, params, count in zip(packed.kinds, packed.params, packed.counts):
+        if unrolled:
+            for i in range(count):
+                parts.append(fn(kind, tuple(p[..., i] for p in params), ids[start + i]))
+        else:
+            index = jnp.asarray(ids[start : start + count], jnp.int32)
+            axes = tuple(p.ndim - 1 for p in params)
+            parts.append(
+                jax.vmap(lambda prm, i, kind=kind: fn(kind, prm, i), in_axes=(axes, 0))(params, index)
+            )
+        start += count
+    return parts if unrolled else jnp.concatenate(parts, axis=0)
 
 
 def _distances(packed: _Packed, o: _vec.Vec3, d: _vec.Vec3) -> list | Float[Array, "o ..."]:
     """Distance to every object along every ray (`_per_object`)."""
-    return _per_object(
-        packed,
-        lambda center, radius, _: _intersect.ray_sphere(o, d, center, radius),
-        lambda point, normal, _: _intersect.ray_plane(o, d, point, normal),
-    )
+    return _per_object(packed, lambda kind, params, _: kind.distance(params, o, d))
 
 
 def _to_light(light, position: _vec.Vec3) -> tuple[_vec.Vec3, bool]:
@@ -245,21 +229,27 @@ def _surface(scene: Scene, t, which, direction):
     cam = _vec.split(scene.camera.eye)
     position = _vec.add(cam, _vec.scale(d, jnp.where(hit, t, 0)))
     dtype = t.dtype
-    n_s, n_p = packed.sphere_radius.shape[0], packed.plane_point.shape[1]
-    from_centre = _vec.sub(cam, _vec.split(packed.sphere_center))
-    inside = _vec.dot(from_centre, from_centre) < packed.sphere_radius * packed.sphere_radius
-    behind = _vec.dot(_vec.sub(cam, _vec.split(packed.plane_point)), _vec.split(packed.plane_normal)) < 0
-    # Per stacked object: a sphere's centre and signed 1/radius, a plane's signed normal.
-    center = jnp.concatenate([packed.sphere_center, jnp.zeros((3, n_p), dtype)], axis=1)
-    inv_radius = jnp.concatenate(
-        [jnp.where(inside, -1, 1).astype(dtype) * (1 / packed.sphere_radius), jnp.ones(n_p, dtype)]
-    )
-    flat = jnp.concatenate(
-        [jnp.zeros((3, n_s), dtype), packed.plane_normal * jnp.where(behind, -1, 1).astype(dtype)], axis=1
-    )
-    sphere_n = _vec.scale(_vec.sub(position, select_rows(which, center)), select_row(which, inv_radius))
-    is_sphere = select_row(which, jnp.asarray(packed.is_sphere))
-    normal = _vec.where(is_sphere, sphere_n, select_rows(which, flat))
+    total = len(packed.object_id)
+    # Per kind, its rows for every stacked object (zero for the other kinds' entries),
+    # selected by the object hit; the normal of the kind hit is kept.
+    normals, start = [], 0
+    for kind, params, count in zip(packed.kinds, packed.params, packed.counts):
+        table = kind.normal_table(params, scene.camera.eye)
+        full = jnp.concatenate(
+            [
+                jnp.zeros((table.shape[0], start), dtype),
+                table,
+                jnp.zeros((table.shape[0], total - start - count), dtype),
+            ],
+            axis=1,
+        )
+        normals.append(kind.shading_normal(select_rows(which, full), position))
+        start += count
+    normal = normals[-1]
+    if len(normals) > 1:
+        kind_of = select_row(which, jnp.asarray(np.repeat(np.arange(len(normals)), packed.counts), jnp.int32))
+        for k in range(len(normals) - 2, -1, -1):
+            normal = _vec.where(kind_of == k, normals[k], normal)
     return object_id, _vec.stack(position), _vec.stack(normal)
 
 
@@ -267,7 +257,7 @@ def _blocked(
     packed: _Packed, origin, delta: _vec.Vec3, bounded: bool, object_id, lift: _vec.Vec3
 ) -> Bool[Array, "..."]:
     """Whether any object meets the shadow rays ``origin + s*delta`` (``0 < s < 1``, or
-    ``s > 0`` where not `bounded`; see `_intersect.sphere_blocks`). Each ray starts
+    ``s > 0`` where not `bounded`; see `Sphere.blocks`). Each ray starts
     `lift` off its surface in the test against the object it lies on, and on the
     surface itself in the tests against the others (see `_occlusion`)."""
 
@@ -276,11 +266,7 @@ def _blocked(
         return _vec.add(origin, _vec.scale(lift, on_it))
 
     return fold_any(
-        _per_object(
-            packed,
-            lambda center, radius, i: _intersect.sphere_blocks(start(i), delta, center, radius, bounded),
-            lambda point, normal, i: _intersect.plane_blocks(start(i), delta, point, normal, bounded),
-        )
+        _per_object(packed, lambda kind, params, i: kind.blocks(params, start(i), delta, bounded))
     )
 
 

@@ -3,13 +3,45 @@
 from typing import ClassVar
 
 import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, Bool, Float
 
+from . import _vec
+from ._safe import safe_divide, safe_normalise
 from ._scene import AbstractObject, ArrayLike, Material, PointLight, _vec3, register
 from ._validate import _finite, _nonzero_vec, is_concrete
 
-__all__ = ["Plane"]
+__all__ = ["Plane", "plane_blocks", "ray_plane"]
+
+
+def ray_plane(
+    origin: Float[Array, "3 ..."] | _vec.Vec3,
+    direction: Float[Array, "3 ..."] | _vec.Vec3,
+    point: Float[Array, "3"],
+    normal: Float[Array, "3"],
+) -> Float[Array, "..."]:
+    """Distance along each ray to the plane; ``inf`` if parallel or behind the origin."""
+    n = _vec.split(normal)
+    denom = _vec.dot(_vec.split(direction), n)
+    num = _vec.dot(_vec.sub(_vec.split(point), _vec.split(origin)), n)
+    num, denom = jnp.broadcast_arrays(num, denom)
+    inf = jnp.full_like(denom, jnp.inf)
+    t = safe_divide(num, denom, inf)
+    return jnp.where(t > 0, t, inf)
+
+
+def plane_blocks(
+    origin: _vec.Vec3, delta: _vec.Vec3, point: Float[Array, "3"], normal: Float[Array, "3"], bounded: bool
+) -> Bool[Array, "..."]:
+    """`sphere_blocks` for a plane: the crossing ``s = num/denom`` lies in ``(0, 1)``
+    (``s > 0`` where not `bounded`), tested on the signs without dividing."""
+    n = _vec.split(normal)
+    denom = _vec.dot(delta, n)
+    num = _vec.dot(_vec.sub(_vec.split(point), _vec.split(origin)), n)
+    if not bounded:
+        return ((num > 0) & (denom > 0)) | ((num < 0) & (denom < 0))
+    return ((num > 0) & (denom > num)) | ((num < 0) & (denom < num))
 
 
 @register
@@ -24,6 +56,7 @@ class Plane(AbstractObject):
     material: Material
     kind: ClassVar[str] = "plane"
     json_fields: ClassVar[dict[str, str]] = {"point": "vector", "normal": "vector"}
+    trace_order: ClassVar[int] = 1
 
     def __init__(self, point: ArrayLike, normal: ArrayLike, material: Material | None = None):
         self.point = point
@@ -37,7 +70,9 @@ class Plane(AbstractObject):
     def _offset(self, x) -> float:
         """Signed distance of point `x` from the plane, along its unit normal."""
         n = np.asarray(self.normal, np.float64)
-        return float(np.dot(np.asarray(x, np.float64) - np.asarray(self.point, np.float64), n / np.linalg.norm(n)))
+        return float(
+            np.dot(np.asarray(x, np.float64) - np.asarray(self.point, np.float64), n / np.linalg.norm(n))
+        )
 
     def _side_of_light(self, light) -> float:
         """Signed side of the plane on which `light` lies (0: in the plane)."""
@@ -71,3 +106,30 @@ class Plane(AbstractObject):
 
     def bounding_sphere(self):
         return None
+
+    @staticmethod
+    def pack(objects) -> tuple:
+        """The point and the unit normal."""
+        return (
+            jnp.stack([o.point for o in objects], axis=-1),
+            jnp.stack([safe_normalise(o.normal)[0] for o in objects], axis=-1),
+        )
+
+    @staticmethod
+    def distance(params, origin, direction):
+        return ray_plane(origin, direction, *params)
+
+    @staticmethod
+    def blocks(params, origin, delta, bounded: bool):
+        return plane_blocks(origin, delta, *params, bounded)
+
+    @staticmethod
+    def normal_table(params, eye):
+        """The unit normal, turned to the eye's side (planes are two-sided)."""
+        point, normal = params
+        behind = _vec.dot(_vec.sub(_vec.split(eye), _vec.split(point)), _vec.split(normal)) < 0
+        return normal * jnp.where(behind, -1, 1).astype(normal.dtype)
+
+    @staticmethod
+    def shading_normal(rows, position):
+        return rows

@@ -85,8 +85,9 @@ class AbstractObject(eqx.Module):
     """A surface with a material: what every object kind answers.
 
     A kind is one module (`_sphere.py`, `_plane.py`) with a final subclass, added to
-    `OBJECT_KINDS` by `register`. Validation, the scene file and the effects decision ask
-    the kind (the methods below, `json_fields`); none of them names one.
+    `OBJECT_KINDS` by `register`. Validation, the scene file, the effects decision and
+    the geometry pass ask the kind (the methods below, `json_fields`); none of them
+    names one.
     """
 
     material: eqx.AbstractVar[Material]
@@ -119,6 +120,44 @@ class AbstractObject(eqx.Module):
     def bounding_sphere(self):
         """``(centre, radius)`` (numpy) of a sphere containing the object, or None where it
         is unbounded; only called with concrete numbers."""
+
+    # The geometry pass. Rays are structure-of-arrays (3-vector fields, see `_vec`); a
+    # kind's objects are stacked (`pack`: arrays with the object axis last), and the
+    # functions below take one object's slice of them (``params``), so the same code
+    # serves one object or, under `jax.vmap`, all of a kind. "No hit" is ``inf``.
+
+    #: Where the kind's objects come in the geometry pass's stacked order (of two
+    #: equally near hits, the earlier counts).
+    trace_order: ClassVar[int]
+
+    @staticmethod
+    @abc.abstractmethod
+    def pack(objects) -> tuple:
+        """The geometry of `objects` (all of this kind) as arrays, the object axis last."""
+
+    @staticmethod
+    @abc.abstractmethod
+    def distance(params, origin, direction):
+        """Distance along each ray (unit `direction`) to its first crossing of the object
+        ahead of `origin`, ``inf`` where there is none."""
+
+    @staticmethod
+    @abc.abstractmethod
+    def blocks(params, origin, delta, bounded: bool):
+        """Whether the object meets ``origin + s*delta`` for ``0 < s < 1`` (``s > 0`` where
+        not `bounded`): a shadow segment, `delta` not normalised."""
+
+    @staticmethod
+    @abc.abstractmethod
+    def normal_table(params, eye):
+        """Per stacked object, the rows (``(r, objects)``) its shading normal is computed
+        from at a hit (`shading_normal`), turned towards `eye` (every primary ray starts there)."""
+
+    @staticmethod
+    @abc.abstractmethod
+    def shading_normal(rows, position):
+        """The unit shading normal at hit points `position` from the hit object's rows of
+        `normal_table` (a tuple of per-sample arrays)."""
 
 
 #: The object kinds difftrace renders, by their type names in scene files (see `register`).

@@ -3,13 +3,60 @@
 from typing import ClassVar
 
 import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, Bool, Float
 
+from . import _vec
+from ._safe import safe_sqrt
 from ._scene import AbstractObject, ArrayLike, Material, _scalar, _vec3, register
 from ._validate import _finite, _positive, is_concrete
 
-__all__ = ["Sphere"]
+__all__ = ["Sphere", "ray_sphere", "sphere_blocks"]
+
+
+def ray_sphere(
+    origin: Float[Array, "3 ..."] | _vec.Vec3,
+    direction: Float[Array, "3 ..."] | _vec.Vec3,
+    center: Float[Array, "3"],
+    radius: Float[Array, ""],
+) -> Float[Array, "..."]:
+    """Distance along each ray to its first crossing of the sphere ahead of the origin.
+
+    ``inf`` where the ray misses or the sphere lies behind; a ray from inside gets the
+    exit point. A tangent ray (discriminant 0) has a finite distance and finite gradients.
+    """
+    d = _vec.split(direction)
+    oc = _vec.sub(_vec.split(origin), _vec.split(center))
+    b = _vec.dot(d, oc)
+    c = _vec.dot(oc, oc) - radius * radius
+    disc = b * b - c
+    s = safe_sqrt(disc)
+    t0 = -b - s
+    t1 = -b + s
+    inf = jnp.full_like(t0, jnp.inf)
+    t = jnp.where(t0 > 0, t0, jnp.where(t1 > 0, t1, inf))
+    return jnp.where(disc >= 0, t, inf)
+
+
+def sphere_blocks(
+    origin: _vec.Vec3, delta: _vec.Vec3, center: Float[Array, "3"], radius: Float[Array, ""], bounded: bool
+) -> Bool[Array, "..."]:
+    """Whether the sphere meets ``origin + s*delta`` for ``0 < s < 1`` (a shadow ray to a
+    point light, `delta` not normalised), or for ``s > 0`` where not `bounded` (towards a
+    directional light). The test of `ray_sphere` (crossings ``s0 <= s1``; the first
+    ahead counts) on the unnormalised ray, with the distances kept multiplied by
+    ``delta.delta``: no division and no normalisation. Not differentiable (visibility
+    is discrete)."""
+    oc = _vec.sub(_vec.split(origin), _vec.split(center))
+    a = _vec.dot(delta, delta)
+    b = _vec.dot(delta, oc)
+    disc = b * b - a * (_vec.dot(oc, oc) - radius * radius)
+    s = jnp.sqrt(jnp.maximum(disc, 0))
+    s0, s1 = -b - s, -b + s  # a times the crossings' s
+    first = jnp.where(s0 > 0, s0, s1)
+    ahead = first > 0
+    return (disc >= 0) & (ahead & (first < a) if bounded else ahead)
 
 
 @register
@@ -21,6 +68,7 @@ class Sphere(AbstractObject):
     material: Material
     kind: ClassVar[str] = "sphere"
     json_fields: ClassVar[dict[str, str]] = {"center": "vector", "radius": "number"}
+    trace_order: ClassVar[int] = 0
 
     def __init__(self, center: ArrayLike, radius: ArrayLike, material: Material | None = None):
         self.center = center
@@ -48,3 +96,29 @@ class Sphere(AbstractObject):
 
     def bounding_sphere(self):
         return np.asarray(self.center, np.float64), float(self.radius)
+
+    @staticmethod
+    def pack(objects) -> tuple:
+        return jnp.stack([o.center for o in objects], axis=-1), jnp.stack([o.radius for o in objects])
+
+    @staticmethod
+    def distance(params, origin, direction):
+        return ray_sphere(origin, direction, *params)
+
+    @staticmethod
+    def blocks(params, origin, delta, bounded: bool):
+        return sphere_blocks(origin, delta, *params, bounded)
+
+    @staticmethod
+    def normal_table(params, eye):
+        """The centre and a signed 1/radius: the outward normal faces the eye at the first
+        crossing ahead of it unless the eye is inside (then every hit is an exit)."""
+        center, radius = params
+        from_centre = _vec.sub(_vec.split(eye), _vec.split(center))
+        inside = _vec.dot(from_centre, from_centre) < radius * radius
+        inv_radius = jnp.where(inside, -1, 1).astype(radius.dtype) * (1 / radius)
+        return jnp.concatenate([center, inv_radius[None]])
+
+    @staticmethod
+    def shading_normal(rows, position):
+        return _vec.scale(_vec.sub(position, rows[:3]), rows[3])

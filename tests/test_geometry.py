@@ -4,7 +4,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import difftrace as dt
-from difftrace import _intersect
+from difftrace._plane import plane_blocks, ray_plane
+from difftrace._sphere import ray_sphere, sphere_blocks
 from helpers import one_sphere, sphere_on_plane
 
 
@@ -28,7 +29,7 @@ def test_ray_sphere_matches_numpy():
     aim = c[:, None] + rng.normal(size=(3, 200)) * 0.8 - o
     d = np.where(np.arange(200) < 100, aim, rng.normal(size=(3, 200)))
     d /= np.linalg.norm(d, axis=0)
-    got = np.asarray(_intersect.ray_sphere(jnp.asarray(o), jnp.asarray(d), jnp.asarray(c), jnp.asarray(r)))
+    got = np.asarray(ray_sphere(jnp.asarray(o), jnp.asarray(d), jnp.asarray(c), jnp.asarray(r)))
     ref = np.array([_np_sphere(o[:, i], d[:, i], c, r) for i in range(200)])
     assert np.isfinite(ref).sum() > 20 and np.isinf(ref).sum() > 20
     np.testing.assert_allclose(got, ref, rtol=1e-12)
@@ -37,7 +38,7 @@ def test_ray_sphere_matches_numpy():
 def test_ray_plane():
     o = jnp.asarray([[0.0, 0.0], [2.0, 2.0], [0.0, 0.0]])
     d = jnp.asarray([[0.0, 1.0], [-1.0, 0.0], [0.0, 0.0]])  # one down, one parallel
-    t = _intersect.ray_plane(o, d, jnp.asarray([0.0, -1.0, 0.0]), jnp.asarray([0.0, 1.0, 0.0]))
+    t = ray_plane(o, d, jnp.asarray([0.0, -1.0, 0.0]), jnp.asarray([0.0, 1.0, 0.0]))
     np.testing.assert_array_equal(np.asarray(t), [3.0, np.inf])
 
 
@@ -68,8 +69,8 @@ def test_shadow_segment_tests_match_numpy():
     t_p = np.array([_np_plane(o[:, i], unit[:, i], p, nrm) for i in range(n)])
     O, D = tuple(jnp.asarray(x) for x in o), tuple(jnp.asarray(x) for x in delta)
     cases = [
-        (_intersect.sphere_blocks, (jnp.asarray(c), jnp.asarray(r)), t_s),
-        (_intersect.plane_blocks, (jnp.asarray(p), jnp.asarray(nrm)), t_p),
+        (sphere_blocks, (jnp.asarray(c), jnp.asarray(r)), t_s),
+        (plane_blocks, (jnp.asarray(p), jnp.asarray(nrm)), t_p),
     ]
     for fn, params, t in cases:
         clear = np.abs(t - length) > 1e-9 * length  # not at the segment's end

@@ -167,7 +167,7 @@ def test_documented_example_is_the_shipped_scene_and_loads():
     dt.scene_from_dict(json.loads(block))
 
 
-def test_validation_the_scene_file_and_effects_ask_the_kind_and_name_none():
+def test_a_new_kind_is_one_class_and_its_registration():
     import ast
     import pathlib
 
@@ -175,18 +175,22 @@ def test_validation_the_scene_file_and_effects_ask_the_kind_and_name_none():
     from jaxtyping import Array, Float
 
     from difftrace import _scene
+    from difftrace._sphere import Sphere
     from difftrace._validate import _finite
 
     root = pathlib.Path(dt.__file__).parent
-    for module in ("_validate.py", "_scene_file.py", "_effects.py"):
+    for module in ("_validate.py", "_scene_file.py", "_effects.py", "_gbuffer.py"):
         names = {n.id for n in ast.walk(ast.parse((root / module).read_text())) if isinstance(n, ast.Name)}
         assert not names & {"Sphere", "Plane"}, module
 
-    class Dot(_scene.AbstractObject):  # a kind of its own, registered like the shipped ones
+    class Dot(_scene.AbstractObject):
+        """A kind of its own: a ball of radius 0.5 (its geometry borrowed from spheres)."""
+
         center: Float[Array, "3"]
         material: dt.Material
         kind = "dot"
         json_fields = {"center": "vector"}
+        trace_order = 2
 
         def __init__(self, center, material):
             self.center, self.material = jnp.asarray(center, jnp.float64), material
@@ -195,34 +199,45 @@ def test_validation_the_scene_file_and_effects_ask_the_kind_and_name_none():
             _finite(f"{path}.center", self.center)
 
         def may_shadow_itself(self, eye):
-            return False
+            return Sphere(self.center, 0.5).may_shadow_itself(eye)
 
         def hides_what_it_could_shadow(self, light, eye):
             return False
 
         def cannot_occlude(self, receiver, light):
-            return True
+            return False
 
         def bounding_sphere(self):
-            return np.asarray(self.center, np.float64), 0.0
+            return np.asarray(self.center, np.float64), 0.5
+
+        @staticmethod
+        def pack(objects):
+            return Sphere.pack([Sphere(o.center, 0.5) for o in objects])
+
+        distance = staticmethod(Sphere.distance)
+        blocks = staticmethod(Sphere.blocks)
+        normal_table = staticmethod(Sphere.normal_table)
+        shading_normal = staticmethod(Sphere.shading_normal)
 
     _scene.register(Dot)
     try:
-        cam = dt.Camera(eye=(0.0, 0.0, 5.0), width=4, height=4)
-        scene = dt.Scene(cam, [Dot((0.0, 0.0, 0.0), dt.Material(0.5)), dt.Sphere((0.0, 1.0, 0.0), 0.5)])
-        d = dt.scene_to_dict(scene)
-        assert d["objects"][0] == {
+        base = dt.example_scene("three_spheres", size=16)
+        material = dt.Material((0.9, 0.2, 0.1), 0.5, 20.0)
+        with_dot = dt.Scene(base.camera, base.objects + (Dot((0.3, 0.5, 1.0), material),), base.lights, 0.1)
+        with_ball = dt.Scene(
+            base.camera, base.objects + (dt.Sphere((0.3, 0.5, 1.0), 0.5, material),), base.lights, 0.1
+        )
+        d = dt.scene_to_dict(with_dot)
+        assert d["objects"][4] == {
             "type": "dot",
-            "center": [0.0, 0.0, 0.0],
-            "material": d["objects"][0]["material"],
+            "center": [0.3, 0.5, 1.0],
+            "material": d["objects"][4]["material"],
         }
-        back = dt.scene_from_dict(d)
-        assert type(back.objects[0]) is Dot
-        bad = dict(d, objects=[dict(d["objects"][0], center=[0.0, 1e400, 0.0])])
-        with pytest.raises(dt.SceneError, match=r"objects\[0\].center must be finite"):
+        assert type(dt.scene_from_dict(d).objects[4]) is Dot
+        bad = dict(d, objects=d["objects"][:4] + [dict(d["objects"][4], center=[0.0, 1e400, 0.0])])
+        with pytest.raises(dt.SceneError, match=r"objects\[4\].center must be finite"):
             dt.scene_from_dict(bad)
-        dt.effects(scene, shadows=None)  # asks Dot's methods
-        with pytest.raises(TypeError, match=r"objects\[0\] is a Dot, which the geometry pass cannot trace"):
-            dt.render(scene)
+        assert dt.effects(with_dot).shadows == dt.effects(with_ball).shadows
+        np.testing.assert_array_equal(np.asarray(dt.render(with_dot)), np.asarray(dt.render(with_ball)))
     finally:
         _scene.OBJECT_KINDS.pop("dot")
