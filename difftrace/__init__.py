@@ -4,7 +4,7 @@ from ._allocator import keep_freed_memory as keep_freed_memory
 from ._cache import cache_folder as cache_folder, use_compilation_cache as use_compilation_cache
 from ._effects import Effects as Effects, effects as effects
 from ._examples import EXAMPLE_SCENES as EXAMPLE_SCENES, example_scene as example_scene
-from ._gbuffer import GBuffer as GBuffer, trace as trace
+from ._gbuffer import GBuffer as GBuffer
 from ._image import (
     ImageError as ImageError,
     check_writable as check_writable,
@@ -36,6 +36,7 @@ from ._shading import (
 )
 from ._sphere import Sphere as Sphere
 from ._tiles import MAX_SAMPLES as MAX_SAMPLES
+from ._trace import trace as trace
 from ._validate import SceneError as SceneError, check_scene as check_scene
 
 __version__ = "0.1.0"

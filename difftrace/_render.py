@@ -6,13 +6,14 @@ from jaxtyping import Array, Float
 
 from ._effects import Effects, missing_for
 from ._filter import box_filter
-from ._gbuffer import GBuffer, trace_flat
+from ._gbuffer import GBuffer
 from ._ops import padding, select
 from ._prepare import checked_effects
 from ._program import flatten, scene_program
 from ._scene import Scene
 from ._shading import brightness
 from ._tiles import MAX_SAMPLES, check_size, render_tiled
+from ._trace import trace_flat
 from ._validate import is_concrete
 
 __all__ = ["render", "shade", "shade_samples"]

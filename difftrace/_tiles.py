@@ -89,7 +89,8 @@ def _filtered(scene, gbuffer, *, samples: int):
 def _shade_pixels(scene, flat, fx, samples: int, pixels):
     """The box-filtered ``(len(pixels), 3)`` values of the pixels `pixels` (int32 flat
     indices), their n x n samples traced and shaded as one pass."""
-    from ._gbuffer import _gbuffer, _no_edge_pixels, _trace_samples
+    from ._gbuffer import _gbuffer, _no_edge_pixels
+    from ._passes import _trace_samples
 
     fields = _trace_samples(scene, fx, "refined", samples, pixels, flat)
     m = pixels.shape[0] * samples * samples
@@ -120,7 +121,9 @@ def _tiles(pixels: np.ndarray, per: int, max_samples: int):
 def render_tiled(scene, flat, *, samples: int, adaptive: bool, effects, max_samples: int):
     """`render` of a concrete scene in tiles of at most `max_samples` samples: a
     ``(height, width, 3)`` image equal to the one-pass render's."""
-    from ._gbuffer import _edges, _gbuffer, _no_edge_pixels, _trace_samples
+    from ._adaptive import _edges
+    from ._gbuffer import _gbuffer, _no_edge_pixels
+    from ._passes import _trace_samples
     from ._render import _shade_program
 
     h, w = scene.camera.height, scene.camera.width

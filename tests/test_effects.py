@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import difftrace as dt
-from difftrace import _gbuffer
+from difftrace import _passes
 from helpers import _equations, count_primitives, one_sphere, primitive_elements, sphere_on_plane
 
 
@@ -170,7 +170,7 @@ def test_pruning_is_exact(name, kw):
 
 
 def _trace_jaxpr(scene, fx):
-    return jax.make_jaxpr(lambda sc: _gbuffer._trace_samples(sc, fx, "grid", 1))(scene)
+    return jax.make_jaxpr(lambda sc: _passes._trace_samples(sc, fx, "grid", 1))(scene)
 
 
 def _shade_jaxpr(scene, fx):

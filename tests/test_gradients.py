@@ -195,12 +195,12 @@ def test_gradient_of_materials_runs_the_geometry_pass_untransformed():
     # Eagerly, a material's gradient calls the geometry programs with concrete numbers
     # only (no tracer reaches them), and jitted with the scene closed over, the geometry
     # is computed once while tracing: the jaxpr has no ray-sphere square root.
-    from difftrace import _gbuffer
+    from difftrace import _passes
 
     scene = dt.example_scene("three_spheres", size=12)
     w = _weights(scene)
     seen = []
-    original = _gbuffer._nearest_program
+    original = _passes._nearest_program
 
     def spy(flat, *args, **kw):
         seen.append(any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((flat[0], args))))
@@ -211,11 +211,11 @@ def test_gradient_of_materials_runs_the_geometry_pass_untransformed():
 
     es = scene.objects[0].material.es
     try:
-        _gbuffer._nearest_program = spy
+        _passes._nearest_program = spy
         g = jax.grad(loss)(es)
         jaxpr = str(jax.make_jaxpr(jax.grad(loss))(es))
     finally:
-        _gbuffer._nearest_program = original
+        _passes._nearest_program = original
     assert seen and not any(seen)
     assert "sqrt" not in jaxpr
     np.testing.assert_allclose(float(g), float(jax.jit(jax.grad(loss))(es)), rtol=1e-12)

@@ -7,7 +7,7 @@ import pytest
 
 import difftrace as dt
 import fitting
-from difftrace import _gbuffer, _ops
+from difftrace import _ops, _passes
 from fitting import _jacobian, _residual
 from helpers import _equations
 
@@ -67,7 +67,7 @@ def test_many_objects_gather_path_equals_select_chain(monkeypatch):
     gb = dt.trace(scene)
     img = dt.render(scene)
     monkeypatch.setattr(_ops, "SELECT_CHAIN_MAX", 100)
-    monkeypatch.setattr(_gbuffer, "SELECT_CHAIN_MAX", 100)
+    monkeypatch.setattr(_passes, "SELECT_CHAIN_MAX", 100)
     np.testing.assert_array_equal(np.asarray(dt.trace(scene).object_id), np.asarray(gb.object_id))
     np.testing.assert_allclose(np.asarray(dt.render(scene)), np.asarray(img), rtol=1e-13, atol=1e-14)
 

@@ -179,7 +179,7 @@ def test_a_new_kind_is_one_class_and_its_registration():
     from difftrace._validate import _finite
 
     root = pathlib.Path(dt.__file__).parent
-    for module in ("_validate.py", "_scene_file.py", "_effects.py", "_gbuffer.py"):
+    for module in ("_validate.py", "_scene_file.py", "_effects.py", "_passes.py", "_trace.py"):
         names = {n.id for n in ast.walk(ast.parse((root / module).read_text())) if isinstance(n, ast.Name)}
         assert not names & {"Sphere", "Plane"}, module
 
