@@ -97,9 +97,8 @@ def materialise(x: Shaped[Array, "..."]) -> Shaped[Array, "..."]:
 
     Under an outer `jax.jit` the geometry pass's programs are inlined into one, and
     XLA's CPU fusion then pulls every element-wise producer into the consumers that
-    read it, recomputing the whole chain per use (three spheres on a plane, 256 x 256:
-    the rendered image took 0.9 s under `jax.jit` against 2 ms as separate programs;
-    `benchmarks/grad_speed.py`). XLA never fuses a reduction into its consumers, so a
+    read it, recomputing the whole chain per use (hundreds of times slower for three
+    spheres on a plane; `benchmarks/grad_speed.py`, the `jit(render)` rows). XLA never fuses a reduction into its consumers, so a
     maximum of `x` and the lowest value of its type stores `x` (the same bits: NaN, -0
     and -inf included). Derivatives pass through unchanged.
     """

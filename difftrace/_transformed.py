@@ -89,12 +89,13 @@ def _run(program, flat, *args, store: bool = False, **static):
 
     With concrete inputs inside a transformation of something else (`jax.grad` of a
     material), as a plain call: otherwise JAX takes every program call through its
-    Python path, 0.2 to 0.5 ms each. While a `jax.jit` traces it, with its outputs
+    Python path, 0.2 to 0.5 ms each. Under `jax.jit` that also holds for a scene the
+    traced function closes over: its geometry pass runs while tracing, and its outputs
+    are constants of the compiled program (as a kept G-buffer would be). While a `jax.jit` traces it, with its outputs
     stored where `store` (`_ops.materialise`): inlined into one program, the geometry
-    pass would otherwise be fused into its consumers and recomputed per use. Storing
-    the nearest hits and the lighting was fastest of the combinations measured (three
-    spheres on a plane, 256 x 256, float32: 2.7 ms, against 3.1 storing every
-    program's outputs, 8.0 the lighting's alone and 1.1 s none; one sphere 1.3 ms).
+    pass would otherwise be fused into its consumers and recomputed per use, hundreds of
+    times slower. Storing the nearest hits and the lighting was the fastest of the
+    combinations measured (`benchmarks/grad_speed.py`, the `jit(render)` rows).
     """
     concrete = not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((flat[0], args)))
     if concrete and _eval is not None:
