@@ -306,7 +306,7 @@ def _trace_samples(scene: Scene, fx: Effects, where: str, samples: int = 1, edge
     n = {"grid": h * w * samples**2, "corners": (h + 1) * (w + 1)}.get(where)
     n = edge_pixels.shape[0] * samples**2 if n is None else n
     t, which, direction = _run(
-        _nearest_program, geometry, edge_pixels, where=where, samples=samples, store=True
+        _nearest_program, geometry, edge_pixels, where=where, samples=samples, store=len(scene.objects) > 1
     )
     object_id, position, normal = _run(_surface_program, geometry, t, which, direction)
     blocked = (

@@ -94,8 +94,9 @@ def _run(program, flat, *args, store: bool = False, **static):
     are constants of the compiled program (as a kept G-buffer would be). While a `jax.jit` traces it, with its outputs
     stored where `store` (`_ops.materialise`): inlined into one program, the geometry
     pass would otherwise be fused into its consumers and recomputed per use, hundreds of
-    times slower. Storing the nearest hits and the lighting was the fastest of the
-    combinations measured (`benchmarks/grad_speed.py`, the `jit(render)` rows).
+    times slower. Storing the lighting, and the nearest hits where they fold over more
+    than one object, was the fastest of the combinations measured
+    (`benchmarks/grad_speed.py`, the `jit(render)` rows).
     """
     concrete = not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((flat[0], args)))
     if concrete and _eval is not None:
