@@ -11,7 +11,7 @@ import dataclasses
 import jax
 import numpy as np
 
-from ._scene import LIGHT_KINDS, OBJECT_KINDS, Scene, kind_error
+from ._scene import Scene, unknown_kind
 
 __all__ = ["Effects", "effects", "for_any_materials", "missing_for"]
 
@@ -154,10 +154,9 @@ def effects(
     `print(difftrace.effects(scene))` explains each decision. Forcing an effect on is
     always exact; forcing one off that the scene needs changes the image (on purpose).
     """
-    for group, kinds in (("objects", tuple(OBJECT_KINDS.values())), ("lights", LIGHT_KINDS)):
-        for i, x in enumerate(getattr(scene, group)):
-            if type(x) not in kinds:  # a traced scene is not checked: never guess a kind
-                raise TypeError(kind_error(f"{group}[{i}]", x, kinds))
+    why = unknown_kind(scene.objects, scene.lights)  # a traced scene is unchecked: never guess a kind
+    if why is not None:
+        raise TypeError(why)
     reasons = []
     n_lights = len(scene.lights)
     if _concrete(scene):

@@ -21,7 +21,7 @@ from ._effects import Effects
 from ._ops import SELECT_CHAIN_MAX, fold_any, fold_nearest, padding, select_row, select_rows
 from ._program import flatten, scene_program
 from ._safe import safe_normalise
-from ._scene import OBJECT_KINDS, PointLight, Scene, kind_error
+from ._scene import PointLight, Scene, unknown_kind
 from ._shading import log_rdote
 from ._transformed import _inputs, _run
 
@@ -46,9 +46,9 @@ def _pack(scene: Scene, which: tuple[int, ...] | None = None) -> _Packed:
     """`_Packed` of the scene's objects (or of the objects `which` only)."""
     objs = scene.objects
     which = range(len(objs)) if which is None else which
-    for i in which:
-        if type(objs[i]) not in OBJECT_KINDS.values():  # a traced scene is unchecked
-            raise TypeError(kind_error(f"objects[{i}]", objs[i], OBJECT_KINDS.values()))
+    why = unknown_kind(objs)  # a traced scene is unchecked
+    if why is not None:
+        raise TypeError(why)
     kinds = sorted({type(objs[i]) for i in which}, key=lambda k: k.trace_order)
     groups = [[i for i in which if type(objs[i]) is kind] for kind in kinds]
     return _Packed(

@@ -227,6 +227,16 @@ def kind_error(where: str, x, kinds) -> str:
     return f"{where} must be a {names}, got {type(x).__name__} (difftrace renders no other kind)"
 
 
+def unknown_kind(objects, lights=()) -> str | None:
+    """The message for the first object or light of no known kind, None if there is none
+    (each caller raises it as its own error type)."""
+    for group, xs, kinds in (("objects", objects, OBJECT_KINDS.values()), ("lights", lights, LIGHT_KINDS)):
+        for i, x in enumerate(xs):
+            if type(x) not in kinds:
+                return kind_error(f"{group}[{i}]", x, kinds)
+    return None
+
+
 class Camera(eqx.Module):
     """A pinhole camera at `eye` looking at `look_at`, `up` giving the image's up side.
 
@@ -289,12 +299,9 @@ class Scene(eqx.Module):
         self.lights = tuple(lights)
         self.ambient = ambient
         self.background = background
-        for i, o in enumerate(self.objects):
-            if type(o) not in OBJECT_KINDS.values():
-                raise TypeError(kind_error(f"objects[{i}]", o, OBJECT_KINDS.values()))
-        for i, light in enumerate(self.lights):
-            if type(light) not in LIGHT_KINDS:
-                raise TypeError(kind_error(f"lights[{i}]", light, LIGHT_KINDS))
+        why = unknown_kind(self.objects, self.lights)
+        if why is not None:
+            raise TypeError(why)
 
     @property
     def dtype(self):

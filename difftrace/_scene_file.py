@@ -14,16 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._image import check_writable
-from ._scene import (
-    LIGHT_KINDS,
-    OBJECT_KINDS,
-    Camera,
-    DirectionalLight,
-    Material,
-    PointLight,
-    Scene,
-    kind_error,
-)
+from ._scene import OBJECT_KINDS, Camera, DirectionalLight, Material, PointLight, Scene, unknown_kind
 from ._validate import SceneError, check_scene
 
 __all__ = ["load_scene", "save_scene", "scene_from_dict", "scene_to_dict"]
@@ -94,6 +85,15 @@ def _list(d: dict, key: str, path: str) -> list:
     return x
 
 
+def _vals(x) -> list[float]:
+    return [float(v) for v in np.asarray(x).reshape(-1)]
+
+
+# How a kind's `json_fields` are read and written.
+_READ = {"vector": _triple, "number": _number}
+_WRITE = {"vector": _vals, "number": float}
+
+
 def scene_from_dict(d, *, dtype=None) -> Scene:
     """Build and check a `Scene` from the JSON structure (see ``docs/scene_format.md``)."""
     d = _mapping(d, "scene", {"format", "camera", "objects", "lights", "ambient", "background"})
@@ -135,8 +135,7 @@ def scene_from_dict(d, *, dtype=None) -> Scene:
             cs=arr(_number(m, "cs", mp)),
             es=arr(_number(m, "es", mp)),
         )
-        read = {"vector": _triple, "number": _number}
-        fields = [arr(read[how](o, name, p)) for name, how in cls.json_fields.items()]
+        fields = [arr(_READ[how](o, name, p)) for name, how in cls.json_fields.items()]
         objects.append(cls(*fields, material))
     lights = []
     for k, light in enumerate(_list(d, "lights", "")):
@@ -161,10 +160,6 @@ def scene_from_dict(d, *, dtype=None) -> Scene:
     return check_scene(scene)
 
 
-def _vals(x) -> list[float]:
-    return [float(v) for v in np.asarray(x).reshape(-1)]
-
-
 def scene_to_dict(scene: Scene) -> dict:
     """The JSON structure of `scene` (floats kept exactly)."""
     c = scene.camera
@@ -183,16 +178,14 @@ def scene_to_dict(scene: Scene) -> dict:
         "objects": [],
         "lights": [],
     }
-    for i, o in enumerate(scene.objects):
-        if type(o) not in OBJECT_KINDS.values():
-            raise SceneError(kind_error(f"objects[{i}]", o, OBJECT_KINDS.values()))
+    why = unknown_kind(scene.objects, scene.lights)
+    if why is not None:
+        raise SceneError(why)
+    for o in scene.objects:
         m = {"ci": _vals(o.material.ci), "cs": float(o.material.cs), "es": float(o.material.es)}
-        write = {"vector": _vals, "number": float}
-        fields = {name: write[how](getattr(o, name)) for name, how in o.json_fields.items()}
+        fields = {name: _WRITE[how](getattr(o, name)) for name, how in o.json_fields.items()}
         out["objects"].append({"type": o.kind, **fields, "material": m})
-    for k, light in enumerate(scene.lights):
-        if type(light) not in LIGHT_KINDS:
-            raise SceneError(kind_error(f"lights[{k}]", light, LIGHT_KINDS))
+    for light in scene.lights:
         if isinstance(light, PointLight):
             out["lights"].append(
                 {"type": "point", "position": _vals(light.position), "intensity": _vals(light.intensity)}

@@ -6,7 +6,7 @@ Run at the boundary (loading a file, `render` on concrete values), never inside 
 import jax
 import numpy as np
 
-from ._scene import LIGHT_KINDS, OBJECT_KINDS, DirectionalLight, PointLight, Scene, kind_error
+from ._scene import DirectionalLight, PointLight, Scene, unknown_kind
 
 __all__ = ["SceneError", "check_scene"]
 
@@ -77,10 +77,11 @@ def check_scene(scene: Scene) -> Scene:
         raise SceneError(f"camera.look_at must differ from camera.eye, got {_fmt(cam.look_at)}")
     if np.linalg.norm(np.cross(forward, np.asarray(cam.up, np.float64))) == 0:
         raise SceneError(f"camera.up must not be parallel to the view direction, got {_fmt(cam.up)}")
+    why = unknown_kind(scene.objects, scene.lights)  # put in past the constructor (`eqx.tree_at`)
+    if why is not None:
+        raise SceneError(why)
     for i, o in enumerate(scene.objects):
         p = f"objects[{i}]"
-        if type(o) not in OBJECT_KINDS.values():  # put in past the constructor (`eqx.tree_at`)
-            raise SceneError(kind_error(p, o, OBJECT_KINDS.values()))
         o.check(p)  # the kind's own fields
         m = o.material
         _range(f"{p}.material.ci", m.ci, 0, 1)
@@ -88,8 +89,6 @@ def check_scene(scene: Scene) -> Scene:
         _positive(f"{p}.material.es", m.es)
     for k, light in enumerate(scene.lights):
         p = f"lights[{k}]"
-        if type(light) not in LIGHT_KINDS:
-            raise SceneError(kind_error(p, light, LIGHT_KINDS))
         if isinstance(light, PointLight):
             _finite(f"{p}.position", light.position)
         elif isinstance(light, DirectionalLight):
