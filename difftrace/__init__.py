@@ -13,6 +13,7 @@ from ._image import (
     srgb_encode as srgb_encode,
     write_image as write_image,
 )
+from ._mesh import Mesh as Mesh
 from ._plane import Plane as Plane
 from ._render import render as render, shade as shade, shade_samples as shade_samples
 from ._scene import (

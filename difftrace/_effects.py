@@ -87,7 +87,7 @@ def _occluders(scene: Scene, k: int) -> tuple[tuple[int, ...], str]:
             continue
         if occluder.may_shadow_itself(eye):
             occluders.append(j)
-            first = first or f"objects[{j}] ({occluder.kind}) may shadow its own inside (the eye may be in it)"
+            first = first or f"objects[{j}] ({occluder.kind}) {occluder.self_shadow_why}"
             continue
         for i, receiver in enumerate(objs):
             if i != j and not occluder.cannot_occlude(receiver, light):

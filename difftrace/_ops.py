@@ -75,6 +75,19 @@ def fold_nearest(ts: Float[Array, "m ..."] | list) -> tuple[Float[Array, "..."],
     return best, which
 
 
+def fold_nearest_with(
+    ts: Float[Array, "m ..."] | list, payload: Shaped[Array, "m ..."] | list
+) -> tuple[Float[Array, "..."], Int[Array, "..."], Shaped[Array, "..."]]:
+    """`fold_nearest`, also carrying the nearest entry's `payload` (a mesh's triangle)."""
+    best, which, carried = ts[0], jnp.zeros(ts[0].shape, jnp.int32), payload[0]
+    for i in range(1, len(ts)):
+        closer = ts[i] < best
+        best = jnp.where(closer, ts[i], best)
+        which = jnp.where(closer, i, which)
+        carried = jnp.where(closer, payload[i], carried)
+    return best, which, carried
+
+
 def fold_any(bs: Bool[Array, "m ..."] | list) -> Bool[Array, "..."]:
     """``jnp.any(bs, 0)`` as a fold (over the leading axis or a list)."""
     out = bs[0]

@@ -18,7 +18,7 @@ from jaxtyping import Array, Bool, Float
 from . import _vec
 from ._camera import corner_grid, pixel_grid, primary_rays
 from ._effects import Effects
-from ._ops import SELECT_CHAIN_MAX, fold_any, fold_nearest, padding, select_row, select_rows
+from ._ops import SELECT_CHAIN_MAX, fold_any, fold_nearest, fold_nearest_with, padding, select_row
 from ._program import flatten, scene_program
 from ._safe import safe_normalise
 from ._scene import PointLight, Scene, unknown_kind
@@ -59,12 +59,13 @@ def _pack(scene: Scene, which: tuple[int, ...] | None = None) -> _Packed:
     )
 
 
-def _per_object(packed: _Packed, fn) -> list | Array:
+def _per_object(packed: _Packed, fn) -> list | Array | tuple:
     """``fn(kind, params, index)`` of every stacked object, in stacked order (`params`:
     the object's slice of its kind's packed arrays; `index`: its index into
     `scene.objects`): a list of per-object arrays for up to `SELECT_CHAIN_MAX` objects
     (unrolled: each fuses into the fold that consumes it; `index` a Python int), one
-    ``(objects, ...)`` array, vectorised over each kind, beyond (`index` traced)."""
+    ``(objects, ...)`` array (or a tuple of them, where `fn` gives a tuple), vectorised
+    over each kind, beyond (`index` traced)."""
     ids, start = packed.object_id, 0
     unrolled = len(ids) <= SELECT_CHAIN_MAX
     parts = []
@@ -79,12 +80,16 @@ def _per_object(packed: _Packed, fn) -> list | Array:
                 jax.vmap(lambda prm, i, kind=kind: fn(kind, prm, i), in_axes=(axes, 0))(params, index)
             )
         start += count
-    return parts if unrolled else jnp.concatenate(parts, axis=0)
+    return parts if unrolled else jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=0), *parts)
 
 
 def _distances(packed: _Packed, o: _vec.Vec3, d: _vec.Vec3) -> list | Float[Array, "o ..."]:
     """Distance to every object along every ray (`_per_object`)."""
     return _per_object(packed, lambda kind, params, _: kind.distance(params, o, d))
+
+
+def _has_primitives(packed: _Packed) -> bool:
+    return any(kind.primitives for kind in packed.kinds)
 
 
 def _to_light(light, position: _vec.Vec3) -> tuple[_vec.Vec3, bool]:
@@ -123,25 +128,35 @@ def _coords(scene: Scene, where: str, samples: int, edge_pixels):
 
 def _nearest(scene: Scene, edge_pixels, *, where: str, samples: int):
     """Primary rays (see `_coords`): distance to the nearest hit (inf: none), its
-    stacked object index, and the rays' unit directions (a 3-vector field)."""
+    stacked object index, and the rays' unit directions (a 3-vector field); where a
+    kind's hits name a primitive (a mesh's triangle: `AbstractObject.hit`), also the
+    primitive hit."""
     u, v = _coords(scene, where, samples, edge_pixels)
     extra = padding(u.shape[0])
     if extra:  # see `ALIGN`; the padding repeats the last sample and is cut off at the end
         u, v = jnp.pad(u, (0, extra), mode="edge"), jnp.pad(v, (0, extra), mode="edge")
     o, d = primary_rays(scene.camera, u, v)
-    t, which = fold_nearest(_distances(_pack(scene), o, d))
-    return t, which, d
+    packed = _pack(scene)
+    if not _has_primitives(packed):
+        t, which = fold_nearest(_distances(packed, o, d))
+        return t, which, d
+    hits = _per_object(packed, lambda kind, params, _: kind.hit(params, o, d))
+    ts, faces = ([h[0] for h in hits], [h[1] for h in hits]) if isinstance(hits, list) else hits
+    t, which, primitive = fold_nearest_with(ts, faces)
+    return t, which, d, primitive
 
 
-def _surface(scene: Scene, t, which, direction):
+def _surface(scene: Scene, t, which, direction, primitive=None):
     """Object hit, hit point and unit normal (turned towards the eye) of the primary
-    rays with nearest hits `t`, `which` and directions `direction`.
+    rays with nearest hits `t`, `which` (and `primitive`, see `_nearest`) and
+    directions `direction`.
 
-    Every primary ray starts at the eye, so which way an object's normals must turn is
-    one sign per object, not a test per sample: a sphere's outward normal faces the eye
-    at the first crossing ahead of it unless the eye is inside (then every hit is an
-    exit), a plane's faces the eye's side. The signs are folded into the per-object
-    tables: no dot product and select per sample."""
+    Every primary ray starts at the eye, so which way a sphere's or a plane's normals
+    must turn is one sign per object, not a test per sample: a sphere's outward normal
+    faces the eye at the first crossing ahead of it unless the eye is inside (then every
+    hit is an exit), a plane's faces the eye's side. The signs are folded into the
+    per-object tables (`AbstractObject.normal_table`): no dot product and select per
+    sample."""
     n_obj = len(scene.objects)
     d = _vec.split(direction)
     packed = _pack(scene)
@@ -150,22 +165,13 @@ def _surface(scene: Scene, t, which, direction):
     object_id = jnp.where(hit, select_row(which, ids), n_obj)
     cam = _vec.split(scene.camera.eye)
     position = _vec.add(cam, _vec.scale(d, jnp.where(hit, t, 0)))
-    dtype = t.dtype
-    total = len(packed.object_id)
-    # Per kind, its rows for every stacked object (zero for the other kinds' entries),
-    # selected by the object hit; the normal of the kind hit is kept.
+    if primitive is None:
+        primitive = jnp.zeros(which.shape, jnp.int32)
+    # Per kind, the normal of the samples that hit one of its objects; the normal of
+    # the kind hit is kept.
     normals, start = [], 0
     for kind, params, count in zip(packed.kinds, packed.params, packed.counts):
-        table = kind.normal_table(params, scene.camera.eye)
-        full = jnp.concatenate(
-            [
-                jnp.zeros((table.shape[0], start), dtype),
-                table,
-                jnp.zeros((table.shape[0], total - start - count), dtype),
-            ],
-            axis=1,
-        )
-        normals.append(kind.shading_normal(select_rows(which, full), position))
+        normals.append(kind.surface_normal(params, which - start, primitive, position, d, scene.camera.eye))
         start += count
     normal = normals[-1]
     if len(normals) > 1:
@@ -305,10 +311,11 @@ def _trace_samples(scene: Scene, fx: Effects, where: str, samples: int = 1, edge
     h, w = scene.camera.height, scene.camera.width
     n = {"grid": h * w * samples**2, "corners": (h + 1) * (w + 1)}.get(where)
     n = edge_pixels.shape[0] * samples**2 if n is None else n
-    t, which, direction = _run(
+    nearest = _run(
         _nearest_program, geometry, edge_pixels, where=where, samples=samples, store=len(scene.objects) > 1
     )
-    object_id, position, normal = _run(_surface_program, geometry, t, which, direction)
+    object_id, position, normal = _run(_surface_program, geometry, *nearest)
+    direction = nearest[2]
     blocked = (
         _run(_occlusion_program, geometry, object_id, position, normal, fx=fx) if any(fx.shadows) else None
     )

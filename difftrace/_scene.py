@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike as _ArrayLike, Float
 
+from ._ops import select_rows
+
 __all__ = [
     "Material",
     "AbstractObject",
@@ -84,7 +86,7 @@ class Material(eqx.Module):
 class AbstractObject(eqx.Module):
     """A surface with a material: what every object kind answers.
 
-    A kind is one module (`_sphere.py`, `_plane.py`) with a final subclass, added to
+    A kind is one module (`_sphere.py`, `_plane.py`, `_mesh.py`) with a final subclass, added to
     `OBJECT_KINDS` by `register`. Validation, the scene file, the effects decision and
     the geometry pass ask the kind (the methods below, `json_fields`); none of them
     names one.
@@ -96,6 +98,20 @@ class AbstractObject(eqx.Module):
     #: Its fields in scene files besides the material: name -> "vector" or "number", in
     #: the order of the constructor's arguments.
     json_fields: ClassVar[dict[str, str]]
+    #: Further keys of its scene-file entry, which `from_json` reads and `extra_json`
+    #: writes (a mesh's vertices, faces or file).
+    json_keys: ClassVar[tuple[str, ...]] = ()
+
+    @classmethod
+    def from_json(cls, fields: list, extra: dict, path: str, material: Material, *, base: str, dtype):
+        """The object of a scene-file entry at `path`: `fields` are its `json_fields`
+        read (arrays of `dtype`, in order), `extra` the entry's `json_keys` present,
+        `base` the folder file names are relative to."""
+        return cls(*fields, material)
+
+    def extra_json(self) -> dict:
+        """The `json_keys` entries of the object's scene-file entry."""
+        return {}
 
     @abc.abstractmethod
     def check(self, path: str) -> None:
@@ -106,6 +122,9 @@ class AbstractObject(eqx.Module):
     def may_shadow_itself(self, eye) -> bool:
         """Whether the object may stand between a visible point of its own and a light,
         seen from `eye` (True where its numbers are traced and it could)."""
+
+    #: Why `may_shadow_itself` said it may, in words (for `difftrace.effects`).
+    self_shadow_why: ClassVar[str] = "may shadow its own inside (the eye may be in it)"
 
     @abc.abstractmethod
     def hides_what_it_could_shadow(self, light, eye) -> bool:
@@ -147,17 +166,38 @@ class AbstractObject(eqx.Module):
         """Whether the object meets ``origin + s*delta`` for ``0 < s < 1`` (``s > 0`` where
         not `bounded`): a shadow segment, `delta` not normalised."""
 
-    @staticmethod
-    @abc.abstractmethod
-    def normal_table(params, eye):
-        """Per stacked object, the rows (``(r, objects)``) its shading normal is computed
-        from at a hit (`shading_normal`), turned towards `eye` (every primary ray starts there)."""
+    #: Whether a hit names a primitive of the object (a mesh's triangle): such a kind
+    #: implements `hit`, and its normals are found from the primitive hit.
+    primitives: ClassVar[bool] = False
+
+    @classmethod
+    def hit(cls, params, origin, direction):
+        """``(distance, primitive)``: `distance` and, per ray, the index of the primitive
+        hit (int32; 0 where none is, and for kinds without primitives)."""
+        t = cls.distance(params, origin, direction)
+        return t, jnp.zeros(t.shape, jnp.int32)
+
+    @classmethod
+    def surface_normal(cls, params, which, primitive, position, direction, eye):
+        """The unit shading normal, turned towards `eye` (every primary ray starts there),
+        at hit points `position` of rays `direction` (3-vector fields) that hit this
+        kind's stacked object `which` (an index into the stacked objects; samples with
+        another are ignored), primitive `primitive` (see `hit`). By default: the hit
+        object's rows of `normal_table`, then `shading_normal`."""
+        return cls.shading_normal(select_rows(which, cls.normal_table(params, eye)), position)
 
     @staticmethod
-    @abc.abstractmethod
+    def normal_table(params, eye):
+        """Per stacked object, the rows (``(r, objects)``) its shading normal is computed
+        from at a hit (`shading_normal`), turned towards `eye`: for kinds whose normal is
+        a function of the hit point and a few numbers per object."""
+        raise NotImplementedError
+
+    @staticmethod
     def shading_normal(rows, position):
         """The unit shading normal at hit points `position` from the hit object's rows of
         `normal_table` (a tuple of per-sample arrays)."""
+        raise NotImplementedError
 
 
 #: The object kinds difftrace renders, by their type names in scene files (see `register`).
@@ -221,9 +261,15 @@ class DirectionalLight(AbstractLight):
 LIGHT_KINDS: tuple[type, ...] = (PointLight, DirectionalLight)
 
 
+def one_of(names) -> str:
+    """``"a, b or c"``: `names` (strings) sorted, in words."""
+    names = sorted(names)
+    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " or " + names[-1]
+
+
 def kind_error(where: str, x, kinds) -> str:
     """``where`` is a ``type(x)``, which is not one of `kinds` (classes): the message."""
-    names = " or ".join(sorted(k.__name__ for k in kinds))
+    names = one_of(k.__name__ for k in kinds)
     return f"{where} must be a {names}, got {type(x).__name__} (difftrace renders no other kind)"
 
 
@@ -273,7 +319,7 @@ class Scene(eqx.Module):
     """Everything `difftrace.render` needs.
 
     - `camera`: a `Camera`.
-    - `objects`: a tuple of objects (`Sphere`, `Plane`: `OBJECT_KINDS`); an object's id is
+    - `objects`: a tuple of objects (`Sphere`, `Plane`, `Mesh`: `OBJECT_KINDS`); an object's id is
       its index here.
     - `lights`: a tuple of `PointLight` and `DirectionalLight`.
     - `ambient`: the ambient light A (RGB, or a scalar for grey). Never shadowed.

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._image import check_writable
-from ._scene import OBJECT_KINDS, Camera, DirectionalLight, Material, PointLight, Scene, unknown_kind
+from ._scene import OBJECT_KINDS, Camera, DirectionalLight, Material, PointLight, Scene, one_of, unknown_kind
 from ._validate import SceneError, check_scene
 
 __all__ = ["load_scene", "save_scene", "scene_from_dict", "scene_to_dict"]
@@ -94,8 +94,9 @@ _READ = {"vector": _triple, "number": _number}
 _WRITE = {"vector": _vals, "number": float}
 
 
-def scene_from_dict(d, *, dtype=None) -> Scene:
-    """Build and check a `Scene` from the JSON structure (see ``docs/scene_format.md``)."""
+def scene_from_dict(d, *, dtype=None, base=".") -> Scene:
+    """Build and check a `Scene` from the JSON structure (see ``docs/scene_format.md``);
+    file names in it (a mesh's ``"file"``) are relative to the folder `base`."""
     d = _mapping(d, "scene", {"format", "camera", "objects", "lights", "ambient", "background"})
     if "format" in d and d["format"] != FORMAT_VERSION:
         raise SceneError(f"format must be {FORMAT_VERSION}, got {d['format']!r}")
@@ -122,10 +123,10 @@ def scene_from_dict(d, *, dtype=None) -> Scene:
             raise SceneError(f"{p} must be an object ({{...}}), got {o!r}")
         kind = o.get("type")
         if kind not in OBJECT_KINDS:
-            names = " or ".join(repr(k) for k in sorted(OBJECT_KINDS))
+            names = one_of(repr(k) for k in OBJECT_KINDS)
             raise SceneError(f"{p}.type must be {names}, got {kind!r}")
         cls = OBJECT_KINDS[kind]
-        _mapping(o, p, {"type", "material"} | set(cls.json_fields))
+        _mapping(o, p, {"type", "material"} | set(cls.json_fields) | set(cls.json_keys))
         if "material" not in o:
             raise SceneError(f"{p}.material: missing key")
         m = _mapping(o["material"], f"{p}.material", {"ci", "cs", "es"})
@@ -136,7 +137,8 @@ def scene_from_dict(d, *, dtype=None) -> Scene:
             es=arr(_number(m, "es", mp)),
         )
         fields = [arr(_READ[how](o, name, p)) for name, how in cls.json_fields.items()]
-        objects.append(cls(*fields, material))
+        extra = {k: o[k] for k in cls.json_keys if k in o}
+        objects.append(cls.from_json(fields, extra, p, material, base=base, dtype=dtype))
     lights = []
     for k, light in enumerate(_list(d, "lights", "")):
         p = f"lights[{k}]"
@@ -184,7 +186,7 @@ def scene_to_dict(scene: Scene) -> dict:
     for o in scene.objects:
         m = {"ci": _vals(o.material.ci), "cs": float(o.material.cs), "es": float(o.material.es)}
         fields = {name: _WRITE[how](getattr(o, name)) for name, how in o.json_fields.items()}
-        out["objects"].append({"type": o.kind, **fields, "material": m})
+        out["objects"].append({"type": o.kind, **fields, **o.extra_json(), "material": m})
     for light in scene.lights:
         if isinstance(light, PointLight):
             out["lights"].append(
@@ -222,7 +224,7 @@ def load_scene(path, *, dtype=None) -> Scene:
         raise SceneError(
             f"scene file {path!r} is not valid JSON: line {e.lineno} column {e.colno}: {e.msg}"
         ) from None
-    return scene_from_dict(d, dtype=dtype)
+    return scene_from_dict(d, dtype=dtype, base=os.path.dirname(os.path.abspath(path)))
 
 
 def save_scene(scene: Scene, path) -> None:

@@ -14,7 +14,7 @@ they are inputs and outputs and slicing them costs nothing.
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-__all__ = ["Vec3", "split", "stack", "add", "sub", "scale", "neg", "dot", "where", "normalise"]
+__all__ = ["Vec3", "split", "stack", "add", "sub", "scale", "neg", "dot", "cross", "where", "normalise"]
 
 #: A 3-vector field: three arrays of one shape (or broadcastable, scalars included).
 Vec3 = tuple[Float[Array, "..."], Float[Array, "..."], Float[Array, "..."]]
@@ -53,6 +53,10 @@ def dot(a: Vec3, b: Vec3) -> Float[Array, "..."]:
     """Written out (65536 rays: 60x faster than ``jnp.sum(a * b, 0)`` on a ``(3, n)``
     array here)."""
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def cross(a: Vec3, b: Vec3) -> Vec3:
+    return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
 
 
 def where(cond: Bool[Array, "..."], a: Vec3, b: Vec3) -> Vec3:

@@ -138,15 +138,15 @@ def test_an_object_or_light_of_no_known_kind_is_refused_never_taken_for_a_plane(
     class Dome(dt.Sphere):  # a kind of its own: difftrace's kinds are final
         pass
 
-    with pytest.raises(TypeError, match=r"objects\[1\] must be a Plane or Sphere, got Dome"):
+    with pytest.raises(TypeError, match=r"objects\[1\] must be a Mesh, Plane or Sphere, got Dome"):
         dt.Scene(scene.camera, [scene.objects[0], Dome((0.0, 0.0, 0.0), 1.0)], scene.lights)
     with pytest.raises(TypeError, match=r"lights\[0\] must be a DirectionalLight or PointLight, got Material"):
         dt.Scene(scene.camera, scene.objects, [dt.Material()])
     # Put in past the constructor: the checks say so in one line; a traced render too.
     odd = eqx.tree_at(lambda s: s.objects[3], scene, dt.Material())
-    with pytest.raises(dt.SceneError, match=r"objects\[3\] must be a Plane or Sphere, got Material"):
+    with pytest.raises(dt.SceneError, match=r"objects\[3\] must be a Mesh, Plane or Sphere, got Material"):
         dt.render(odd)
-    with pytest.raises(TypeError, match=r"objects\[3\] must be a Plane or Sphere, got Material"):
+    with pytest.raises(TypeError, match=r"objects\[3\] must be a Mesh, Plane or Sphere, got Material"):
         jax.jit(lambda s: dt.render(s))(odd)
     with pytest.raises(dt.SceneError, match=r"objects\[3\]"):
         dt.scene_to_dict(odd)

@@ -90,7 +90,7 @@ CASES = [
     (
         "unknown type",
         _set(["objects", 1, "type"], "cube"),
-        "objects[1].type must be 'plane' or 'sphere', got 'cube'",
+        "objects[1].type must be 'mesh', 'plane' or 'sphere', got 'cube'",
     ),
     (
         "unknown light",
@@ -181,7 +181,7 @@ def test_a_new_kind_is_one_class_and_its_registration():
     root = pathlib.Path(dt.__file__).parent
     for module in ("_validate.py", "_scene_file.py", "_effects.py", "_passes.py", "_trace.py"):
         names = {n.id for n in ast.walk(ast.parse((root / module).read_text())) if isinstance(n, ast.Name)}
-        assert not names & {"Sphere", "Plane"}, module
+        assert not names & {"Sphere", "Plane", "Mesh"}, module
 
     class Dot(_scene.AbstractObject):
         """A kind of its own: a ball of radius 0.5 (its geometry borrowed from spheres)."""

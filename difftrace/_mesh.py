@@ -1,0 +1,533 @@
+"""The triangle mesh: one object kind (see `AbstractObject` for what a kind answers).
+
+A mesh is kept as its triangles' corners (``(faces, 3, 3)``, a triangle soup: every leaf
+a float array, so `jax.grad` and `jax.jit` take a scene with meshes as they take any
+other) and, when smooth, a normal per corner. The intersection is the watertight test
+of Woop, Benthin and Wald (2013, "Watertight ray/triangle intersection", JCGT 2(1)),
+brute force over the triangles: a ray through an edge or a vertex shared by triangles
+never slips between them. See ``docs/meshes.md`` for where brute force stops paying.
+"""
+
+import math
+import os
+from collections.abc import Sequence
+from typing import ClassVar
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+from . import _vec
+from ._scene import AbstractObject, ArrayLike, Material, _float, register
+from ._validate import SceneError, _fmt, is_concrete
+
+__all__ = ["Mesh", "CHUNK"]
+
+#: Triangles a ray is tested against in one step of the loop over a mesh's triangles
+#: (unrolled inside the step: one fused loop over the rays).
+CHUNK = 8
+
+
+# The intersection. A ray's frame turns the world so that the ray runs along z from the
+# origin: the sheared coordinates of a point q are ``(Px.(q-o), Py.(q-o), Pz.(q-o))``
+# with z the ray's largest component (WBW's permutation and shear, as three rows).
+
+
+def _frame(direction: _vec.Vec3) -> tuple[_vec.Vec3, _vec.Vec3, _vec.Vec3]:
+    """Per ray, the rows ``Px, Py, Pz`` of its frame (3-vector fields)."""
+    dx, dy, dz = direction
+    ax, ay, az = jnp.abs(dx), jnp.abs(dy), jnp.abs(dz)
+    kz = jnp.where((ax >= ay) & (ax >= az), 0, jnp.where(ay >= az, 1, 2))
+    kx = jnp.where(kz == 2, 0, kz + 1)
+    ky = jnp.where(kx == 2, 0, kx + 1)
+
+    def pick(k):
+        return jnp.where(k == 0, dx, jnp.where(k == 1, dy, dz))
+
+    sz = 1 / pick(kz)
+    sx, sy = pick(kx) * sz, pick(ky) * sz
+    one, zero = jnp.ones_like(sz), jnp.zeros_like(sz)
+
+    def unit(k):
+        return tuple(jnp.where(k == c, one, zero) for c in range(3))
+
+    ez = unit(kz)
+    px = _vec.sub(unit(kx), _vec.scale(ez, sx))
+    py = _vec.sub(unit(ky), _vec.scale(ez, sy))
+    return px, py, _vec.scale(ez, sz)
+
+
+def _sheared(frame, origin: _vec.Vec3, point) -> _vec.Vec3:
+    rel = _vec.sub(tuple(point), origin)
+    return tuple(_vec.dot(row, rel) for row in frame)
+
+
+def _edge(p: _vec.Vec3, q: _vec.Vec3, swap) -> Float[Array, "..."]:
+    """The 2D edge function ``p.x*q.y - p.y*q.x`` with its endpoints in one canonical
+    order (`swap`: the pair is the other way round), negated back. Two triangles that
+    share an edge thus compute the same products and the same (possibly fused)
+    subtraction for it and get exactly opposite values: no ray passes between them."""
+    a = tuple(jnp.where(swap, y, x) for x, y in zip(p[:2], q[:2]))
+    b = tuple(jnp.where(swap, x, y) for x, y in zip(p[:2], q[:2]))
+    e = a[0] * b[1] - a[1] * b[0]
+    return jnp.where(swap, -e, e)
+
+
+def _crossing(frame, origin, corners, swaps):
+    """``(T, det, inside)`` of one triangle for every ray: the ray meets its plane at
+    ``T / det`` (in units of the direction), inside the triangle or on its border
+    where `inside` (and ``det != 0``: a degenerate triangle has none)."""
+    a, b, c = (_sheared(frame, origin, corners[3 * i : 3 * i + 3]) for i in range(3))
+    u = _edge(c, b, swaps[0])
+    v = _edge(a, c, swaps[1])
+    w = _edge(b, a, swaps[2])
+    det = u + v + w
+    t = u * a[2] + v * b[2] + w * c[2]
+    inside = ((u >= 0) & (v >= 0) & (w >= 0)) | ((u <= 0) & (v <= 0) & (w <= 0))
+    return t, det, inside & (det != 0)
+
+
+def _lexless(p, q):
+    """``p < q`` in the lexicographic order of their coordinates (a triangle constant)."""
+    return (p[0] < q[0]) | ((p[0] == q[0]) & ((p[1] < q[1]) | ((p[1] == q[1]) & (p[2] < q[2]))))
+
+
+def _loop(params, origin, direction, step, init):
+    """Fold ``step(carry, T, det, inside, face)`` over every triangle of one mesh
+    (`pack`'s slice), `CHUNK` triangles a step of a `jax.lax.scan`."""
+    corners, swaps = params[0], params[1]
+    f = corners.shape[-1]
+    steps = f // CHUNK
+    frame = _frame(tuple(direction))
+    origin = tuple(origin)
+    xs = (
+        corners.reshape(9, steps, CHUNK).transpose(1, 0, 2),
+        swaps.reshape(3, steps, CHUNK).transpose(1, 0, 2),
+        jnp.arange(steps, dtype=jnp.int32) * CHUNK,
+    )
+
+    def body(carry, x):
+        corner, swap, first = x
+        for j in range(CHUNK):
+            t, det, inside = _crossing(frame, origin, corner[:, j], swap[:, j])
+            carry = step(carry, t, det, inside, first + j)
+        return carry, None
+
+    return jax.lax.scan(body, init, xs)[0]
+
+
+def ray_mesh(params, origin: _vec.Vec3, direction: _vec.Vec3):
+    """Distance along each ray to its nearest crossing of the mesh ahead of `origin`
+    (``inf``: none) and the triangle crossed (int32, 0 where none is)."""
+    shape = jnp.broadcast_shapes(*(jnp.shape(x) for x in (*origin, *direction)))
+    dtype = params[0].dtype
+
+    def step(carry, t, det, inside, face):
+        best, which = carry
+        dist = t / jnp.where(inside, det, 1)
+        closer = inside & (dist > 0) & (dist < best)
+        return jnp.where(closer, dist, best), jnp.where(closer, face, which)
+
+    init = (jnp.full(shape, jnp.inf, dtype), jnp.zeros(shape, jnp.int32))
+    return _loop(params, origin, direction, step, init)
+
+
+def mesh_blocks(params, origin: _vec.Vec3, delta: _vec.Vec3, bounded: bool) -> Bool[Array, "..."]:
+    """Whether the mesh meets ``origin + s*delta`` for ``0 < s < 1`` (``s > 0`` where
+    not `bounded`): `ray_mesh`'s test on the signs, without dividing."""
+    shape = jnp.broadcast_shapes(*(jnp.shape(x) for x in (*origin, *delta)))
+
+    def step(blocked, t, det, inside, face):
+        ahead = jnp.where(det > 0, t > 0, t < 0)
+        if bounded:
+            ahead = ahead & jnp.where(det > 0, t < det, t > det)
+        return blocked | (inside & ahead)
+
+    return _loop(params, origin, delta, step, jnp.zeros(shape, bool))
+
+
+# Construction (concrete numbers, numpy, float64).
+
+
+def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals of vertices merged by position (zero where a vertex
+    has no face with area): the sum of the faces' cross products at each vertex."""
+    _, merged = np.unique(vertices, axis=0, return_inverse=True)
+    merged = merged.reshape(-1)
+    v = vertices[faces]
+    cross = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    sums = np.zeros((merged.max() + 1, 3))
+    for k in range(3):
+        np.add.at(sums, merged[faces[:, k]], cross)
+    length = np.linalg.norm(sums, axis=1, keepdims=True)
+    unit = np.divide(sums, length, out=np.zeros_like(sums), where=length > 0)
+    return unit[merged]
+
+
+def _array(x, name: str, cols: int, what: str) -> np.ndarray:
+    if isinstance(x, jax.core.Tracer):
+        raise SceneError(f"{name} is traced: build a Mesh outside jax.jit (from concrete numbers)")
+    try:
+        a = np.asarray(x)
+    except (TypeError, ValueError):
+        raise SceneError(f"{name} must be {what}, got {type(x).__name__}") from None
+    if a.ndim != 2 or a.shape[1] != cols or a.shape[0] == 0:
+        extra = ""
+        if name == "faces" and a.ndim == 2 and a.shape[1] > 3:
+            extra = " (triangles only: triangulate the mesh, or load its file with Mesh.from_file)"
+        shape = "empty" if a.size == 0 else f"shape {a.shape}"
+        raise SceneError(f"{name} must be {what}, got {shape}{extra}")
+    return a
+
+
+def _faces(faces, n_vertices: int) -> np.ndarray:
+    f = _array(faces, "faces", 3, "an (n, 3) array of vertex indices (one row a triangle)")
+    if f.dtype == bool or not (np.issubdtype(f.dtype, np.integer) or np.issubdtype(f.dtype, np.floating)):
+        raise SceneError(f"faces must hold vertex indices (integers), got dtype {f.dtype}")
+    if np.issubdtype(f.dtype, np.floating):
+        bad = np.flatnonzero(~np.all(np.isfinite(f) & (f == np.round(f)), axis=1))
+        if bad.size:
+            raise SceneError(f"faces[{bad[0]}] must be integers, got {_fmt(f[bad[0]])}")
+    f = f.astype(np.int64)
+    bad = np.flatnonzero(np.any((f < 0) | (f >= n_vertices), axis=1))
+    if bad.size:
+        i = bad[0]
+        raise SceneError(
+            f"faces[{i}] = {f[i].tolist()} names a vertex outside 0..{n_vertices - 1} "
+            f"(the mesh has {n_vertices} vertices)"
+        )
+    return f
+
+
+def _rows(x, name: str) -> np.ndarray:
+    a = _array(x, name, 3, "an (n, 3) array (one row a vertex)")
+    try:
+        a = a.astype(np.float64)
+    except (TypeError, ValueError):
+        raise SceneError(f"{name} must hold numbers, got dtype {a.dtype}") from None
+    bad = np.flatnonzero(~np.all(np.isfinite(a), axis=1))
+    if bad.size:
+        raise SceneError(f"{name}[{bad[0]}] must be finite, got {_fmt(a[bad[0]])}")
+    return a
+
+
+def _soup_to_indexed(triangles: np.ndarray, normals: np.ndarray | None):
+    """Shared vertices of a triangle soup (merged where position, and normal if given,
+    are the same): ``(vertices, faces, normals)``."""
+    rows = triangles.reshape(-1, 3)
+    key = rows if normals is None else np.concatenate([rows, normals.reshape(-1, 3)], axis=1)
+    unique, inverse = np.unique(key, axis=0, return_inverse=True)
+    faces = inverse.reshape(-1, 3)
+    return unique[:, :3], faces, None if normals is None else unique[:, 3:]
+
+
+# The convexity decision (for the effects), once per triangles array.
+_convex_cache: dict[int, tuple[object, bool, np.ndarray, np.ndarray]] = {}
+
+
+def _closed_convex(triangles: np.ndarray):
+    """Whether the soup is one closed, consistently wound, convex surface; with its
+    outward unit face normals and a point of each face (for the eye-inside test)."""
+    vertices, faces, _ = _soup_to_indexed(triangles, None)
+    nf = len(faces)
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    cross = np.cross(b - a, c - a)
+    normal = cross / np.linalg.norm(cross, axis=1, keepdims=True)
+    no = (False, normal, a)
+    # Closed and consistently wound: each directed edge once, and its reverse once.
+    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    owner = np.tile(np.arange(nf), 3)
+    opposite = np.concatenate([faces[:, 2], faces[:, 0], faces[:, 1]])
+    n_v = len(vertices)
+    code = directed[:, 0] * n_v + directed[:, 1]
+    order = np.argsort(code)
+    if np.any(np.diff(code[order]) == 0):
+        return no
+    reverse = directed[:, 1] * n_v + directed[:, 0]
+    pos = np.searchsorted(code[order], reverse)
+    pos = np.minimum(pos, len(code) - 1)
+    if not np.all(code[order][pos] == reverse):
+        return no
+    neighbour = owner[order][pos]  # the face across each directed edge
+    # One piece: label propagation over the faces' neighbours (pointer jumping).
+    label = np.arange(nf)
+    while True:
+        new = np.minimum(label, label[neighbour.reshape(3, nf)].min(axis=0))
+        new = new[new]
+        if np.array_equal(new, label):
+            break
+        label = new
+    if np.any(label != 0):
+        return no
+    # Convex at every edge: the neighbour's far corner on or behind this face's plane,
+    # on one side for all (outward or inward winding).
+    scale = max(float(np.max(np.abs(vertices))), 1e-300)
+    side = np.einsum("ij,ij->i", vertices[opposite[order][pos]] - a[owner], normal[owner])
+    tol = 1e-9 * scale
+    if np.all(side <= tol):
+        return True, normal, a
+    if np.all(side >= -tol):
+        return True, -normal, a
+    return no
+
+
+def _convexity(triangles) -> tuple[bool, np.ndarray, np.ndarray]:
+    key = id(triangles)
+    hit = _convex_cache.get(key)
+    if hit is not None and hit[0] is triangles:
+        return hit[1:]
+    out = _closed_convex(np.asarray(triangles, np.float64))
+    if len(_convex_cache) >= 64:
+        _convex_cache.clear()
+    _convex_cache[key] = (triangles, *out)
+    return out
+
+
+@register
+class Mesh(AbstractObject):
+    """A triangle mesh: `vertices` ``(n, 3)``, `faces` ``(m, 3)`` vertex indices.
+
+    Two-sided, like a plane: the shading normal is turned towards the eye. `smooth`
+    interpolates normals across each triangle from per-vertex `normals` (default:
+    area-weighted normals of the faces around each vertex position); ``smooth=False``
+    shades each triangle with its own normal. Faces of zero area are left out. The
+    numbers must be concrete (build a mesh outside `jax.jit`); the mesh then goes
+    through `jax.jit`, `jax.grad` and `jax.vmap` as any object does (its triangles
+    are held: no derivative w.r.t. vertex positions).
+    """
+
+    triangles: Float[Array, "f 3 3"]
+    normals: Float[Array, "f 3 3"] | None
+    material: Material
+    smooth: bool = eqx.field(static=True)
+    kind: ClassVar[str] = "mesh"
+    json_fields: ClassVar[dict[str, str]] = {}
+    json_keys: ClassVar[tuple[str, ...]] = ("file", "vertices", "faces", "normals", "smooth")
+    trace_order: ClassVar[int] = 2
+    primitives: ClassVar[bool] = True
+    self_shadow_why: ClassVar[str] = (
+        "may shadow itself (only a flat, closed, convex mesh seen from outside cannot)"
+    )
+
+    def __init__(
+        self,
+        vertices: ArrayLike | Sequence,
+        faces: ArrayLike | Sequence,
+        material: Material | None = None,
+        smooth: bool = True,
+        normals: ArrayLike | Sequence | None = None,
+    ):
+        if not isinstance(smooth, (bool, np.bool_)):
+            raise SceneError(f"smooth must be True or False, got {smooth!r}")
+        v = _rows(vertices, "vertices")
+        f = _faces(faces, len(v))
+        corner = v[f]
+        area = np.linalg.norm(np.cross(corner[:, 1] - corner[:, 0], corner[:, 2] - corner[:, 0]), axis=1)
+        keep = area > 0
+        if not np.any(keep):
+            raise SceneError(f"faces: every one of the {len(f)} faces has zero area")
+        f, corner = f[keep], corner[keep]
+        dtype = _float(vertices).dtype if hasattr(vertices, "dtype") else jnp.result_type(float)
+        self.triangles = jnp.asarray(corner, dtype)
+        self.material = Material() if material is None else material
+        self.smooth = bool(smooth)
+        if not self.smooth:
+            if normals is not None:
+                raise SceneError("normals: given, but smooth is False (flat shading uses face normals)")
+            self.normals = None
+            return
+        if normals is None:
+            per_corner = _vertex_normals(v, f)[f]
+        else:
+            n = _rows(normals, "normals")
+            if len(n) != len(v):
+                raise SceneError(f"normals must have one row a vertex ({len(v)}), got {len(n)}")
+            per_corner = n[f]
+        self.normals = jnp.asarray(per_corner.reshape(-1, 3, 3), dtype)
+
+    @classmethod
+    def from_file(cls, path, material: Material | None = None, smooth: bool = True) -> "Mesh":
+        """The mesh in the file `path` (OBJ, PLY, STL, glTF/GLB, and the other formats
+        trimesh reads; several meshes in one file are joined, polygons triangulated).
+        Smooth normals are computed from the geometry (`Mesh`); normals stored in the
+        file are not read. Raises `SceneError` naming the file."""
+        path = os.fspath(path)
+        try:
+            import trimesh
+        except ImportError:  # pragma: no cover - a dependency
+            raise SceneError(
+                f"mesh file {path!r}: reading mesh files needs trimesh (pip install trimesh)"
+            ) from None
+        if not os.path.isfile(path):
+            raise SceneError(f"mesh file {path!r} could not be read: no such file")
+        try:
+            mesh = trimesh.load(path, force="mesh", process=False)
+        except Exception as e:  # trimesh raises many kinds for files it cannot parse
+            raise SceneError(f"mesh file {path!r} is not a mesh file trimesh can read: {e}") from None
+        faces = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))))
+        if faces.size == 0:
+            raise SceneError(f"mesh file {path!r} holds no triangles")
+        try:
+            return cls(np.asarray(mesh.vertices, np.float64), faces, material, smooth=smooth)
+        except SceneError as e:
+            raise SceneError(f"mesh file {path!r}: {e}") from None
+
+    @classmethod
+    def from_json(cls, fields, extra, path, material, *, base, dtype):
+        smooth = extra.get("smooth", True)
+        if not isinstance(smooth, bool):
+            raise SceneError(f"{path}.smooth must be true or false, got {smooth!r}")
+        if "file" in extra:
+            given = sorted(set(extra) & {"vertices", "faces", "normals"})
+            if given:
+                raise SceneError(
+                    f"{path}: give file or vertices and faces, not both (got file and {given[0]})"
+                )
+            name = extra["file"]
+            if not isinstance(name, str) or not name:
+                raise SceneError(f"{path}.file must be a file name, got {name!r}")
+            try:
+                mesh = cls.from_file(os.path.join(base, name), material, smooth=smooth)
+            except SceneError as e:
+                raise SceneError(f"{path}.file: {e}") from None
+            return mesh.astype(dtype)
+        for key in ("vertices", "faces"):
+            if key not in extra:
+                raise SceneError(f"{path}.{key}: missing key (or give file)")
+        try:
+            return cls(
+                np.asarray(_nested(extra["vertices"], f"{path}.vertices"), np.float64),
+                _nested(extra["faces"], f"{path}.faces"),
+                material,
+                smooth=smooth,
+                normals=None if "normals" not in extra else _nested(extra["normals"], f"{path}.normals"),
+            ).astype(dtype)
+        except SceneError as e:
+            raise SceneError(f"{path}.{e}") from None
+
+    def extra_json(self) -> dict:
+        tri = np.asarray(self.triangles, np.float64)
+        normals = None if self.normals is None else np.asarray(self.normals, np.float64)
+        vertices, faces, vn = _soup_to_indexed(tri, normals)
+        out = {"vertices": vertices.tolist(), "faces": faces.tolist(), "smooth": self.smooth}
+        if vn is not None:
+            out["normals"] = vn.tolist()
+        return out
+
+    def astype(self, dtype) -> "Mesh":
+        """This mesh with its numbers (material included) in `dtype`."""
+        return jax.tree.map(lambda x: x.astype(dtype) if eqx.is_inexact_array(x) else x, self)
+
+    def check(self, path: str) -> None:
+        for name in ("triangles", "normals"):
+            x = getattr(self, name)
+            if x is None:
+                continue
+            a = np.asarray(x, np.float64)
+            bad = np.flatnonzero(~np.all(np.isfinite(a.reshape(len(a), -1)), axis=1))
+            if bad.size:
+                raise SceneError(f"{path}.{name}[{bad[0]}] must be finite, got {_fmt(a[bad[0]])}")
+
+    def may_shadow_itself(self, eye) -> bool:
+        """Only a flat-shaded, closed, convex mesh seen from outside cannot (a lit
+        point's segment to the light leaves it); a smooth one can, where its shading
+        normal faces a light that its triangle faces away from."""
+        if self.smooth or not is_concrete((self, eye)):
+            return True
+        convex, outward, point = _convexity(self.triangles)
+        if not convex:
+            return True
+        e = np.asarray(eye, np.float64)
+        return not bool(np.any(np.einsum("ij,ij->i", e - point, outward) > 0))
+
+    def hides_what_it_could_shadow(self, light, eye) -> bool:
+        return False
+
+    def cannot_occlude(self, receiver: AbstractObject, light) -> bool:
+        return False
+
+    def bounding_sphere(self):
+        v = np.asarray(self.triangles, np.float64).reshape(-1, 3)
+        centre = (v.min(axis=0) + v.max(axis=0)) / 2
+        return centre, float(np.sqrt(np.max(np.sum((v - centre) ** 2, axis=1))))
+
+    @staticmethod
+    def pack(objects) -> tuple:
+        """Per mesh, padded to one length (a multiple of `CHUNK`) with triangles whose
+        corners are NaN (never inside: every comparison with NaN is false; a triangle
+        of zeros is not safe, as its edge functions can come out as rounding errors of
+        one sign where products are fused): the corners ``(9, f)`` (A, B, C), which way round each edge's
+        endpoints are taken ``(3, f)`` (edges CB, AC, BA; see `_edge`), the unit face
+        normals ``(3, f)``, the corner normals ``(9, f)`` (zero where flat) and whether
+        the mesh is smooth ``()``; the object axis last."""
+        f = max(o.triangles.shape[0] for o in objects)
+        f = CHUNK * math.ceil(f / CHUNK)
+        corners, swaps, faces, normals, smooth = [], [], [], [], []
+        for o in objects:
+            tri = o.triangles.reshape(-1, 9).T
+            tri = jnp.pad(tri, ((0, 0), (0, f - tri.shape[1])), constant_values=jnp.nan)
+            a, b, c = (_vec.split(tri[3 * i : 3 * i + 3]) for i in range(3))
+            corners.append(tri)
+            swaps.append(jnp.stack([~_lexless(c, b), ~_lexless(a, c), ~_lexless(b, a)]))
+            unit, _ = _vec.normalise(_vec.cross(_vec.sub(b, a), _vec.sub(c, a)))
+            faces.append(jnp.stack(unit))
+            if o.normals is None:
+                normals.append(jnp.zeros((9, f), tri.dtype))
+            else:
+                n = o.normals.reshape(-1, 9).T
+                normals.append(jnp.pad(n, ((0, 0), (0, f - n.shape[1]))))
+            smooth.append(jnp.asarray(o.smooth))
+        return tuple(jnp.stack(x, axis=-1) for x in (corners, swaps, faces, normals, smooth))
+
+    @staticmethod
+    def distance(params, origin, direction):
+        return ray_mesh(params, origin, direction)[0]
+
+    @classmethod
+    def hit(cls, params, origin, direction):
+        return ray_mesh(params, origin, direction)
+
+    @staticmethod
+    def blocks(params, origin, delta, bounded: bool):
+        return mesh_blocks(params, origin, delta, bounded)
+
+    @classmethod
+    def surface_normal(cls, params, which, primitive, position, direction, eye):
+        """The hit triangle's normal (smooth: its corner normals interpolated at the hit
+        point's barycentric coordinates), turned towards the eye by the side of the
+        triangle the ray arrives at."""
+        corners, _, faces, normals, smooth = params
+        f, m = corners.shape[-2], corners.shape[-1]
+        index = jnp.clip(primitive, 0, f - 1) * m + jnp.clip(which, 0, m - 1)
+
+        def rows(x):
+            flat = x.reshape(x.shape[0], -1)
+            return tuple(jnp.take(flat[r], index) for r in range(x.shape[0]))
+
+        a, b, c = (rows(corners)[3 * i : 3 * i + 3] for i in range(3))
+        geometric = rows(faces)
+        towards = jnp.where(_vec.dot(geometric, direction) > 0, -1, 1).astype(position[0].dtype)
+        flat = _vec.scale(geometric, towards)
+        n = rows(normals)
+        e1, e2, w = _vec.sub(b, a), _vec.sub(c, a), _vec.sub(position, a)
+        d00, d01, d11 = _vec.dot(e1, e1), _vec.dot(e1, e2), _vec.dot(e2, e2)
+        d20, d21 = _vec.dot(w, e1), _vec.dot(w, e2)
+        denom = d00 * d11 - d01 * d01
+        inv = 1 / jnp.where(denom > 0, denom, 1)
+        b1 = (d11 * d20 - d01 * d21) * inv
+        b2 = (d00 * d21 - d01 * d20) * inv
+        b0 = 1 - b1 - b2
+        interp = _vec.add(_vec.add(_vec.scale(n[0:3], b0), _vec.scale(n[3:6], b1)), _vec.scale(n[6:9], b2))
+        interp = _vec.scale(interp, jnp.where(_vec.dot(interp, geometric) < 0, -1, 1).astype(b0.dtype))
+        unit, length = _vec.normalise(interp)
+        use = (jnp.take(smooth, jnp.clip(which, 0, m - 1)) & (length > 0),) * 3
+        return tuple(jnp.where(u, x * towards, g) for u, x, g in zip(use, unit, flat))
+
+
+def _nested(x, path: str):
+    """A JSON list of rows, checked to be a list (the row checks follow in `Mesh`)."""
+    if not isinstance(x, list):
+        raise SceneError(f"{path} must be a list of rows, got {type(x).__name__}")
+    return x
