@@ -2,8 +2,9 @@
 
     python data_synthetic/make.py [--out FOLDER]
 
-Every ``*.json`` here is a scene whose materials are the truth. Each is rendered in
-float64 at one sample per pixel and written beside it:
+Every ``*.json`` here is a scene whose materials are the truth (``meshes.json`` reads
+``torus.obj``, which `torus_obj` writes). Each is rendered in float64 at one sample per
+pixel and written beside it:
 - ``NAME.npy``: exact linear values (all cases but the two below);
 - ``srgb8_clipped.png``: 8-bit sRGB with saturated highlights (censored when fitted);
 - ``noisy.npy``: Gaussian noise of sigma = 0.01 added (numpy seed 0).
@@ -23,6 +24,23 @@ import difftrace as dt  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 NOISE_SIGMA = 0.01
+
+
+def torus_obj(major=0.9, minor=0.35, n=24, m=12) -> str:
+    """The text of ``torus.obj``: a torus around the y axis, n x m quads as triangles."""
+    u = 2 * np.pi * np.arange(n) / n
+    v = 2 * np.pi * np.arange(m) / m
+    lines = ["# a torus, made by data_synthetic/make.py"]
+    for a in u:
+        for b in v:
+            r = major + minor * np.cos(b)
+            lines.append(f"v {float(r * np.cos(a))!r} {float(minor * np.sin(b))!r} {float(r * np.sin(a))!r}")
+    for i in range(n):
+        for j in range(m):
+            p, q = i * m + j + 1, ((i + 1) % n) * m + j + 1
+            pn, qn = i * m + (j + 1) % m + 1, ((i + 1) % n) * m + (j + 1) % m + 1
+            lines += [f"f {p} {q} {qn}", f"f {p} {qn} {pn}"]
+    return "\n".join(lines) + "\n"
 
 
 def target_path(name: str, folder: str) -> str:
@@ -46,6 +64,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=HERE, help="folder for the targets (default: beside the scenes)")
     args = ap.parse_args()
+    with open(os.path.join(HERE, "torus.obj"), "w", encoding="utf-8") as f:
+        f.write(torus_obj())
     for scene in sorted(glob.glob(os.path.join(HERE, "*.json"))):
         print(make(os.path.splitext(os.path.basename(scene))[0], args.out))
 

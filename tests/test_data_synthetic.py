@@ -23,6 +23,7 @@ CASES = [
     "sharp_highlight",
     "srgb8_clipped",
     "noisy",
+    "meshes",
 ]
 
 
@@ -44,7 +45,7 @@ def test_committed_target_is_reproducible(name, tmp_path):
     np.testing.assert_allclose(new, old, **tol)
 
 
-@pytest.mark.parametrize("name", ["one_sphere", "three_spheres", "grazing", "sharp_highlight"])
+@pytest.mark.parametrize("name", ["one_sphere", "three_spheres", "grazing", "sharp_highlight", "meshes"])
 def test_exact_cases_recover_the_truth(name):
     r = _fit(name)
     assert r.success and r.max_relative_error() <= 1e-8, r.summary()
@@ -64,3 +65,8 @@ def test_quantised_and_noisy_cases_within_their_standard_errors(name):
     z = np.abs(r.values - r.truth) / r.stderr
     assert np.all(z < 5), r.summary()
     assert r.max_relative_error() < 0.02, r.summary()
+
+
+def test_the_committed_mesh_file_is_what_the_script_writes():
+    with open(os.path.join(HERE, "torus.obj"), encoding="utf-8") as f:
+        assert f.read() == make.torus_obj()
