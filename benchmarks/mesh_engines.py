@@ -13,7 +13,10 @@ mesh is an icosphere of radius 1 filling about half of the image. Engines:
 - `warp`: NVIDIA Warp (`warp-lang`, if installed), `mesh_query_ray` in a CPU kernel.
 
 Each row gives the one-time BVH build (or compile) and the median steady-state time of
-the whole ray set; rays/s counts primary and shadow rays together.
+the whole ray set; rays/s counts primary and shadow rays together. `through edges`: of
+rays aimed exactly at the mesh's vertices and at points of its shared edges, each from
+outside through the surface there (as in tests/test_mesh.py), how many do not stop at
+their target (a crack between triangles; 0 for a watertight test).
 """
 
 import argparse
@@ -62,6 +65,28 @@ def shadow_rays(o, d, t, normal_lift=1e-4):
         dd = delta / length[:, None]
         outs.append((p + dd * normal_lift, dd, length))
     return outs
+
+
+def edge_rays(v, faces, seed=1, repeat=4):
+    """Rays at every vertex and at a random point of every edge, from outside."""
+    rng = np.random.default_rng(seed)
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    s = rng.uniform(0, 1, (len(edges), 1))
+    targets = np.concatenate([v, v[edges[:, 0]] + s * (v[edges[:, 1]] - v[edges[:, 0]])]).astype(np.float32)
+    targets = targets.astype(np.float64)
+    radial = targets / np.linalg.norm(targets, axis=1, keepdims=True)
+    os_, ds, dists = [], [], []
+    for _ in range(repeat):
+        out = radial + 0.4 * rng.normal(size=targets.shape)
+        out /= np.linalg.norm(out, axis=1, keepdims=True)
+        keep = np.sum(out * radial, 1) > 0.3
+        o = (targets + 4 * out)[keep].astype(np.float32).astype(np.float64)
+        d = targets[keep] - o
+        dist = np.linalg.norm(d, axis=1)
+        os_.append(o)
+        ds.append(d / dist[:, None])
+        dists.append(dist)
+    return np.concatenate(os_), np.concatenate(ds), np.concatenate(dists)
 
 
 def timed(f, repeat=5):
@@ -178,8 +203,8 @@ def main():
         f"{os.cpu_count()} cores, {platform.processor() or platform.machine()}"
     )
     print()
-    print("| faces | engine | build s | rays | trace ms | rays/s | hits agree |")
-    print("|---:|---|---:|---:|---:|---:|---:|")
+    print("| faces | engine | build s | rays | trace ms | rays/s | hits agree | through edges |")
+    print("|---:|---|---:|---:|---:|---:|---:|---:|")
     o, d = rays(args.size)
     for wanted in (1_000, 5_000, 20_000, 80_000, 320_000, 1_300_000):
         if wanted > args.max_faces:
@@ -200,12 +225,15 @@ def main():
                     cast(so, sd)
 
             dt_s = timed(work)
+            eo, ed, edist = edge_rays(v, faces)
+            et, _ = cast(eo, ed)
+            through = int(np.sum(~(np.abs(np.asarray(et, np.float64) - edist) < 1e-3 * edist)))
             hits = np.isfinite(t)
             agree = "" if reference is None else f"{np.mean(hits == reference):.5f}"
             reference = hits if reference is None else reference
             print(
                 f"| {len(faces)} | {name} | {build:.3f} | {n_rays} | {1e3 * dt_s:.1f} | "
-                f"{n_rays / dt_s:.3g} | {agree} |",
+                f"{n_rays / dt_s:.3g} | {agree} | {through} of {len(eo)} |",
                 flush=True,
             )
 

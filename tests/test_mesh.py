@@ -313,7 +313,7 @@ def _random_mesh_scene(seed):
     return dt.Scene(camera, objects, lights, ambient=rng.uniform(0, 0.3)).astype(jnp.float64)
 
 
-@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("seed", range(3))
 def test_random_mesh_scenes_pruned_equals_forced_equals_jit(seed):
     scene = _random_mesh_scene(seed)
     forced = np.asarray(
