@@ -16,9 +16,17 @@ def _keys(object_id, visible):
     return key
 
 
-@functools.partial(jax.jit, static_argnames=("height", "width"))
-def _edges(height: int, width: int, centres, corners):
-    """Pixels whose corners disagree with their centre on object or shadow state.
+def facets(scene) -> tuple[bool, ...] | None:
+    """Per object, whether its shading normal jumps across edges inside it (a flat
+    mesh's creases: `AbstractObject.facetted`); None where no object's does."""
+    flags = tuple(bool(o.facetted) for o in scene.objects)
+    return flags if any(flags) else None
+
+
+@functools.partial(jax.jit, static_argnames=("height", "width", "facetted"))
+def _edges(height: int, width: int, centres, corners, facetted: tuple[bool, ...] | None = None):
+    """Pixels whose corners disagree with their centre on object or shadow state, or,
+    on an object with `facetted` normals (`facets`), on the normal (a crease).
 
     A straight edge that crosses a pixel separates at least one of its corners from
     another, so comparing corners (shared by neighbours) and centre finds every such
@@ -26,7 +34,17 @@ def _edges(height: int, width: int, centres, corners):
     """
     ck = _keys(corners[0], corners[5]).reshape(height + 1, width + 1)
     mid = _keys(centres[0], centres[5]).reshape(height, width)
-    edge = (ck[:-1, :-1] != mid) | (ck[:-1, 1:] != mid) | (ck[1:, :-1] != mid) | (ck[1:, 1:] != mid)
+    quads = (slice(None, -1), slice(None, -1)), (slice(None, -1), slice(1, None))
+    quads += (slice(1, None), slice(None, -1)), (slice(1, None), slice(1, None))
+    edge = functools.reduce(jnp.logical_or, [ck[q] != mid for q in quads])
+    if facetted is not None:
+        table = jnp.asarray(facetted + (False,))  # the last entry: no object hit
+        on_facets = table[jnp.minimum(centres[0], len(facetted))].reshape(height, width)
+        cn = corners[2].reshape(3, height + 1, width + 1)
+        mn = centres[2].reshape(3, height, width)
+        for q in quads:
+            turned = jnp.any(cn[(slice(None),) + q] != mn, axis=0)
+            edge = edge | (on_facets & turned)
     return edge.reshape(-1)
 
 

@@ -416,6 +416,11 @@ class Mesh(AbstractObject):
             out["normals"] = vn.tolist()
         return out
 
+    @property
+    def facetted(self) -> bool:
+        """A flat mesh's normal jumps at the edges between its triangles."""
+        return not self.smooth
+
     def astype(self, dtype) -> "Mesh":
         """This mesh with its numbers (material included) in `dtype`."""
         return jax.tree.map(lambda x: x.astype(dtype) if eqx.is_inexact_array(x) else x, self)

@@ -105,7 +105,8 @@ def render(
     """Render `scene` to a ``(height, width, 3)`` image of linear brightness.
 
     - `samples`: n for an n x n box filter per pixel (1: one ray through each centre).
-    - `adaptive`: n x n samples only on pixels where the object or shadow state changes.
+    - `adaptive`: n x n samples only on pixels where the object or shadow state changes
+      (or a flat mesh's normal: its creases).
     - `effects`: which effects to compile (default: `difftrace.effects(scene)`, which
       keeps only what the scene calls for; pass `effects(scene, shadows=True, ...)` to
       force).

@@ -123,6 +123,10 @@ class AbstractObject(eqx.Module):
         """Whether the object may stand between a visible point of its own and a light,
         seen from `eye` (True where its numbers are traced and it could)."""
 
+    #: Whether the shading normal jumps across edges inside the object (a flat mesh's
+    #: creases): edge-adaptive sampling then refines the pixels where it does.
+    facetted: ClassVar[bool] = False
+
     #: Why `may_shadow_itself` said it may, in words (for `difftrace.effects`).
     self_shadow_why: ClassVar[str] = "may shadow its own inside (the eye may be in it)"
 

@@ -121,7 +121,7 @@ def _tiles(pixels: np.ndarray, per: int, max_samples: int):
 def render_tiled(scene, flat, *, samples: int, adaptive: bool, effects, max_samples: int):
     """`render` of a concrete scene in tiles of at most `max_samples` samples: a
     ``(height, width, 3)`` image equal to the one-pass render's."""
-    from ._adaptive import _edges
+    from ._adaptive import _edges, facets
     from ._gbuffer import _gbuffer, _no_edge_pixels
     from ._passes import _trace_samples
     from ._render import _shade_program
@@ -140,7 +140,7 @@ def render_tiled(scene, flat, *, samples: int, adaptive: bool, effects, max_samp
         return jnp.asarray(out.reshape(h, w, 3))
     centres = _trace_samples(scene, fx, "grid", 1, flat=flat)
     corners = _trace_samples(scene, fx, "corners", flat=flat)
-    edge = np.flatnonzero(np.asarray(_edges(h, w, centres, corners))).astype(np.int32)
+    edge = np.flatnonzero(np.asarray(_edges(h, w, centres, corners, facets(scene)))).astype(np.int32)
     common = dict(height=h, width=w, samples=1, n_objects=len(scene.objects), effects=fx)
     base = np.array(_shade_program(flat, _gbuffer(centres, _no_edge_pixels(), adaptive=False, **common)))
     out = base.reshape(h * w, 3)

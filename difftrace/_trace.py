@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._adaptive import _capacity, _edge_list, _edges, _join
+from ._adaptive import _capacity, _edge_list, _edges, _join, facets
 from ._effects import Effects, effects as decide_effects, for_any_materials
 from ._gbuffer import GBuffer, _gbuffer, _no_edge_pixels
 from ._passes import _trace_samples
@@ -27,7 +27,8 @@ def trace(
 
     - `samples`: n for an n x n box filter per pixel (1: one ray through each centre).
     - `adaptive`: trace one ray per pixel, and n x n only where a pixel's corners and
-      centre disagree on the object hit or on shadow state (requires `samples >= 2`).
+      centre disagree on the object hit, on shadow state or, on a flat mesh, on the
+      normal (requires `samples >= 2`).
     - `effects`: which effects to compile. Default: `difftrace.effects(scene)` for the
       shadow rays (pure geometry), with the specular term, the ambient term and three
       channels kept whatever this scene's values are, so that `shade(gbuffer, other)`
@@ -71,7 +72,7 @@ def trace_flat(scene: Scene, flat, *, samples=1, adaptive=False, effects=None, c
 
     centres = _trace_samples(scene, fx, "grid", 1, flat=flat)
     corners = _trace_samples(scene, fx, "corners", flat=flat)
-    edge = _edges(h, w, centres, corners)
+    edge = _edges(h, w, centres, corners, facets(scene))
     if isinstance(edge, jax.core.Tracer):
         edge_pixels = _edge_list(edge, h * w if capacity is None else capacity)
     else:  # on the host: 0.14 ms, where a compiled jnp.nonzero (cumulative sum, scatter) took 0.9

@@ -396,3 +396,60 @@ def test_the_documented_mesh_entry_loads():
     entry = json.loads(re.findall(r"```json\n(.*?)```", doc, re.S)[-1])
     scene = dt.scene_from_dict(dict(_scene_dict({}), objects=[entry]))
     assert scene.objects[0].triangles.shape == (4, 3, 3) and not scene.objects[0].smooth
+
+
+def test_jit_first_in_a_fresh_process_then_eager():
+    # jit before anything else has run (no cache holds a concrete value yet), then the
+    # eager render, the effects decision and a vmapped shade of a kept G-buffer.
+    import subprocess
+    import sys
+
+    code = """
+import jax, jax.numpy as jnp, numpy as np, trimesh
+jax.config.update("jax_enable_x64", True)
+import difftrace as dt
+m = trimesh.creation.icosphere(subdivisions=1)
+v, f = np.asarray(m.vertices), np.asarray(m.faces)
+scene = dt.Scene(
+    dt.Camera(eye=(0.5, 1.0, -4.0), width=12, height=12),
+    [dt.Mesh(v, f, dt.Material((0.8, 0.3, 0.2), 0.5, 20.0), smooth=False),
+     dt.Mesh(v * 0.4 + (1.2, 0.0, -0.8), f, dt.Material(0.6, 0.3, 10.0)),
+     dt.Plane((0, -1, 0), (0, 1, 0))],
+    [dt.PointLight((2.0, 4.0, -3.0))], ambient=0.1).astype(jnp.float64)
+jitted = np.asarray(jax.jit(dt.render)(scene))
+eager = np.asarray(dt.render(scene))
+np.testing.assert_allclose(jitted, eager, rtol=1e-12, atol=1e-12)
+assert dt.effects(scene).shadows == (True,)
+gb = dt.trace(scene)
+es = jnp.asarray([5.0, 20.0, 80.0])
+def shade_es(e):
+    return dt.shade(gb, scene.with_materials([dt.Material((0.8, 0.3, 0.2), 0.5, e)] + [o.material for o in scene.objects[1:]]))
+batch = np.asarray(jax.vmap(shade_es)(es))
+for k, e in enumerate(es):
+    np.testing.assert_allclose(batch[k], np.asarray(shade_es(e)), rtol=1e-12, atol=1e-14)
+ci = scene.objects[0].material.ci
+f = lambda c: dt.render(scene.with_materials([dt.Material(c, 0.5, 20.0)] + [o.material for o in scene.objects[1:]])).sum()
+np.testing.assert_allclose(np.asarray(jax.jacfwd(f)(ci)), np.asarray(jax.grad(f)(ci)), rtol=1e-12)
+print("ok")
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-3000:]
+
+
+def test_adaptive_sampling_refines_the_creases_of_flat_meshes():
+    # Inside one object, a flat mesh's normal jumps at its edges: those pixels are refined
+    # as silhouettes are, so the adaptive image matches full supersampling there too
+    # (without: 47 pixels of a 64x64 cube off by up to 0.15).
+    v, f = cube()
+    scene = dt.Scene(
+        dt.Camera(eye=(3.0, 2.5, -4.0), width=24, height=24),
+        [dt.Mesh(v, f, dt.Material((0.8, 0.3, 0.2), 0.3, 20.0), smooth=False)],
+        [dt.PointLight((3, 5, -3))],
+        0.1,
+    ).astype(jnp.float64)
+    full = np.asarray(dt.render(scene, samples=3))
+    adaptive = np.asarray(dt.render(scene, samples=3, adaptive=True))
+    np.testing.assert_allclose(adaptive, full, atol=1e-3)
+    assert np.abs(np.asarray(dt.render(scene)) - full).max() > 0.05  # the creases matter
+    tiled = np.asarray(dt.render(scene, samples=3, adaptive=True, max_samples=700))
+    np.testing.assert_allclose(tiled, adaptive, rtol=1e-12, atol=1e-12)
