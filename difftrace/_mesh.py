@@ -351,8 +351,9 @@ class Mesh(AbstractObject):
     def from_file(cls, path, material: Material | None = None, smooth: bool = True) -> "Mesh":
         """The mesh in the file `path` (OBJ, PLY, STL, glTF/GLB, and the other formats
         trimesh reads; several meshes in one file are joined, polygons triangulated).
-        Smooth normals are computed from the geometry (`Mesh`); normals stored in the
-        file are not read. Raises `SceneError` naming the file."""
+        Smooth: an OBJ or PLY file's own vertex normals where it stores one mesh with a
+        normal per vertex, else normals computed from the geometry (`Mesh`). Raises
+        `SceneError` naming the file."""
         path = os.fspath(path)
         try:
             import trimesh
@@ -362,6 +363,12 @@ class Mesh(AbstractObject):
             ) from None
         if not os.path.isfile(path):
             raise SceneError(f"mesh file {path!r} could not be read: no such file")
+        stored = _stored_normals(path) if smooth else None
+        if stored is not None:
+            try:
+                return cls(*stored[:2], material, smooth=True, normals=stored[2])
+            except SceneError as e:
+                raise SceneError(f"mesh file {path!r}: {e}") from None
         try:
             mesh = trimesh.load(path, force="mesh", process=False)
         except Exception as e:  # trimesh raises many kinds for files it cannot parse
@@ -529,6 +536,32 @@ class Mesh(AbstractObject):
         unit, length = _vec.normalise(interp)
         use = (jnp.take(smooth, jnp.clip(which, 0, m - 1)) & (length > 0),) * 3
         return tuple(jnp.where(u, x * towards, g) for u, x, g in zip(use, unit, flat))
+
+
+def _stored_normals(path: str):
+    """``(vertices, faces, normals)`` as trimesh's own loader reads them from an OBJ or
+    PLY file that stores one triangle mesh with a normal per vertex; None otherwise
+    (`trimesh.load` itself drops stored normals)."""
+    kind = os.path.splitext(path)[1].lower().lstrip(".")
+    if kind not in ("obj", "ply"):
+        return None
+    try:
+        from trimesh.exchange.load import mesh_loaders
+
+        with open(path, "rb") as f:
+            loaded = mesh_loaders[kind](f, file_type=kind)
+        parts = list(loaded["geometry"].values()) if "geometry" in loaded else [loaded]
+        if len(parts) != 1:
+            return None
+        v, faces, n = (parts[0].get(k) for k in ("vertices", "faces", "vertex_normals"))
+        if v is None or faces is None or n is None:
+            return None
+        v, faces, n = np.asarray(v), np.asarray(faces), np.asarray(n)
+        if faces.ndim != 2 or faces.shape[1] != 3 or n.shape != v.shape:
+            return None
+        return v, faces, n
+    except Exception:  # an unreadable file is reported by the general path
+        return None
 
 
 def _nested(x, path: str):

@@ -453,3 +453,34 @@ def test_adaptive_sampling_refines_the_creases_of_flat_meshes():
     assert np.abs(np.asarray(dt.render(scene)) - full).max() > 0.05  # the creases matter
     tiled = np.asarray(dt.render(scene, samples=3, adaptive=True, max_samples=700))
     np.testing.assert_allclose(tiled, adaptive, rtol=1e-12, atol=1e-12)
+
+
+def test_normals_stored_in_obj_and_ply_files_are_used(tmp_path):
+    # A tilted square whose file normals all point along +z: smooth shading uses them
+    # (not the geometric normal); flat shading and a file without normals do not.
+    v = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.3], [1.0, 1.0, 0.3], [0.0, 1.0, 0.0]]) - (0.5, 0.5, 0.15)
+    f = np.array([[0, 1, 2], [0, 2, 3]])
+    obj = "".join(f"v {x} {y} {z}\nvn 0 0 1\n" for x, y, z in v) + "f 1//1 2//2 3//3\nf 1//1 3//3 4//4\n"
+    (tmp_path / "square.obj").write_text(obj)
+    trimesh.Trimesh(v, f, vertex_normals=np.tile([0.0, 0.0, 1.0], (4, 1)), process=False).export(
+        tmp_path / "square.ply", vertex_normal=True
+    )
+    trimesh.Trimesh(v, f, process=False).export(tmp_path / "plain.stl")
+    camera = dt.Camera(eye=(0.0, 0.0, 3.0), width=8, height=8, fov=20.0)
+
+    def normals(mesh):
+        gb = dt.trace(dt.Scene(camera, [mesh]).astype(jnp.float64))
+        return np.asarray(gb.normal)[:, np.asarray(gb.hit)]
+
+    for name in ("square.obj", "square.ply"):
+        n = normals(dt.Mesh.from_file(tmp_path / name))
+        np.testing.assert_allclose(
+            n, np.tile([[0.0], [0.0], [1.0]], (1, n.shape[1])), atol=1e-12, err_msg=name
+        )
+    tilted = np.array([-0.3, 0.0, 1.0]) / np.linalg.norm([-0.3, 0.0, 1.0])
+    for mesh in (
+        dt.Mesh.from_file(tmp_path / "square.obj", smooth=False),
+        dt.Mesh.from_file(tmp_path / "plain.stl"),
+    ):
+        n = normals(mesh)
+        np.testing.assert_allclose(n, np.tile(tilted[:, None], (1, n.shape[1])), atol=1e-6)
