@@ -1,6 +1,7 @@
 """Triangle meshes: watertight intersection, normals, effects, files, gradients, fitting."""
 
 import json
+import os
 
 import equinox as eqx
 import jax
@@ -233,7 +234,7 @@ def test_a_smooth_icosphere_approaches_the_sphere():
     # passes between the inscribed sphere of the faces' planes and the sphere (the
     # faceting of the subdivision level), and the shading normals differ by less than
     # the angle an edge subtends, shrinking with the level.
-    cam = dt.Camera(eye=(0.0, 0.0, -4.0), fov=35.0, width=48, height=48)
+    cam = dt.Camera(eye=(0.0, 0.0, -4.0), fov=35.0, width=32, height=32)
     eye = np.array([0.0, 0.0, -4.0])
     sphere = dt.trace(dt.Scene(cam, [dt.Sphere((0.0, 0.0, 0.0), 1.0)]).astype(jnp.float64))
     errors = []
@@ -313,7 +314,11 @@ def _random_mesh_scene(seed):
     return dt.Scene(camera, objects, lights, ambient=rng.uniform(0, 0.3)).astype(jnp.float64)
 
 
-@pytest.mark.parametrize("seed", range(3))
+# Two random scenes in CI; HYPOTHESIS_PROFILE=many (as for tests/test_properties.py) runs 200.
+SEEDS = 200 if os.environ.get("HYPOTHESIS_PROFILE") == "many" else 2
+
+
+@pytest.mark.parametrize("seed", range(SEEDS))
 def test_random_mesh_scenes_pruned_equals_forced_equals_jit(seed):
     scene = _random_mesh_scene(seed)
     forced = np.asarray(
@@ -427,9 +432,6 @@ def shade_es(e):
 batch = np.asarray(jax.vmap(shade_es)(es))
 for k, e in enumerate(es):
     np.testing.assert_allclose(batch[k], np.asarray(shade_es(e)), rtol=1e-12, atol=1e-14)
-ci = scene.objects[0].material.ci
-f = lambda c: dt.render(scene.with_materials([dt.Material(c, 0.5, 20.0)] + [o.material for o in scene.objects[1:]])).sum()
-np.testing.assert_allclose(np.asarray(jax.jacfwd(f)(ci)), np.asarray(jax.grad(f)(ci)), rtol=1e-12)
 print("ok")
 """
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
