@@ -26,7 +26,7 @@ os.makedirs(out, exist_ok=True)
 torus = trimesh.creation.torus(major_radius=0.8, minor_radius=0.3, major_sections=24, minor_sections=12)
 ball = trimesh.creation.icosphere(subdivisions=2, radius=0.45)
 truth = dt.Scene(
-    dt.Camera(eye=(0.0, 2.4, 4.2), look_at=(0.3, -0.2, 0.0), fov=40.0, width=64, height=64),
+    dt.Camera(eye=(0.0, 2.4, 4.2), look_at=(0.3, -0.2, 0.0), fov=40.0, width=48, height=48),
     [
         # trimesh's torus lies in the xy plane: turned to lie on the floor.
         dt.Mesh(

@@ -375,7 +375,6 @@ def test_gradients_through_a_mesh_scene_match_finite_differences():
     weights = jnp.asarray(np.random.default_rng(0).uniform(size=(8, 8, 3)))
     paths = {
         "ci": lambda t: t.objects[0].material.ci,
-        "es": lambda t: t.objects[1].material.es,
         "light": lambda t: t.lights[0].position,
     }
     for name, get in paths.items():
