@@ -485,3 +485,21 @@ def test_normals_stored_in_obj_and_ply_files_are_used(tmp_path):
     ):
         n = normals(mesh)
         np.testing.assert_allclose(n, np.tile(tilted[:, None], (1, n.shape[1])), atol=1e-6)
+
+
+def test_a_mesh_is_built_from_concrete_numbers():
+    v, f = cube()
+
+    @jax.jit
+    def build(vertices):
+        return dt.Mesh(vertices, f).triangles
+
+    with pytest.raises(dt.SceneError, match=r"vertices is traced: build a Mesh outside jax.jit"):
+        build(jnp.asarray(v))
+    with pytest.raises(dt.SceneError, match=r"normals must have one row a vertex \(8\), got 3"):
+        dt.Mesh(v, f, normals=np.ones((3, 3)))
+    # Built outside, a mesh goes through jit as an argument like any object.
+    scene = dt.Scene(
+        dt.Camera(eye=(2.0, 1.5, -4.0), width=8, height=8), [dt.Mesh(v, f)], [dt.PointLight((3, 4, -3))]
+    )
+    np.testing.assert_allclose(np.asarray(jax.jit(dt.render)(scene)), np.asarray(dt.render(scene)), atol=1e-6)
