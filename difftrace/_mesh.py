@@ -20,7 +20,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from . import _vec
-from ._scene import AbstractObject, ArrayLike, Material, _float, register
+from ._scene import AbstractObject, ArrayLike, Material, _float, cast_floats, register
 from ._validate import SceneError, _fmt, is_concrete
 
 __all__ = ["Mesh", "CHUNK"]
@@ -364,20 +364,18 @@ class Mesh(AbstractObject):
         if not os.path.isfile(path):
             raise SceneError(f"mesh file {path!r} could not be read: no such file")
         stored = _stored_normals(path) if smooth else None
-        if stored is not None:
+        if stored is None:
             try:
-                return cls(*stored[:2], material, smooth=True, normals=stored[2])
-            except SceneError as e:
-                raise SceneError(f"mesh file {path!r}: {e}") from None
+                mesh = trimesh.load(path, force="mesh", process=False)
+            except Exception as e:  # trimesh raises many kinds for files it cannot parse
+                why = " ".join(str(e).split())  # one line
+                raise SceneError(f"mesh file {path!r} is not a mesh file trimesh can read: {why}") from None
+            faces = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))))
+            if faces.size == 0:
+                raise SceneError(f"mesh file {path!r} holds no triangles")
+            stored = np.asarray(mesh.vertices, np.float64), faces, None
         try:
-            mesh = trimesh.load(path, force="mesh", process=False)
-        except Exception as e:  # trimesh raises many kinds for files it cannot parse
-            raise SceneError(f"mesh file {path!r} is not a mesh file trimesh can read: {e}") from None
-        faces = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))))
-        if faces.size == 0:
-            raise SceneError(f"mesh file {path!r} holds no triangles")
-        try:
-            return cls(np.asarray(mesh.vertices, np.float64), faces, material, smooth=smooth)
+            return cls(stored[0], stored[1], material, smooth=smooth, normals=stored[2])
         except SceneError as e:
             raise SceneError(f"mesh file {path!r}: {e}") from None
 
@@ -399,18 +397,19 @@ class Mesh(AbstractObject):
                 mesh = cls.from_file(os.path.join(base, name), material, smooth=smooth)
             except SceneError as e:
                 raise SceneError(f"{path}.file: {e}") from None
-            return mesh.astype(dtype)
+            return cast_floats(mesh, dtype)
         for key in ("vertices", "faces"):
             if key not in extra:
                 raise SceneError(f"{path}.{key}: missing key (or give file)")
         try:
-            return cls(
+            mesh = cls(
                 np.asarray(_nested(extra["vertices"], f"{path}.vertices"), np.float64),
                 _nested(extra["faces"], f"{path}.faces"),
                 material,
                 smooth=smooth,
                 normals=None if "normals" not in extra else _nested(extra["normals"], f"{path}.normals"),
-            ).astype(dtype)
+            )
+            return cast_floats(mesh, dtype)
         except SceneError as e:
             raise SceneError(f"{path}.{e}") from None
 
@@ -427,10 +426,6 @@ class Mesh(AbstractObject):
     def facetted(self) -> bool:
         """A flat mesh's normal jumps at the edges between its triangles."""
         return not self.smooth
-
-    def astype(self, dtype) -> "Mesh":
-        """This mesh with its numbers (material included) in `dtype`."""
-        return jax.tree.map(lambda x: x.astype(dtype) if eqx.is_inexact_array(x) else x, self)
 
     def check(self, path: str) -> None:
         for name in ("triangles", "normals"):
@@ -518,7 +513,8 @@ class Mesh(AbstractObject):
             flat = x.reshape(x.shape[0], -1)
             return tuple(jnp.take(flat[r], index) for r in range(x.shape[0]))
 
-        a, b, c = (rows(corners)[3 * i : 3 * i + 3] for i in range(3))
+        corner = rows(corners)
+        a, b, c = corner[0:3], corner[3:6], corner[6:9]
         geometric = rows(faces)
         towards = jnp.where(_vec.dot(geometric, direction) > 0, -1, 1).astype(position[0].dtype)
         flat = _vec.scale(geometric, towards)

@@ -62,30 +62,23 @@ def select(which: Int[Array, "..."], table: Shaped[Array, "c m"]) -> Shaped[Arra
     return out
 
 
-def fold_nearest(ts: Float[Array, "m ..."] | list) -> tuple[Float[Array, "..."], Int[Array, "..."]]:
-    """``(min, argmin)`` over the leading axis (or a list) as a fold (ties keep the first).
+def fold_nearest(
+    ts: Float[Array, "m ..."] | list, payload: Shaped[Array, "m ..."] | list | None = None
+) -> tuple:
+    """``(min, argmin)`` over the leading axis (or a list) as a fold (ties keep the first);
+    with `payload`, ``(min, argmin, payload[argmin])`` (a mesh's triangle).
 
     65536 rays: 0.46 ms against 1.2 ms for 4 objects, 2.4 against 30 ms for 64.
     """
     best, which = ts[0], jnp.zeros(ts[0].shape, jnp.int32)
+    carried = None if payload is None else payload[0]
     for i in range(1, len(ts)):
         closer = ts[i] < best
         best = jnp.where(closer, ts[i], best)
         which = jnp.where(closer, i, which)
-    return best, which
-
-
-def fold_nearest_with(
-    ts: Float[Array, "m ..."] | list, payload: Shaped[Array, "m ..."] | list
-) -> tuple[Float[Array, "..."], Int[Array, "..."], Shaped[Array, "..."]]:
-    """`fold_nearest`, also carrying the nearest entry's `payload` (a mesh's triangle)."""
-    best, which, carried = ts[0], jnp.zeros(ts[0].shape, jnp.int32), payload[0]
-    for i in range(1, len(ts)):
-        closer = ts[i] < best
-        best = jnp.where(closer, ts[i], best)
-        which = jnp.where(closer, i, which)
-        carried = jnp.where(closer, payload[i], carried)
-    return best, which, carried
+        if payload is not None:
+            carried = jnp.where(closer, payload[i], carried)
+    return (best, which) if payload is None else (best, which, carried)
 
 
 def fold_any(bs: Bool[Array, "m ..."] | list) -> Bool[Array, "..."]:

@@ -18,7 +18,7 @@ from jaxtyping import Array, Bool, Float
 from . import _vec
 from ._camera import corner_grid, pixel_grid, primary_rays
 from ._effects import Effects
-from ._ops import SELECT_CHAIN_MAX, fold_any, fold_nearest, fold_nearest_with, padding, select_row
+from ._ops import SELECT_CHAIN_MAX, fold_any, fold_nearest, padding, select_row
 from ._program import flatten, scene_program
 from ._safe import safe_normalise
 from ._scene import PointLight, Scene, unknown_kind
@@ -142,7 +142,7 @@ def _nearest(scene: Scene, edge_pixels, *, where: str, samples: int):
         return t, which, d
     hits = _per_object(packed, lambda kind, params, _: kind.hit(params, o, d))
     ts, faces = ([h[0] for h in hits], [h[1] for h in hits]) if isinstance(hits, list) else hits
-    t, which, primitive = fold_nearest_with(ts, faces)
+    t, which, primitive = fold_nearest(ts, faces)
     return t, which, d, primitive
 
 

@@ -287,6 +287,11 @@ def unknown_kind(objects, lights=()) -> str | None:
     return None
 
 
+def cast_floats(tree, dtype):
+    """`tree` with every floating array leaf cast to `dtype`."""
+    return jax.tree.map(lambda x: x.astype(dtype) if eqx.is_inexact_array(x) else x, tree)
+
+
 class Camera(eqx.Module):
     """A pinhole camera at `eye` looking at `look_at`, `up` giving the image's up side.
 
@@ -360,13 +365,7 @@ class Scene(eqx.Module):
 
     def astype(self, dtype) -> "Scene":
         """This scene with every floating leaf cast to `dtype` (float32 or float64)."""
-
-        def cast(x):
-            if eqx.is_inexact_array(x):
-                return x.astype(dtype)
-            return x
-
-        return jax.tree.map(cast, self)
+        return cast_floats(self, dtype)
 
     def with_materials(self, materials) -> "Scene":
         """This scene with `materials` (one `Material` per object, in order)."""
