@@ -9,9 +9,16 @@ as the fit reports it beside. "cold": a new, empty cache folder (the first run o
 machine); "warm": the same folder again (a later run of the same shapes); "off":
 `--no-cache`. The cache keeps XLA's compiled programs; what a warm run still spends is
 the import, Python's tracing and lowering of each program, and the work itself.
+
+A second table counts what a cold `fitting fit` compiles (a fresh process with the
+cache off, JAX's own compile events): the programs, the seconds XLA spent compiling
+them, the seconds spent tracing and lowering them, and the largest programs by name.
 """
 
 import argparse
+import collections
+import json
+import logging
 import os
 import platform
 import re
@@ -38,10 +45,64 @@ def timed(args, cache):
     return wall, (float(run.group(1)) / 1e3 if run else float("nan"))
 
 
+def _count_child(argv):
+    """In this process: run `fitting fit argv` with the cache off and print, as JSON, the
+    compile events JAX reports (seconds per kind of event, and per program name)."""
+    import jax
+    from jax import monitoring
+
+    seconds = collections.defaultdict(float)
+    counts = collections.Counter()
+    named = []
+
+    def listen(event, duration, **_):
+        seconds[event] += duration
+        counts[event] += 1
+
+    class Names(logging.Handler):
+        def emit(self, record):
+            m = re.search(r"Finished XLA compilation of (.+) in ([0-9.e-]+) s", record.getMessage())
+            if m:
+                named.append((m.group(1), float(m.group(2))))
+
+    monitoring.register_event_duration_secs_listener(listen)
+    jax.config.update("jax_log_compiles", True)
+    handler = Names()
+    logging.getLogger("jax").addHandler(handler)
+    from fitting._cli import main as fitting_main
+
+    code = fitting_main(["fit", *argv, "--quiet", "--no-cache"])
+    out = {
+        "code": code,
+        "programs": counts["/jax/core/compile/backend_compile_duration"],
+        "compile_s": seconds["/jax/core/compile/backend_compile_duration"],
+        "trace_s": seconds["/jax/core/compile/jaxpr_trace_duration"],
+        "lower_s": seconds["/jax/core/compile/jaxpr_to_mlir_module_duration"],
+        "named": sorted(named, key=lambda kv: -kv[1]),
+    }
+    print("COUNT " + json.dumps(out))
+
+
+def count_programs(py):
+    """What a cold `fitting fit` of the three-sphere scene compiles (see `_count_child`)."""
+    r = subprocess.run(
+        [py, os.path.abspath(__file__), "--count-child", SCENE, TARGET],
+        capture_output=True, text=True, cwd=ROOT, env={k: v for k, v in os.environ.items() if k != "JAX_LOG_COMPILES"},
+    )
+    line = [x for x in r.stdout.splitlines() if x.startswith("COUNT ")]
+    if r.returncode != 0 or not line:
+        raise SystemExit(f"counting failed: {r.stderr.strip().splitlines()[-1:]}")
+    return json.loads(line[0][6:])
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--count-child", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.count_child:
+        _count_child(args.count_child)
+        return
     py = sys.executable
     render_out = os.path.join(tempfile.mkdtemp(), "x.png")
     commands = {
@@ -75,6 +136,15 @@ def main():
     warm, solve = out[("fitting fit (three_spheres)", "warm")]
     print(f"\nwarm `fitting fit`: {warm:.2f} s = {warm / (imp + solve):.2f} x (import {imp:.2f} s + solve "
           f"{solve:.3f} s)")
+    c = count_programs(py)
+    print("\nWhat a cold `fitting fit` (three_spheres) compiles:\n")
+    print("| programs | XLA compile s | tracing s | lowering s |")
+    print("|---:|---:|---:|---:|")
+    print(f"| {c['programs']} | {c['compile_s']:.2f} | {c['trace_s']:.2f} | {c['lower_s']:.2f} |")
+    print("\n| largest programs | compile s |")
+    print("|---|---:|")
+    for name, sec in c["named"][:8]:
+        print(f"| {name} | {sec:.2f} |")
 
 
 if __name__ == "__main__":

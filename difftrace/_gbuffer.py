@@ -15,6 +15,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._effects import Effects
+from ._ops import device_array, take_columns
 
 __all__ = ["GBuffer"]
 
@@ -69,28 +70,30 @@ class GBuffer(eqx.Module):
         visibility is folded into N.L already).
         """
         rows = np.asarray(rows)
-        valid = rows >= 0
-        idx = jnp.asarray(np.where(valid, rows, 0))
-        keep = jnp.asarray(valid)
-
-        def pick(x, fill):
-            return jnp.where(keep, x[..., idx], jnp.asarray(fill, x.dtype))
-
-        ids = pick(self.object_id, self.n_objects) if object_id is None else jnp.asarray(object_id, jnp.int32)
         m = len(rows)
         if surface:
-            position, normal, visible = pick(self.position, 0), pick(self.normal, 0), pick(self.visible, True)
+            arrays = (self.position, self.normal, self.visible, self.ndotl, self.log_rdote)
+            fills = (0, 0, True, 0, -np.inf)
+        else:
+            arrays, fills = (self.ndotl, self.log_rdote), (0, -np.inf)
+        if object_id is None:
+            arrays, fills = (self.object_id, *arrays), (self.n_objects, *fills)
+        picked = list(take_columns(arrays, rows, fills))
+        ids = picked.pop(0) if object_id is None else jnp.asarray(object_id, jnp.int32)
+        if surface:
+            position, normal, visible, ndotl, log_rdote = picked
         else:
             dtype, k = self.position.dtype, self.ndotl.shape[0]
-            position, normal = jnp.zeros((3, 0), dtype), jnp.zeros((3, 0), dtype)
-            visible = jnp.zeros((k, 0), bool)
-        fields = (ids, position, normal, pick(self.ndotl, 0), pick(self.log_rdote, -jnp.inf), visible)
+            position = normal = device_array(np.zeros((3, 0), dtype))
+            visible = device_array(np.zeros((k, 0), bool))
+            ndotl, log_rdote = picked
+        fields = (ids, position, normal, ndotl, log_rdote, visible)
         static = dict(height=1, width=m, samples=1, n_objects=self.n_objects, effects=self.effects)
         if surface:
             return _gbuffer(fields, _no_edge_pixels(), adaptive=False, **static)
         # Empty surface fields do not match the samples' count that `__init__` checks:
         # the structure comes from an empty G-buffer of the same static layout.
-        empty = [jnp.zeros(x.shape[:-1] + (0,), x.dtype) for x in fields]
+        empty = [device_array(np.zeros(x.shape[:-1] + (0,), x.dtype)) for x in fields]
         structure = jax.tree.structure(GBuffer(*empty, _no_edge_pixels(), adaptive=False, **static))
         return jax.tree.unflatten(structure, [*fields, _no_edge_pixels()])
 
@@ -101,7 +104,7 @@ def _no_edge_pixels() -> Int[Array, " 0"]:
     first call comes while tracing under `jax.jit`: a cached tracer would leak into every
     later trace."""
     with jax.ensure_compile_time_eval():
-        return jnp.zeros((0,), jnp.int32)
+        return device_array(np.zeros((0,), np.int32))
 
 
 _layouts: dict = {}  # G-buffer tree structure per static layout (see `_gbuffer`)

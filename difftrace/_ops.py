@@ -7,8 +7,11 @@ operations, which fuse into one loop over the samples. These helpers are those
 element-wise forms.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int, Shaped
 
 #: Per-sample programs run on a multiple of this many samples (padded, then cut): XLA's
@@ -79,6 +82,35 @@ def fold_nearest(
         if payload is not None:
             carried = jnp.where(closer, payload[i], carried)
     return (best, which) if payload is None else (best, which, carried)
+
+
+def device_array(x, dtype=None):
+    """`x` as a JAX array of `dtype`. A host value (numpy, a list, a number) is copied to
+    the device as it is: `jnp.asarray` of one compiles a small program per shape and
+    dtype in this JAX (tens of ms each on a first call). JAX arrays and tracers go
+    through `jnp.asarray`."""
+    if isinstance(x, jax.Array):
+        return jnp.asarray(x, dtype)
+    return jax.device_put(np.asarray(x, dtype))
+
+
+def take_columns(arrays, rows, fills, *, images: bool = False) -> tuple:
+    """``x[..., rows]`` of each of `arrays`, its fill (one per array) where a row is
+    negative (padding). `rows`: concrete integers. `images=True`: each array is an image
+    ``(height, width, c)``, read as its pixels' columns ``(c, height * width)``.
+
+    One compiled program for all of them: called eagerly, the gather and the select of
+    each array would compile one apiece."""
+    rows = np.asarray(rows)
+    valid = rows >= 0
+    return _take_columns(tuple(arrays), np.where(valid, rows, 0), valid, tuple(fills), images)
+
+
+@functools.partial(jax.jit, static_argnums=(3, 4))
+def _take_columns(arrays, idx, keep, fills, images):
+    if images:
+        arrays = [x.reshape(-1, x.shape[-1]).T for x in arrays]
+    return tuple(jnp.where(keep, x[..., idx], jnp.asarray(f, x.dtype)) for x, f in zip(arrays, fills))
 
 
 def fold_any(bs: Bool[Array, "m ..."] | list) -> Bool[Array, "..."]:

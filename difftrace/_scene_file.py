@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._image import check_writable
+from ._ops import device_array
 from ._scene import OBJECT_KINDS, Camera, DirectionalLight, Material, PointLight, Scene, one_of, unknown_kind
 from ._validate import SceneError, check_scene
 
@@ -103,7 +104,7 @@ def scene_from_dict(d, *, dtype=None, base=".") -> Scene:
     dtype = jnp.result_type(float) if dtype is None else dtype
 
     def arr(x):
-        return jnp.asarray(np.asarray(x, np.float64), dtype)
+        return device_array(np.asarray(x, np.float64).astype(dtype))
 
     if "camera" not in d:
         raise SceneError("camera: missing key")

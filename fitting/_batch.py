@@ -32,9 +32,9 @@ import difftrace as dt
 
 from . import _jacobian, _report, _varpro
 from ._compile import CompileCache
-from ._fit import STARTS, _interior, goodness_of, marquardt_scale, polish, scale_from_matrix
+from ._fit import STARTS, _interior, goodness_of, polish
 from ._options import check_options
-from ._params import Layout, make_layout
+from ._params import make_layout
 from ._residual import CHUNK, Compact, Problem, compact_rows, take_rows
 from ._result import FitResult
 from ._solvers import StructuredGaussNewton, judge, make_solver
@@ -200,16 +200,6 @@ def _take(tree, i):
     return jax.tree.map(lambda x: x[i], tree)
 
 
-def _start_vector(layout: Layout, start: str, scene, feat):
-    if start == "varpro":
-        x, es = _varpro.grid_start(feat, layout, scene)
-        return _varpro.to_vector(layout, x, es, scene)
-    if start == "project":
-        x, es = _varpro.project_start(feat, layout, scene)
-        return _varpro.to_vector(layout, x, es, scene)
-    return layout.read(scene)
-
-
 @eqx.filter_jit
 def _apply_all(layout, p, scenes):
     return jax.vmap(layout.apply)(p, scenes)
@@ -244,14 +234,13 @@ class _Carry(eqx.Module):
     """One member's solve in flight (batched: a leading member axis on every leaf)."""
 
     y: jnp.ndarray
-    scale: jnp.ndarray
     state: eqx.Module
     steps: jnp.ndarray
     done: jnp.ndarray
 
 
 class _begin(eqx.Module):
-    """Start vector, Marquardt scaling and solver state of one member (vmapped)."""
+    """Start vector and solver state of one member (vmapped)."""
 
     config: _Config
 
@@ -262,13 +251,11 @@ class _begin(eqx.Module):
             if self.config.start == "scene"
             else _varpro.Features(problem.scene, problem.compact, problem.scale)
         )
-        p0 = _start_vector(layout, self.config.start, problem.scene, feat)
-        theta0 = layout.from_physical(_interior(layout, p0))
-        scale = marquardt_scale(problem, theta0)
-        y0 = theta0 / scale
+        p0 = _varpro.start_vector(feat, layout, problem.scene, self.config.start)[0]
+        y0 = layout.from_physical(_interior(layout, p0))
         f_struct = jax.ShapeDtypeStruct((), y0.dtype)
-        state = self.config.make().init(_jacobian.loss, y0, (problem, scale), {}, f_struct, None, frozenset())
-        return p0, _Carry(y0, scale, state, jnp.array(0), jnp.array(False))
+        state = self.config.make().init(_jacobian.loss, y0, problem, {}, f_struct, None, frozenset())
+        return p0, _Carry(y0, state, jnp.array(0), jnp.array(False))
 
 
 def _where(mask, a, b):
@@ -282,12 +269,12 @@ def _one_step(config: "_Config", problem: Problem, c: "_Carry") -> "_Carry":
     """One solver step of one member; it stops exactly where optimistix's loop would:
     terminated, a non-successful result, or `max_steps`."""
     solver = config.make()
-    y, state, _ = solver.step(_jacobian.loss, c.y, (problem, c.scale), {}, c.state, frozenset())
-    terminate, result = solver.terminate(_jacobian.loss, y, (problem, c.scale), {}, state, frozenset())
+    y, state, _ = solver.step(_jacobian.loss, c.y, problem, {}, c.state, frozenset())
+    terminate, result = solver.terminate(_jacobian.loss, y, problem, {}, state, frozenset())
     result = optx.RESULTS.where(jnp.all(jnp.isfinite(y)), result, optx.RESULTS.nonfinite)
     steps = c.steps + 1
     stop = terminate | (result != optx.RESULTS.successful) | (steps >= config.max_steps)
-    return _Carry(y, c.scale, state, steps, stop)
+    return _Carry(y, state, steps, stop)
 
 
 class _whole(eqx.Module):
@@ -342,14 +329,12 @@ class _finish(eqx.Module):
 
     def __call__(self, problem: Problem, c: _Carry):
         solver = self.config.make()
-        terminate, result = solver.terminate(
-            _jacobian.loss, c.y, (problem, c.scale), {}, c.state, frozenset()
-        )
+        terminate, result = solver.terminate(_jacobian.loss, c.y, problem, {}, c.state, frozenset())
         result = optx.RESULTS.where(jnp.all(jnp.isfinite(c.y)), result, optx.RESULTS.nonfinite)
         result = optx.RESULTS.where(
             (result == optx.RESULTS.successful) & ~terminate, optx.RESULTS.nonlinear_max_steps_reached, result
         )
-        p = problem.layout.to_physical(c.y * c.scale)
+        p = problem.layout.to_physical(c.y)
         return p, result, _report.stats(problem, p)
 
 
@@ -629,21 +614,18 @@ def _member_results(
 class _joint_derivatives(eqx.Module):
     """``(f, J^T r, J^T J)`` summed over the views (stacked problems in `args`)."""
 
-    def __call__(self, z, args):
-        problems, scale = args
-        f, g, H = jax.vmap(lambda pb: _jacobian.grad_and_matrix(z * scale, pb, scale))(problems)
+    def __call__(self, theta, problems):
+        f, g, H = jax.vmap(lambda pb: _jacobian.grad_and_matrix(theta, pb))(problems)
         return f.sum(), g.sum(0), H.sum(0)
 
 
-def _joint_judge(z, args):
-    problems, scale = args
-    counts, free = jax.vmap(lambda pb: judge(z, (pb, scale)))(problems)
+def _joint_judge(theta, problems):
+    counts, free = jax.vmap(lambda pb: judge(theta, pb))(problems)
     return jnp.sum(counts), free[0]
 
 
-def _joint_loss(z, args):
-    problems, scale = args
-    return jnp.sum(jax.vmap(lambda pb: _jacobian.loss(z, (pb, scale)))(problems))
+def _joint_loss(theta, problems):
+    return jnp.sum(jax.vmap(lambda pb: _jacobian.loss(theta, pb))(problems))
 
 
 class _joint_fit(eqx.Module):
@@ -656,23 +638,18 @@ class _joint_fit(eqx.Module):
     def __call__(self, problems: Problem):
         layout = problems.layout
         scene0 = _take(problems.scene, 0)
-        if self.start == "scene":
-            p0 = layout.read(scene0)
-        else:
-            feats = eqx.filter_vmap(lambda pb: _varpro.Features(pb.scene, pb.compact, pb.scale))(problems)
-            x, es = (_varpro.grid_start if self.start == "varpro" else _varpro.project_start)(
-                feats, layout, scene0
-            )
-            p0 = _varpro.to_vector(layout, x, es, scene0)
+        feats = (
+            None
+            if self.start == "scene"
+            else eqx.filter_vmap(lambda pb: _varpro.Features(pb.scene, pb.compact, pb.scale))(problems)
+        )
+        p0 = _varpro.start_vector(feats, layout, scene0, self.start)[0]
         theta0 = layout.from_physical(_interior(layout, p0))
-        scale = scale_from_matrix(_joint_derivatives()(theta0, (problems, jnp.ones_like(theta0)))[2])
         s = StructuredGaussNewton(
             _joint_derivatives(), kind=self.solver, rtol=self.rtol, atol=self.atol, judge=_joint_judge
         )
-        sol = optx.minimise(
-            _joint_loss, s, theta0 / scale, args=(problems, scale), max_steps=self.max_steps, throw=False
-        )
-        p = layout.to_physical(sol.value * scale)
+        sol = optx.minimise(_joint_loss, s, theta0, args=problems, max_steps=self.max_steps, throw=False)
+        p = layout.to_physical(sol.value)
         st = jax.vmap(lambda pb: _report.stats(pb, p))(problems)
         st = _report.Stats(
             st.ssq.sum(),

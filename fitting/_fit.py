@@ -13,11 +13,11 @@ import numpy as np
 import optimistix as optx
 
 import difftrace as dt
+from difftrace._ops import device_array
 
 from . import _jacobian, _progress, _report, _varpro
 from ._compile import CompileCache
 from ._goodness import Goodness, assess
-from ._jacobian import gauss_newton_matrix
 from ._options import check_options
 from ._params import ES_RANGE, Layout, make_layout
 from ._residual import Problem, compact, residual
@@ -49,7 +49,7 @@ def make_problem(scene: dt.Scene, target, *, free=("ci", "cs", "es"), samples=1,
     # Where the ambient light is free, its term stays in the program even if it starts at 0.
     fx = dt.effects(scene, specular=True, channels=3, ambient=True if layout.ambient else None)
     gb = dt.trace(scene, samples=samples, adaptive=adaptive, effects=fx)
-    scale = jnp.asarray(rms_scale(target), target.image.dtype)
+    scale = device_array(rms_scale(target), target.image.dtype)
     return Problem(scene, gb, target, compact(gb, target), scale, layout)
 
 
@@ -89,11 +89,11 @@ def solve(
     (its `value` is θ).
 
     Safe under `jax.jit`, `jax.vmap` and `jax.grad` (implicit adjoint by default).
-    "lm", "gn" and "dogleg" run as `StructuredGaussNewton` on variables scaled by the
-    square root of the diagonal of J^T J at the start (Marquardt's scaling: the damping
-    then acts alike on ci, cs and log es). `structured_solver=False` uses optimistix's
-    stock least-squares solvers (which materialise J through forward-mode products in
-    every damped trial) for comparison.
+    "lm", "gn" and "dogleg" run as `StructuredGaussNewton`, which steps in variables
+    scaled by the square root of the diagonal of J^T J at the start (Marquardt's
+    scaling: the damping then acts alike on ci, cs and log es). `structured_solver=False`
+    uses optimistix's stock least-squares solvers (which materialise J through
+    forward-mode products in every damped trial) for comparison.
     """
     kw = {} if adjoint is None else {"adjoint": adjoint}
     if _is_least_squares(solver) and not structured_solver:
@@ -102,38 +102,19 @@ def solve(
             residual, s, theta0, args=problem, options={"jac": "fwd"}, max_steps=max_steps, throw=False, **kw
         )
     if _is_least_squares(solver):
-        scale = marquardt_scale(problem, theta0)
         s = make_solver(solver, rtol=rtol, atol=atol, structured=True, progress=progress)
-        sol = optx.minimise(
+        return optx.minimise(
             _jacobian.loss,
             s,
-            theta0 / scale,
-            args=(problem, scale),
+            theta0,
+            args=problem,
             options={"autodiff_mode": "fwd"},
             max_steps=max_steps,
             throw=False,
             **kw,
         )
-        return eqx.tree_at(lambda t: t.value, sol, sol.value * scale)
     s = make_solver(solver, rtol=rtol, atol=atol)
     return optx.least_squares(residual, s, theta0, args=problem, max_steps=max_steps, throw=False, **kw)
-
-
-def marquardt_scale(problem: Problem, theta0):
-    """Variables z = θ / scale with diag(J^T J) = 1e3 at the start: optimistix's damping
-    starts at lambda = 1, i.e. Marquardt's classical 1e-3 of the curvature, for every
-    parameter alike."""
-    return scale_from_matrix(gauss_newton_matrix(theta0, problem))
-
-
-def scale_from_matrix(H0):
-    """`marquardt_scale` from J^T J at the start. A parameter the start's image does not
-    depend on (a zero column) gets the largest scale of the others, or 1 if all are zero
-    (a 1/0 there made the whole solve NaN)."""
-    d = jnp.sqrt(jnp.diag(H0) / 1e3)
-    top = jnp.max(d)
-    d = jnp.where(d > 1e-12 * top, d, jnp.where(top > 0, top, 1.0))
-    return jax.lax.stop_gradient(1 / d)
 
 
 _COMPILED = CompileCache()
@@ -255,7 +236,7 @@ def _fit(scene, target, free, solver, start, samples, adaptive, max_steps, rtol,
         """The variable-projection features, computed once (a start and a restart share them)."""
         if "feat" not in found:
             one = problem if problem.compact is not None else make_problem(scene, problem.target, free=free)
-            found["feat"] = _varpro.Features(scene, one.compact, one.scale)
+            found["feat"] = _varpro.features(scene, one.compact, one.scale)
         return found["feat"]
 
     options = dict(
@@ -287,30 +268,19 @@ def _fit_problem(
 ) -> FitResult:
     """One fit of a made problem from one start: the start, the solve, the report."""
     layout = problem.layout
-    t_start = 0.0
-    t_compile0 = 0.0
-    if start == "varpro":
-        (x, es), t_compile0, t_start = _timed(("grid", layout), _grid_start(layout), features(), scene)
-        p0 = _varpro.to_vector(layout, x, es, scene)
-    elif start == "project":
-        (x, es), t_compile0, t_start = _timed(("project", layout), _project_start(layout), features(), scene)
-        p0 = _varpro.to_vector(layout, x, es, scene)
-    else:
-        p0 = layout.read(scene)
-
+    feat = None if start == "scene" else features()
+    (p0, es), t_compile0, t_start = _timed(("start", layout, start), _start(layout, start), feat, scene)
     if solver == "varpro":
-        es0 = jnp.stack([o.material.es for o in scene.objects]) if start == "scene" else es
         config = ("varpro", layout, max_steps, rtol, atol)
         (p, code, steps), t_compile, t_run = _timed(
-            config, _run_varpro(layout, max_steps, rtol, atol), features(), scene, es0
+            config, _run_varpro(layout, max_steps, rtol, atol), features(), scene, es
         )
     else:
-        theta0 = layout.from_physical(_interior(layout, p0))
         steps_shown = progress == "steps"
         config = (solver, max_steps, rtol, atol, steps_shown, structured)
         _progress.phase(f"solving ({solver})")
         (p, code, steps), t_compile, t_run = _timed(
-            config, _run(solver, max_steps, rtol, atol, steps_shown, structured), theta0, problem
+            config, _run(solver, max_steps, rtol, atol, steps_shown, structured), p0, problem
         )
     _progress.phase("reporting")
 
@@ -361,18 +331,14 @@ def goodness_of(gbuffer: dt.GBuffer, target: Target, fitted: dt.Scene, noise, n_
     )
 
 
-class _grid_start(eqx.Module):
+class _start(eqx.Module):
+    """`_varpro.start_vector` as a program: ``(p0, es)``."""
+
     layout: Layout = eqx.field(static=True)
+    start: str = eqx.field(static=True)
 
     def __call__(self, feat, scene):
-        return _varpro.grid_start(feat, self.layout, scene)
-
-
-class _project_start(eqx.Module):
-    layout: Layout = eqx.field(static=True)
-
-    def __call__(self, feat, scene):
-        return _varpro.project_start(feat, self.layout, scene)
+        return _varpro.start_vector(feat, self.layout, scene, self.start)
 
 
 class _run(eqx.Module):
@@ -383,7 +349,8 @@ class _run(eqx.Module):
     progress: bool = eqx.field(static=True)
     structured: bool = eqx.field(static=True)
 
-    def __call__(self, theta0, problem):
+    def __call__(self, p0, problem):
+        theta0 = problem.layout.from_physical(_interior(problem.layout, p0))
         sol = solve(
             problem,
             theta0,

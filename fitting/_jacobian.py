@@ -96,59 +96,49 @@ def blocks(problem: Problem, Jc, r=None):
     return H, c.object_sums(Jc * r.reshape(3, -1))
 
 
-def grad_and_matrix(theta, problem: Problem, scale=None):
-    """``(0.5 |r|^2, J^T r, J^T J)`` at θ, with θ = z * scale if `scale` is given (then
-    derivatives are w.r.t. z). Coloured and block-diagonal where `structured`."""
-    n = theta.shape[0]
-    s = jnp.ones((n,), theta.dtype) if scale is None else scale
-    fn = lambda z: residual(z * s, problem)  # noqa: E731
-    z = theta / s
+def grad_and_matrix(theta, problem: Problem):
+    """``(0.5 |r|^2, J^T r, J^T J)`` at θ. Coloured and block-diagonal where
+    `structured`."""
+    fn = lambda z: residual(z, problem)  # noqa: E731
     if not structured(problem):
-        J, r = jax.jacfwd(lambda z_: (fn(z_), fn(z_)), has_aux=True)(z)
+        J, r = jax.jacfwd(lambda z: (fn(z), fn(z)), has_aux=True)(theta)
         return 0.5 * jnp.sum(r * r), J.T @ r, J.T @ J
-    r, Jc = coloured_jacobian(fn, z, problem)
+    r, Jc = coloured_jacobian(fn, theta, problem)
     blocks_h, blocks_g = blocks(problem, Jc, r)
     g = assemble(problem, blocks_g, matrix=False)
     H = assemble(problem, blocks_h, matrix=True)
     return 0.5 * jnp.sum(r * r), g, H
 
 
-def gauss_newton_matrix(theta, problem: Problem, scale=None):
-    """``J^T J`` of the weighted residual at θ (dense ``(n, n)``)."""
-    return grad_and_matrix(theta, problem, scale)[2]
-
-
-def _plain_loss(z, args):
-    problem, scale = args
-    r = residual(z * scale, problem)
+def _plain_loss(theta, problem: Problem):
+    r = residual(theta, problem)
     return 0.5 * jnp.sum(r * r)
 
 
 @jax.custom_jvp
-def loss(z, args):
-    """``0.5 |r(z * scale)|^2`` for ``args = (problem, scale)``; its derivative w.r.t. z
-    comes from the coloured forward pass (``J^T r``) instead of a reverse pass."""
-    return _plain_loss(z, args)
+def loss(theta, problem: Problem):
+    """``0.5 |r(θ)|^2``; its derivative w.r.t. θ comes from the coloured forward pass
+    (``J^T r``) instead of a reverse pass."""
+    return _plain_loss(theta, problem)
 
 
 def _loss_jvp(primals, tangents):
-    z, args = primals
-    dz, dargs = tangents
-    problem, scale = args
-    f, g, _ = grad_and_matrix(z * scale, problem, scale)
+    theta, problem = primals
+    dtheta, dproblem = tangents
+    f, g, _ = grad_and_matrix(theta, problem)
     zero = jax.custom_derivatives.SymbolicZero
-    df = jnp.zeros_like(f) if isinstance(dz, zero) else g @ dz
+    df = jnp.zeros_like(f) if isinstance(dtheta, zero) else g @ dtheta
     live = [
-        t for t in jax.tree.leaves(dargs, is_leaf=lambda t: isinstance(t, zero)) if not isinstance(t, zero)
+        t for t in jax.tree.leaves(dproblem, is_leaf=lambda t: isinstance(t, zero)) if not isinstance(t, zero)
     ]
     if live:  # the target (say) is being differentiated: add its part of the derivative
-        dargs = jax.tree.map(
+        dproblem = jax.tree.map(
             lambda p, t: jnp.zeros_like(p) if isinstance(t, zero) else t,
-            args,
-            dargs,
+            problem,
+            dproblem,
             is_leaf=lambda t: isinstance(t, zero),
         )
-        df = df + jax.jvp(lambda a: _plain_loss(z, a), (args,), (dargs,))[1]
+        df = df + jax.jvp(lambda a: _plain_loss(theta, a), (problem,), (dproblem,))[1]
     return f, df
 
 

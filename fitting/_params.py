@@ -17,7 +17,6 @@ the top back to es ~ 1e3. A fit that ends on an end of the range is reported.
 import dataclasses
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -44,8 +43,8 @@ def bound_sides(p, kinds):
     unit = (kinds == "ci") | (kinds == "cs")
     light = (kinds == "intensity") | (kinds == "ambient")
     es = kinds == "es"
-    p = jnp.asarray(p)
-    top = jnp.maximum(1.0, jnp.max(p, initial=-jnp.inf))
+    xp = np if isinstance(p, np.ndarray) else jnp  # numpy values: no device programs
+    top = xp.maximum(1.0, xp.max(p, initial=-np.inf))
     lower = (unit & (p <= BOUND_TOL)) | (es & (p <= lo * (1 + 1e-5))) | (light & (p <= BOUND_TOL * top))
     upper = (unit & (p >= 1 - BOUND_TOL)) | (es & (p >= hi * (1 - 1e-5)))
     return lower, upper
@@ -150,7 +149,7 @@ class Layout:
 
     def read(self, scene: dt.Scene):
         """The physical values of the free parameters in `scene`."""
-        return self.vector(*scene_tables(scene), *lighting_tables(scene))
+        return _read(self, scene)
 
     def tables(self, p, scene: dt.Scene):
         """``(ci (3, o), cs (o,), es (o,), intensity (3, k), ambient (3,))`` with the free
@@ -163,23 +162,26 @@ class Layout:
 
     def apply(self, p, scene: dt.Scene) -> dt.Scene:
         """`scene` with the free materials set from the physical vector `p`."""
-        tabs = self.tables(p, scene)
-        if not any(isinstance(x, jax.core.Tracer) for x in tabs):
-            # Outside a trace, slice on the host: 3 device operations per object cost
-            # 2 ms each (64 spheres: 130 ms for a report).
-            tabs = tuple(np.asarray(x) for x in tabs)
-        ci, cs, es, intensity, ambient = tabs
-        mats = [dt.Material(ci[:, i], cs[i], es[i]) for i in range(len(scene.objects))]
-        out = scene.with_materials(mats)
-        if self.lights:
-            out = eqx.tree_at(
-                lambda s: [s.lights[j].intensity for j in self.lights],
-                out,
-                [jnp.asarray(intensity[:, j]) for j in self.lights],
-            )
-        if self.ambient:
-            out = eqx.tree_at(lambda s: s.ambient, out, jnp.asarray(ambient))
-        return out
+        return _apply(self, jnp.asarray(p), scene)
+
+
+# `read` and `apply` are each one compiled program (inlined where they are called under
+# a trace): called eagerly, each of their slices and stacks compiled a program of its own.
+@eqx.filter_jit
+def _read(layout: Layout, scene: dt.Scene):
+    return layout.vector(*scene_tables(scene), *lighting_tables(scene))
+
+
+@eqx.filter_jit
+def _apply(layout: Layout, p, scene: dt.Scene) -> dt.Scene:
+    ci, cs, es, intensity, ambient = layout.tables(p, scene)
+    out = scene.with_materials([dt.Material(ci[:, i], cs[i], es[i]) for i in range(len(scene.objects))])
+    if layout.lights:
+        out = eqx.tree_at(lambda s: [s.lights[j].intensity for j in layout.lights], out,
+                          [intensity[:, j] for j in layout.lights])
+    if layout.ambient:
+        out = eqx.tree_at(lambda s: s.ambient, out, ambient)
+    return out
 
 
 def scene_tables(scene: dt.Scene):

@@ -22,6 +22,7 @@ import numpy as np
 from jaxtyping import ArrayLike
 
 import difftrace as dt
+from difftrace._ops import device_array, take_columns
 
 from ._params import Layout
 from ._target import Target
@@ -90,11 +91,10 @@ def blocked_rows(ids: np.ndarray, n_objects: int, chunk: int = CHUNK):
 
 def take_rows(x, rows: np.ndarray, fill=0):
     """``x[..., rows]`` with `fill` where ``rows == -1`` (numpy or jax arrays)."""
-    valid = rows >= 0
-    idx = np.where(valid, rows, 0)
     if isinstance(x, np.ndarray):
-        return np.where(valid, x[..., idx], np.asarray(fill, x.dtype))
-    return jnp.where(jnp.asarray(valid), x[..., jnp.asarray(idx)], jnp.asarray(fill, x.dtype))
+        valid = rows >= 0
+        return np.where(valid, x[..., np.where(valid, rows, 0)], np.asarray(fill, x.dtype))
+    return take_columns((x,), rows, (fill,))[0]
 
 
 def compact_rows(gb: dt.GBuffer, target: Target, chunk: int = CHUNK):
@@ -114,12 +114,10 @@ def compact(gb: dt.GBuffer, target: Target, chunk: int = CHUNK) -> Compact | Non
     rows, chunk_object = compact_rows(gb, target, chunk)
     cgb = gb.take(rows, object_id=np.repeat(chunk_object, chunk))  # padding: no light, no highlight
 
-    def col(x):
-        return take_rows(x.reshape(-1, 3).T, rows)
-
-    return Compact(
-        cgb, col(target.image), col(target.weight), col(target.clipped), jnp.asarray(chunk_object), chunk
+    image, weight, clipped = take_columns(
+        (target.image, target.weight, target.clipped), rows, (0, 0, False), images=True
     )
+    return Compact(cgb, image, weight, clipped, device_array(chunk_object), chunk)
 
 
 def shade_compact(c: Compact, ci, cs, es, intensity, ambient):

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
 
-__all__ = ["SOLVERS", "make_solver", "StructuredGaussNewton", "near_minimum", "newton_ratio"]
+__all__ = ["SOLVERS", "make_solver", "StructuredGaussNewton", "marquardt_scale", "near_minimum", "newton_ratio"]
 
 
 def _quiet(**kwargs):
@@ -27,6 +27,7 @@ def progress_verbose(**kwargs):
 class _State(eqx.Module):
     first_step: jnp.ndarray
     y_eval: jnp.ndarray
+    scale: jnp.ndarray
     search_state: eqx.Module
     f_info: optx.FunctionInfo.EvalGradHessian
     descent_state: eqx.Module
@@ -49,6 +50,18 @@ def _converged(rtol, atol, y, y_diff, f, f_diff):
     return y_ok & f_ok
 
 
+def marquardt_scale(H0):
+    """Marquardt's scaling from J^T J at the start: the variables z = y / scale have
+    diag(J^T J) = 1e3, so optimistix's damping starts at lambda = 1, i.e. Marquardt's
+    classical 1e-3 of the curvature, for every parameter alike. A parameter the start's
+    image does not depend on (a zero column) gets the largest scale of the others, or 1
+    if all are zero (a 1/0 there made the whole solve NaN)."""
+    d = jnp.sqrt(jnp.diag(H0) / 1e3)
+    top = jnp.max(d)
+    d = jnp.where(d > 1e-12 * top, d, jnp.where(top > 0, top, 1.0))
+    return jax.lax.stop_gradient(1 / d)
+
+
 def newton_ratio(g, H, ssq, dof):
     """Each parameter's Gauss-Newton step ``-H^+ g`` in units of its standard error
     ``sqrt(s^2 (H^+)_ii)``, ``s^2 = ssq / dof``: how far the least-squares minimum the
@@ -60,7 +73,9 @@ def newton_ratio(g, H, ssq, dof):
     ok = d > 0
     d = jnp.where(ok, d, 1)
     Hs = jnp.where(ok[:, None] & ok[None, :], H / (d[:, None] * d[None, :]), 0)
-    lam, u = jnp.linalg.eigh(Hs)
+    # LAPACK reads one triangle (J^T J is symmetric): jnp.linalg.eigh's symmetrising
+    # first doubled the compile time of this function.
+    u, lam = jax.lax.linalg.eigh(Hs, symmetrize_input=False)
     tiny = jnp.sqrt(jnp.finfo(H.dtype).eps) * lam[-1]
     inv = jnp.where(lam > tiny, 1 / jnp.where(lam > tiny, lam, 1), 0)
     step = u @ (inv * (u.T @ (g / d)))
@@ -90,16 +105,22 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
     block-diagonal forward pass of `fitting._jacobian`) is called once per step, at
     the trial point; the value decides acceptance, the gradient and matrix feed the
     next descent. `judge(y, args)`, where given, is ``(number of residual entries,
-    which parameters are off their bounds)``: the solve then also stops at an accepted point within rounding of the minimum in
-    standard errors (`near_minimum`), besides optimistix's criterion (a small change
-    of y and f over `rtol`, `atol`), which at rounding level ends noisy fits at a step
-    that depends on the order of the sums. The descent and the search are optimistix's own: Levenberg-Marquardt
-    is `DampedNewtonDescent` with `ClassicalTrustRegion`, Gauss-Newton is
-    `NewtonDescent` with a backtracking Armijo search (a full Newton step where it
-    decreases the loss enough, halved where not: plain unit steps diverge from poor
-    starts), Dogleg is `DoglegDescent` with the trust region. The step is optimistix's
-    quasi-Newton step, except that it evaluates the loss, gradient and matrix together
-    (optimistix's would linearise the loss and then rebuild the matrix: two passes).
+    which parameters are off their bounds)``: the solve then also stops at an accepted
+    point within rounding of the minimum in standard errors (`near_minimum`), besides
+    optimistix's criterion (a small change of y and f over `rtol`, `atol`), which at
+    rounding level ends noisy fits at a step that depends on the order of the sums.
+
+    The descent, the search and that criterion work in Marquardt's scaled variables
+    ``y / scale`` (`marquardt_scale`), the scale taken from the first step's matrix:
+    the same derivatives that start the solve, so a solve evaluates them once per step
+    and nowhere else. The solver's `y` and its result stay unscaled. The descent and the
+    search are optimistix's own: Levenberg-Marquardt is `DampedNewtonDescent` with
+    `ClassicalTrustRegion`, Gauss-Newton is `NewtonDescent` with a backtracking Armijo
+    search (a full Newton step where it decreases the loss enough, halved where not:
+    plain unit steps diverge from poor starts), Dogleg is `DoglegDescent` with the trust
+    region. The step is optimistix's quasi-Newton step, except that it evaluates the
+    loss, gradient and matrix together (optimistix's would linearise the loss and then
+    rebuild the matrix: two passes).
     """
 
     rtol: float
@@ -146,6 +167,7 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
         return _State(
             first_step=jnp.array(True),
             y_eval=y,
+            scale=jnp.ones_like(y),
             search_state=self.search.init(y, f_info_struct),
             f_info=f_info,
             descent_state=descent_state,
@@ -156,20 +178,26 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
 
     def step(self, fn, y, args, options, state, tags):
         f_eval, grad, H = self.derivatives(state.y_eval, args)
+        # The steps run in y's dtype (a scene's materials may be of a wider one than y).
+        grad, H = grad.astype(y.dtype), H.astype(y.dtype)
+        scale = jnp.where(state.first_step, marquardt_scale(H), state.scale)
+        y_z, y_eval_z = y / scale, state.y_eval / scale  # Marquardt's variables
         step_size, accept, search_result, search_state = self.search.step(
             state.first_step,
-            y,
-            state.y_eval,
+            y_z,
+            y_eval_z,
             state.f_info,
             optx.FunctionInfo.Eval(f_eval),
             state.search_state,
         )
         info = optx.FunctionInfo.EvalGradHessian(
-            f_eval, grad, lx.MatrixLinearOperator(H, lx.positive_semidefinite_tag)
+            f_eval,
+            grad * scale,
+            lx.MatrixLinearOperator(H * scale[:, None] * scale[None, :], lx.positive_semidefinite_tag),
         )
-        queried = self.descent.query(state.y_eval, info, state.descent_state)
+        queried = self.descent.query(y_eval_z, info, state.descent_state)
         done = _converged(
-            self.rtol, self.atol, state.y_eval, state.y_eval - y, f_eval, f_eval - state.f_info.f
+            self.rtol, self.atol, y_eval_z, y_eval_z - y_z, f_eval, f_eval - state.f_info.f
         ) & ~state.first_step
         if self.judge is not None:
             done = done | near_minimum(grad, H, f_eval, *self.judge(state.y_eval, args))
@@ -184,7 +212,11 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
         state = _State(
             first_step=jnp.array(False),
             # The search's step size is a Python float (float64 under x64): keep y's dtype.
-            y_eval=(y + y_descent).astype(y.dtype),
+            # Added in the scaled variables, then scaled back: ``y + step * scale`` is a
+            # multiply-add that XLA fuses into an FMA in one program and not in another,
+            # and a batch member would no longer take its own fit's steps.
+            y_eval=((y / scale + y_descent) * scale).astype(y.dtype),
+            scale=scale,
             search_state=search_state,
             f_info=f_info,
             descent_state=descent_state,
@@ -201,22 +233,20 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
         return y, aux, {}
 
 
-def structured_derivatives(z, args):
-    """``(0.5 |r|^2, J^T r, J^T J)`` w.r.t. z for ``args = (problem, scale)``, θ = z * scale."""
+def structured_derivatives(theta, problem):
+    """``(0.5 |r|^2, J^T r, J^T J)`` w.r.t. θ of `problem`'s residual."""
     from ._jacobian import grad_and_matrix
 
-    problem, scale = args
-    return grad_and_matrix(z * scale, problem, scale)
+    return grad_and_matrix(theta, problem)
 
 
-def judge(z, args):
-    """``(residual entries that count, parameters off their bounds)`` at z for
-    ``args = (problem, scale)`` (see `near_minimum`)."""
+def judge(theta, problem):
+    """``(residual entries that count, parameters off their bounds)`` at θ (see
+    `near_minimum`)."""
     from ._params import bound_sides
     from ._residual import row_weights
 
-    problem, scale = args
-    lower, upper = bound_sides(problem.layout.to_physical(z * scale), problem.layout.kinds())
+    lower, upper = bound_sides(problem.layout.to_physical(theta), problem.layout.kinds())
     return jnp.sum(row_weights(problem) > 0), ~(lower | upper)
 
 
@@ -236,7 +266,7 @@ def make_solver(
     """The optimistix solver for `name` (see `SOLVERS`; "varpro" runs LM on log es).
 
     `structured=True`: "lm", "gn" and "dogleg" are `StructuredGaussNewton` minimisers
-    of `fitting._jacobian.loss`, with ``args = (problem, scale)``. Otherwise they are
+    of `fitting._jacobian.loss`, with ``args = problem``. Otherwise they are
     optimistix's own least-squares solvers, with a Cholesky solve of the normal
     equations: with few parameters and many pixels it costs less than QR of J.
     """

@@ -13,6 +13,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 import difftrace as dt
+from difftrace._ops import device_array
 
 __all__ = ["Target", "make_target", "load_target", "TargetError"]
 
@@ -90,8 +91,8 @@ def make_target(
     dtype = scene.dtype
     q = None
     if step is not None and np.any(np.asarray(step) > 0):
-        q = jnp.asarray(per_channel(step, "step").astype(np.float64), dtype)
-    return Target(jnp.asarray(img, dtype), jnp.asarray(wt, dtype), jnp.asarray(cl), q)
+        q = device_array(per_channel(step, "step").astype(np.float64), dtype)
+    return Target(device_array(img, dtype), device_array(wt, dtype), device_array(cl), q)
 
 
 def _traced_target(image, scene: dt.Scene, *, mask, weights, clipped, name) -> Target:

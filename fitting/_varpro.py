@@ -31,31 +31,46 @@ _COMBOS = np.array(list(itertools.product((0, 1, 2), repeat=4)), np.int32)  # 0 
 
 
 def box_lsq(G, b, pinned, pinned_value):
-    """argmin over x in [0, 1]^4 of ``x.G.x - 2 b.x``, with `pinned` entries held fixed.
+    """argmin over x in [0, 1]^4 of ``x.G.x - 2 b.x``, with `pinned` entries held fixed,
+    for the normal equations of (ci_r, ci_g, ci_b, cs): ``G (…, 4, 4)`` with a diagonal
+    ci block (each channel of ci sees only its own rows; the block's off-diagonal
+    entries are not read). Batched over leading axes.
 
-    Exact (active-set enumeration), batched over leading axes of `G` (…, 4, 4).
+    Exact: every active set (each unknown free, at 0 or at 1: 3^4 = 81 of them) is
+    solved in closed form, cs through the Schur complement of the diagonal block, and
+    the best feasible one wins (by the KKT conditions the optimum is among them). Where
+    the minimiser is not unique (G singular), one of the minimisers.
     """
     dtype = G.dtype
-    eye = jnp.eye(4, dtype=dtype)
-    scale = jnp.trace(G, axis1=-2, axis2=-1)[..., None, None] / 4
-    Gr = G + (1e-13 * scale + jnp.finfo(dtype).tiny) * eye  # keeps singular cases solvable
+    eps, tiny = jnp.finfo(dtype).eps, jnp.finfo(dtype).tiny
+    d0 = jnp.diagonal(G, axis1=-2, axis2=-1)  # (…, 4)
+    reg = 1e-13 * jnp.sum(d0, axis=-1, keepdims=True) / 4 + tiny  # keeps singular cases solvable
+    d, ss = d0[..., None, :3] + reg[..., None, :], d0[..., None, 3] + reg  # (…, 1, 3), (…, 1)
+    s, bc, b3 = G[..., None, :3, 3], b[..., None, :3], b[..., None, 3]
     combos = jnp.asarray(_COMBOS)
     fixed = (combos != 0) | pinned[..., None, :]  # (…, 81, 4)
     value = jnp.where(
         pinned[..., None, :], pinned_value[..., None, :], jnp.where(combos == 2, 1.0, 0.0)
     ).astype(dtype)
-    free = ~fixed
-    both = free[..., :, None] & free[..., None, :]
-    A = jnp.where(both, Gr[..., None, :, :], 0) + jnp.where(fixed[..., :, None], eye, 0)
-    moved = jnp.einsum("...ij,...kj->...ki", Gr, jnp.where(fixed, value, 0))
-    rhs = jnp.where(free, b[..., None, :] - moved, value)
-    x = jnp.linalg.solve(A, rhs[..., None])[..., 0]
-    tol = 1e-9
-    ok = jnp.all(fixed | ((x >= -tol) & (x <= 1 + tol)), axis=-1)
-    f = jnp.einsum("...ki,...ij,...kj->...k", x, G, x) - 2 * jnp.einsum("...ki,...i->...k", x, b)
+    free_c, value_c = ~fixed[..., :3], value[..., :3]
+    # cs free: fixed channels of ci move to the right-hand side, free ones are
+    # eliminated (ci_c = (b_c - s_c cs) / d_c).
+    num = b3 - jnp.sum(jnp.where(free_c, s * bc / d, s * value_c), axis=-1)
+    den = ss - jnp.sum(jnp.where(free_c, s * s / d, 0), axis=-1)
+    cs = jnp.where(fixed[..., 3], value[..., 3], num / jnp.maximum(den, eps * ss))
+    ci = jnp.where(free_c, (bc - s * cs[..., None]) / d, value_c)
+    tol = max(1e-9, 100 * float(eps))  # rounding of a solution on a bound: float32's is 1e-7
+    ok = jnp.all(fixed[..., :3] | ((ci >= -tol) & (ci <= 1 + tol)), axis=-1)
+    ok = ok & (fixed[..., 3] | ((cs >= -tol) & (cs <= 1 + tol)))
+    f = (
+        jnp.sum(d0[..., None, :3] * ci * ci + 2 * s * ci * cs[..., None] - 2 * bc * ci, axis=-1)
+        + d0[..., None, 3] * cs * cs
+        - 2 * b3 * cs
+    )
     best = jnp.argmin(jnp.where(ok, f, jnp.inf), axis=-1)
-    xb = jnp.take_along_axis(x, best[..., None, None], axis=-2)[..., 0, :]
-    return jnp.clip(xb, 0, 1)
+    pick = jnp.arange(combos.shape[0]) == best[..., None]  # (…, 81)
+    x = jnp.concatenate([ci, cs[..., None]], axis=-1)
+    return jnp.clip(jnp.sum(jnp.where(pick[..., None], x, 0), axis=-2), 0, 1)
 
 
 class Features(eqx.Module):
@@ -201,3 +216,21 @@ def to_vector(layout: Layout, x, es, scene: dt.Scene):
     """The physical parameter vector (layout order) from per-object (ci, cs) and es, and
     the lighting of `scene` (where the layout frees it)."""
     return layout.vector(x[:, :3].T, x[:, 3], es, *lighting_tables(scene))
+
+
+def start_vector(feat: Features | None, layout: Layout, scene: dt.Scene, start: str):
+    """A fit's start: the physical parameter vector and every object's es, for
+    ``start`` "varpro" (`grid_start`), "project" (`project_start`) or "scene" (the
+    scene's values; `feat` unused, may be None)."""
+    if start == "scene":
+        return layout.read(scene), jnp.stack([o.material.es for o in scene.objects])
+    x, es = grid_start(feat, layout, scene) if start == "varpro" else project_start(feat, layout, scene)
+    return to_vector(layout, x, es, scene), es
+
+
+@eqx.filter_jit
+def features(scene: dt.Scene, compact: Compact, scale) -> Features:
+    """`Features(scene, compact, scale)`, one compiled program (eagerly, each of its
+    operations compiled a program of its own)."""
+    return Features(scene, compact, scale)
+

@@ -70,6 +70,54 @@ def test_project_start_is_the_exact_linear_optimum_at_the_guessed_es(truth, targ
     assert projected.steps < raw.steps, (projected.steps, raw.steps)
 
 
+def test_box_lsq_meets_the_optimality_conditions():
+    # Convex QP over a box: x is optimal iff (KKT) the gradient 2 (G x - b) vanishes on
+    # the free coordinates inside the box, is >= 0 at 0 and <= 0 at 1. G is the normal
+    # matrix of (ci, cs) as variable projection builds it: per channel c, rows D_c (what
+    # ci_c multiplies) and S_c (what cs multiplies), so its ci block is diagonal. Random
+    # ones, singular ones included (no highlight, highlight proportional to the diffuse
+    # term, a channel without light), and random pinned entries.
+    from fitting._varpro import box_lsq
+
+    rng = np.random.default_rng(7)
+    o, m = 64, 12
+    D = rng.uniform(0, 1, (o, 3, m)) * rng.choice([1.0, 1e-2, 1e2], size=(o, 3, 1))
+    S = rng.uniform(0, 1, (o, 3, m)) ** 8
+    S[::5] = 0
+    S[1::7] = 0.5 * D[1::7]
+    D[2::9, 1] = 0
+    truth = rng.uniform(-0.5, 1.5, (o, 4))
+    t = truth[:, :3, None] * D + truth[:, 3, None, None] * S + 0.01 * rng.normal(size=(o, 3, m))
+    G = np.zeros((o, 4, 4))
+    G[:, [0, 1, 2], [0, 1, 2]] = np.sum(D * D, -1)
+    G[:, :3, 3] = G[:, 3, :3] = np.sum(D * S, -1)
+    G[:, 3, 3] = np.sum(S * S, (-2, -1))
+    b = np.concatenate([np.sum(D * t, -1), np.sum(S * t, (-2, -1))[:, None]], axis=1)
+    pinned, value = rng.random((o, 4)) < 0.2, rng.random((o, 4))
+
+    def solve(dtype):
+        args = (jnp.asarray(G, dtype), jnp.asarray(b, dtype), jnp.asarray(pinned), jnp.asarray(value, dtype))
+        x = np.asarray(box_lsq(*args), np.float64)
+        assert np.all(np.isfinite(x)) and np.all((x >= 0) & (x <= 1))
+        assert np.array_equal(x[pinned], value[pinned].astype(dtype))
+        return x
+
+    x = solve(np.float64)
+    grad = 2 * (np.einsum("oij,oj->oi", G, x) - b)
+    # box_lsq solves with G + 1e-13 trace(G) / 4 on the diagonal (singular G): its
+    # gradient with the plain G is off by up to twice that.
+    tol = 2e-9 * (np.abs(G) @ np.ones(4) + np.abs(b)) + 4e-13 * np.trace(G, axis1=1, axis2=2)[:, None] / 4
+    free = ~pinned
+    inside, low, high = free & (x > 1e-6) & (x < 1 - 1e-6), free & (x <= 1e-6), free & (x >= 1 - 1e-6)
+    assert np.all(np.abs(grad[inside]) <= tol[inside])
+    assert np.all(grad[low] >= -tol[low]) and np.all(grad[high] <= tol[high])
+    # float32 (G's condition numbers reach 1e8 here): the same cost to float32 rounding.
+    def cost(x):
+        return np.einsum("oi,oij,oj->o", x, G, x) - 2 * np.einsum("oi,oi->o", x, b)
+
+    assert np.all(cost(solve(np.float32)) - cost(x) <= 1e-6 * np.abs(cost(x)))
+
+
 @pytest.mark.parametrize("free", [("ci", "cs", "es"), {0: ("es",), 2: ("ci", "cs", "es")}, {1: ("cs", "ci")}])
 def test_structured_jacobian_equals_dense(truth, free):
     # The coloured pass (one tangent per kind: objects' rows and ci's channels disjoint)
