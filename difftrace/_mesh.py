@@ -351,8 +351,9 @@ class Mesh(AbstractObject):
     def from_file(cls, path, material: Material | None = None, smooth: bool = True) -> "Mesh":
         """The mesh in the file `path` (OBJ, PLY, STL, glTF/GLB, and the other formats
         trimesh reads; several meshes in one file are joined, polygons triangulated).
-        Smooth: an OBJ or PLY file's own vertex normals where it stores one mesh with a
-        normal per vertex, else normals computed from the geometry (`Mesh`). Raises
+        Smooth: the file's own vertex normals where it stores one mesh (OBJ, PLY) or
+        every mesh (glTF/GLB) with a normal per vertex, else normals computed from the
+        geometry (`Mesh`). Raises
         `SceneError` naming the file."""
         path = os.fspath(path)
         try:
@@ -536,9 +537,12 @@ class Mesh(AbstractObject):
 
 def _stored_normals(path: str):
     """``(vertices, faces, normals)`` as trimesh's own loader reads them from an OBJ or
-    PLY file that stores one triangle mesh with a normal per vertex; None otherwise
-    (`trimesh.load` itself drops stored normals)."""
+    PLY file that stores one triangle mesh with a normal per vertex, or from a glTF/GLB
+    file whose every mesh stores them (`_gltf_normals`); None otherwise
+    (`trimesh.load(force="mesh")` itself drops stored normals)."""
     kind = os.path.splitext(path)[1].lower().lstrip(".")
+    if kind in ("gltf", "glb"):
+        return _gltf_normals(path)
     if kind not in ("obj", "ply"):
         return None
     try:
@@ -556,6 +560,39 @@ def _stored_normals(path: str):
         if faces.ndim != 2 or faces.shape[1] != 3 or n.shape != v.shape:
             return None
         return v, faces, n
+    except Exception:  # an unreadable file is reported by the general path
+        return None
+
+
+def _gltf_normals(path: str):
+    """``(vertices, faces, normals)`` of a glTF/GLB file whose every mesh stores a normal
+    per vertex: each instance in the file's node graph placed by its world transform
+    (points by the matrix, normals by its inverse transpose, renormalised; a mirroring
+    transform also reverses the faces' winding), all joined. None otherwise."""
+    try:
+        import trimesh
+
+        scene = trimesh.load(path, process=False)
+        if not isinstance(scene, trimesh.Scene):
+            scene = trimesh.Scene(scene)
+        vs, fs, ns, count = [], [], [], 0
+        for node in scene.graph.nodes_geometry:
+            matrix, name = scene.graph[node]
+            g = scene.geometry[name]
+            if not isinstance(g, trimesh.Trimesh) or "vertex_normals" not in g._cache:
+                return None  # a mesh without stored normals (trimesh would compute them)
+            v, f, n = np.asarray(g.vertices, np.float64), np.asarray(g.faces), np.asarray(g.vertex_normals)
+            m = np.asarray(matrix, np.float64)
+            n = n @ np.linalg.inv(m[:3, :3])  # rows: (M^-T n)^T
+            n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+            vs.append(v @ m[:3, :3].T + m[:3, 3])
+            fs.append((f[:, ::-1] if np.linalg.det(m[:3, :3]) < 0 else f) + count)
+            ns.append(n)
+            count += len(v)
+        if not vs:
+            return None
+        v, f, n = np.concatenate(vs), np.concatenate(fs), np.concatenate(ns)
+        return (v, f, n) if f.ndim == 2 and f.shape[1] == 3 and n.shape == v.shape else None
     except Exception:  # an unreadable file is reported by the general path
         return None
 

@@ -487,6 +487,43 @@ def test_normals_stored_in_obj_and_ply_files_are_used(tmp_path):
         np.testing.assert_allclose(n, np.tile(tilted[:, None], (1, n.shape[1])), atol=1e-6)
 
 
+def test_normals_stored_in_gltf_files_are_placed_by_the_node_transforms(tmp_path):
+    # One mesh with its own (not geometric) vertex normals, placed twice in a GLB's node
+    # graph: once scaled, rotated and moved, once mirrored. Each instance's points move
+    # by its matrix and its normals by the inverse transpose; a mirrored one keeps its
+    # faces' orientation. A file without stored normals gets computed ones.
+    ball = trimesh.creation.icosphere(1)
+    own = ball.vertex_normals + (0.3, 0.0, 0.0)
+    own /= np.linalg.norm(own, axis=1, keepdims=True)
+    placed = trimesh.transformations.compose_matrix(scale=[2, 1, 1], angles=[0.3, 0.2, 0.1], translate=[1, 2, 3])
+    mirrored = np.diag([-1.0, 1.0, 1.0, 1.0])
+    scene = trimesh.Scene()
+    mesh = trimesh.Trimesh(ball.vertices, ball.faces, vertex_normals=own, process=False)
+    scene.add_geometry(mesh, node_name="a", geom_name="ball", transform=placed)
+    scene.add_geometry(mesh, node_name="b", geom_name="ball", transform=mirrored)
+    (tmp_path / "two.glb").write_bytes(scene.export(file_type="glb", include_normals=True))
+    got = dt.Mesh.from_file(tmp_path / "two.glb")
+    tri, nrm = np.asarray(got.triangles), np.asarray(got.normals)
+    assert tri.shape == (2 * len(ball.faces), 3, 3)
+    for m in (placed, mirrored):
+        v = trimesh.transform_points(ball.vertices, m)
+        n = own @ np.linalg.inv(m[:3, :3])
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        f = ball.faces[:, ::-1] if np.linalg.det(m[:3, :3]) < 0 else ball.faces
+        # the same triangle (corners in order) is somewhere in the joined mesh
+        i = np.argmin(np.abs(tri - v[f][:1]).reshape(len(tri), -1).sum(-1))
+        np.testing.assert_allclose(tri[i : i + len(f)], v[f], atol=1e-6)
+        np.testing.assert_allclose(nrm[i : i + len(f)], n[f], atol=1e-6)
+        # mirrored or not, the faces' winding still puts the normals outwards
+        area = np.cross(v[f][:, 1] - v[f][:, 0], v[f][:, 2] - v[f][:, 0])
+        assert np.all(np.sum(area * (v[f].mean(1) - v.mean(0)), -1) > 0)
+    trimesh.Trimesh(ball.vertices, ball.faces, process=False).export(tmp_path / "plain.glb")
+    plain = np.asarray(dt.Mesh.from_file(tmp_path / "plain.glb").normals)
+    corners = np.asarray(dt.Mesh.from_file(tmp_path / "plain.glb").triangles)
+    radial = corners / np.linalg.norm(corners, axis=-1, keepdims=True)
+    assert np.all(np.sum(plain * radial, -1) > 0.95)
+
+
 def test_a_mesh_is_built_from_concrete_numbers():
     v, f = cube()
 
