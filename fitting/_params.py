@@ -166,7 +166,7 @@ class Layout:
 
 
 # `read` and `apply` are each one compiled program (inlined where they are called under
-# a trace): called eagerly, each of their slices and stacks compiled a program of its own.
+# a trace): called eagerly, each of their slices and stacks would compile a program of its own.
 @eqx.filter_jit
 def _read(layout: Layout, scene: dt.Scene):
     return layout.vector(*scene_tables(scene), *lighting_tables(scene))

@@ -73,8 +73,8 @@ def newton_ratio(g, H, ssq, dof):
     ok = d > 0
     d = jnp.where(ok, d, 1)
     Hs = jnp.where(ok[:, None] & ok[None, :], H / (d[:, None] * d[None, :]), 0)
-    # LAPACK reads one triangle (J^T J is symmetric): jnp.linalg.eigh's symmetrising
-    # first doubled the compile time of this function.
+    # LAPACK reads one triangle (J^T J is symmetric): symmetrising it first, as
+    # jnp.linalg.eigh does, would double this function's compile time.
     u, lam = jax.lax.linalg.eigh(Hs, symmetrize_input=False)
     tiny = jnp.sqrt(jnp.finfo(H.dtype).eps) * lam[-1]
     inv = jnp.where(lam > tiny, 1 / jnp.where(lam > tiny, lam, 1), 0)

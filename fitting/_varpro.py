@@ -231,6 +231,6 @@ def start_vector(feat: Features | None, layout: Layout, scene: dt.Scene, start: 
 @eqx.filter_jit
 def features(scene: dt.Scene, compact: Compact, scale) -> Features:
     """`Features(scene, compact, scale)`, one compiled program (eagerly, each of its
-    operations compiled a program of its own)."""
+    operations would compile a program of its own)."""
     return Features(scene, compact, scale)
 

@@ -136,10 +136,8 @@ print("PROGRAMS", code, counts["/jax/core/compile/backend_compile_duration"], " 
 
 def test_a_first_fit_compiles_few_programs_and_none_twice(tmp_path):
     # Each device operation run eagerly on a fit's host side compiles a program of its
-    # own (tens of ms each on 2 cores): a first fit compiled 104 programs, most of them
-    # single operations. It now compiles its work as a few programs (the geometry
-    # pass, the start, the solve, the report) and the compile-ahead step must leave
-    # nothing for the real calls to compile again.
+    # own (tens of ms each on 2 cores). A fit compiles its work as a few programs (the
+    # geometry pass, the start, the solve, the report), each once.
     s = sphere_on_plane(16)
     dt.save_scene(s, str(tmp_path / "s.json"))
     np.save(tmp_path / "t.npy", np.asarray(dt.render(s.astype(jnp.float64))))
