@@ -104,7 +104,7 @@ def scene_from_dict(d, *, dtype=None, base=".") -> Scene:
     dtype = jnp.result_type(float) if dtype is None else dtype
 
     def arr(x):
-        return device_array(np.asarray(x, np.float64).astype(dtype))
+        return device_array(np.asarray(x, np.float64), dtype)
 
     if "camera" not in d:
         raise SceneError("camera: missing key")

@@ -89,12 +89,10 @@ def blocked_rows(ids: np.ndarray, n_objects: int, chunk: int = CHUNK):
     return rows, chunk_object
 
 
-def take_rows(x, rows: np.ndarray, fill=0):
-    """``x[..., rows]`` with `fill` where ``rows == -1`` (numpy or jax arrays)."""
-    if isinstance(x, np.ndarray):
-        valid = rows >= 0
-        return np.where(valid, x[..., np.where(valid, rows, 0)], np.asarray(fill, x.dtype))
-    return take_columns((x,), rows, (fill,))[0]
+def take_rows(x: np.ndarray, rows: np.ndarray, fill=0) -> np.ndarray:
+    """``x[..., rows]`` with `fill` where ``rows == -1`` (numpy)."""
+    valid = rows >= 0
+    return np.where(valid, x[..., np.where(valid, rows, 0)], np.asarray(fill, x.dtype))
 
 
 def compact_rows(gb: dt.GBuffer, target: Target, chunk: int = CHUNK):

@@ -223,7 +223,7 @@ def start_vector(feat: Features | None, layout: Layout, scene: dt.Scene, start: 
     ``start`` "varpro" (`grid_start`), "project" (`project_start`) or "scene" (the
     scene's values; `feat` unused, may be None)."""
     if start == "scene":
-        return layout.read(scene), jnp.stack([o.material.es for o in scene.objects])
+        return layout.read(scene), scene_tables(scene)[2]
     x, es = grid_start(feat, layout, scene) if start == "varpro" else project_start(feat, layout, scene)
     return to_vector(layout, x, es, scene), es
 

@@ -2,6 +2,7 @@
 the progress line (phases; steps on request; nothing with --quiet)."""
 
 import io
+import json
 import os
 import subprocess
 import sys
@@ -107,33 +108,6 @@ def test_quiet_means_nothing_on_stderr(tmp_path, capsys):
     assert capsys.readouterr().err == ""
 
 
-_COUNT = """
-import collections, logging, re, sys
-import jax
-from jax import monitoring
-
-counts = collections.Counter()
-names = []
-monitoring.register_event_duration_secs_listener(
-    lambda event, d, **_: counts.update([event]))
-
-
-class Names(logging.Handler):
-    def emit(self, record):
-        m = re.search(r"Finished XLA compilation of (.+) in ", record.getMessage())
-        if m:
-            names.append(m.group(1))
-
-
-jax.config.update("jax_log_compiles", True)
-logging.getLogger("jax").addHandler(Names())
-from fitting._cli import main
-
-code = main(["fit", sys.argv[1], sys.argv[2], "--quiet", "--no-cache"])
-print("PROGRAMS", code, counts["/jax/core/compile/backend_compile_duration"], " ".join(names))
-"""
-
-
 def test_a_first_fit_compiles_few_programs_and_none_twice(tmp_path):
     # Each device operation run eagerly on a fit's host side compiles a program of its
     # own (tens of ms each on 2 cores). A fit compiles its work as a few programs (the
@@ -141,14 +115,17 @@ def test_a_first_fit_compiles_few_programs_and_none_twice(tmp_path):
     s = sphere_on_plane(16)
     dt.save_scene(s, str(tmp_path / "s.json"))
     np.save(tmp_path / "t.npy", np.asarray(dt.render(s.astype(jnp.float64))))
+    # benchmarks/startup.py's counting mode: a fresh process, cache off, JAX's events.
+    script = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks", "startup.py")
     env = {k: v for k, v in os.environ.items() if not k.startswith(("DIFFTRACE_", "JAX_"))}
     r = subprocess.run(
-        [sys.executable, "-c", _COUNT, str(tmp_path / "s.json"), str(tmp_path / "t.npy")],
+        [sys.executable, script, "--count-child", str(tmp_path / "s.json"), str(tmp_path / "t.npy")],
         env=env, capture_output=True, text=True, timeout=300,
     )
-    line = [x for x in r.stdout.splitlines() if x.startswith("PROGRAMS")]
+    line = [x for x in r.stdout.splitlines() if x.startswith("COUNT ")]
     assert r.returncode == 0 and line, r.stderr[-2000:]
-    _, code, n, *names = line[0].split()
-    assert code == "0" and int(n) <= 30, line[0]
+    got = json.loads(line[0][len("COUNT "):])
+    names = [name for name, _ in got["named"]]
+    assert got["code"] == 0 and got["programs"] <= 30, got
     big = [x for x in names if x in ("jit(_run)", "jit(_start)", "jit(stats)", "jit(_nearest)", "jit(_shade_program)")]
     assert sorted(big) == sorted(set(big)) and len(big) == 5, names
