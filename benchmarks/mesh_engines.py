@@ -28,6 +28,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
+from _timing import timeit  # noqa: E402
 
 
 def icosphere(faces_wanted: int):
@@ -87,16 +88,6 @@ def edge_rays(v, faces, seed=1, repeat=4):
         ds.append(d / dist[:, None])
         dists.append(dist)
     return np.concatenate(os_), np.concatenate(ds), np.concatenate(dists)
-
-
-def timed(f, repeat=5):
-    f()
-    ts = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        f()
-        ts.append(time.perf_counter() - t0)
-    return sorted(ts)[len(ts) // 2]
 
 
 def embree_engine(v, faces):
@@ -224,7 +215,7 @@ def main():
                 for so, sd, _ in shadows:
                     cast(so, sd)
 
-            dt_s = timed(work)
+            dt_s = timeit(work, repeat=5, min_time=0.0)[1]
             eo, ed, edist = edge_rays(v, faces)
             et, _ = cast(eo, ed)
             through = int(np.sum(~(np.abs(np.asarray(et, np.float64) - edist) < 1e-3 * edist)))
