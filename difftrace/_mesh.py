@@ -227,12 +227,28 @@ def _soup_to_indexed(triangles: np.ndarray, normals: np.ndarray | None):
 _convex_cache: dict[int, tuple[object, bool, np.ndarray, np.ndarray]] = {}
 
 
+def merged_positions(points: np.ndarray) -> np.ndarray:
+    """An id per row of `points` ``(n, 3)``, equal for bit-identical rows (a lexical sort
+    of the rows' bit patterns; ``np.unique(axis=0)`` is several times slower at 10^6
+    rows)."""
+    rows = np.ascontiguousarray(points)
+    bits = rows.view(np.dtype(f"u{rows.dtype.itemsize}")).reshape(len(rows), -1)
+    order = np.lexsort(bits.T[::-1])
+    s = bits[order]
+    new = np.concatenate([[True], np.any(s[1:] != s[:-1], axis=1)])
+    ids = np.empty(len(rows), np.int64)
+    ids[order] = np.cumsum(new) - 1
+    return ids
+
+
 def _closed_convex(triangles: np.ndarray):
     """Whether the soup is one closed, consistently wound, convex surface; with its
     outward unit face normals and a point of each face (for the eye-inside test)."""
-    vertices, faces, _ = _soup_to_indexed(triangles, None)
+    faces = merged_positions(triangles.reshape(-1, 3)).reshape(-1, 3)
     nf = len(faces)
-    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
+    vertices = np.zeros((int(faces.max()) + 1, 3))
+    vertices[faces.reshape(-1)] = triangles.reshape(-1, 3)
     cross = np.cross(b - a, c - a)
     normal = cross / np.linalg.norm(cross, axis=1, keepdims=True)
     no = (False, normal, a)
@@ -250,16 +266,19 @@ def _closed_convex(triangles: np.ndarray):
     pos = np.minimum(pos, len(code) - 1)
     if not np.all(code[order][pos] == reverse):
         return no
-    neighbour = owner[order][pos]  # the face across each directed edge
-    # One piece: label propagation over the faces' neighbours (pointer jumping).
-    label = np.arange(nf)
-    while True:
-        new = np.minimum(label, label[neighbour.reshape(3, nf)].min(axis=0))
-        new = new[new]
-        if np.array_equal(new, label):
-            break
-        label = new
-    if np.any(label != 0):
+    neighbour = owner[order][pos].reshape(3, nf)  # the face across each directed edge
+    # One piece: a breadth-first search over the faces' neighbours from face 0.
+    seen = np.zeros(nf, bool)
+    seen[0] = True
+    front, stamp = np.zeros(1, np.int64), np.zeros(nf, np.int64)
+    while front.size:
+        nxt = neighbour[:, front].reshape(-1)
+        nxt = nxt[~seen[nxt]]
+        stamp[nxt] = np.arange(nxt.size)
+        nxt = nxt[stamp[nxt] == np.arange(nxt.size)]  # each face once
+        seen[nxt] = True
+        front = nxt
+    if not np.all(seen):
         return no
     # Convex at every edge: the neighbour's far corner on or behind this face's plane,
     # on one side for all (outward or inward winding).
