@@ -1,15 +1,18 @@
 """The triangle mesh: one object kind (see `AbstractObject` for what a kind answers).
 
-A mesh is kept as its triangles' corners (``(faces, 3, 3)``, a triangle soup: every leaf
-a float array, so `jax.grad` and `jax.jit` take a scene with meshes as they take any
-other) and, when smooth, a normal per corner. The intersection is the watertight test
-of Woop, Benthin and Wald (2013, "Watertight ray/triangle intersection", JCGT 2(1)),
-brute force over the triangles: a ray through an edge or a vertex shared by triangles
-never slips between them. See ``docs/meshes.md`` for where brute force stops paying.
+A mesh is kept as a triangle soup: its triangles' corners (`corners`, ``(9, faces)``:
+rows A, B, C, the layout the geometry pass reads; `Mesh.triangles` gives ``(faces, 3,
+3)``) and, when smooth, a normal per corner, every leaf a float array, so `jax.grad` and
+`jax.jit` take a scene with meshes as they take any other. The intersection is the
+watertight test of Woop, Benthin and Wald (2013, "Watertight ray/triangle
+intersection", JCGT 2(1)): a ray through an edge or a vertex shared by triangles never
+slips between them. Brute force over the triangles here; large meshes are traced with
+Embree's proposals, decided by the same test (`_embree`, ``docs/meshes.md``).
 """
 
 import math
 import os
+import warnings
 from collections.abc import Sequence
 from typing import ClassVar
 
@@ -19,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from . import _vec
+from . import _embree, _vec
 from ._scene import AbstractObject, ArrayLike, Material, _float, cast_floats, register
 from ._validate import SceneError, _fmt, is_concrete
 
@@ -29,29 +32,33 @@ __all__ = ["Mesh", "CHUNK"]
 #: (unrolled inside the step: one fused loop over the rays).
 CHUNK = 8
 
+#: A mesh this large traced by brute force gets a warning (seconds a render).
+_BRUTE_WARN = 20_000
+
 
 # The intersection. A ray's frame turns the world so that the ray runs along z from the
 # origin: the sheared coordinates of a point q are ``(Px.(q-o), Py.(q-o), Pz.(q-o))``
 # with z the ray's largest component (WBW's permutation and shear, as three rows).
 
 
-def _frame(direction: _vec.Vec3) -> tuple[_vec.Vec3, _vec.Vec3, _vec.Vec3]:
-    """Per ray, the rows ``Px, Py, Pz`` of its frame (3-vector fields)."""
+def _frame(direction, xp=jnp):
+    """Per ray, the rows ``Px, Py, Pz`` of its frame (3-vector fields). `xp`: the array
+    namespace (`jax.numpy`, or `numpy` for the host engine, `_embree`)."""
     dx, dy, dz = direction
-    ax, ay, az = jnp.abs(dx), jnp.abs(dy), jnp.abs(dz)
-    kz = jnp.where((ax >= ay) & (ax >= az), 0, jnp.where(ay >= az, 1, 2))
-    kx = jnp.where(kz == 2, 0, kz + 1)
-    ky = jnp.where(kx == 2, 0, kx + 1)
+    ax, ay, az = xp.abs(dx), xp.abs(dy), xp.abs(dz)
+    kz = xp.where((ax >= ay) & (ax >= az), 0, xp.where(ay >= az, 1, 2))
+    kx = xp.where(kz == 2, 0, kz + 1)
+    ky = xp.where(kx == 2, 0, kx + 1)
 
     def pick(k):
-        return jnp.where(k == 0, dx, jnp.where(k == 1, dy, dz))
+        return xp.where(k == 0, dx, xp.where(k == 1, dy, dz))
 
     sz = 1 / pick(kz)
     sx, sy = pick(kx) * sz, pick(ky) * sz
-    one, zero = jnp.ones_like(sz), jnp.zeros_like(sz)
+    one, zero = xp.ones_like(sz), xp.zeros_like(sz)
 
     def unit(k):
-        return tuple(jnp.where(k == c, one, zero) for c in range(3))
+        return tuple(xp.where(k == c, one, zero) for c in range(3))
 
     ez = unit(kz)
     px = _vec.sub(unit(kx), _vec.scale(ez, sx))
@@ -59,30 +66,30 @@ def _frame(direction: _vec.Vec3) -> tuple[_vec.Vec3, _vec.Vec3, _vec.Vec3]:
     return px, py, _vec.scale(ez, sz)
 
 
-def _sheared(frame, origin: _vec.Vec3, point) -> _vec.Vec3:
+def _sheared(frame, origin, point):
     rel = _vec.sub(tuple(point), origin)
     return tuple(_vec.dot(row, rel) for row in frame)
 
 
-def _edge(p: _vec.Vec3, q: _vec.Vec3, swap) -> Float[Array, "..."]:
+def _edge(p, q, swap, xp=jnp):
     """The 2D edge function ``p.x*q.y - p.y*q.x`` with its endpoints in one canonical
     order (`swap`: the pair is the other way round), negated back. Two triangles that
     share an edge thus compute the same products and the same (possibly fused)
     subtraction for it and get exactly opposite values: no ray passes between them."""
-    a = tuple(jnp.where(swap, y, x) for x, y in zip(p[:2], q[:2]))
-    b = tuple(jnp.where(swap, x, y) for x, y in zip(p[:2], q[:2]))
+    a = tuple(xp.where(swap, y, x) for x, y in zip(p[:2], q[:2]))
+    b = tuple(xp.where(swap, x, y) for x, y in zip(p[:2], q[:2]))
     e = a[0] * b[1] - a[1] * b[0]
-    return jnp.where(swap, -e, e)
+    return xp.where(swap, -e, e)
 
 
-def _crossing(frame, origin, corners, swaps):
+def _crossing(frame, origin, corners, swaps, xp=jnp):
     """``(T, det, inside)`` of one triangle for every ray: the ray meets its plane at
     ``T / det`` (in units of the direction), inside the triangle or on its border
     where `inside` (and ``det != 0``: a degenerate triangle has none)."""
     a, b, c = (_sheared(frame, origin, corners[3 * i : 3 * i + 3]) for i in range(3))
-    u = _edge(c, b, swaps[0])
-    v = _edge(a, c, swaps[1])
-    w = _edge(b, a, swaps[2])
+    u = _edge(c, b, swaps[0], xp)
+    v = _edge(a, c, swaps[1], xp)
+    w = _edge(b, a, swaps[2], xp)
     det = u + v + w
     t = u * a[2] + v * b[2] + w * c[2]
     inside = ((u >= 0) & (v >= 0) & (w >= 0)) | ((u <= 0) & (v <= 0) & (w <= 0))
@@ -292,15 +299,16 @@ def _closed_convex(triangles: np.ndarray):
     return no
 
 
-def _convexity(triangles) -> tuple[bool, np.ndarray, np.ndarray]:
-    key = id(triangles)
+def _convexity(corners) -> tuple[bool, np.ndarray, np.ndarray]:
+    """`_closed_convex` of a mesh's `corners` ``(9, f)``, remembered per array."""
+    key = id(corners)
     hit = _convex_cache.get(key)
-    if hit is not None and hit[0] is triangles:
+    if hit is not None and hit[0] is corners:
         return hit[1:]
-    out = _closed_convex(np.asarray(triangles, np.float64))
+    out = _closed_convex(np.asarray(corners, np.float64).T.reshape(-1, 3, 3))
     if len(_convex_cache) >= 64:
         _convex_cache.clear()
-    _convex_cache[key] = (triangles, *out)
+    _convex_cache[key] = (corners, *out)
     return out
 
 
@@ -317,8 +325,8 @@ class Mesh(AbstractObject):
     are held: no derivative w.r.t. vertex positions).
     """
 
-    triangles: Float[Array, "f 3 3"]
-    normals: Float[Array, "f 3 3"] | None
+    corners: Float[Array, "9 f"]
+    corner_normals: Float[Array, "9 f"] | None
     material: Material
     smooth: bool = eqx.field(static=True)
     kind: ClassVar[str] = "mesh"
@@ -349,13 +357,20 @@ class Mesh(AbstractObject):
             raise SceneError(f"faces: every one of the {len(f)} faces has zero area")
         f, corner = f[keep], corner[keep]
         dtype = _float(vertices).dtype if hasattr(vertices, "dtype") else jnp.result_type(float)
-        self.triangles = jnp.asarray(corner, dtype)
+        self.corners = jnp.asarray(np.ascontiguousarray(corner.reshape(-1, 9).T), dtype)
+        if len(corner) >= _BRUTE_WARN and not _embree.wanted(len(corner)):
+            warnings.warn(
+                f"a mesh of {len(corner)} triangles is traced by brute force in JAX (embreex is "
+                f"{'turned off by DIFFTRACE_MESH_ENGINE' if _embree.installed() else 'not installed'}): "
+                "its trace time grows with its triangles (docs/meshes.md, 'What a trace costs')",
+                stacklevel=2,
+            )
         self.material = Material() if material is None else material
         self.smooth = bool(smooth)
         if not self.smooth:
             if normals is not None:
                 raise SceneError("normals: given, but smooth is False (flat shading uses face normals)")
-            self.normals = None
+            self.corner_normals = None
             return
         if normals is None:
             per_corner = _vertex_normals(v, f)[f]
@@ -364,7 +379,19 @@ class Mesh(AbstractObject):
             if len(n) != len(v):
                 raise SceneError(f"normals must have one row a vertex ({len(v)}), got {len(n)}")
             per_corner = n[f]
-        self.normals = jnp.asarray(per_corner.reshape(-1, 3, 3), dtype)
+        self.corner_normals = jnp.asarray(np.ascontiguousarray(per_corner.reshape(-1, 9).T), dtype)
+
+    @property
+    def triangles(self) -> Float[Array, "f 3 3"]:
+        """The triangles' corners ``(faces, 3, 3)`` (stored as `corners`, ``(9, faces)``:
+        rows A, B, C, the layout the geometry pass reads)."""
+        return self.corners.T.reshape(-1, 3, 3)
+
+    @property
+    def normals(self) -> Float[Array, "f 3 3"] | None:
+        """The corner normals ``(faces, 3, 3)`` of a smooth mesh (stored as
+        `corner_normals`, ``(9, faces)``), None where flat."""
+        return None if self.corner_normals is None else self.corner_normals.T.reshape(-1, 3, 3)
 
     @classmethod
     def from_file(cls, path, material: Material | None = None, smooth: bool = True) -> "Mesh":
@@ -448,14 +475,17 @@ class Mesh(AbstractObject):
         return not self.smooth
 
     def check(self, path: str) -> None:
-        for name in ("triangles", "normals"):
+        for name in ("corners", "corner_normals"):
             x = getattr(self, name)
             if x is None:
                 continue
-            a = np.asarray(x, np.float64)
-            bad = np.flatnonzero(~np.all(np.isfinite(a.reshape(len(a), -1)), axis=1))
+            a = np.asarray(x)
+            bad = np.flatnonzero(~np.all(np.isfinite(a), axis=0))
             if bad.size:
-                raise SceneError(f"{path}.{name}[{bad[0]}] must be finite, got {_fmt(a[bad[0]])}")
+                shown = "triangles" if name == "corners" else "normals"
+                raise SceneError(
+                    f"{path}.{shown}[{bad[0]}] must be finite, got {_fmt(a[:, bad[0]].reshape(3, 3).astype(np.float64))}"
+                )
 
     def may_shadow_itself(self, eye) -> bool:
         """Only a flat-shaded, closed, convex mesh seen from outside cannot (a lit
@@ -463,7 +493,7 @@ class Mesh(AbstractObject):
         normal faces a light that its triangle faces away from."""
         if self.smooth or not is_concrete((self, eye)):
             return True
-        convex, outward, point = _convexity(self.triangles)
+        convex, outward, point = _convexity(self.corners)
         if not convex:
             return True
         e = np.asarray(eye, np.float64)
@@ -476,7 +506,7 @@ class Mesh(AbstractObject):
         return False
 
     def bounding_sphere(self):
-        v = np.asarray(self.triangles, np.float64).reshape(-1, 3)
+        v = np.asarray(self.corners, np.float64).reshape(3, 3, -1).transpose(0, 2, 1).reshape(-1, 3)
         centre = (v.min(axis=0) + v.max(axis=0)) / 2
         return centre, float(np.sqrt(np.max(np.sum((v - centre) ** 2, axis=1))))
 
@@ -489,35 +519,44 @@ class Mesh(AbstractObject):
         endpoints are taken ``(3, f)`` (edges CB, AC, BA; see `_edge`), the unit face
         normals ``(3, f)``, the corner normals ``(9, f)`` (zero where flat) and whether
         the mesh is smooth ``()``; the object axis last."""
-        f = max(o.triangles.shape[0] for o in objects)
+        f = max(o.corners.shape[1] for o in objects)
         f = CHUNK * math.ceil(f / CHUNK)
         corners, swaps, faces, normals, smooth = [], [], [], [], []
         for o in objects:
-            tri = o.triangles.reshape(-1, 9).T
-            tri = jnp.pad(tri, ((0, 0), (0, f - tri.shape[1])), constant_values=jnp.nan)
+            tri = o.corners
+            if tri.shape[1] < f:
+                tri = jnp.pad(tri, ((0, 0), (0, f - tri.shape[1])), constant_values=jnp.nan)
             a, b, c = (_vec.split(tri[3 * i : 3 * i + 3]) for i in range(3))
             corners.append(tri)
             swaps.append(jnp.stack([~_lexless(c, b), ~_lexless(a, c), ~_lexless(b, a)]))
             unit, _ = _vec.normalise(_vec.cross(_vec.sub(b, a), _vec.sub(c, a)))
             faces.append(jnp.stack(unit))
-            if o.normals is None:
+            if o.corner_normals is None:
                 normals.append(jnp.zeros((9, f), tri.dtype))
             else:
-                n = o.normals.reshape(-1, 9).T
-                normals.append(jnp.pad(n, ((0, 0), (0, f - n.shape[1]))))
+                n = o.corner_normals
+                normals.append(n if n.shape[1] == f else jnp.pad(n, ((0, 0), (0, f - n.shape[1]))))
             smooth.append(jnp.asarray(o.smooth))
+        if len(objects) == 1:  # no copy into a stacked array
+            return tuple(x[0][..., None] for x in (corners, swaps, faces, normals, smooth))
         return tuple(jnp.stack(x, axis=-1) for x in (corners, swaps, faces, normals, smooth))
 
-    @staticmethod
-    def distance(params, origin, direction):
-        return ray_mesh(params, origin, direction)[0]
+    @classmethod
+    def distance(cls, params, origin, direction):
+        return cls.hit(params, origin, direction)[0]
 
     @classmethod
     def hit(cls, params, origin, direction):
+        """Brute force in JAX, or, for a large mesh where Embree is installed, the same
+        answer found on the host (`_embree`)."""
+        if _embree.wanted(params[0].shape[-1]):
+            return _embree.nearest(params, origin, direction)
         return ray_mesh(params, origin, direction)
 
     @staticmethod
     def blocks(params, origin, delta, bounded: bool):
+        if _embree.wanted(params[0].shape[-1]):
+            return _embree.blocks(params, origin, delta, bounded)
         return mesh_blocks(params, origin, delta, bounded)
 
     @classmethod

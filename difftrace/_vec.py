@@ -16,8 +16,9 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 
 __all__ = ["Vec3", "split", "stack", "add", "sub", "scale", "neg", "dot", "cross", "where", "normalise"]
 
-#: A 3-vector field: three arrays of one shape (or broadcastable, scalars included).
-Vec3 = tuple[Float[Array, "..."], Float[Array, "..."], Float[Array, "..."]]
+#: A 3-vector field: three arrays of one shape (or broadcastable, scalars included; numpy
+#: arrays on the host, `_embree`).
+Vec3 = tuple[Float[ArrayLike, "..."], Float[ArrayLike, "..."], Float[ArrayLike, "..."]]
 
 
 def split(a: Float[ArrayLike, "3 ..."] | Vec3) -> Vec3:
@@ -49,7 +50,7 @@ def neg(a: Vec3) -> Vec3:
     return -a[0], -a[1], -a[2]
 
 
-def dot(a: Vec3, b: Vec3) -> Float[Array, "..."]:
+def dot(a: Vec3, b: Vec3) -> Float[ArrayLike, "..."]:
     """Written out (65536 rays: 60x faster than ``jnp.sum(a * b, 0)`` on a ``(3, n)``
     array here)."""
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]

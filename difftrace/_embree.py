@@ -1,0 +1,422 @@
+"""Large meshes traced on the host: Intel Embree proposes triangles, difftrace's own
+watertight test decides.
+
+Embree (through `embreex`, pip-installable) finds the nearest triangle along a ray in a
+bounding volume hierarchy, tens of times faster on the CPU than any traversal written in
+JAX (`benchmarks/mesh_engines.py`), but its float32 test lets about 1 in 1,000 rays
+aimed at shared edges slip through. So Embree only proposes: it traces a copy of the
+mesh in which every triangle is grown within its plane by a margin far above Embree's
+rounding error (no ray that meets a triangle can miss its grown copy), and the
+proposed triangle is then tested exactly by `_mesh._crossing`, the watertight test of
+the brute-force path, in the mesh's own dtype. A proposal the ray does not meet (it
+passed through the margin) has the triangles around it tested; if none is met close to
+the proposal, Embree is asked again from just beyond it. The result is the brute force's
+nearest hit, except that two surfaces that share no vertex and cross a ray within
+`STEP` of each other may be ordered either way (``docs/meshes.md``).
+
+Used by `Mesh` through `jax.pure_callback` for meshes of at least `MIN_FACES`
+triangles when `embreex` is installed (``DIFFTRACE_MESH_ENGINE=jax`` keeps every mesh
+in the brute-force JAX path); inside `jax.jit` and `jax.vmap` alike. The geometry pass
+is held under differentiation, so the callback never carries a derivative.
+"""
+
+import collections
+import os
+import threading
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _mesh
+
+__all__: list[str] = []
+
+#: Meshes with at least this many triangles are traced by Embree where it is installed
+#: (below, the brute force in JAX costs less than a host round trip:
+#: `benchmarks/mesh_engines.py`).
+MIN_FACES = 256
+
+#: The margin each triangle is grown by, relative to its longest edge, and its floor
+#: relative to the mesh's coordinate scale (thousands of float32 rounding errors).
+GROW, GROW_FLOOR = 2.0**-16, 2.0**-18
+
+#: How far beyond a proposal the next query starts, relative to the coordinate scale.
+STEP = 2.0**-16
+
+_MAX_ROUNDS = 32  # then the rays left are decided by the exact test on every triangle
+
+
+def installed() -> bool:
+    try:
+        import embreex.rtcore_scene  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+_ENABLED = os.environ.get("DIFFTRACE_MESH_ENGINE", "auto").lower() != "jax" and installed()
+
+
+def wanted(faces: int) -> bool:
+    """Whether a mesh padded to `faces` triangles is traced here (a trace-time choice)."""
+    return _ENABLED and faces >= MIN_FACES
+
+
+def _grown(tri: np.ndarray, scale: float) -> np.ndarray:
+    """Each triangle ``(f, 3, 3)`` grown within its plane: every edge moved outward by at
+    least its margin (each corner along its angle's bisector by margin/sin(half angle),
+    the sine floored at 1/8 for slivers, which only grows them more)."""
+    out = np.empty_like(tri)
+    longest = np.max(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2), axis=1)
+    margin = GROW * longest + GROW_FLOOR * scale
+    for k in range(3):
+        v, a, b = tri[:, k], tri[:, (k + 1) % 3], tri[:, (k + 2) % 3]
+        ea, eb = a - v, b - v
+        ea /= np.maximum(np.linalg.norm(ea, axis=1, keepdims=True), 1e-300)
+        eb /= np.maximum(np.linalg.norm(eb, axis=1, keepdims=True), 1e-300)
+        inward = ea + eb
+        inward /= np.maximum(np.linalg.norm(inward, axis=1, keepdims=True), 1e-300)
+        half_sine = np.sqrt(np.clip((1 - np.sum(ea * eb, axis=1)) / 2, 0, 1))
+        out[:, k] = v - inward * (margin / np.maximum(half_sine, 1 / 8))[:, None]
+    return out
+
+
+class _Engine:
+    """One mesh on the host: its Embree scene of grown triangles, its exact triangles
+    (`pack`'s corners and edge orders, unchanged), and the triangles around each
+    vertex position (built when first needed)."""
+
+    def __init__(self, corners: np.ndarray, swaps: np.ndarray):
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+
+        self.corners, self.swaps = corners, swaps  # (9, f), (3, f)
+        self.rows = np.ascontiguousarray(np.concatenate([corners, swaps.astype(corners.dtype)]).T)  # (f, 12)
+        tri = corners.T.reshape(-1, 3, 3).astype(np.float64)
+        self.lo, self.hi = tri.reshape(-1, 3).min(axis=0), tri.reshape(-1, 3).max(axis=0)
+        self.scale = float(np.max(np.abs(np.concatenate([self.lo, self.hi]))) + np.max(self.hi - self.lo))
+        pad = 2 * GROW_FLOOR * self.scale + GROW * float(np.max(self.hi - self.lo))
+        self.lo, self.hi = self.lo - pad, self.hi + pad
+        self.scene = rtcore_scene.EmbreeScene()
+        TriangleMesh(self.scene, np.ascontiguousarray(_grown(tri, self.scale), np.float32))
+        self.lock = threading.Lock()  # one query at a time on the scene
+        self._rings = None
+
+    def rings(self):
+        """``(corner_vertex (f, 3), start (v+1,), faces)``: each triangle's vertex ids (by
+        position) and, per vertex, the triangles around it (``faces[start[v]:start[v+1]]``)."""
+        if self._rings is None:
+            vid = _mesh.merged_positions(self.corners.T.reshape(-1, 3))
+            order = np.argsort(vid, kind="stable")
+            start = np.searchsorted(vid[order], np.arange(vid.max() + 2))
+            self._rings = vid.reshape(-1, 3), start, (order // 3).astype(np.int64)
+        return self._rings
+
+    def _box(self, o, d):
+        """Entry and exit of each ray into the mesh's padded box (in units of `d`; NaN
+        from a zero component along an axis is ignored, as `fmin`/`fmax` do)."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1 / d
+            a, b = (self.lo - o) * inv, (self.hi - o) * inv
+        near = np.fmax.reduce(np.fmin(a, b), axis=1)
+        far = np.fmin.reduce(np.fmax(a, b), axis=1)
+        return np.fmax(near, 0), far
+
+    def _propose(self, o, d, lo, hi):
+        """Embree's nearest grown triangle along ``o + t*d`` for ``lo <= t <= hi``:
+        ``(t, face)``, face -1 where there is none."""
+        start = (o + d * lo[:, None]).astype(np.float32)
+        span = np.minimum(hi - lo, 3e38).astype(np.float32)
+        with self.lock:
+            r = self.scene.run(start, np.ascontiguousarray(d, np.float32), dists=span, output=1)
+        face = np.where(r["geomID"] >= 0, r["primID"], -1)
+        return lo + r["tfar"].astype(np.float64), face
+
+    def _exact(self, o, d, faces):
+        """`_mesh._crossing` of rays ``(o, d)`` (rows) and triangles `faces`: (T, det, inside)."""
+        dtype = self.corners.dtype
+        rows = self.rows[faces].T
+        corners, swaps = tuple(rows[:9]), tuple(rows[9:] != 0)
+        origin = tuple(o[:, k].astype(dtype) for k in range(3))
+        direction = tuple(d[:, k].astype(dtype) for k in range(3))
+        with np.errstate(all="ignore"):
+            frame = _mesh._frame(direction, np)
+            return _mesh._crossing(frame, origin, corners, swaps, np)
+
+    def _around(self, rays, faces):
+        """Pairs ``(ray, triangle)``: every triangle sharing a vertex with each ray's
+        proposal `faces`."""
+        vid, start, ring = self.rings()
+        v = vid[faces]  # (n, 3)
+        count = start[v + 1] - start[v]
+        total = count.sum(axis=1)
+        ray = np.repeat(rays, total)
+        first = np.repeat(start[v].ravel(), count.ravel())
+        offset = np.arange(first.size) - np.repeat(np.cumsum(count.ravel()) - count.ravel(), count.ravel())
+        return ray, ring[first + offset]
+
+    def first(self, o, d, bounded: bool = False):
+        """Each ray's first proposal: ``(lo, t, face)``, the ray's entry into the mesh's
+        box and Embree's nearest grown triangle beyond it (up to ``t = 1`` where
+        `bounded`; face -1: none)."""
+        lo, hi = self._box(o, d)
+        if bounded:
+            hi = np.minimum(hi, 1.0)
+        t, face = np.full(len(o), np.inf), np.full(len(o), -1, np.int64)
+        live = np.flatnonzero(lo <= hi)
+        t[live], face[live] = self._propose(o[live], d[live], lo[live], hi[live])
+        return t, face
+
+    def nearest(self, o, d, tp, face):
+        """Nearest exact crossing ahead of rays whose first proposals `tp`, `face` they
+        do not cross (they passed through its margin): t in units of `d` (inf: none)
+        and the triangle (0 where none)."""
+        n = o.shape[0]
+        best, which = np.full(n, np.inf), np.zeros(n, np.int64)
+        _, hi = self._box(o, d)
+        step = STEP * self.scale / np.maximum(np.linalg.norm(d, axis=1), 1e-300)
+        live = np.arange(n)
+        for _ in range(_MAX_ROUNDS):
+            # Passed through the margin of its proposal: the triangles around it.
+            ray, tri = self._around(np.arange(live.size), face)
+            rows = live[ray]
+            t, det, inside = self._exact(o[rows], d[rows], tri)
+            with np.errstate(all="ignore"):
+                dist = t / np.where(inside, det, 1)
+            sel = np.flatnonzero(inside & (dist > 0))
+            if sel.size:  # each ray's nearest crossing among its pairs
+                order = sel[np.lexsort((dist[sel], rows[sel]))]
+                first = order[np.unique(rows[order], return_index=True)[1]]
+                r, closer = rows[first], dist[first] < best[rows[first]]
+                best[r[closer]], which[r[closer]] = dist[first][closer], tri[first][closer]
+            # Met close to the proposal: no other triangle can be nearer. Else Embree
+            # again, from just beyond the proposal.
+            lo = tp + step[live]
+            go = (best[live] > lo) & (lo <= np.minimum(hi[live], best[live]))
+            live, lo = live[go], lo[go]
+            if live.size == 0:
+                return best, which
+            tp, face = self._propose(o[live], d[live], lo, np.minimum(hi[live], best[live]))
+            met = face >= 0
+            live, tp, face = live[met], tp[met], face[met]
+            t, det, inside = self._exact(o[live], d[live], face)
+            with np.errstate(all="ignore"):
+                dist = t / np.where(inside, det, 1)
+            ok = inside & (dist > 0) & (dist < best[live])
+            best[live[ok]], which[live[ok]] = dist[ok], face[ok]
+            done = inside & (dist > 0)
+            live, tp, face = live[~done], tp[~done], face[~done]
+            if live.size == 0:
+                return best, which
+        self._brute_nearest(o, d, live, best, which)
+        return best, which
+
+    def _brute_nearest(self, o, d, live, best, which):
+        f = self.corners.shape[1]
+        for r in live:
+            t, det, inside = self._exact(np.repeat(o[r : r + 1], f, 0), np.repeat(d[r : r + 1], f, 0), np.arange(f))
+            with np.errstate(all="ignore"):
+                dist = np.where(inside & (t / np.where(inside, det, 1) > 0), t / np.where(inside, det, 1), np.inf)
+            k = int(np.argmin(dist))
+            if dist[k] < best[r]:
+                best[r], which[r] = dist[k], k
+
+    def blocked(self, o, delta, bounded: bool, tp, face):
+        """Whether the mesh meets ``o + s*delta`` for ``0 < s < 1`` (``s > 0`` where not
+        `bounded`), for segments that do not cross their first proposals `tp`, `face`:
+        `_mesh.mesh_blocks`'s exact test, around the proposals and beyond them."""
+        n = o.shape[0]
+        out = np.zeros(n, bool)
+        _, hi = self._box(o, delta)
+        if bounded:
+            hi = np.minimum(hi, 1.0)
+        step = STEP * self.scale / np.maximum(np.linalg.norm(delta, axis=1), 1e-300)
+        live = np.arange(n)
+        for _ in range(_MAX_ROUNDS):
+            ray, tri = self._around(np.arange(live.size), face)
+            t, det, inside = self._exact(o[live[ray]], delta[live[ray]], tri)
+            hit = np.zeros(live.size, bool)
+            hit[np.unique(ray[inside & _ahead(t, det, bounded)])] = True
+            out[live[hit]] = True
+            lo = tp + step[live]
+            go = ~hit & (lo <= hi[live])
+            live, lo = live[go], lo[go]
+            if live.size == 0:
+                return out
+            tp, face = self._propose(o[live], delta[live], lo, hi[live])
+            met = face >= 0
+            live, tp, face = live[met], tp[met], face[met]
+            t, det, inside = self._exact(o[live], delta[live], face)
+            hit = inside & _ahead(t, det, bounded)
+            out[live[hit]] = True
+            live, tp, face = live[~hit], tp[~hit], face[~hit]
+            if live.size == 0:
+                return out
+        f = self.corners.shape[1]
+        for r in live:
+            t, det, inside = self._exact(np.repeat(o[r : r + 1], f, 0), np.repeat(delta[r : r + 1], f, 0), np.arange(f))
+            out[r] = bool(np.any(inside & _ahead(t, det, bounded)))
+        return out
+
+
+def _ahead(t, det, bounded: bool, xp=np):
+    """`_mesh.mesh_blocks`'s sign test: the crossing lies at ``0 < s`` (and ``s < 1``)."""
+    a = xp.where(det > 0, t > 0, t < 0)
+    return a & xp.where(det > 0, t < det, t > det) if bounded else a
+
+
+_engines: collections.OrderedDict = collections.OrderedDict()  # fingerprint -> engine
+_KEEP = 8
+_lock = threading.Lock()
+
+
+def _fingerprint(corners):
+    """A checksum of the corners: per row of `pack`'s ``(9, f)`` corners, their sum
+    weighted by position (1, 2, ...), and their count (computed inside the program, a few ms at
+    10^6 faces; handing the corners themselves to a callback copies them, some 20 ms).
+    Two programs may round it differently: `_register` then finds the same corners
+    under the other key and builds nothing."""
+    real = jnp.where(jnp.isnan(corners), 0, corners)
+    w = jnp.arange(1, corners.shape[-1] + 1, dtype=corners.dtype)
+    return jnp.concatenate([jnp.sum(real * w, axis=-1), jnp.asarray([corners.shape[-1]], corners.dtype)])
+
+
+def _key(fp) -> tuple:
+    return tuple(float(x) for x in np.asarray(fp))
+
+
+def _known(fp):
+    with _lock:
+        return np.bool_(_key(fp) in _engines)
+
+
+def _register(fp, corners, swaps):
+    if _known(fp):  # under `jax.vmap` both branches of `_ready`'s cond run
+        return np.int32(0)
+    corners, swaps = np.asarray(corners), np.asarray(swaps)
+    real = corners.shape[1] - int(np.count_nonzero(np.isnan(corners[0])))  # `pack` pads at the end
+    corners, swaps = corners[:, :real], swaps[:, :real]
+    with _lock:
+        same = [e for e in _engines.values() if np.array_equal(e.corners, corners) and np.array_equal(e.swaps, swaps)]
+    engine = same[0] if same else _Engine(np.ascontiguousarray(corners), np.ascontiguousarray(swaps))
+    with _lock:
+        _engines[_key(fp)] = engine
+        while len(_engines) > _KEEP:
+            _engines.popitem(last=False)
+    return np.int32(0)
+
+
+def _get(fp) -> _Engine:
+    key = _key(fp)
+    with _lock:
+        _engines.move_to_end(key)
+        return _engines[key]
+
+
+def _ready(corners, swaps):
+    """The mesh's fingerprint, once its engine is on the host (built from the corners the
+    first time they are seen: only then are they handed over)."""
+    fp = _fingerprint(corners)
+    known = jax.pure_callback(_known, jax.ShapeDtypeStruct((), jnp.bool_), fp, vmap_method="sequential")
+    done = jax.lax.cond(
+        known,
+        lambda: jnp.int32(0),
+        lambda: jax.pure_callback(
+            _register, jax.ShapeDtypeStruct((), jnp.int32), fp, corners, swaps, vmap_method="sequential"
+        ),
+    )
+    return fp + done.astype(fp.dtype)  # a data dependency: the engine exists before it is asked
+
+
+def _rays(origin, direction):
+    shape = jnp.broadcast_shapes(*(jnp.shape(x) for x in (*origin, *direction)))
+    o, d = (
+        jax.lax.stop_gradient(jnp.stack([jnp.broadcast_to(x, shape).reshape(-1) for x in v], axis=1))
+        for v in (origin, direction)
+    )
+    return shape, o, d
+
+
+def _proposed(params, origin, direction, bounded: bool):
+    """The rays, their fingerprinted mesh, and each ray's first proposal and its exact
+    test: ``(shape, fp, o, d, tp, face, T, det, inside)``."""
+    corners, swaps = (jax.lax.stop_gradient(p) for p in params[:2])
+    fp = _ready(corners, swaps)
+    shape, o, d = _rays(origin, direction)
+    n = o.shape[0]
+
+    def host(fp, o, d):
+        t, face = _get(fp).first(np.asarray(o, np.float64), np.asarray(d, np.float64), bounded)
+        return t.astype(np.float64 if o.dtype == np.float64 else np.float32), face.astype(np.int32)
+
+    tp, face = jax.pure_callback(
+        host,
+        (jax.ShapeDtypeStruct((n,), o.dtype), jax.ShapeDtypeStruct((n,), jnp.int32)),
+        fp,
+        o,
+        d,
+        vmap_method="sequential",
+    )
+    k = jnp.clip(face, 0, corners.shape[-1] - 1)
+    rows = tuple(jnp.take(corners[r], k) for r in range(9))
+    edges = tuple(jnp.take(swaps[r], k) for r in range(3))
+    ot, dt = tuple(o.T), tuple(d.T)
+    t, det, inside = _mesh._crossing(_mesh._frame(dt), ot, rows, edges)
+    return shape, fp, o, d, tp, face, t, det, inside & (face >= 0)
+
+
+def nearest(params, origin, direction):
+    """`_mesh.ray_mesh`'s answer, found here (see the module's docstring)."""
+    shape, fp, o, d, tp, face, t, det, inside = _proposed(params, origin, direction, False)
+    dist = t / jnp.where(inside, det, 1)
+    ok = inside & (dist > 0)
+    ghost = (face >= 0) & ~ok
+    n = o.shape[0]
+
+    def host(fp, o, d, tp, face, ghost):
+        ghost = np.asarray(ghost)
+        best, which = np.full(n, np.inf, np.asarray(tp).dtype), np.zeros(n, np.int32)
+        rays = np.flatnonzero(ghost)
+        if rays.size:
+            o, d = np.asarray(o, np.float64)[rays], np.asarray(d, np.float64)[rays]
+            b, w = _get(fp).nearest(o, d, np.asarray(tp, np.float64)[rays], np.asarray(face)[rays])
+            best[rays], which[rays] = b, w
+        return best, which
+
+    t2, f2 = jax.pure_callback(
+        host,
+        (jax.ShapeDtypeStruct((n,), dist.dtype), jax.ShapeDtypeStruct((n,), jnp.int32)),
+        fp,
+        o,
+        d,
+        tp,
+        face,
+        ghost,
+        vmap_method="sequential",
+    )
+    t = jnp.where(ok, dist, jnp.where(ghost, t2, jnp.inf))
+    which = jnp.where(ok, face, jnp.where(ghost, f2, 0))
+    return t.reshape(shape), which.reshape(shape)
+
+
+def blocks(params, origin, delta, bounded: bool):
+    """`_mesh.mesh_blocks`'s answer, found here."""
+    shape, fp, o, d, tp, face, t, det, inside = _proposed(params, origin, delta, bounded)
+    hit = inside & _ahead(t, det, bounded, jnp)
+    ghost = (face >= 0) & ~hit
+    n = o.shape[0]
+
+    def host(fp, o, d, tp, face, ghost):
+        ghost = np.asarray(ghost)
+        out = np.zeros(n, bool)
+        rays = np.flatnonzero(ghost)
+        if rays.size:
+            o, d = np.asarray(o, np.float64)[rays], np.asarray(d, np.float64)[rays]
+            out[rays] = _get(fp).blocked(o, d, bounded, np.asarray(tp, np.float64)[rays], np.asarray(face)[rays])
+        return out
+
+    more = jax.pure_callback(
+        host, jax.ShapeDtypeStruct((n,), jnp.bool_), fp, o, d, tp, face, ghost, vmap_method="sequential"
+    )
+    return (hit | (ghost & more)).reshape(shape)

@@ -1,0 +1,220 @@
+"""Large meshes traced on the host (`difftrace._embree`): Embree proposes, the watertight
+test decides; the answers are the brute force's, under jit, vmap and grad."""
+
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+from test_mesh import CENTRE, icosphere, torus
+
+import difftrace as dt
+from difftrace import _embree, _mesh
+
+pytestmark = pytest.mark.skipif(not _embree.installed(), reason="embreex is not installed")
+
+
+def _params(mesh):
+    return tuple(p[..., 0] for p in dt.Mesh.pack([mesh]))
+
+
+def _engines(mesh):
+    """(brute force, host) nearest-hit functions of rays given as (n, 3) arrays."""
+    params = _params(mesh)
+    brute = jax.jit(lambda o, d: _mesh.ray_mesh(params, tuple(o.T), tuple(d.T)))
+    host = jax.jit(lambda o, d: _embree.nearest(params, tuple(o.T), tuple(d.T)))
+    return brute, host
+
+
+def _soup(rng, n=400):
+    """Random triangles in a box: overlapping, crossing, some slivers (an adversary for
+    the grown copies)."""
+    centre = rng.uniform(-1, 1, (n, 1, 3))
+    size = 10 ** rng.uniform(-2, -0.3, (n, 1, 1))
+    tri = centre + size * rng.normal(size=(n, 3, 3))
+    sliver = rng.random(n) < 0.2
+    tri[sliver, 2] = tri[sliver, 0] + 1e-3 * (tri[sliver, 1] - tri[sliver, 0]) + 1e-4 * rng.normal(size=(sliver.sum(), 3))
+    return tri.reshape(-1, 3), np.arange(3 * n).reshape(n, 3)
+
+
+def _rays(rng, n, scale=3.0):
+    o = rng.normal(size=(n, 3)) * scale
+    target = rng.uniform(-1, 1, (n, 3))
+    d = target - o
+    return o, d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _crossed(mesh, o, d, faces):
+    """Distance at which each ray crosses the given triangle exactly (inf: it does not)."""
+    params = _params(mesh)
+    rows = np.asarray(params[0])[:, faces]
+    swaps = np.asarray(params[1])[:, faces]
+    frame = _mesh._frame(tuple(d.T), np)
+    t, det, inside = _mesh._crossing(frame, tuple(o.T), tuple(rows), tuple(swaps), np)
+    with np.errstate(all="ignore"):
+        return np.where(inside, t / np.where(inside, det, 1), np.inf)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("which", ["soup", "torus", "icosphere"])
+def test_the_host_engine_finds_the_brute_force_nearest_hits(which, dtype):
+    rng = np.random.default_rng({"soup": 3, "torus": 4, "icosphere": 5}[which])
+    if which == "soup":
+        v, f = _soup(rng)
+    elif which == "torus":
+        v, f = torus(n=40, m=16)
+    else:
+        v, f = icosphere(3)
+    mesh = dt.Mesh(v.astype(dtype), f, smooth=False)
+    assert _embree.wanted(mesh.triangles.shape[0])
+    o, d = _rays(rng, 20_000)
+    o, d = o.astype(dtype), d.astype(dtype)
+    brute, host = _engines(mesh)
+    tb, fb = map(np.asarray, brute(o, d))
+    th, fh = map(np.asarray, host(o, d))
+    hit = np.isfinite(tb)
+    assert 0.1 < hit.mean() < 0.99
+    np.testing.assert_array_equal(np.isfinite(th), hit)
+    rtol = 1e-5 if dtype == np.float32 else 1e-12
+    np.testing.assert_allclose(th[hit], tb[hit], rtol=rtol)
+    # Where the two name different triangles, both are crossed at that distance (a ray
+    # through a shared edge or vertex: either triangle is the nearest).
+    other = hit & (fb != fh)
+    assert other.mean() < 1e-3
+    np.testing.assert_allclose(_crossed(mesh, o[other], d[other], fh[other]), tb[other], rtol=rtol)
+
+
+@pytest.mark.parametrize("dtype, offset", [(np.float32, 0.0), (np.float64, 0.0), (np.float64, 300.0)])
+def test_rays_at_shared_edges_and_vertices_never_slip_through_the_host_engine(dtype, offset):
+    # As tests/test_mesh.py's test of the brute force, on a mesh large enough for the
+    # host engine (Embree alone lets 20 of 17,586 such rays through a 1,280-face one).
+    # Far from the origin, a float64 mesh's float32 copy in Embree is off by 3e-5: the
+    # grown copies must still contain every crossing.
+    rng = np.random.default_rng(6)
+    v, f = icosphere(3, centre=CENTRE + offset)
+    v = v.astype(dtype)
+    _, host = _engines(dt.Mesh(v, f))
+    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    s = rng.uniform(0, 1, (len(edges), 1)).astype(dtype)
+    targets = np.concatenate([v, v[edges[:, 0]] + s * (v[edges[:, 1]] - v[edges[:, 0]])]).astype(dtype)
+    radial = (targets - CENTRE - offset) / np.linalg.norm(targets - CENTRE - offset, axis=1, keepdims=True)
+    through = 0
+    for _ in range(4):
+        out = radial + 0.4 * rng.normal(size=targets.shape)
+        out /= np.linalg.norm(out, axis=1, keepdims=True)
+        enters = np.sum(out * radial, 1) > 0.3
+        o = (targets + 4 * out).astype(dtype)
+        d = targets - o
+        dist = np.linalg.norm(d, axis=1)
+        t, _ = host(o, (d / dist[:, None]).astype(dtype))
+        through += int(np.sum(enters & ~(np.abs(np.asarray(t, np.float64) - dist) < 1e-3 * dist)))
+    assert through == 0
+
+
+@pytest.mark.parametrize("bounded", [True, False])
+def test_the_host_engine_blocks_the_brute_force_segments(bounded):
+    rng = np.random.default_rng(7)
+    v, f = _soup(rng)
+    mesh = dt.Mesh(v, f)
+    params = _params(mesh)
+    o, d = _rays(rng, 20_000)
+    delta = d * rng.uniform(0.5, 5, (len(d), 1))
+    args = (tuple(jnp.asarray(o.T)), tuple(jnp.asarray(delta.T)))
+    brute = np.asarray(jax.jit(lambda o, d: _mesh.mesh_blocks(params, o, d, bounded))(*args))
+    host = np.asarray(jax.jit(lambda o, d: _embree.blocks(params, o, d, bounded))(*args))
+    assert 0.05 < brute.mean() < 0.95
+    np.testing.assert_array_equal(host, brute)
+
+
+def _ball_scene(size=24, subdivisions=3):
+    ball = trimesh.creation.icosphere(subdivisions=subdivisions, radius=0.8)
+    v, f = np.asarray(ball.vertices), np.asarray(ball.faces)
+    return dt.Scene(
+        dt.Camera(eye=(0, 1.2, 4), look_at=(0.2, -0.2, 0), fov=35, width=size, height=size),
+        [
+            dt.Mesh(v, f, dt.Material((0.8, 0.4, 0.2), 0.5, 20.0)),
+            dt.Mesh(v * 0.5 + (1.2, 0, 0), f, dt.Material((0.2, 0.4, 0.8), 0.3, 12.0), smooth=False),
+            dt.Plane((0, -0.8, 0), (0, 1, 0), dt.Material(0.6, 0.2, 5.0)),
+        ],
+        [dt.PointLight((-2, 3, 3), 1.0), dt.PointLight((2, 1, 4), 0.3)],
+        ambient=0.1,
+    ).astype(jnp.float64)
+
+
+def test_a_large_mesh_scene_renders_as_the_brute_force_does_in_a_fresh_process(tmp_path):
+    code = f"""
+import sys, numpy as np, jax
+jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, {os.path.dirname(__file__)!r})
+from test_mesh_engine import _ball_scene
+import difftrace as dt
+scene = _ball_scene()
+np.save(sys.argv[1], np.asarray(dt.render(scene, samples=2)))
+"""
+    images = {}
+    for engine in ("auto", "jax"):
+        env = dict(os.environ, DIFFTRACE_MESH_ENGINE=engine)
+        out = tmp_path / f"{engine}.npy"
+        subprocess.run([sys.executable, "-c", code, str(out)], check=True, env=env, timeout=600)
+        images[engine] = np.load(out)
+    assert images["auto"].std() > 0.05
+    np.testing.assert_allclose(images["auto"], images["jax"], rtol=0, atol=1e-9)
+
+
+def test_a_large_mesh_under_jit_vmap_and_grad():
+    scene = _ball_scene(size=12)
+    program = jax.make_jaxpr(dt.render)(scene)
+    assert "callback" in str(program)  # the host engine is in use
+    eager = np.asarray(dt.render(scene))
+    np.testing.assert_allclose(np.asarray(jax.jit(dt.render)(scene)), eager, rtol=1e-12, atol=1e-12)
+
+    def with_cs(cs):
+        m = scene.objects[0].material
+        return scene.with_materials([dt.Material(m.ci, cs, m.es)] + [o.material for o in scene.objects[1:]])
+
+    images = jax.vmap(lambda cs: dt.render(with_cs(cs)))(jnp.asarray([0.2, 0.5]))
+    np.testing.assert_allclose(np.asarray(images[1]), eager, rtol=1e-12, atol=1e-12)
+
+    def loss(cs):
+        return jnp.sum(dt.render(with_cs(cs)) ** 2)
+
+    g = jax.grad(loss)(0.5)
+    gj = jax.jit(jax.grad(loss))(0.5)
+    fd = (loss(0.5 + 1e-6) - loss(0.5 - 1e-6)) / 2e-6
+    assert abs(g - fd) < 1e-6 * abs(fd) and abs(gj - g) < 1e-10 * abs(g)
+
+
+def test_small_meshes_stay_in_the_jax_program():
+    scene = _ball_scene(size=8, subdivisions=1)  # 80 faces
+    assert not _embree.wanted(scene.objects[0].triangles.shape[0])
+    assert "callback" not in str(jax.make_jaxpr(dt.render)(scene))
+
+
+def test_rays_at_an_open_meshs_border_hit_as_in_the_brute_force():
+    # A flat grid far from the origin (float64): rays aimed exactly at points of its
+    # outer border. Embree traces a float32 copy, whose border lies up to 2e-5 off; the
+    # grown copy must still propose a triangle for each ray the exact test counts as a hit.
+    rng = np.random.default_rng(8)
+    n = 20
+    x, z = np.meshgrid(np.linspace(0, 1, n + 1), np.linspace(0, 1, n + 1), indexing="ij")
+    v = np.stack([x.ravel(), np.zeros(x.size), z.ravel()], 1) + 300.0
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+    f = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    mesh = dt.Mesh(v, f, smooth=False)
+    s = rng.uniform(0, 1, 4000)
+    side = rng.integers(0, 4, 4000)
+    u = np.where(side < 2, s, side - 2.0)
+    w = np.where(side < 2, side.astype(float), s)
+    targets = np.stack([u, np.zeros_like(u), w], 1) + 300.0
+    o = targets + rng.normal(size=targets.shape) * (1, 0, 1) * 0.5 + (0, 2, 0)
+    d = targets - o
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    brute, host = _engines(mesh)
+    tb, th = np.asarray(brute(o, d)[0]), np.asarray(host(o, d)[0])
+    assert np.isfinite(tb).mean() > 0.3
+    np.testing.assert_array_equal(np.isfinite(th), np.isfinite(tb))
