@@ -145,7 +145,7 @@ def _ball_scene(size=24, subdivisions=3):
     ).astype(jnp.float64)
 
 
-def test_a_large_mesh_scene_renders_as_the_brute_force_does_in_a_fresh_process(tmp_path):
+def test_a_large_mesh_scene_renders_as_the_brute_force_does_in_a_fresh_process_jit_first(tmp_path):
     code = f"""
 import sys, numpy as np, jax
 jax.config.update("jax_enable_x64", True)
@@ -153,7 +153,10 @@ sys.path.insert(0, {os.path.dirname(__file__)!r})
 from test_mesh_engine import _ball_scene
 import difftrace as dt
 scene = _ball_scene()
-np.save(sys.argv[1], np.asarray(dt.render(scene, samples=2)))
+jitted = np.asarray(jax.jit(lambda s: dt.render(s, samples=2))(scene))  # jit first: nothing known yet
+eager = np.asarray(dt.render(scene, samples=2))
+np.testing.assert_allclose(jitted, eager, rtol=1e-12, atol=1e-12)
+np.save(sys.argv[1], eager)
 """
     images = {}
     for engine in ("auto", "jax"):
