@@ -2,9 +2,9 @@
 watertight test decides.
 
 Embree (through `embreex`, pip-installable) finds the nearest triangle along a ray in a
-bounding volume hierarchy, tens of times faster on the CPU than any traversal written in
-JAX (`benchmarks/mesh_engines.py`), but its float32 test lets about 1 in 1,000 rays
-aimed at shared edges slip through. So Embree only proposes: it traces a copy of the
+bounding volume hierarchy, some 100 times faster on this CPU than the traversal in JAX
+measured in `benchmarks/mesh_engines.py`, but its float32 test lets 1 to 3 in 1,000
+rays aimed at shared edges slip through. So Embree only proposes: it traces a copy of the
 mesh in which every triangle is grown within its plane by a margin far above Embree's
 rounding error (no ray that meets a triangle can miss its grown copy), and the
 proposed triangle is then tested exactly by `_mesh._crossing`, the watertight test of
@@ -38,7 +38,8 @@ __all__: list[str] = []
 MIN_FACES = 256
 
 #: The margin each triangle is grown by, relative to its longest edge, and its floor
-#: relative to the mesh's coordinate scale (thousands of float32 rounding errors).
+#: relative to the mesh's coordinate scale (64 float32 rounding steps of the largest
+#: coordinate; Embree's rays start at the mesh's box, where its errors are a few).
 GROW, GROW_FLOOR = 2.0**-16, 2.0**-18
 
 #: How far beyond a proposal the next query starts, relative to the coordinate scale.
@@ -237,7 +238,7 @@ class _Engine:
             ray, tri = self._around(np.arange(live.size), face)
             t, det, inside = self._exact(o[live[ray]], delta[live[ray]], tri)
             hit = np.zeros(live.size, bool)
-            hit[np.unique(ray[inside & _ahead(t, det, bounded)])] = True
+            hit[np.unique(ray[inside & _mesh._ahead(t, det, bounded, np)])] = True
             out[live[hit]] = True
             lo = tp + step[live]
             go = ~hit & (lo <= hi[live])
@@ -248,7 +249,7 @@ class _Engine:
             met = face >= 0
             live, tp, face = live[met], tp[met], face[met]
             t, det, inside = self._exact(o[live], delta[live], face)
-            hit = inside & _ahead(t, det, bounded)
+            hit = inside & _mesh._ahead(t, det, bounded, np)
             out[live[hit]] = True
             live, tp, face = live[~hit], tp[~hit], face[~hit]
             if live.size == 0:
@@ -256,14 +257,8 @@ class _Engine:
         f = self.corners.shape[1]
         for r in live:
             t, det, inside = self._exact(np.repeat(o[r : r + 1], f, 0), np.repeat(delta[r : r + 1], f, 0), np.arange(f))
-            out[r] = bool(np.any(inside & _ahead(t, det, bounded)))
+            out[r] = bool(np.any(inside & _mesh._ahead(t, det, bounded, np)))
         return out
-
-
-def _ahead(t, det, bounded: bool, xp=np):
-    """`_mesh.mesh_blocks`'s sign test: the crossing lies at ``0 < s`` (and ``s < 1``)."""
-    a = xp.where(det > 0, t > 0, t < 0)
-    return a & xp.where(det > 0, t < det, t > det) if bounded else a
 
 
 _engines: collections.OrderedDict = collections.OrderedDict()  # fingerprint -> engine
@@ -403,7 +398,7 @@ def nearest(params, origin, direction):
 def blocks(params, origin, delta, bounded: bool):
     """`_mesh.mesh_blocks`'s answer, found here."""
     shape, fp, o, d, tp, face, t, det, inside = _proposed(params, origin, delta, bounded)
-    hit = inside & _ahead(t, det, bounded, jnp)
+    hit = inside & _mesh._ahead(t, det, bounded)
     ghost = (face >= 0) & ~hit
     n = o.shape[0]
 

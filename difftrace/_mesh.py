@@ -147,12 +147,16 @@ def mesh_blocks(params, origin: _vec.Vec3, delta: _vec.Vec3, bounded: bool) -> B
     shape = jnp.broadcast_shapes(*(jnp.shape(x) for x in (*origin, *delta)))
 
     def step(blocked, t, det, inside, face):
-        ahead = jnp.where(det > 0, t > 0, t < 0)
-        if bounded:
-            ahead = ahead & jnp.where(det > 0, t < det, t > det)
-        return blocked | (inside & ahead)
+        return blocked | (inside & _ahead(t, det, bounded))
 
     return _loop(params, origin, delta, step, jnp.zeros(shape, bool))
+
+
+def _ahead(t, det, bounded: bool, xp=jnp):
+    """Whether a crossing ``T / det`` (`_crossing`) lies at ``s > 0`` (and ``s < 1`` where
+    `bounded`), from the signs, without dividing."""
+    a = xp.where(det > 0, t > 0, t < 0)
+    return a & xp.where(det > 0, t < det, t > det) if bounded else a
 
 
 # Construction (concrete numbers, numpy, float64).
