@@ -1,6 +1,7 @@
 """Large meshes traced on the host (`difftrace._embree`): Embree proposes, the watertight
 test decides; the answers are the brute force's, under jit, vmap and grad."""
 
+import json
 import os
 import subprocess
 import sys
@@ -221,3 +222,24 @@ def test_rays_at_an_open_meshs_border_hit_as_in_the_brute_force():
     tb, th = np.asarray(brute(o, d)[0]), np.asarray(host(o, d)[0])
     assert np.isfinite(tb).mean() > 0.3
     np.testing.assert_array_equal(np.isfinite(th), np.isfinite(tb))
+
+
+def test_a_large_mesh_left_to_the_brute_force_says_so():
+    code = """
+import json, warnings, trimesh, difftrace as dt
+ball = trimesh.creation.icosphere(subdivisions=5)  # 20,480 faces
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    dt.Mesh(ball.vertices, ball.faces)
+    dt.Mesh(ball.vertices[:12], trimesh.creation.icosphere(subdivisions=0).faces)
+print(json.dumps([str(w.message) for w in caught]))
+"""
+    for engine, expected in (("jax", 1), ("auto", 0)):
+        env = dict(os.environ, DIFFTRACE_MESH_ENGINE=engine)
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, out.stderr
+        messages = json.loads(out.stdout.strip().splitlines()[-1])
+        assert len(messages) == expected, messages
+        if expected:
+            assert "20480 triangles is traced by brute force" in messages[0]
+            assert "turned off by DIFFTRACE_MESH_ENGINE" in messages[0]
