@@ -184,7 +184,7 @@ class _Engine:
             rows = live[ray]
             t, det, inside = self._exact(o[rows], d[rows], tri)
             with np.errstate(all="ignore"):
-                dist = t / np.where(inside, det, 1)
+                dist = _mesh._distance(t, det, inside, np)
             sel = np.flatnonzero(inside & (dist > 0))
             if sel.size:  # each ray's nearest crossing among its pairs
                 order = sel[np.lexsort((dist[sel], rows[sel]))]
@@ -203,7 +203,7 @@ class _Engine:
             live, tp, face = live[met], tp[met], face[met]
             t, det, inside = self._exact(o[live], d[live], face)
             with np.errstate(all="ignore"):
-                dist = t / np.where(inside, det, 1)
+                dist = _mesh._distance(t, det, inside, np)
             ok = inside & (dist > 0) & (dist < best[live])
             best[live[ok]], which[live[ok]] = dist[ok], face[ok]
             done = inside & (dist > 0)
@@ -213,12 +213,17 @@ class _Engine:
         self._brute_nearest(o, d, live, best, which)
         return best, which
 
-    def _brute_nearest(self, o, d, live, best, which):
+    def _every(self, o, d):
+        """`_exact` of one ray (rows ``(1, 3)``) against every triangle."""
         f = self.corners.shape[1]
+        return self._exact(np.repeat(o, f, 0), np.repeat(d, f, 0), np.arange(f))
+
+    def _brute_nearest(self, o, d, live, best, which):
         for r in live:
-            t, det, inside = self._exact(np.repeat(o[r : r + 1], f, 0), np.repeat(d[r : r + 1], f, 0), np.arange(f))
+            t, det, inside = self._every(o[r : r + 1], d[r : r + 1])
             with np.errstate(all="ignore"):
-                dist = np.where(inside & (t / np.where(inside, det, 1) > 0), t / np.where(inside, det, 1), np.inf)
+                dist = _mesh._distance(t, det, inside, np)
+            dist = np.where(inside & (dist > 0), dist, np.inf)
             k = int(np.argmin(dist))
             if dist[k] < best[r]:
                 best[r], which[r] = dist[k], k
@@ -254,9 +259,8 @@ class _Engine:
             live, tp, face = live[~hit], tp[~hit], face[~hit]
             if live.size == 0:
                 return out
-        f = self.corners.shape[1]
         for r in live:
-            t, det, inside = self._exact(np.repeat(o[r : r + 1], f, 0), np.repeat(delta[r : r + 1], f, 0), np.arange(f))
+            t, det, inside = self._every(o[r : r + 1], delta[r : r + 1])
             out[r] = bool(np.any(inside & _mesh._ahead(t, det, bounded, np)))
         return out
 
@@ -343,7 +347,7 @@ def _proposed(params, origin, direction, bounded: bool):
 
     def host(fp, o, d):
         t, face = _get(fp).first(np.asarray(o, np.float64), np.asarray(d, np.float64), bounded)
-        return t.astype(np.float64 if o.dtype == np.float64 else np.float32), face.astype(np.int32)
+        return t.astype(o.dtype), face.astype(np.int32)
 
     tp, face = jax.pure_callback(
         host,
@@ -364,32 +368,11 @@ def _proposed(params, origin, direction, bounded: bool):
 def nearest(params, origin, direction):
     """`_mesh.ray_mesh`'s answer, found here (see the module's docstring)."""
     shape, fp, o, d, tp, face, t, det, inside = _proposed(params, origin, direction, False)
-    dist = t / jnp.where(inside, det, 1)
+    dist = _mesh._distance(t, det, inside)
     ok = inside & (dist > 0)
     ghost = (face >= 0) & ~ok
-    n = o.shape[0]
-
-    def host(fp, o, d, tp, face, ghost):
-        ghost = np.asarray(ghost)
-        best, which = np.full(n, np.inf, np.asarray(tp).dtype), np.zeros(n, np.int32)
-        rays = np.flatnonzero(ghost)
-        if rays.size:
-            o, d = np.asarray(o, np.float64)[rays], np.asarray(d, np.float64)[rays]
-            b, w = _get(fp).nearest(o, d, np.asarray(tp, np.float64)[rays], np.asarray(face)[rays])
-            best[rays], which[rays] = b, w
-        return best, which
-
-    t2, f2 = jax.pure_callback(
-        host,
-        (jax.ShapeDtypeStruct((n,), dist.dtype), jax.ShapeDtypeStruct((n,), jnp.int32)),
-        fp,
-        o,
-        d,
-        tp,
-        face,
-        ghost,
-        vmap_method="sequential",
-    )
+    out = (jax.ShapeDtypeStruct(dist.shape, dist.dtype), jax.ShapeDtypeStruct(face.shape, jnp.int32))
+    t2, f2 = _resolved(_Engine.nearest, out, fp, o, d, tp, face, ghost)
     t = jnp.where(ok, dist, jnp.where(ghost, t2, jnp.inf))
     which = jnp.where(ok, face, jnp.where(ghost, f2, 0))
     return t.reshape(shape), which.reshape(shape)
@@ -400,18 +383,32 @@ def blocks(params, origin, delta, bounded: bool):
     shape, fp, o, d, tp, face, t, det, inside = _proposed(params, origin, delta, bounded)
     hit = inside & _mesh._ahead(t, det, bounded)
     ghost = (face >= 0) & ~hit
-    n = o.shape[0]
+
+    def resolve(engine, o, d, tp, face):
+        return (engine.blocked(o, d, bounded, tp, face),)
+
+    (more,) = _resolved(resolve, (jax.ShapeDtypeStruct(hit.shape, jnp.bool_),), fp, o, d, tp, face, ghost)
+    return (hit | (ghost & more)).reshape(shape)
+
+
+def _resolved(method, out, fp, o, d, tp, face, ghost):
+    """``method(engine, o, d, tp, face)`` on the host for the rays where `ghost` (those
+    that do not cross their first proposal); `out`: the results' shapes, filled with
+    their defaults (inf, 0, False) for the other rays."""
 
     def host(fp, o, d, tp, face, ghost):
-        ghost = np.asarray(ghost)
-        out = np.zeros(n, bool)
-        rays = np.flatnonzero(ghost)
+        rays = np.flatnonzero(np.asarray(ghost))
+        results = [np.full(x.shape, np.inf if jnp.issubdtype(x.dtype, jnp.floating) else 0, x.dtype) for x in out]
         if rays.size:
-            o, d = np.asarray(o, np.float64)[rays], np.asarray(d, np.float64)[rays]
-            out[rays] = _get(fp).blocked(o, d, bounded, np.asarray(tp, np.float64)[rays], np.asarray(face)[rays])
-        return out
+            got = method(
+                _get(fp),
+                np.asarray(o, np.float64)[rays],
+                np.asarray(d, np.float64)[rays],
+                np.asarray(tp, np.float64)[rays],
+                np.asarray(face)[rays],
+            )
+            for r, g in zip(results, got):
+                r[rays] = g
+        return tuple(results)
 
-    more = jax.pure_callback(
-        host, jax.ShapeDtypeStruct((n,), jnp.bool_), fp, o, d, tp, face, ghost, vmap_method="sequential"
-    )
-    return (hit | (ghost & more)).reshape(shape)
+    return jax.pure_callback(host, out, fp, o, d, tp, face, ghost, vmap_method="sequential")

@@ -133,7 +133,7 @@ def ray_mesh(params, origin: _vec.Vec3, direction: _vec.Vec3):
 
     def step(carry, t, det, inside, face):
         best, which = carry
-        dist = t / jnp.where(inside, det, 1)
+        dist = _distance(t, det, inside)
         closer = inside & (dist > 0) & (dist < best)
         return jnp.where(closer, dist, best), jnp.where(closer, face, which)
 
@@ -152,6 +152,11 @@ def mesh_blocks(params, origin: _vec.Vec3, delta: _vec.Vec3, bounded: bool) -> B
     return _loop(params, origin, delta, step, jnp.zeros(shape, bool))
 
 
+def _distance(t, det, inside, xp=jnp):
+    """``T / det`` (`_crossing`) where the ray meets the triangle (no division by zero)."""
+    return t / xp.where(inside, det, 1)
+
+
 def _ahead(t, det, bounded: bool, xp=jnp):
     """Whether a crossing ``T / det`` (`_crossing`) lies at ``s > 0`` (and ``s < 1`` where
     `bounded`), from the signs, without dividing."""
@@ -165,8 +170,7 @@ def _ahead(t, det, bounded: bool, xp=jnp):
 def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Area-weighted vertex normals of vertices merged by position (zero where a vertex
     has no face with area): the sum of the faces' cross products at each vertex."""
-    _, merged = np.unique(vertices, axis=0, return_inverse=True)
-    merged = merged.reshape(-1)
+    merged = merged_positions(vertices)
     v = vertices[faces]
     cross = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
     sums = np.zeros((merged.max() + 1, 3))
@@ -242,7 +246,7 @@ def merged_positions(points: np.ndarray) -> np.ndarray:
     """An id per row of `points` ``(n, 3)``, equal for bit-identical rows (a lexical sort
     of the rows' bit patterns; ``np.unique(axis=0)`` is several times slower at 10^6
     rows)."""
-    rows = np.ascontiguousarray(points)
+    rows = np.ascontiguousarray(points + 0.0)  # -0.0 becomes 0.0: one position
     bits = rows.view(np.dtype(f"u{rows.dtype.itemsize}")).reshape(len(rows), -1)
     order = np.lexsort(bits.T[::-1])
     s = bits[order]
