@@ -23,6 +23,7 @@ is held under differentiation, so the callback never carries a derivative.
 import collections
 import os
 import threading
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -56,7 +57,10 @@ def installed() -> bool:
     return True
 
 
-_ENABLED = os.environ.get("DIFFTRACE_MESH_ENGINE", "auto").lower() != "jax" and installed()
+_SETTING = os.environ.get("DIFFTRACE_MESH_ENGINE", "auto")
+if _SETTING.lower() not in ("auto", "jax"):
+    warnings.warn(f"DIFFTRACE_MESH_ENGINE must be 'auto' or 'jax', got {_SETTING!r}: using 'auto'", stacklevel=2)
+_ENABLED = _SETTING.lower() != "jax" and installed()
 
 
 def wanted(faces: int) -> bool:

@@ -243,3 +243,12 @@ print(json.dumps([str(w.message) for w in caught]))
         if expected:
             assert "20480 triangles is traced by brute force" in messages[0]
             assert "turned off by DIFFTRACE_MESH_ENGINE" in messages[0]
+
+
+def test_an_unknown_engine_setting_is_named_with_its_value():
+    env = dict(os.environ, DIFFTRACE_MESH_ENGINE="embree")
+    out = subprocess.run(
+        [sys.executable, "-W", "always", "-c", "import difftrace"], env=env, capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    assert "DIFFTRACE_MESH_ENGINE must be 'auto' or 'jax', got 'embree': using 'auto'" in out.stderr
