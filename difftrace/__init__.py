@@ -36,6 +36,7 @@ from ._shading import (
     specular_light as specular_light,
 )
 from ._sphere import Sphere as Sphere
+from ._texture import Texture as Texture
 from ._tiles import MAX_SAMPLES as MAX_SAMPLES
 from ._trace import trace as trace
 from ._validate import SceneError as SceneError, check_scene as check_scene

@@ -12,6 +12,7 @@ import jax
 import numpy as np
 
 from ._scene import Scene, unknown_kind
+from ._texture import Texture
 
 __all__ = ["Effects", "effects", "for_any_materials", "missing_for"]
 
@@ -27,6 +28,7 @@ class Effects:
     - `specular`: evaluate the specular term.
     - `ambient`: add the ambient term.
     - `channels`: 3, or 1 where every colour in the scene is grey (computed once, copied).
+    - `textures`: compute texture coordinates (some material has a `difftrace.Texture`).
     - `reasons`: why each choice was made, in words (not part of equality).
     """
 
@@ -36,6 +38,7 @@ class Effects:
     channels: int
     reasons: tuple[str, ...] = dataclasses.field(default=(), compare=False)
     occluders: tuple[tuple[int, ...], ...] = ()
+    textures: bool = False
 
     def __post_init__(self):
         if self.channels not in (1, 3):
@@ -123,10 +126,20 @@ def _checked_occluders(occluders, n_lights: int, n_objects: int) -> tuple[tuple[
     return tuple(tuple(int(j) for j in occ) for occ in occluders)
 
 
+def _values(x):
+    """A material coefficient's numbers: a `Texture`'s texels, or the value."""
+    return x.values if isinstance(x, Texture) else x
+
+
+def textured(scene: Scene) -> list[str]:
+    """The field paths of the scene's textured coefficients (`difftrace.Texture`)."""
+    return [f"objects[{i}].material.{k}" for i, o in enumerate(scene.objects) for k in o.material.textures]
+
+
 def _colours(scene: Scene) -> list[tuple[str, object]]:
     """Every RGB value of the scene, with its field path: what one channel must fit."""
     named = [("ambient", scene.ambient), ("background", scene.background)]
-    named += [(f"objects[{i}].material.ci", o.material.ci) for i, o in enumerate(scene.objects)]
+    named += [(f"objects[{i}].material.ci", _values(o.material.ci)) for i, o in enumerate(scene.objects)]
     named += [(f"lights[{k}].intensity", light.intensity) for k, light in enumerate(scene.lights)]
     return named
 
@@ -182,14 +195,14 @@ def effects(
         reasons.append(f"shadows: {flags}: forced (every object an occluder)")
     shadow_flags = tuple(bool(occ) for occ in occluders)
 
-    css = [o.material.cs for o in scene.objects]
+    css = [_values(o.material.cs) for o in scene.objects]
     if specular is None:
         if n_lights == 0 or not scene.objects:
             specular, why = False, "no lights or no objects"
         elif not _concrete(css):
             specular, why = True, "cs is traced, so it may be > 0"
         else:
-            specular = any(float(c) != 0 for c in css)
+            specular = any(bool(np.any(np.asarray(c) != 0)) for c in css)
             why = "some material has cs != 0" if specular else "every material has cs = 0"
         reasons.append(f"specular: {'on' if specular else 'off'}: {why}")
     else:
@@ -219,7 +232,13 @@ def effects(
     else:
         reasons.append(f"channels: {channels}: forced")
 
-    return Effects(shadow_flags, bool(specular), bool(ambient), int(channels), tuple(reasons), occluders)
+    maps = textured(scene)
+    reasons.append(
+        f"textures: on: {maps[0]} is a texture" if maps else "textures: off: no material has a texture"
+    )
+    return Effects(
+        shadow_flags, bool(specular), bool(ambient), int(channels), tuple(reasons), occluders, bool(maps)
+    )
 
 
 def for_any_materials(fx: Effects, scene: Scene) -> Effects:
@@ -233,7 +252,7 @@ def for_any_materials(fx: Effects, scene: Scene) -> Effects:
     ambient = fx.ambient or has
     if (specular, ambient, fx.channels) == (fx.specular, fx.ambient, 3):
         return fx
-    reasons = tuple(r for r in fx.reasons if r.startswith("shadows") or r.startswith("occluders"))
+    reasons = tuple(r for r in fx.reasons if r.startswith(("shadows", "occluders", "textures")))
     reasons += (
         f"specular: {'on' if specular else 'off'}: kept for any materials (a G-buffer for shading)",
         f"ambient: {'on' if ambient else 'off'}: kept for any ambient light (a G-buffer for shading)",
@@ -245,7 +264,11 @@ def for_any_materials(fx: Effects, scene: Scene) -> Effects:
 def missing_for(fx: Effects, scene: Scene) -> str | None:
     """Why shading concrete `scene` needs an effect that `fx` pruned (None if it needs
     none): a material with cs != 0 without the specular term, a nonzero ambient light
-    without the ambient term, a colour that is not grey with one channel."""
+    without the ambient term, a colour that is not grey with one channel, a texture
+    without texture coordinates (whatever the values)."""
+    maps = textured(scene)
+    if maps and not fx.textures:
+        return f"{maps[0]} is a texture, which needs texture coordinates"
     if fx.specular and fx.ambient and fx.channels == 3:
         return None
     if not _concrete(scene):
@@ -253,8 +276,9 @@ def missing_for(fx: Effects, scene: Scene) -> str | None:
     scene = jax.device_get(scene)
     if not fx.specular and scene.lights:
         for i, o in enumerate(scene.objects):
-            if float(o.material.cs) != 0:
-                return f"objects[{i}].material.cs = {float(o.material.cs):g} needs the specular term"
+            cs = np.asarray(_values(o.material.cs))
+            if np.any(cs != 0):
+                return f"objects[{i}].material.cs = {float(cs.max()):g} needs the specular term"
     if not fx.ambient and scene.objects and np.any(np.asarray(scene.ambient) != 0):
         return f"ambient = {np.asarray(scene.ambient).tolist()} needs the ambient term"
     if fx.channels == 1:

@@ -32,6 +32,9 @@ class GBuffer(eqx.Module):
       taken here, once, so that shading takes one exponential for ``max(0, R.E)**Es``.
     - `visible`: False where light k is in front of the surface (N.L > 0) but occluded;
       True elsewhere, and wherever no shadow rays were traced for that light.
+    - `texcoord`: texture coordinates ``(u, v)`` of the hit (`difftrace.Texture`; 0
+      where none is hit), where the effects have textures (``effects.textures``); empty,
+      ``(2, 0)``, otherwise.
     - `edge_pixels`: for edge-adaptive sampling, the flat indices of the pixels that got
       n x n samples (padding entries equal ``height * width``); empty otherwise.
 
@@ -46,6 +49,7 @@ class GBuffer(eqx.Module):
     ndotl: Float[Array, "k n"]
     log_rdote: Float[Array, "k n"]
     visible: Bool[Array, "k n"]
+    texcoord: Float[Array, "2 t"]
     edge_pixels: Int[Array, " m"]
     height: int = eqx.field(static=True)
     width: int = eqx.field(static=True)
@@ -66,20 +70,24 @@ class GBuffer(eqx.Module):
         A negative entry of `rows` is padding: lit by nothing (N.L 0, no highlight,
         visible) and hitting no object, unless `object_id` (one object index per row)
         says which object each row counts for. `surface=False` leaves the hit points,
-        normals and visibility empty (shading reads only the objects, N.L and log R.E;
-        visibility is folded into N.L already).
+        normals and visibility empty (shading reads only the objects, N.L, log R.E and
+        the texture coordinates; visibility is folded into N.L already).
         """
         rows = np.asarray(rows)
         m = len(rows)
+        textured = self.texcoord.shape[1] > 0
         if surface:
             arrays = (self.position, self.normal, self.visible, self.ndotl, self.log_rdote)
             fills = (0, 0, True, 0, -np.inf)
         else:
             arrays, fills = (self.ndotl, self.log_rdote), (0, -np.inf)
+        if textured:
+            arrays, fills = arrays + (self.texcoord,), fills + (0,)
         if object_id is None:
             arrays, fills = (self.object_id, *arrays), (self.n_objects, *fills)
         picked = list(take_columns(arrays, rows, fills))
         ids = picked.pop(0) if object_id is None else jnp.asarray(object_id, jnp.int32)
+        texcoord = picked.pop() if textured else self.texcoord
         if surface:
             position, normal, visible, ndotl, log_rdote = picked
         else:
@@ -87,7 +95,7 @@ class GBuffer(eqx.Module):
             position = normal = device_array(np.zeros((3, 0), dtype))
             visible = device_array(np.zeros((k, 0), bool))
             ndotl, log_rdote = picked
-        fields = (ids, position, normal, ndotl, log_rdote, visible)
+        fields = (ids, position, normal, ndotl, log_rdote, visible, texcoord)
         static = dict(height=1, width=m, samples=1, n_objects=self.n_objects, effects=self.effects)
         if surface:
             return _gbuffer(fields, _no_edge_pixels(), adaptive=False, **static)

@@ -146,10 +146,11 @@ def _nearest(scene: Scene, edge_pixels, *, where: str, samples: int):
     return t, which, d, primitive
 
 
-def _surface(scene: Scene, t, which, direction, primitive=None):
-    """Object hit, hit point and unit normal (turned towards the eye) of the primary
-    rays with nearest hits `t`, `which` (and `primitive`, see `_nearest`) and
-    directions `direction`.
+def _surface(scene: Scene, t, which, direction, primitive=None, *, textures: bool = False):
+    """Object hit, hit point, unit normal (turned towards the eye) and, where `textures`,
+    texture coordinates (``(2, n)``; ``(2, 0)`` otherwise) of the primary rays with
+    nearest hits `t`, `which` (and `primitive`, see `_nearest`) and directions
+    `direction`.
 
     Every primary ray starts at the eye, so which way a sphere's or a plane's normals
     must turn is one sign per object, not a test per sample: a sphere's outward normal
@@ -178,7 +179,22 @@ def _surface(scene: Scene, t, which, direction, primitive=None):
         kind_of = select_row(which, jnp.asarray(np.repeat(np.arange(len(normals)), packed.counts), jnp.int32))
         for k in range(len(normals) - 2, -1, -1):
             normal = _vec.where(kind_of == k, normals[k], normal)
-    return object_id, _vec.stack(position), _vec.stack(normal)
+    if not textures:
+        return object_id, _vec.stack(position), _vec.stack(normal), jnp.zeros((2, 0), t.dtype)
+    # Per kind that maps texture coordinates, those of its hits (0 elsewhere: a kind that
+    # maps none carries no texture, `check_scene`).
+    coords, start = [], 0
+    zero = jnp.zeros(t.shape, t.dtype)
+    for kind, params, count in zip(packed.kinds, packed.params, packed.counts):
+        mapped = kind.texture_wrap is not None
+        coords.append(kind.texcoords(params, which - start, primitive, position) if mapped else (zero, zero))
+        start += count
+    uv = coords[-1]
+    if len(coords) > 1:
+        for k in range(len(coords) - 2, -1, -1):
+            uv = tuple(jnp.where(kind_of == k, a, b) for a, b in zip(coords[k], uv))
+    uv = tuple(jnp.where(hit, x, 0) for x in uv)
+    return object_id, _vec.stack(position), _vec.stack(normal), jnp.stack(uv)
 
 
 def _blocked(
@@ -260,7 +276,7 @@ def _lighting(
 _nearest_program = scene_program(_nearest, static_argnames=("where", "samples"))
 
 
-_surface_program = scene_program(_surface)
+_surface_program = scene_program(_surface, static_argnames=("textures",))
 
 
 @functools.partial(scene_program, static_argnames=("fx",))
@@ -269,7 +285,9 @@ def _occlusion_program(scene: Scene, object_id, position, normal, *, fx: Effects
 
 
 @functools.partial(scene_program, static_argnames=("fx", "n"))
-def _lighting_program(scene: Scene, object_id, position, normal, direction, blocked, *, fx: Effects, n: int):
+def _lighting_program(
+    scene: Scene, object_id, position, normal, texcoord, direction, blocked, *, fx: Effects, n: int
+):
     """`_lighting`; with padding (more than `n` samples), also the surface cut to `n`."""
     eye = _vec.neg(direction)
     ndotl, logs, visible = _lighting(
@@ -277,7 +295,9 @@ def _lighting_program(scene: Scene, object_id, position, normal, direction, bloc
     )
     lit = ndotl[:, :n], logs[:, :n], visible[:, :n]
     # Without padding the surface arrays are the G-buffer's as they are (not copied).
-    return lit if object_id.shape[0] == n else (object_id[:n], position[:, :n], normal[:, :n]) + lit
+    if object_id.shape[0] == n:
+        return lit
+    return (object_id[:n], position[:, :n], normal[:, :n]) + lit + (texcoord[:, :n],)
 
 
 @functools.partial(scene_program, static_argnames=("where", "samples"))
@@ -286,14 +306,16 @@ def _no_objects(scene: Scene, edge_pixels, *, where: str, samples: int):
     k = len(scene.lights)
     zero3, zk = jnp.zeros((3,) + u.shape, u.dtype), jnp.zeros((k,) + u.shape, u.dtype)
     no_highlight = jnp.full((k,) + u.shape, -jnp.inf, u.dtype)
-    return jnp.zeros(u.shape, jnp.int32), zero3, zero3, zk, no_highlight, jnp.ones((k,) + u.shape, bool)
+    fields = (jnp.zeros(u.shape, jnp.int32), zero3, zero3, zk, no_highlight, jnp.ones((k,) + u.shape, bool))
+    return fields + (jnp.zeros((2, 0), u.dtype),)
 
 
 def _trace_samples(scene: Scene, fx: Effects, where: str, samples: int = 1, edge_pixels=None, flat=None):
-    """The geometry pass for the samples named by `where` (see `_coords`).
+    """The geometry pass for the samples named by `where` (see `_coords`): the
+    G-buffer's fields.
 
     Four compiled programs, on purpose: the nearest hit (and the ray directions), the
-    surface there (object, point, normal), the shadow rays (where `fx` has any), and the
+    surface there (object, point, normal, texture coordinates), the shadow rays (where `fx` has any), and the
     lighting (N.L, R.E, visibility). In fewer, XLA's CPU fusion recomputes producers'
     chains inside every consumer, or materialises every per-object distance (three
     spheres on a plane, two lights, 256 x 256: 4.2 ms as three programs with the shadow
@@ -314,12 +336,11 @@ def _trace_samples(scene: Scene, fx: Effects, where: str, samples: int = 1, edge
     nearest = _run(
         _nearest_program, geometry, edge_pixels, where=where, samples=samples, store=len(scene.objects) > 1
     )
-    object_id, position, normal = _run(_surface_program, geometry, *nearest)
+    object_id, position, normal, texcoord = _run(_surface_program, geometry, *nearest, textures=fx.textures)
     direction = nearest[2]
     blocked = (
         _run(_occlusion_program, geometry, object_id, position, normal, fx=fx) if any(fx.shadows) else None
     )
-    out = _run(
-        _lighting_program, lighting, object_id, position, normal, direction, blocked, fx=fx, n=n, store=True
-    )
-    return (object_id, position, normal) + out if object_id.shape[0] == n else out
+    surface = (object_id, position, normal, texcoord)
+    out = _run(_lighting_program, lighting, *surface, direction, blocked, fx=fx, n=n, store=True)
+    return (object_id, position, normal) + out + (texcoord,) if object_id.shape[0] == n else out

@@ -49,23 +49,59 @@ class Plane(AbstractObject):
     """The infinite plane through `point` with normal `normal` (any length but 0).
 
     Planes are two-sided: the shading normal is turned towards the eye.
+
+    `u_axis`, `v_axis`: where a `Texture` lies on the plane: the texture coordinates of
+    a point ``p`` are ``u = (p - point).u_axis``, ``v = (p - point).v_axis``, so the
+    texture's corner is at `point`, and an axis of length ``1/s`` makes one tile ``s``
+    long (the texture repeats). Default: unit axes in the plane with
+    ``u_axis x v_axis`` along the normal, `u_axis` horizontal unless the normal is
+    near the z axis (a floor of normal +y: ``u`` along +x, ``v`` along -z; a wall of
+    normal -z: ``u`` along +x, ``v`` along -y), computed from the normal given here.
     """
 
     point: Float[Array, "3"] = eqx.field(converter=_vec3)
     normal: Float[Array, "3"] = eqx.field(converter=_vec3)
     material: Material
+    u_axis: Float[Array, "3"] = eqx.field(converter=_vec3)
+    v_axis: Float[Array, "3"] = eqx.field(converter=_vec3)
     kind: ClassVar[str] = "plane"
-    json_fields: ClassVar[dict[str, str]] = {"point": "vector", "normal": "vector"}
+    json_fields: ClassVar[dict[str, str]] = {
+        "point": "vector",
+        "normal": "vector",
+        "u_axis": "vector",
+        "v_axis": "vector",
+    }
+    json_optional: ClassVar[tuple[str, ...]] = ("u_axis", "v_axis")
     trace_order: ClassVar[int] = 1
 
-    def __init__(self, point: ArrayLike, normal: ArrayLike, material: Material | None = None):
+    def __init__(
+        self,
+        point: ArrayLike,
+        normal: ArrayLike,
+        material: Material | None = None,
+        u_axis: ArrayLike | None = None,
+        v_axis: ArrayLike | None = None,
+    ):
         self.point = point
         self.normal = normal
         self.material = Material() if material is None else material
+        if u_axis is None or v_axis is None:
+            du, dv = default_axes(_vec3(normal))
+            u_axis = du if u_axis is None else u_axis
+            v_axis = dv if v_axis is None else v_axis
+        self.u_axis = u_axis
+        self.v_axis = v_axis
+
+    @classmethod
+    def from_json(cls, fields: list, extra: dict, path: str, material: Material, *, base: str, dtype):
+        point, normal, u_axis, v_axis = fields
+        return cls(point, normal, material, u_axis, v_axis)
 
     def check(self, path: str) -> None:
         _finite(f"{path}.point", self.point)
         _nonzero_vec(f"{path}.normal", self.normal)
+        _finite(f"{path}.u_axis", self.u_axis)
+        _finite(f"{path}.v_axis", self.v_axis)
 
     def _offset(self, x) -> float:
         """Signed distance of point `x` from the plane, along its unit normal."""
@@ -109,27 +145,51 @@ class Plane(AbstractObject):
 
     @staticmethod
     def pack(objects) -> tuple:
-        """The point and the unit normal."""
+        """The point, the unit normal, and the texture axes."""
         return (
             jnp.stack([o.point for o in objects], axis=-1),
             jnp.stack([safe_normalise(o.normal)[0] for o in objects], axis=-1),
+            jnp.stack([jnp.concatenate([o.u_axis, o.v_axis]) for o in objects], axis=-1),
         )
 
     @staticmethod
     def distance(params, origin, direction):
-        return ray_plane(origin, direction, *params)
+        return ray_plane(origin, direction, params[0], params[1])
 
     @staticmethod
     def blocks(params, origin, delta, bounded: bool):
-        return plane_blocks(origin, delta, *params, bounded)
+        return plane_blocks(origin, delta, params[0], params[1], bounded)
 
     @staticmethod
     def normal_table(params, eye):
         """The unit normal, turned to the eye's side (planes are two-sided)."""
-        point, normal = params
+        point, normal = params[:2]
         behind = _vec.dot(_vec.sub(_vec.split(eye), _vec.split(point)), _vec.split(normal)) < 0
         return normal * jnp.where(behind, -1, 1).astype(normal.dtype)
 
     @staticmethod
     def shading_normal(rows, position):
         return rows
+
+    #: The texture repeats along both axes.
+    texture_wrap: ClassVar[tuple[bool, bool]] = (True, True)
+
+    @staticmethod
+    def texture_table(params):
+        return jnp.concatenate([params[0], params[2]])
+
+    @staticmethod
+    def texture_map(rows, position):
+        rel = _vec.sub(position, rows[:3])
+        return _vec.dot(rel, rows[3:6]), _vec.dot(rel, rows[6:9])
+
+
+def default_axes(normal: Float[Array, "3"]) -> tuple[Float[Array, "3"], Float[Array, "3"]]:
+    """Unit texture axes in the plane of `normal`, ``u x v`` along it: ``u = a x n``
+    normalised, ``v = n x u``, with ``a = -z`` unless the normal is near the z axis
+    (then ``a = -y``)."""
+    n = safe_normalise(normal)[0]
+    near_z = jnp.abs(n[2]) >= 0.9
+    a = jnp.where(near_z, jnp.asarray([0.0, -1.0, 0.0], n.dtype), jnp.asarray([0.0, 0.0, -1.0], n.dtype))
+    u = safe_normalise(jnp.cross(a, n))[0]
+    return u, jnp.cross(n, u)

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._effects import Effects, missing_for
+from ._effects import Effects, missing_for, textured
 from ._filter import box_filter
 from ._gbuffer import GBuffer
 from ._ops import padding, select
@@ -12,6 +12,7 @@ from ._prepare import checked_effects
 from ._program import flatten, scene_program
 from ._scene import Scene
 from ._shading import brightness
+from ._texture import Texture, sample
 from ._tiles import MAX_SAMPLES, check_size, render_tiled
 from ._trace import trace_flat
 from ._validate import is_concrete
@@ -31,23 +32,29 @@ def shade_samples(gbuffer: GBuffer, scene: Scene) -> Float[Array, "c n"]:
     mats = [o.material for o in scene.objects]
     if not mats:
         return jnp.broadcast_to(scene.background[:c, None], (c,) + gbuffer.object_id.shape)
-    ci_tab = jnp.stack([m.ci[:c] for m in mats], axis=-1)
-    cs_tab = jnp.stack([m.cs for m in mats])[None]
-    es_tab = jnp.stack([m.es for m in mats])[None]
     ids, ndotl, logs = gbuffer.object_id, gbuffer.ndotl, gbuffer.log_rdote
+    texcoord = gbuffer.texcoord
     n, extra = ids.shape[0], padding(ids.shape[0])
+    if any(m.textures for m in mats) and texcoord.shape[1] != n:
+        raise ValueError(
+            f"shade: {textured(scene)[0]} is a texture, and the G-buffer has no texture coordinates"
+        )
     if extra:  # see `ALIGN`: padded with misses, cut off below
         ids = jnp.pad(ids, (0, extra), constant_values=len(mats))
         ndotl = jnp.pad(ndotl, ((0, 0), (0, extra)))
         logs = jnp.pad(logs, ((0, 0), (0, extra)), constant_values=-jnp.inf)
+        texcoord = jnp.pad(texcoord, ((0, 0), (0, extra))) if texcoord.shape[1] else texcoord
     k = len(scene.lights)
     intensity = (
         jnp.stack([light.intensity[:c] for light in scene.lights], axis=-1) if k else jnp.zeros((c, 0), dtype)
     )
+    ci, cs, es = (
+        per_sample(scene, name, ids, texcoord, rows) for name, rows in (("ci", c), ("cs", 1), ("es", 1))
+    )
     values = brightness(
-        select(ids, ci_tab),  # misses select object 0's material; masked below
-        select(ids, cs_tab)[0],
-        select(ids, es_tab)[0],
+        ci,  # misses take object 0's material; masked below
+        cs[0],
+        es[0],
         scene.ambient[:c] if fx.ambient else None,
         intensity,
         ndotl,
@@ -55,6 +62,29 @@ def shade_samples(gbuffer: GBuffer, scene: Scene) -> Float[Array, "c n"]:
         copies=True,  # reverse mode through `render` and `shade`: see `brightness`
     )
     return jnp.where((ids < len(mats))[None], values, scene.background[:c, None])[:, :n]
+
+
+def per_sample(scene: Scene, name: str, ids, texcoord, rows: int) -> Float[Array, "r n"]:
+    """Material coefficient `name` ("ci", "cs" or "es"; its first `rows` rows) at every
+    sample: the hit object's value, or its `Texture` sampled at the sample's texture
+    coordinates (samples that hit nothing take object 0's, to be masked)."""
+    objs = scene.objects
+    given = [getattr(o.material, name) for o in objs]
+    maps = [i for i, x in enumerate(given) if isinstance(x, Texture)]
+    if len(maps) == len(objs) == 1:
+        return sample(given[0], texcoord[0], texcoord[1], type(objs[0]).texture_wrap)[:rows]
+    table = jnp.stack(
+        [
+            jnp.zeros(rows, texcoord.dtype) if i in maps else jnp.atleast_1d(x)[:rows]
+            for i, x in enumerate(given)
+        ],
+        axis=-1,
+    )
+    out = select(ids, table)
+    for i in maps:
+        mapped = sample(given[i], texcoord[0], texcoord[1], type(objs[i]).texture_wrap)[:rows]
+        out = jnp.where((ids == i)[None], mapped, out)
+    return out
 
 
 def shade(gbuffer: GBuffer, scene: Scene) -> Float[Array, "height width 3"]:
@@ -136,6 +166,8 @@ def render(
     check_size(h, w, max(samples, 1), np.dtype(scene.dtype).itemsize, budget)
     if is_concrete(flat[0]) and scene.objects and h * w * samples * samples > min(budget, 2**31 - 1):
         # concrete: `checked_effects` has decided the effects
-        return render_tiled(scene, flat, samples=samples, adaptive=adaptive, effects=effects, max_samples=budget)
+        return render_tiled(
+            scene, flat, samples=samples, adaptive=adaptive, effects=effects, max_samples=budget
+        )
     gb = trace_flat(scene, flat, samples=samples, adaptive=adaptive, effects=effects, capacity=capacity)
     return _shade_program(flat, gb)

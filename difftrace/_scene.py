@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike as _ArrayLike, Float
 
 from ._ops import select_rows
+from ._texture import Texture
 
 __all__ = [
     "Material",
@@ -65,19 +66,47 @@ def _rgb(x: ArrayLike) -> Float[Array, "3"]:
     return x
 
 
+def _rgb_or_texture(x) -> Float[Array, "3"] | Texture:
+    if isinstance(x, Texture):
+        if x.channels != 3:
+            raise ValueError(f"a ci texture needs RGB texels, shape (height, width, 3), got {x.values.shape}")
+        return x
+    return _rgb(x)
+
+
+def _scalar_or_texture(x) -> Float[Array, ""] | Texture:
+    if isinstance(x, Texture):
+        if x.channels != 1:
+            raise ValueError(
+                f"a cs or es texture needs one value a texel, shape (height, width), got {x.values.shape}"
+            )
+        return x
+    return _scalar(x)
+
+
 class Material(eqx.Module):
     """The surface coefficients of the brightness equation.
 
     - `ci`: coefficient of incident (diffuse) reflection, RGB, each in [0, 1].
     - `cs`: coefficient of specular reflection, a scalar in [0, 1].
     - `es`: specular exponent, > 0 (typically 8 to 50).
+
+    Each may be a `Texture` instead (RGB texels for `ci`, one value a texel for `cs` and
+    `es`), which varies it over the object's surface.
     """
 
-    ci: Float[Array, "3"] = eqx.field(converter=_rgb)
-    cs: Float[Array, ""] = eqx.field(converter=_scalar)
-    es: Float[Array, ""] = eqx.field(converter=_scalar)
+    ci: Float[Array, "3"] | Texture = eqx.field(converter=_rgb_or_texture)
+    cs: Float[Array, ""] | Texture = eqx.field(converter=_scalar_or_texture)
+    es: Float[Array, ""] | Texture = eqx.field(converter=_scalar_or_texture)
 
-    def __init__(self, ci: ArrayLike = 0.8, cs: ArrayLike = 0.0, es: ArrayLike = 16.0):
+    @property
+    def textures(self) -> tuple[str, ...]:
+        """The names of the coefficients given as a `Texture`."""
+        return tuple(k for k in ("ci", "cs", "es") if isinstance(getattr(self, k), Texture))
+
+    def __init__(
+        self, ci: ArrayLike | Texture = 0.8, cs: ArrayLike | Texture = 0.0, es: ArrayLike | Texture = 16.0
+    ):
         self.ci = ci
         self.cs = cs
         self.es = es
@@ -98,6 +127,9 @@ class AbstractObject(eqx.Module):
     #: Its fields in scene files besides the material: name -> "vector" or "number", in
     #: the order of the constructor's arguments.
     json_fields: ClassVar[dict[str, str]]
+    #: Those of `json_fields` a scene file may leave out (read as None: the constructor's
+    #: default).
+    json_optional: ClassVar[tuple[str, ...]] = ()
     #: Further keys of its scene-file entry, which `from_json` reads and `extra_json`
     #: writes (a mesh's vertices, faces or file).
     json_keys: ClassVar[tuple[str, ...]] = ()
@@ -201,6 +233,31 @@ class AbstractObject(eqx.Module):
     def shading_normal(rows, position):
         """The unit shading normal at hit points `position` from the hit object's rows of
         `normal_table` (a tuple of per-sample arrays)."""
+        raise NotImplementedError
+
+    #: Whether the kind maps texture coordinates onto its surface, and how they wrap:
+    #: ``(u periodic, v periodic)`` (see `difftrace.Texture`); None where it maps none
+    #: (a `Texture` on it is refused where the scene is checked).
+    texture_wrap: ClassVar[tuple[bool, bool] | None] = None
+
+    @classmethod
+    def texcoords(cls, params, which, primitive, position):
+        """``(u, v)``: the texture coordinates at hit points `position` (a 3-vector field)
+        of the samples that hit this kind's stacked object `which`, primitive
+        `primitive` (as for `surface_normal`; samples with another object are ignored).
+        By default: the hit object's rows of `texture_table`, then `texture_map`."""
+        return cls.texture_map(select_rows(which, cls.texture_table(params)), position)
+
+    @staticmethod
+    def texture_table(params):
+        """Per stacked object, the rows (``(r, objects)``) its texture coordinates are
+        computed from at a hit (`texture_map`)."""
+        raise NotImplementedError
+
+    @staticmethod
+    def texture_map(rows, position):
+        """``(u, v)`` at hit points `position` from the hit object's rows of
+        `texture_table`."""
         raise NotImplementedError
 
 

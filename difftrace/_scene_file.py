@@ -13,9 +13,10 @@ import tempfile
 import jax.numpy as jnp
 import numpy as np
 
-from ._image import check_writable
+from ._image import ImageError, check_writable, read_image
 from ._ops import device_array
 from ._scene import OBJECT_KINDS, Camera, DirectionalLight, Material, PointLight, Scene, one_of, unknown_kind
+from ._texture import Texture
 from ._validate import SceneError, check_scene
 
 __all__ = ["load_scene", "save_scene", "scene_from_dict", "scene_to_dict"]
@@ -90,6 +91,65 @@ def _vals(x) -> list[float]:
     return [float(v) for v in np.asarray(x).reshape(-1)]
 
 
+def _is_texture(m: dict, key: str) -> bool:
+    return isinstance(m.get(key), dict)
+
+
+def _texture(x: dict, path: str, channels: int, base: str, arr) -> Texture:
+    """A coefficient's ``{"texture": ...}``: nested lists of texels (rows of columns, each
+    an RGB triple for ci, a number for cs and es), or a file name relative to `base`: an
+    image (a PNG is sRGB-decoded, TIFF and .npy are linear) or a .npy array."""
+    _mapping(x, path, {"texture"})
+    if "texture" not in x:
+        raise SceneError(f"{path}.texture: missing key")
+    t, where = x["texture"], f"{path}.texture"
+    shape = "(rows, columns, 3)" if channels == 3 else "(rows, columns)"
+    if isinstance(t, str):
+        file = os.path.join(base, t)
+        try:
+            values = np.load(file, allow_pickle=False) if t.lower().endswith(".npy") else read_image(file)[0]
+        except ImageError as e:
+            raise SceneError(f"{where}: {e}") from None
+        except (OSError, ValueError) as e:
+            raise SceneError(f"{where}: {t!r} could not be read as a .npy array: {e}") from None
+        values = np.asarray(values)
+        if channels == 1 and values.ndim == 3 and values.shape[-1] == 3:
+            if not np.array_equal(values[..., 0], values[..., 1]) or not np.array_equal(
+                values[..., 1], values[..., 2]
+            ):
+                raise SceneError(f"{where}: {t!r} is not grey, and a cs or es texture has one value a texel")
+            values = values[..., 0]
+        if channels == 3 and values.ndim == 2:
+            values = np.repeat(values[..., None], 3, axis=-1)
+    elif isinstance(t, list):
+        try:
+            values = np.asarray(t, np.float64)
+        except (TypeError, ValueError):
+            raise SceneError(f"{where} must be nested lists of numbers of shape {shape}") from None
+    else:
+        raise SceneError(f"{where} must be a file name or nested lists of numbers, got {type(t).__name__}")
+    want = 3 if channels == 3 else 2
+    if (
+        values.ndim != want
+        or values.shape[0] < 1
+        or values.shape[1] < 1
+        or (channels == 3 and values.shape[2] != 3)
+    ):
+        raise SceneError(f"{where} must have shape {shape}, got {values.shape}")
+    if values.dtype.kind not in "fiu":
+        raise SceneError(f"{where} must hold numbers, got {values.dtype}")
+    if not np.all(np.isfinite(values)):
+        i, j = np.argwhere(~np.isfinite(values))[0][:2]
+        raise SceneError(f"{where}: texel [{i}, {j}] must be finite, got {values[i, j].tolist()}")
+    return Texture(arr(values))
+
+
+def _coefficient_json(x):
+    if isinstance(x, Texture):
+        return {"texture": np.asarray(x.values, np.float64).tolist()}
+    return _vals(x) if np.ndim(x) else float(x)
+
+
 # How a kind's `json_fields` are read and written.
 _READ = {"vector": _triple, "number": _number}
 _WRITE = {"vector": _vals, "number": float}
@@ -133,11 +193,20 @@ def scene_from_dict(d, *, dtype=None, base=".") -> Scene:
         m = _mapping(o["material"], f"{p}.material", {"ci", "cs", "es"})
         mp = f"{p}.material"
         material = Material(
-            ci=arr(_triple(m, "ci", mp, grey_ok=True)),
-            cs=arr(_number(m, "cs", mp)),
-            es=arr(_number(m, "es", mp)),
+            ci=_texture(m["ci"], f"{mp}.ci", 3, base, arr)
+            if _is_texture(m, "ci")
+            else arr(_triple(m, "ci", mp, grey_ok=True)),
+            cs=_texture(m["cs"], f"{mp}.cs", 1, base, arr)
+            if _is_texture(m, "cs")
+            else arr(_number(m, "cs", mp)),
+            es=_texture(m["es"], f"{mp}.es", 1, base, arr)
+            if _is_texture(m, "es")
+            else arr(_number(m, "es", mp)),
         )
-        fields = [arr(_READ[how](o, name, p)) for name, how in cls.json_fields.items()]
+        fields = [
+            None if name in cls.json_optional and name not in o else arr(_READ[how](o, name, p))
+            for name, how in cls.json_fields.items()
+        ]
         extra = {k: o[k] for k in cls.json_keys if k in o}
         objects.append(cls.from_json(fields, extra, p, material, base=base, dtype=dtype))
     lights = []
@@ -185,7 +254,7 @@ def scene_to_dict(scene: Scene) -> dict:
     if why is not None:
         raise SceneError(why)
     for o in scene.objects:
-        m = {"ci": _vals(o.material.ci), "cs": float(o.material.cs), "es": float(o.material.es)}
+        m = {k: _coefficient_json(getattr(o.material, k)) for k in ("ci", "cs", "es")}
         fields = {name: _WRITE[how](getattr(o, name)) for name, how in o.json_fields.items()}
         out["objects"].append({"type": o.kind, **fields, **o.extra_json(), "material": m})
     for light in scene.lights:

@@ -122,3 +122,21 @@ class Sphere(AbstractObject):
     @staticmethod
     def shading_normal(rows, position):
         return _vec.scale(_vec.sub(position, rows[:3]), rows[3])
+
+    #: Longitude wraps around; latitude stops at the poles.
+    texture_wrap: ClassVar[tuple[bool, bool]] = (True, False)
+
+    @staticmethod
+    def texture_table(params):
+        center, radius = params
+        return jnp.concatenate([center, (1 / radius)[None]])
+
+    @staticmethod
+    def texture_map(rows, position):
+        """Longitude and latitude of the hit seen from the centre: ``u = 1/2 +
+        atan2(x, -z) / 2 pi`` (0.5 where the sphere faces -z, increasing towards +x),
+        ``v = acos(y) / pi`` (0 at the pole at +y)."""
+        x, y, z = _vec.scale(_vec.sub(position, rows[:3]), rows[3])
+        u = 0.5 + jnp.arctan2(x, -z) * (0.5 / np.pi)
+        v = jnp.arccos(jnp.clip(y, -1, 1)) * (1 / np.pi)
+        return u, v

@@ -6,7 +6,8 @@ Run at the boundary (loading a file, `render` on concrete values), never inside 
 import jax
 import numpy as np
 
-from ._scene import DirectionalLight, PointLight, Scene, unknown_kind
+from ._scene import OBJECT_KINDS, DirectionalLight, PointLight, Scene, unknown_kind
+from ._texture import Texture
 
 __all__ = ["SceneError", "check_scene"]
 
@@ -52,6 +53,23 @@ def _nonzero_vec(path, x):
         raise SceneError(f"{path} must not be the zero vector, got {_fmt(x)}")
 
 
+def _coefficient(path, x, check, *bounds):
+    """`check` of a material coefficient; for a `Texture`, of each texel, the first bad
+    one named by its row and column."""
+    if not isinstance(x, Texture):
+        return check(path, x, *bounds)
+    values = np.asarray(x.values, np.float64)
+    ok = np.isfinite(values)
+    if check is _range:
+        ok &= (values >= bounds[0]) & (values <= bounds[1])
+    elif check is _positive:
+        ok &= values > 0
+    bad = np.argwhere(~(ok if ok.ndim == 2 else ok.all(axis=-1)))
+    if bad.size:
+        i, j = bad[0]
+        check(f"{path}.values[{i}, {j}]", values[i, j], *bounds)
+
+
 def is_concrete(tree) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree))
 
@@ -84,9 +102,14 @@ def check_scene(scene: Scene) -> Scene:
         p = f"objects[{i}]"
         o.check(p)  # the kind's own fields
         m = o.material
-        _range(f"{p}.material.ci", m.ci, 0, 1)
-        _range(f"{p}.material.cs", m.cs, 0, 1)
-        _positive(f"{p}.material.es", m.es)
+        if m.textures and o.texture_wrap is None:
+            raise SceneError(
+                f"{p}.material.{m.textures[0]} is a Texture, but a {o.kind} maps no texture coordinates "
+                f"(the kinds that do: {', '.join(sorted(k for k, c in OBJECT_KINDS.items() if c.texture_wrap))})"
+            )
+        _coefficient(f"{p}.material.ci", m.ci, _range, 0, 1)
+        _coefficient(f"{p}.material.cs", m.cs, _range, 0, 1)
+        _coefficient(f"{p}.material.es", m.es, _positive)
     for k, light in enumerate(scene.lights):
         p = f"lights[{k}]"
         if isinstance(light, PointLight):

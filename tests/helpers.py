@@ -1,5 +1,7 @@
 """Shared small scenes, a finite-difference helper, and a plain-numpy reference."""
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -96,8 +98,9 @@ def numpy_shading(scene, gb, *, with_ambiguous=False):
         if ids[s] >= len(scene.objects):
             out[:, s] = np.asarray(scene.background, np.float64)
             continue
-        m = scene.objects[ids[s]].material
-        ci, cs, es = np.asarray(m.ci, np.float64), float(m.cs), float(m.es)
+        obj = scene.objects[ids[s]]
+        ci, cs, es = (numpy_coefficient(obj, name, P[:, s]) for name in ("ci", "cs", "es"))
+        cs, es = float(cs), float(es)
         b = A * ci
         for k, light in enumerate(scene.lights):
             if isinstance(light, dt.PointLight):
@@ -115,6 +118,40 @@ def numpy_shading(scene, gb, *, with_ambiguous=False):
             b = b + I * ci * nl + (I * cs * max(re, 0.0) ** es if re > 0 else 0.0)
         out[:, s] = b
     return (out, ambiguous) if with_ambiguous else out
+
+
+def numpy_coefficient(obj, name, p):
+    """Material coefficient `name` of `obj` at surface point `p`: its value, or its
+    texture's, found here independently: the texture coordinates from the point (a
+    sphere's longitude and latitude, a plane's axes), then the four texels around them,
+    one at a time."""
+    x = getattr(obj.material, name)
+    if not isinstance(x, dt.Texture):
+        return np.asarray(x, np.float64)
+    if isinstance(obj, dt.Sphere):
+        q = (p - np.asarray(obj.center, np.float64)) / float(obj.radius)
+        u = 0.5 + math.atan2(q[0], -q[2]) / (2 * math.pi)
+        v = math.acos(min(1.0, max(-1.0, q[1]))) / math.pi
+        wrap_v = False
+    else:
+        rel = p - np.asarray(obj.point, np.float64)
+        u, v = (
+            float(rel @ np.asarray(obj.u_axis, np.float64)),
+            float(rel @ np.asarray(obj.v_axis, np.float64)),
+        )
+        wrap_v = True
+    values = np.asarray(x.values, np.float64)
+    h, w = values.shape[:2]
+    col, row = u * w - 0.5, v * h - 0.5
+    c0, r0 = math.floor(col), math.floor(row)
+    fc, fr = col - c0, row - r0
+    out = 0.0
+    for dr, wr in ((0, 1 - fr), (1, fr)):
+        r = r0 + dr
+        r = r % h if wrap_v else min(max(r, 0), h - 1)
+        for dc, wc in ((0, 1 - fc), (1, fc)):
+            out = out + wr * wc * values[r, (c0 + dc) % w]
+    return out
 
 
 def _equations(jaxpr):
