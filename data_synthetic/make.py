@@ -3,7 +3,8 @@
     python data_synthetic/make.py [--out FOLDER]
 
 Every ``*.json`` here is a scene whose materials are the truth (``meshes.json`` reads
-``torus.obj``, which `torus_obj` writes). Each is rendered in float64 at one sample per
+``torus.obj``, which `torus_obj` writes; ``textured.json`` reads its sphere's ci texture,
+the true texture, from ``textured_ci.npy``, which `textured_ci` makes). Each is rendered in float64 at one sample per
 pixel and written beside it:
 - ``NAME.npy``: exact linear values (all cases but the two below);
 - ``srgb8_clipped.png``: 8-bit sRGB with saturated highlights (censored when fitted);
@@ -43,6 +44,16 @@ def torus_obj(major=0.9, minor=0.35, n=24, m=12) -> str:
     return "\n".join(lines) + "\n"
 
 
+def textured_ci(rows=16, columns=32) -> np.ndarray:
+    """The true ci texture of ``textured.json``'s sphere: smooth colour waves in
+    longitude and latitude (every texel in [0.15, 0.85])."""
+    v = (np.arange(rows) + 0.5) / rows
+    u = (np.arange(columns) + 0.5) / columns
+    uu, vv = np.meshgrid(u, v)
+    waves = [np.sin(2 * np.pi * (2 * uu + phase)) * np.cos(np.pi * (3 * vv - phase)) for phase in (0.0, 0.3, 0.6)]
+    return 0.5 + 0.35 * np.stack(waves, axis=-1)
+
+
 def target_path(name: str, folder: str) -> str:
     return os.path.join(folder, f"{name}.png" if name == "srgb8_clipped" else f"{name}.npy")
 
@@ -66,6 +77,7 @@ def main():
     args = ap.parse_args()
     with open(os.path.join(HERE, "torus.obj"), "w", encoding="utf-8") as f:
         f.write(torus_obj())
+    np.save(os.path.join(HERE, "textured_ci.npy"), textured_ci())
     for scene in sorted(glob.glob(os.path.join(HERE, "*.json"))):
         print(make(os.path.splitext(os.path.basename(scene))[0], args.out))
 

@@ -24,5 +24,6 @@ from ._target import (
     load_target as load_target,
     make_target as make_target,
 )
+from ._texture import TextureFit as TextureFit, fit_texture as fit_texture
 
 __version__ = "0.1.0"

@@ -102,6 +102,44 @@ def _parser():
     f.add_argument("--max-steps", type=int, default=256, metavar="N", help="solver step limit (default 256)")
     f.add_argument("--float32", action="store_true", help="fit in float32 (default float64)")
     f.add_argument("--out", metavar="RESULT.json", help="write the result as JSON (whole or not at all)")
+    t = sub.add_parser(
+        "texture",
+        help="fit an object's texture texel by texel, and write it with its standard-error map",
+        description="Fit every texel of one object's texture(s) (its coefficients given as a texture in "
+        "SCENE, whose texels are the start) and its free scalar coefficients to "
+        "TARGET, the rest of the scene held. Writes into --out-dir, per fitted texture K (ci, cs, es): "
+        "K.npy (the fitted texels), K_stderr.npy (their standard errors, NaN where the target does not "
+        "determine the texel), K.png and K_stderr.png (the same as images, the errors scaled to their "
+        "largest), and residual.png (|model - target|, scaled to its largest).",
+    )
+    t.add_argument(
+        "scene", metavar="SCENE.json", help="scene file: geometry, lights, the start (with textures)"
+    )
+    t.add_argument("target", metavar="TARGET", help="target image (as for fit)")
+    t.add_argument(
+        "--object",
+        type=int,
+        metavar="I",
+        help="the object whose texture is fitted (default: the only textured one)",
+    )
+    t.add_argument(
+        "--free", metavar="KINDS", help="its coefficients to fit, e.g. ci,cs,es (default: its textured ones)"
+    )
+    t.add_argument("--noise", type=float, metavar="SIGMA", help="noise standard deviation of the target")
+    t.add_argument(
+        "--smoothness",
+        type=float,
+        default=0.0,
+        metavar="W",
+        help="weight of a prior W * sum (t_a - t_b)^2 over neighbouring texels (default 0: texels the "
+        "target does not determine keep their start)",
+    )
+    t.add_argument(
+        "--samples", type=int, default=1, metavar="N", help="model antialiasing, N x N (default 1)"
+    )
+    t.add_argument(
+        "--out-dir", default="texture_fit", metavar="DIR", help="output folder (default texture_fit)"
+    )
     d = sub.add_parser(
         "demo",
         help="fit the embedded default scene and print recovered vs true values",
@@ -118,12 +156,15 @@ def _parser():
         metavar="SIGMA",
         help="add Gaussian noise of this standard deviation to the target (default 0)",
     )
+    t.add_argument("--float32", action="store_true", help="fit in float32 (default float64)")
     for sp in (f, d):
         sp.add_argument("--quiet", action="store_true", help="no progress line on stderr")
         sp.add_argument(
-            "--steps", action="store_true", help="show each solver step's loss (the solve is then not kept "
-            "in the compilation cache)"
+            "--steps",
+            action="store_true",
+            help="show each solver step's loss (the solve is then not kept in the compilation cache)",
         )
+    for sp in (f, d, t):
         sp.add_argument(
             "--no-cache",
             action="store_true",
@@ -149,7 +190,7 @@ def main(argv=None) -> int:
     dt.keep_freed_memory()
     if not args.no_cache:
         dt.use_compilation_cache()
-    progress = False if args.quiet else ("steps" if args.steps else True)
+    progress = False if getattr(args, "quiet", True) else ("steps" if args.steps else True)
     try:
         if args.command == "demo":
             truth = dt.example_scene("three_spheres", size=args.size)
@@ -166,6 +207,8 @@ def main(argv=None) -> int:
             return 0
         if args.samples < 1:
             raise ValueError(f"--samples must be >= 1, got {args.samples}")
+        if args.command == "texture":
+            return _texture(args, dt, np)
         if args.out:
             dt.check_writable(args.out, "--out")
         scene = dt.load_scene(args.scene)
@@ -190,6 +233,55 @@ def main(argv=None) -> int:
     except (dt.SceneError, dt.ImageError, TargetError, ValueError) as err:
         print(f"fitting: error: {err}", file=sys.stderr)
         return 2
+
+
+def _texture(args, dt, np) -> int:
+    """`fitting texture`: the fit, then its files (every path tried first)."""
+    import os
+
+    from ._texture import fit_texture
+
+    scene = dt.load_scene(args.scene)
+    free = None if args.free is None else tuple(k.strip() for k in args.free.split(",") if k.strip())
+    try:
+        os.makedirs(args.out_dir, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"--out-dir {args.out_dir!r} could not be made: {e.strerror}") from None
+    probe = os.path.join(args.out_dir, "residual.png")
+    dt.check_writable(probe, "--out-dir")
+    r = fit_texture(
+        scene,
+        args.target,
+        object=args.object,
+        free=free,
+        noise=args.noise,
+        smoothness=args.smoothness,
+        samples=args.samples,
+    )
+    print(r)
+    written = []
+
+    def scaled(x):
+        x = np.where(np.isfinite(x), np.abs(x), 0.0)
+        top = float(x.max())
+        x = x / top if top > 0 else x
+        return np.repeat(x[..., None], 3, -1) if x.ndim == 2 else x
+
+    for k, tex in r.textures.items():
+        se = r.standard_errors[k]
+        for name, values in ((k, tex), (f"{k}_stderr", se)):
+            path = os.path.join(args.out_dir, name + ".npy")
+            np.save(path, values)
+            image = scaled(values) if name.endswith("stderr") or k == "es" else values
+            dt.write_image(
+                os.path.join(args.out_dir, name + ".png"),
+                np.repeat(image[..., None], 3, -1) if image.ndim == 2 else image,
+            )
+            written += [name + ".npy", name + ".png"]
+    dt.write_image(probe, scaled(r.residual))
+    written.append("residual.png")
+    print(f"wrote {', '.join(written)} into {args.out_dir}")
+    return 0 if r.converged else 1
 
 
 if __name__ == "__main__":

@@ -24,6 +24,7 @@ CASES = [
     "srgb8_clipped",
     "noisy",
     "meshes",
+    "textured",
 ]
 
 
@@ -70,3 +71,17 @@ def test_quantised_and_noisy_cases_within_their_standard_errors(name):
 def test_the_committed_mesh_file_is_what_the_script_writes():
     with open(os.path.join(HERE, "torus.obj"), encoding="utf-8") as f:
         assert f.read() == make.torus_obj()
+
+
+def test_the_textured_target_gives_back_its_true_texture():
+    truth = dt.load_scene(os.path.join(HERE, "textured.json"))
+    true = np.load(os.path.join(HERE, "textured_ci.npy"))
+    np.testing.assert_array_equal(truth.objects[0].material.ci.values, true)
+    np.testing.assert_array_equal(make.textured_ci(), true)
+    start = truth.with_materials(
+        [dt.Material(dt.Texture(np.full(true.shape, 0.5)), 0.3, 18.0), truth.objects[1].material]
+    )
+    r = fitting.fit_texture(start, make.target_path("textured", HERE), errors=False)
+    det = r.determined["ci"]
+    assert r.converged and det.sum() > 0.15 * det.size, r  # the lit, well-seen part of the front
+    np.testing.assert_allclose(r.textures["ci"][det], true[det], atol=1e-8)

@@ -1,0 +1,677 @@
+"""`fit_texture`: every texel of an object's texture, fitted by a second-order method, with
+a standard-error map.
+
+The problem: an object's free coefficients are textures (`difftrace.Texture`: ci, cs or
+es per texel) and scalars (its cs, es); the rest of the scene is held. A texel touches
+only the pixels that see it (through its bilinear weights), so J is sparse and J^T J
+banded; nothing here forms it. The scene is traced once; every residual is the shading
+pass on the kept G-buffer, and J and J^T are its forward- and reverse-mode derivatives.
+
+- Variables: each texel and scalar through the same maps as `fit` (a reflection onto
+  [0, 1] for ci and cs, ``exp`` of a clipped log for es), scaled by the norm of its
+  column of J at the start (Marquardt's scaling: J^T J's diagonal is about 1, the
+  Jacobi preconditioner folded into the variables).
+- Solver: optimistix's Levenberg-Marquardt; each damped step's normal equations
+  ``(J^T J + lambda I) d = -J^T r`` solved matrix-free by conjugate gradients (lineax,
+  ``Normal(CG)``).
+- Texels the target does not determine are not fitted: those no lit pixel sees (their
+  column of J below `UNSEEN` of the largest) and those seen for less than
+  `MIN_COVERAGE` pixels' worth of bilinear weight. They keep the start and get no
+  standard error, and the pixels that see them are left out, unless a smoothness prior
+  (`smoothness` > 0) ties every texel to its neighbours.
+- Standard errors: the diagonal of ``sigma^2 (J^T J)^-1`` at the solution by probing:
+  ``(J^T J)^-1`` applied to the indicator of every texel of one colour class (texels
+  `spacing` apart in rows and columns), one conjugate-gradient solve a class. The
+  inverse of a banded, diagonally dominant matrix decays away from its diagonal, so the
+  entries of same-coloured texels, `spacing` apart, are small; the coupling through
+  the free scalars, which does not decay, is removed exactly (their columns of the
+  inverse, one solve each). The result states the estimate's own error: the change from
+  probing at half the spacing (the same solves, summed), which bounds it.
+"""
+
+import dataclasses
+import math
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+
+import difftrace as dt
+
+from ._goodness import Goodness, assess
+from ._params import ES_RANGE, reflect
+from ._target import Target, load_target, make_target
+
+__all__ = ["TextureFit", "fit_texture"]
+
+#: A texel whose column of J has a squared norm below this fraction of the largest is
+#: one the image does not see.
+UNSEEN = 1e-10
+#: A texel is fitted where the pixels that see it add up to at least this many pixels'
+#: worth of its bilinear weight. At one pixel a texel, pixels halfway between texel
+#: centres see neighbours alike, and alternating patterns leave no trace in the image.
+MIN_COVERAGE = 2.0
+#: A fitted value whose variance is over this many times the one its own column of J
+#: gives it is weakly determined (a warning counts them).
+WEAK = 1e6
+_LOG_ES = (float(np.log(ES_RANGE[0])), float(np.log(ES_RANGE[1])))
+_EDGE = 1e-9
+_KINDS = ("ci", "cs", "es")
+
+
+@dataclasses.dataclass
+class TextureFit:
+    """What `fit_texture` found.
+
+    - `scene`: the scene with the fitted values.
+    - `textures`, `standard_errors`: per free texture (by coefficient name), the fitted
+      texels and their standard errors (NaN where the image determines no value).
+    - `values`, `errors`: the free scalar coefficients and their standard errors.
+    - `determined`: per free texture, of its texels' shape (``(height, width, 3)`` for
+      ci), True where the image (or the smoothness prior) determines the value;
+      `n_determined` counts them.
+    - `noise`: the noise standard deviation the errors are scaled by (given, or
+      estimated from the residual); `goodness`: the goodness of fit (`fitting.Goodness`).
+    - `probing_error`: the largest relative change of a standard error between probing
+      at `spacing` and at half of it (a bound on the estimate's own error).
+    - `steps`, `converged`, `cg_steps` (the most iterations a conjugate-gradient solve
+      for the errors took), `timings` (seconds: trace, solve, errors), `warnings`.
+    - `residual`: ``model - target`` ``(height, width, 3)``, linear, on the pixels the
+      fit used (0 elsewhere).
+    """
+
+    scene: dt.Scene
+    textures: dict
+    standard_errors: dict
+    values: dict
+    errors: dict
+    determined: dict
+    n_determined: int
+    noise: float
+    goodness: Goodness
+    probing_error: float
+    spacing: int
+    steps: int
+    converged: bool
+    cg_steps: int
+    timings: dict
+    warnings: list
+    residual: np.ndarray
+
+    def __str__(self) -> str:
+        lines = [
+            f"texture fit: {'converged' if self.converged else 'did not converge'} in {self.steps} steps; "
+            f"{self.n_determined} texel values determined",
+        ]
+        for k, tex in self.textures.items():
+            se = self.standard_errors[k]
+            good = np.isfinite(se)
+            med = float(np.median(se[good])) if good.any() else float("nan")
+            lines.append(f"  {k}: texture {tex.shape[:2]}, median standard error {med:.3g}")
+        for k, v in self.values.items():
+            lines.append(f"  {k} = {v:.6g} +- {self.errors[k]:.2g}")
+        lines.append("  " + str(self.goodness))
+        lines += [f"  warning: {w}" for w in self.warnings]
+        return "\n".join(lines)
+
+
+def _to_physical(kind: str, theta):
+    if kind == "es":
+        return jnp.exp(jnp.clip(theta, *_LOG_ES))
+    return reflect(theta)
+
+
+def _to_theta(kind: str, p):
+    return jnp.log(p) if kind == "es" else p
+
+
+def _with(scene: dt.Scene, index: int, physical: dict) -> dt.Scene:
+    m = scene.objects[index].material
+    parts = {}
+    for k in _KINDS:
+        v = getattr(m, k)
+        if k in physical:
+            parts[k] = dt.Texture(physical[k]) if isinstance(v, dt.Texture) else physical[k]
+        else:
+            parts[k] = v
+    return eqx.tree_at(lambda s: s.objects[index].material, scene, dt.Material(**parts))
+
+
+def _neighbour_differences(values, wrap):
+    """Differences of each texel with its right and lower neighbours (periodic where
+    `wrap` says so, else only inside), flattened: the smoothness prior's residual."""
+    du = jnp.roll(values, -1, axis=1) - values
+    if not wrap[0]:
+        du = du[:, :-1]
+    dv = jnp.roll(values, -1, axis=0) - values
+    if not wrap[1]:
+        dv = dv[:-1]
+    return jnp.concatenate([du.reshape(-1), dv.reshape(-1)])
+
+
+def _choose_object(scene: dt.Scene, object) -> int:
+    textured = [i for i, o in enumerate(scene.objects) if o.material.textures]
+    if object is None:
+        if len(textured) != 1:
+            raise ValueError(
+                "fit_texture: give object= (the index of the object whose texture is fitted); the scene has "
+                f"{len(textured)} textured objects {textured}"
+            )
+        return textured[0]
+    if (
+        isinstance(object, bool)
+        or not isinstance(object, (int, np.integer))
+        or not 0 <= object < len(scene.objects)
+    ):
+        raise ValueError(
+            f"fit_texture: object must be an index into scene.objects (0..{len(scene.objects) - 1}), got {object!r}"
+        )
+    return int(object)
+
+
+def fit_texture(
+    scene: dt.Scene,
+    target,
+    *,
+    object: int | None = None,
+    free=None,
+    noise: float | None = None,
+    smoothness: float = 0.0,
+    samples: int = 1,
+    adaptive: bool = False,
+    max_steps: int = 64,
+    rtol: float = 1e-10,
+    atol: float = 1e-12,
+    errors: bool = True,
+    spacing: int = 8,
+) -> TextureFit:
+    """Fit every texel of one object's texture(s), and its free scalar coefficients, to
+    `target`; the rest of the scene is held at `scene`'s values.
+
+    - `scene`: the start; the fitted object's free textures are `difftrace.Texture`
+      values (their size is the fitted resolution, their texels the start).
+    - `target`: a `fitting.Target`, an image ``(height, width, 3)`` (linear) or a path.
+    - `object`: the index of the object (default: the only textured one).
+    - `free`: its coefficients to fit, from "ci", "cs", "es" (default: its textured
+      ones). A textured coefficient is fitted texel by texel, a scalar as one value.
+    - `noise`: the target's noise standard deviation, if known: the standard errors are
+      scaled by it, and the goodness of fit is a chi^2 test. Otherwise the errors are
+      scaled by the residual's own rms (per degree of freedom).
+    - `smoothness`: the weight w of a prior ``w * sum (t_a - t_b)^2`` over neighbouring
+      texels of each free texture, added to the least-squares loss
+      ``sum (model - target)^2`` (0: none, and texels no pixel sees are not fitted;
+      > 0: every texel is determined, the unseen ones by their neighbours, and the
+      standard errors include the prior).
+    - `samples`, `adaptive`: the box filter of the target's render (as for `fit`).
+    - `errors`: compute the standard-error maps (`spacing`^2 + 2 solves per free scalar
+      of conjugate gradients at the solution; `spacing` even, at least 2).
+    """
+    t0 = time.perf_counter()
+    dt.check_scene(scene)
+    index = _choose_object(scene, object)
+    obj = scene.objects[index]
+    mat = obj.material
+    free = tuple(mat.textures) if free is None else tuple(free)
+    for k in free:
+        if k not in _KINDS:
+            raise ValueError(f"fit_texture: free entries must be 'ci', 'cs' or 'es', got {k!r}")
+    maps = [k for k in free if isinstance(getattr(mat, k), dt.Texture)]
+    if not maps:
+        raise ValueError(
+            f"fit_texture: objects[{index}] has no free texture (free = {free}; its textured coefficients: "
+            f"{list(mat.textures)}); give a coefficient a difftrace.Texture as the start, or use fitting.fit"
+        )
+    if noise is not None and not (math.isfinite(float(noise)) and float(noise) > 0):
+        raise ValueError(f"fit_texture: noise must be a finite number > 0, got {noise!r}")
+    if not (math.isfinite(float(smoothness)) and float(smoothness) >= 0):
+        raise ValueError(f"fit_texture: smoothness must be a finite number >= 0, got {smoothness!r}")
+    if isinstance(spacing, bool) or not isinstance(spacing, (int, np.integer)) or spacing < 2 or spacing % 2:
+        raise ValueError(f"fit_texture: spacing must be an even integer >= 2, got {spacing!r}")
+    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+        raise ValueError(f"fit_texture: max_steps must be an integer >= 1, got {max_steps!r}")
+    if not isinstance(target, Target):
+        if isinstance(target, (str, bytes)) or hasattr(target, "__fspath__"):
+            target = load_target(target, scene)
+        else:
+            target = make_target(target, scene)
+    dtype = scene.dtype
+    wrap = type(obj).texture_wrap
+    fx = dt.effects(scene, specular=True, ambient=True, channels=3)
+    gb = dt.trace(scene, samples=samples, adaptive=adaptive, effects=fx)
+    weight = jnp.where(target.clipped, 0.0, target.weight).astype(dtype)  # censored channels: left out
+    lam = float(smoothness)
+    t_trace = time.perf_counter() - t0
+
+    start = {k: (getattr(mat, k).values if k in maps else getattr(mat, k)) for k in free}
+    # A start on a bound of [0, 1] is moved just inside: the reflection has no slope there.
+    theta0 = {
+        k: _to_theta(
+            k, jnp.asarray(v, dtype) if k == "es" else jnp.clip(jnp.asarray(v, dtype), _EDGE, 1 - _EDGE)
+        )
+        for k, v in start.items()
+    }
+    ones = {k: jnp.ones_like(v) for k, v in theta0.items()}
+    base = _Problem(
+        gb,
+        scene,
+        target.image.astype(dtype),
+        jnp.sqrt(weight),
+        theta0,
+        ones,
+        ones,
+        index,
+        tuple(free),
+        tuple(maps),
+        wrap,
+        lam,
+    )
+    # A texel is fitted where the light reaches it and the pixels that see it add up to
+    # two pixels' worth of its bilinear weight (`MIN_COVERAGE`): finer than that,
+    # neighbouring texels trade off against each other and the image does not determine
+    # them. Pixels that
+    # see a texel not fitted are left out (their value depends on it); that may leave
+    # a texel below the threshold, so the two are decided in turn until they agree.
+    used = weight > 0
+    # Both only shrink, so this ends; each round is two compiled passes.
+    while True:
+        diag, coverage = _columns(base, used)
+        top = max(float(jnp.max(diag[k])) for k in maps)
+        seen = {k: (diag[k] > UNSEEN * top) & (coverage[k] >= MIN_COVERAGE) for k in maps}
+        if lam > 0:
+            break
+        keep = used & ~_touching(base, {k: ~seen[k] for k in maps})
+        if bool(jnp.all(keep == used)):
+            break
+        used = keep
+        base = eqx.tree_at(lambda q: q.sqrt_weight, base, jnp.sqrt(jnp.where(used, weight, 0.0)))
+        if top == 0:
+            break
+    if not any(bool(jnp.any(v)) for v in seen.values()):
+        raise ValueError(
+            f"fit_texture: no texel of objects[{index}]'s texture is determined by the target: no lit pixel sees "
+            "one for two pixels' worth of its bilinear weight (check the camera, the lights, and the texture's size)"
+        )
+    seen = {k: np.asarray(v) for k, v in seen.items()}
+    weight = jnp.where(used, weight, 0.0)
+    if lam > 0:  # the prior ties every texel to its neighbours: its diagonal joins the scale
+        for k in maps:
+            diag[k] = diag[k] + lam * 4.0
+    fitted = {k: (jnp.asarray(seen[k]) if lam == 0 else jnp.ones(seen[k].shape, bool)) for k in maps}
+    if unseen_scalars := [k for k in free if k not in maps and float(diag[k]) <= UNSEEN * top]:
+        raise ValueError(
+            f"fit_texture: the target does not depend on objects[{index}].material.{unseen_scalars[0]} "
+            "(no highlight or light reaches its pixels); leave it out of free"
+        )
+    scale = {
+        k: jnp.where(fitted[k], jnp.sqrt(jnp.maximum(diag[k], 1e-300)), 1.0)
+        if k in maps
+        else jnp.sqrt(diag[k])
+        for k in free
+    }
+    mask = {k: (fitted[k].astype(dtype) if k in maps else jnp.asarray(1.0, dtype)) for k in free}
+    problem = eqx.tree_at(lambda q: (q.scale, q.mask), base, (scale, mask))
+    y0 = {k: theta0[k] * scale[k] for k in free}
+    t1 = time.perf_counter()
+    sol = _solve(problem, y0, max_steps, rtol, atol)
+    theta = problem.unscale(sol.value)
+    jax.block_until_ready(theta)
+    t_solve = time.perf_counter() - t1
+    steps = int(sol.stats["num_steps"])
+    converged = bool(sol.result == optx.RESULTS.successful)
+
+    physical = problem.physical
+    p = physical(theta)
+    fitted_scene = _with(scene, index, p)
+    model = dt.shade(gb, fitted_scene)
+    r_data = np.asarray(problem.data_residual(theta))
+    n_fitted = sum(int(np.sum(np.asarray(fitted[k]))) for k in maps)  # entries: a ci texel counts 3
+    n_fitted += sum(1 for k in free if k not in maps)
+    used = int(np.sum(np.asarray(weight) > 0))
+    dof = used - n_fitted
+    goodness = assess(
+        eqx.tree_at(lambda t: t.weight, target, weight),
+        model,
+        gb,
+        noise=noise,
+        n_free=n_fitted,
+        n_objects=len(scene.objects),
+        dtype=dtype,
+    )
+    if noise is not None:
+        sigma = float(noise)
+    else:
+        sigma = math.sqrt(float(np.sum(r_data**2)) / dof) if dof > 0 else float("nan")
+
+    warnings = []
+    t2 = time.perf_counter()
+    se_tex, se_val, probing_error, cg_steps, weak = {}, {}, float("nan"), 0, 0
+    if errors:
+        se_tex, se_val, probing_error, cg_steps, weak = _standard_errors(
+            problem, sol.value, theta, sigma, spacing
+        )
+    t_err = time.perf_counter() - t2
+
+    textures, standard_errors = {}, {}
+    for k in maps:
+        textures[k] = np.asarray(p[k])
+        if errors:
+            se = se_tex[k]
+            standard_errors[k] = np.where(np.asarray(mask[k]) > 0, se, np.nan)
+        else:
+            standard_errors[k] = np.full(textures[k].shape, np.nan)
+    values = {k: float(p[k]) for k in free if k not in maps}
+    errs = {k: float(se_val.get(k, np.nan)) for k in values}
+    determined = {k: np.asarray(fitted[k]) for k in maps}
+    n_det = int(sum(int(v.sum()) for v in determined.values()))
+    n_unseen = sum(int((~seen[k]).sum()) for k in maps)
+    if n_unseen and lam == 0:
+        warnings.append(
+            f"{n_unseen} texel values are not determined by the target (seen by no pixel, or by less than a "
+            "two pixels' worth): they keep their start values and have no standard error (see `determined`; "
+            "smoothness > 0 fills them from their neighbours)"
+        )
+    elif n_unseen:
+        warnings.append(
+            f"{n_unseen} texel values are not determined by the target (seen by no pixel, or by less than "
+            f"two pixels' worth): their values and standard errors come from the smoothness prior alone "
+            f"(weight {lam:g})"
+        )
+    if not converged:
+        warnings.append(f"the solver did not converge in {steps} steps (max_steps = {max_steps})")
+    if goodness.warning() is not None:
+        warnings.append(goodness.warning())
+    if weak:
+        warnings.append(
+            f"{weak} texel values are weakly determined: their standard errors are over "
+            f"{math.sqrt(WEAK):.0f}x what the pixels that see each would give it alone (neighbouring texels trade "
+            "off against each other: the texture is finer than the image there)"
+        )
+    if errors and probing_error > 0.05:
+        warnings.append(
+            f"the standard errors are estimated to within {100 * probing_error:.0f}% only (probing at spacing "
+            f"{spacing}); a larger spacing makes them more exact"
+        )
+    n_clipped = int(np.sum(np.asarray(target.clipped)))
+    if n_clipped:
+        warnings.append(f"{n_clipped} clipped (censored) channels of the target are left out of the fit")
+    return TextureFit(
+        scene=fitted_scene,
+        textures=textures,
+        standard_errors=standard_errors,
+        values=values,
+        errors=errs,
+        determined=determined,
+        n_determined=n_det,
+        noise=sigma,
+        goodness=goodness,
+        probing_error=probing_error,
+        spacing=spacing,
+        steps=steps,
+        converged=converged,
+        cg_steps=cg_steps,
+        timings={"trace": t_trace, "solve": t_solve, "errors": t_err},
+        warnings=warnings,
+        residual=np.where(np.asarray(weight) > 0, np.asarray(model - problem.image), 0.0),
+    )
+
+
+class _Problem(eqx.Module):
+    """What every residual of a texture fit reads: the kept G-buffer, the scene, the
+    target, the start, the variables' scale and which entries are fitted."""
+
+    gbuffer: dt.GBuffer
+    scene: dt.Scene
+    image: jax.Array
+    sqrt_weight: jax.Array
+    theta0: dict
+    scale: dict
+    mask: dict
+    index: int = eqx.field(static=True)
+    free: tuple = eqx.field(static=True)
+    maps: tuple = eqx.field(static=True)
+    wrap: tuple = eqx.field(static=True)
+    smoothness: float = eqx.field(static=True)
+
+    def physical(self, theta):
+        return {k: _to_physical(k, v) for k, v in theta.items()}
+
+    def unscale(self, y):
+        return {k: jnp.where(self.mask[k] > 0, y[k] / self.scale[k], self.theta0[k]) for k in self.free}
+
+    def data_residual(self, theta):
+        model = dt.shade(self.gbuffer, _with(self.scene, self.index, self.physical(theta)))
+        return (self.sqrt_weight * (model - self.image)).reshape(-1)
+
+    def residual(self, y):
+        theta = self.unscale(y)
+        r = self.data_residual(theta)
+        if self.smoothness == 0:
+            return r
+        p = self.physical(theta)
+        prior = [_neighbour_differences(p[k], self.wrap) for k in self.maps]
+        return jnp.concatenate([r, math.sqrt(self.smoothness) * jnp.concatenate(prior)])
+
+
+def _tiny(y) -> float:
+    """The inner solves' absolute tolerance: lineax's tolerances are per entry, and an
+    entry of J^T r near the solution is as small as rounding (the variables are scaled
+    to unit columns, residuals are brightness)."""
+    return 100 * float(jnp.finfo(jax.tree.leaves(y)[0].dtype).eps)
+
+
+def _residual(y, problem: _Problem):
+    return problem.residual(y)
+
+
+@eqx.filter_jit
+def _columns(problem: _Problem, used):
+    """Per free entry at the start: the squared norm of its column of J (for a texture,
+    bounded from above by the row sums of its block of J^T J: its entries share one sign,
+    since each texel's bilinear weights are >= 0, and so are the light it gets, the
+    highlight and minus its derivative in es), and for a texture the pixels' worth of
+    bilinear weight that sees each texel (`used` pixels' channels only)."""
+    theta0 = problem.theta0
+    _, jvp_fn = jax.linearize(problem.data_residual, theta0)
+    vjp_fn = jax.linear_transpose(jvp_fn, theta0)
+    zeros = jax.tree.map(jnp.zeros_like, theta0)
+    diag = {}
+    for k in problem.free:
+        unit = dict(zeros, **{k: jnp.ones_like(theta0[k])})
+        diag[k] = jnp.abs(vjp_fn(jvp_fn(unit))[0][k]) if k in problem.maps else jnp.sum(jvp_fn(unit) ** 2)
+    # Coverage: the derivative of the image, lit by an ambient light of 1 alone, w.r.t. a
+    # texture of ci on the object (nothing else reflecting).
+    flat = _ambient_only(problem)
+    coverage = {}
+    for k in problem.maps:
+        shape = theta0[k].shape[:2]
+
+        def seen_by(t):
+            textured = eqx.tree_at(
+                lambda s: s.objects[problem.index].material, flat, dt.Material(dt.Texture(t), 0.0, 1.0)
+            )
+            return jnp.sum(jnp.where(used, dt.shade(problem.gbuffer, textured), 0.0))
+
+        cov = jax.grad(seen_by)(jnp.zeros(shape + (3,), flat.dtype))
+        coverage[k] = cov if theta0[k].ndim == 3 else jnp.min(cov, axis=-1)
+    return diag, coverage
+
+
+def _ambient_only(problem: _Problem) -> dt.Scene:
+    """The scene lit by an ambient light of 1 alone, every material black with ci 0."""
+    scene = problem.scene
+    lights = [
+        eqx.tree_at(lambda light: light.intensity, light, jnp.zeros(3, scene.dtype)) for light in scene.lights
+    ]
+    return dt.Scene(
+        scene.camera,
+        [eqx.tree_at(lambda o: o.material, o, dt.Material(0.0, 0.0, 1.0)) for o in scene.objects],
+        lights,
+        ambient=1.0,
+    ).astype(scene.dtype)
+
+
+@eqx.filter_jit
+def _touching(problem: _Problem, unfitted: dict):
+    """Per pixel and channel, whether it sees one of the `unfitted` texels (per free
+    texture, boolean, its shape): their ci, with an ambient light of 1 alone."""
+    flat = _ambient_only(problem)
+    out = jnp.zeros(problem.image.shape, bool)
+    for k in problem.maps:
+        t = unfitted[k].astype(problem.image.dtype)
+        t = t if t.ndim == 3 else jnp.broadcast_to(t[..., None], t.shape + (3,))
+        textured = eqx.tree_at(
+            lambda s: s.objects[problem.index].material, flat, dt.Material(dt.Texture(t), 0.0, 1.0)
+        )
+        seen = dt.shade(problem.gbuffer, textured) > 0
+        out = out | (seen if unfitted[k].ndim == 3 else jnp.any(seen, axis=-1, keepdims=True))
+    return out
+
+
+@eqx.filter_jit
+def _solve(problem: _Problem, y0, max_steps, rtol, atol):
+    solver = optx.LevenbergMarquardt(
+        rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.CG(rtol=1e-6, atol=_tiny(y0), max_steps=1000))
+    )
+    return optx.least_squares(
+        _residual, solver, y0, args=problem, max_steps=max_steps, throw=False, options={"jac": "fwd"}
+    )
+
+
+@eqx.filter_jit
+def _probe_solves(problem: _Problem, y, probes):
+    """``(J^T J)^-1 b`` at `y` for every probe `b` (stacked), by conjugate gradients;
+    with the iterations each took."""
+    _, jvp_fn = jax.linearize(problem.residual, y)
+    vjp_fn = jax.linear_transpose(jvp_fn, y)
+    mask, maps = problem.mask, problem.maps
+
+    def normal(v):
+        out = vjp_fn(jvp_fn({k: v[k] * mask[k] for k in v}))[0]
+        # Texels not fitted: the identity (their entries are not read).
+        return {k: out[k] * mask[k] + v[k] * (1 - mask[k]) if k in maps else out[k] for k in v}
+
+    op = lx.FunctionLinearOperator(normal, jax.eval_shape(lambda: y), tags=lx.positive_semidefinite_tag)
+    # lineax's tolerances are per entry: a probe's zeros need the absolute one.
+    cg = lx.CG(rtol=1e-8, atol=1e-10, max_steps=2000)
+
+    def one(b):
+        sol = lx.linear_solve(op, b, cg, throw=False)
+        return sol.value, sol.stats["num_steps"]
+
+    return jax.vmap(one)(probes)
+
+
+def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
+    """Standard errors of the free values at `y` (scaled variables): the diagonal of
+    ``sigma^2 (J^T J)^-1`` by probing (see the module's docstring). Returns ``(per
+    texture, per scalar, probing error, CG iterations)``.
+
+    A probe is one colour class (texels `spacing` apart) of one block: a whole texture
+    where it is the only free one (its channels couple only through the free scalars,
+    whose part is removed exactly), else each texture's channels apart (a ci texel and
+    the cs texel at the same place see the same pixels: their entry of the inverse is
+    large)."""
+    free, maps, mask, scale = problem.free, problem.maps, problem.mask, problem.scale
+    # Per texture, every flat entry's row, column and channel.
+    where = {}
+    for k in maps:
+        shape = y[k].shape
+        i, j = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
+        ch = np.zeros(shape[:2], int)
+        if len(shape) == 3:
+            i, j = (np.repeat(x[..., None], shape[2], -1) for x in (i, j))
+            ch = np.broadcast_to(np.arange(shape[2]), shape)
+        where[k] = (i.reshape(-1), j.reshape(-1), np.asarray(ch).reshape(-1))
+    single = len(maps) == 1
+    blocks = (
+        [(k, None) for k in maps]
+        if single
+        else [(k, c) for k in maps for c in range(y[k].shape[2] if y[k].ndim == 3 else 1)]
+    )
+    scalars = [k for k in free if k not in maps]
+    zeros = {k: np.zeros(y[k].shape, np.asarray(y[k]).dtype) for k in free}
+
+    def in_block(k, c):
+        return np.ones(where[k][0].shape, bool) if c is None else where[k][2] == c
+
+    probes, index = [], {}
+    for bk, (k, c) in enumerate(blocks):
+        i, j, _ = where[k]
+        for a in range(spacing):
+            for b in range(spacing):
+                v = dict(zeros)
+                sel = in_block(k, c) & (i % spacing == a) & (j % spacing == b)
+                v[k] = sel.reshape(y[k].shape).astype(zeros[k].dtype)
+                index[(bk, a, b)] = len(probes)
+                probes.append(v)
+    for k in scalars:
+        probes.append(dict(zeros, **{k: np.ones(y[k].shape, zeros[k].dtype)}))
+    stacked = {k: jnp.asarray(np.stack([pr[k] for pr in probes])) for k in free}
+    values, counts = _probe_solves(problem, y, stacked)
+    x = {k: np.asarray(v) for k, v in values.items()}
+    cg_steps = int(np.max(np.asarray(counts)))
+    n_cls = len(blocks) * spacing * spacing
+    # The scalars' columns of the inverse: at the texels (X_t) and at the scalars (their block).
+    xt = (
+        {k: np.stack([x[k][n_cls + s].reshape(-1) for s in range(len(scalars))], -1) for k in maps}
+        if scalars
+        else {}
+    )
+    s_inv = (
+        np.linalg.inv(np.array([[float(x[j][n_cls + s]) for j in scalars] for s in range(len(scalars))]))
+        if scalars
+        else None
+    )
+
+    def diagonal(space):
+        """Per texture (flat), the probing estimate at spacing `space` (a divisor of
+        `spacing`: its classes are unions of the solved ones)."""
+        out = {}
+        for k in maps:
+            i, j, _ = where[k]
+            est = np.zeros(i.shape)
+            for bk, (kk, c) in enumerate(blocks):
+                if kk != k:
+                    continue
+                mine = in_block(k, c)
+                for a in range(spacing):
+                    for b in range(spacing):
+                        sol = x[k][index[(bk, a, b)]].reshape(-1)
+                        here = mine & (i % space == a % space) & (j % space == b % space)
+                        est = np.where(here, est + sol, est)
+                        if scalars:  # the low-rank part's off-diagonal sum over this fine class
+                            cls = mine & (i % spacing == a) & (j % spacing == b)
+                            total = xt[k][cls].sum(axis=0)  # X_t^T 1_C
+                            low = xt[k] @ (s_inv @ total)
+                            est = np.where(here, est - low, est)
+            if scalars:
+                est = est + np.einsum("ei,ij,ej->e", xt[k], s_inv, xt[k])  # its diagonal, exactly
+            out[k] = est
+        return out
+
+    fine, coarse = diagonal(spacing), diagonal(spacing // 2)
+    se_tex, worst, weak = {}, 0.0, 0
+    for k in maps:
+        sc = np.asarray(scale[k]).reshape(-1)
+        fitted = np.asarray(mask[k]).reshape(-1) > 0
+        # In the scaled variables an entry alone would have a variance of about 1.
+        weak += int(np.sum(fitted & (fine[k] > WEAK)))
+        var = np.maximum(fine[k], 0) / sc**2
+        var_c = np.maximum(coarse[k], 0) / sc**2
+        se = sigma * np.sqrt(var)
+        if k == "es":
+            se = se * np.exp(np.asarray(theta[k])).reshape(-1)
+        se_tex[k] = se.reshape(y[k].shape)
+        ok = (np.asarray(mask[k]).reshape(-1) > 0) & (var > 0)
+        if ok.any():
+            worst = max(worst, float(np.max(np.abs(np.sqrt(var_c[ok] / var[ok]) - 1))))
+    se_val = {}
+    for s, k in enumerate(scalars):
+        var = float(x[k][n_cls + s]) / float(scale[k]) ** 2
+        se = sigma * math.sqrt(max(var, 0.0))
+        se_val[k] = se * float(jnp.exp(theta[k])) if k == "es" else se
+    return se_tex, se_val, worst, cg_steps, weak

@@ -1,0 +1,210 @@
+"""`fitting.fit_texture`: every texel fitted, with standard errors that hold."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import difftrace as dt
+import fitting
+
+jax.config.update("jax_enable_x64", True)
+
+
+def wall(size=32, texels=8, *, seed=0, cs=0.3, es=20.0):
+    """A textured wall seen obliquely, lit by a point light: the true scene."""
+    true = np.random.default_rng(seed).uniform(0.1, 0.9, (texels, texels, 3))
+    plane = dt.Plane(
+        (-1.0, 1.0, 0.0),
+        (0, 0, -1),
+        dt.Material(dt.Texture(true), cs, es),
+        u_axis=(1 / 2, 0, 0),
+        v_axis=(0, -1 / 2, 0),
+    )
+    cam = dt.Camera(eye=(0.3, 0.2, -2.2), look_at=(0, 0, 0), fov=52.0, width=size, height=size)
+    return dt.Scene(cam, [plane], [dt.PointLight((0.5, 0.6, -1.5), 1.0)], ambient=0.15), true
+
+
+def start_of(scene, ci=0.5, cs=None, es=None):
+    m = scene.objects[0].material
+    shape = m.ci.values.shape
+    mat = dt.Material(dt.Texture(np.full(shape, ci)), m.cs if cs is None else cs, m.es if es is None else es)
+    return eqx.tree_at(lambda s: s.objects[0].material, scene, mat)
+
+
+def test_a_noise_free_wall_is_recovered_texel_by_texel_with_the_scalars():
+    scene, true = wall()
+    target = dt.render(scene)
+    r = fitting.fit_texture(start_of(scene, cs=0.6, es=12.0), target, free=("ci", "cs", "es"), errors=False)
+    assert r.converged, r
+    det = r.determined["ci"]
+    assert det.sum() > 0.9 * det.size
+    np.testing.assert_allclose(r.textures["ci"][det], true[det], atol=1e-9)
+    assert abs(r.values["cs"] - 0.3) < 1e-9 and abs(r.values["es"] - 20.0) < 1e-7
+    assert r.goodness.verdict == "consistent"
+
+
+def test_probed_standard_errors_match_the_dense_inverse_within_their_stated_error():
+    scene, _ = wall(size=24, texels=12)
+    rng = np.random.default_rng(1)
+    noise = 0.01
+    target = np.asarray(dt.render(scene)) + noise * rng.normal(size=(24, 24, 3))
+    r = fitting.fit_texture(start_of(scene), target, free=("ci", "cs", "es"), noise=noise, spacing=8)
+    # The exact covariance: J of the image w.r.t. (ci texels, cs, log es) at the fit, dense.
+    fitted = r.scene
+    used = r.determined["ci"].reshape(-1)
+
+    def image(ci, cs, log_es):
+        m = dt.Material(dt.Texture(ci), cs, jnp.exp(log_es))
+        return dt.render(eqx.tree_at(lambda s: s.objects[0].material, fitted, m)).reshape(-1)
+
+    m = fitted.objects[0].material
+    args = (m.ci.values, m.cs, jnp.log(m.es))
+    jac = jax.jacfwd(image, argnums=(0, 1, 2))(*args)
+    J = np.concatenate(
+        [
+            np.asarray(jac[0]).reshape(jac[0].shape[0], -1),
+            np.asarray(jac[1])[:, None],
+            np.asarray(jac[2])[:, None],
+        ],
+        1,
+    )
+    keep = np.concatenate([used, [True, True]])
+    rows = np.abs(J[:, ~keep]).sum(1) == 0  # pixels that see no unfitted texel
+    J = J[rows][:, keep]
+    cov = noise**2 * np.linalg.inv(J.T @ J)
+    exact = np.sqrt(np.diag(cov))
+    probed = np.concatenate(
+        [r.standard_errors["ci"].reshape(-1)[used], [r.errors["cs"], r.errors["es"] / float(m.es)]]
+    )
+    err = np.abs(probed / exact - 1)
+    assert err.max() <= max(r.probing_error, 1e-6), (err.max(), r.probing_error)
+    assert r.probing_error < 0.05 and np.median(err) < 0.01
+
+
+def test_standard_errors_agree_with_the_spread_over_noisy_draws():
+    scene, true = wall(size=32, texels=8)
+    clean = np.asarray(dt.render(scene))
+    noise = 0.02
+    start = start_of(scene)
+    first = fitting.fit_texture(
+        start, clean + noise * np.random.default_rng(0).normal(size=clean.shape), noise=noise
+    )
+    det = first.determined["ci"]
+    # chi^2 over the fitted values' degrees of freedom (a ci texel counts three).
+    assert first.goodness.verdict == "consistent" and 0.9 < first.goodness.chi2 / first.goodness.dof < 1.1
+    draws = []
+    for seed in range(1, 25):
+        target = clean + noise * np.random.default_rng(seed).normal(size=clean.shape)
+        draws.append(fitting.fit_texture(start, target, noise=noise, errors=False).textures["ci"][det])
+    spread = np.std(np.asarray(draws), axis=0, ddof=1)
+    ratio = spread / first.standard_errors["ci"][det]
+    assert 0.85 < np.median(ratio) < 1.15, np.median(ratio)
+    # Each texel's spread from 24 draws is itself uncertain by about 15%.
+    assert np.quantile(ratio, 0.9) < 1.5 and np.quantile(ratio, 0.1) > 0.6
+
+
+def test_texels_no_pixel_sees_are_named_and_a_prior_fills_them():
+    rng = np.random.default_rng(2)
+    true = rng.uniform(0.2, 0.8, (8, 16, 3))
+    cam = dt.Camera(eye=(0, 0, -3.5), look_at=(0, 0, 0), fov=40, width=48, height=48)
+    scene = dt.Scene(
+        cam,
+        [dt.Sphere((0, 0, 0), 1.0, dt.Material(dt.Texture(true), 0.0, 10.0))],
+        [dt.PointLight((1, 2, -4))],
+        ambient=0.2,
+    )
+    target = dt.render(scene)
+    start = start_of(scene)
+    r = fitting.fit_texture(start, target, errors=False)
+    det = r.determined["ci"]
+    assert 0 < det.sum() < det.size
+    assert not det[:, 0].any()  # the far side (u near 0, facing +z) is not seen
+    np.testing.assert_array_equal(r.textures["ci"][~det], 0.5)
+    np.testing.assert_allclose(r.textures["ci"][det], true[det], atol=1e-9)
+    assert any("not determined by the target" in w and "keep their start" in w for w in r.warnings)
+    full = fitting.fit_texture(start, target, smoothness=1e-3)
+    assert full.determined["ci"].all() and np.isfinite(full.standard_errors["ci"]).all()
+    assert any("smoothness prior alone (weight 0.001)" in w for w in full.warnings)
+
+
+def test_a_target_the_model_cannot_explain_says_so():
+    scene, _ = wall(size=32, texels=8)
+    shifted = eqx.tree_at(lambda s: s.lights[0].position, scene, jnp.asarray([-0.8, -0.5, -1.0]))
+    target = np.asarray(dt.render(shifted)) + 0.005 * np.random.default_rng(3).normal(size=(32, 32, 3))
+    r = fitting.fit_texture(start_of(scene), target, noise=0.005, errors=False)
+    assert r.goodness.verdict == "misfit"
+    assert any("does not explain the target" in w for w in r.warnings)
+
+
+@pytest.mark.parametrize(
+    "kw, message",
+    [
+        (dict(object=3), r"object must be an index into scene.objects \(0..0\), got 3"),
+        (dict(free=("cs",)), r"objects\[0\] has no free texture"),
+        (dict(free=("ks",)), r"free entries must be 'ci', 'cs' or 'es', got 'ks'"),
+        (dict(noise=-1.0), r"noise must be a finite number > 0, got -1.0"),
+        (dict(spacing=5), r"spacing must be an even integer >= 2, got 5"),
+        (dict(smoothness=float("nan")), r"smoothness must be a finite number >= 0, got nan"),
+    ],
+)
+def test_bad_arguments_get_one_line(kw, message):
+    scene, _ = wall(size=8, texels=4)
+    with pytest.raises(ValueError, match=message):
+        fitting.fit_texture(scene, np.zeros((8, 8, 3)), **kw)
+
+
+def test_the_other_drivers_refuse_a_textured_scene_and_name_fit_texture():
+    scene, _ = wall(size=8, texels=4)
+    with pytest.raises(
+        ValueError, match=r"objects\[0\].material.ci is a texture: fit textures with fitting.fit_texture"
+    ):
+        fitting.fit(scene, np.zeros((8, 8, 3)))
+    with pytest.raises(fitting.TargetError, match="8x8"):
+        fitting.fit_texture(scene, np.zeros((9, 8, 3)))
+
+
+def test_the_command_line_writes_the_texture_its_error_map_and_the_residual(tmp_path, capsys):
+    from fitting._cli import main
+
+    scene, true = wall(size=24, texels=6)
+    dt.save_scene(start_of(scene), tmp_path / "start.json")
+    rng = np.random.default_rng(4)
+    np.save(tmp_path / "target.npy", np.asarray(dt.render(scene)) + 0.01 * rng.normal(size=(24, 24, 3)))
+    out = tmp_path / "fit"
+    code = main(
+        [
+            "texture",
+            str(tmp_path / "start.json"),
+            str(tmp_path / "target.npy"),
+            "--noise",
+            "0.01",
+            "--out-dir",
+            str(out),
+        ]
+    )
+    assert code == 0, capsys.readouterr()
+    assert sorted(p.name for p in out.iterdir()) == [
+        "ci.npy",
+        "ci.png",
+        "ci_stderr.npy",
+        "ci_stderr.png",
+        "residual.png",
+    ]
+    se = np.load(out / "ci_stderr.npy")
+    fitted = np.load(out / "ci.npy")
+    z = (fitted - true) / se
+    assert se.shape == (6, 6, 3) and 0.5 < np.sqrt(np.nanmean(z**2)) < 1.6
+    (tmp_path / "afile").write_text("x")
+    code = main(
+        [
+            "texture",
+            str(tmp_path / "start.json"),
+            str(tmp_path / "target.npy"),
+            "--out-dir",
+            str(tmp_path / "afile"),
+        ]
+    )
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "--out-dir" in err, err
