@@ -228,14 +228,17 @@ def _rows(x, name: str) -> np.ndarray:
     return a
 
 
-def _soup_to_indexed(triangles: np.ndarray, normals: np.ndarray | None):
-    """Shared vertices of a triangle soup (merged where position, and normal if given,
-    are the same): ``(vertices, faces, normals)``."""
-    rows = triangles.reshape(-1, 3)
-    key = rows if normals is None else np.concatenate([rows, normals.reshape(-1, 3)], axis=1)
-    unique, inverse = np.unique(key, axis=0, return_inverse=True)
+def _soup_to_indexed(triangles: np.ndarray, normals: np.ndarray | None, uv: np.ndarray | None = None):
+    """Shared vertices of a triangle soup (merged where position, and normal and texture
+    coordinates where given, are the same): ``(vertices, faces, normals, uv)``."""
+    parts = [triangles.reshape(-1, 3)]
+    parts += [] if normals is None else [normals.reshape(-1, 3)]
+    parts += [] if uv is None else [uv.reshape(-1, 2)]
+    unique, inverse = np.unique(np.concatenate(parts, axis=1), axis=0, return_inverse=True)
     faces = inverse.reshape(-1, 3)
-    return unique[:, :3], faces, None if normals is None else unique[:, 3:]
+    vn = None if normals is None else unique[:, 3:6]
+    vt = None if uv is None else unique[:, -2:]
+    return unique[:, :3], faces, vn, vt
 
 
 # The convexity decision (for the effects), once per triangles array.
@@ -337,9 +340,12 @@ class Mesh(AbstractObject):
     corner_normals: Float[Array, "9 f"] | None
     material: Material
     smooth: bool = eqx.field(static=True)
+    corner_uv: Float[Array, "6 f"] | None = None
     kind: ClassVar[str] = "mesh"
     json_fields: ClassVar[dict[str, str]] = {}
-    json_keys: ClassVar[tuple[str, ...]] = ("file", "vertices", "faces", "normals", "smooth")
+    json_keys: ClassVar[tuple[str, ...]] = ("file", "vertices", "faces", "normals", "uv", "smooth")
+    #: A mesh's texture coordinates are its own (`uv`), repeating beyond [0, 1].
+    texture_wrap: ClassVar[tuple[bool, bool]] = (True, True)
     trace_order: ClassVar[int] = 2
     primitives: ClassVar[bool] = True
     self_shadow_why: ClassVar[str] = (
@@ -353,6 +359,7 @@ class Mesh(AbstractObject):
         material: Material | None = None,
         smooth: bool = True,
         normals: ArrayLike | Sequence | None = None,
+        uv: ArrayLike | Sequence | None = None,
     ):
         if not isinstance(smooth, (bool, np.bool_)):
             raise SceneError(f"smooth must be True or False, got {smooth!r}")
@@ -375,6 +382,15 @@ class Mesh(AbstractObject):
             )
         self.material = Material() if material is None else material
         self.smooth = bool(smooth)
+        if uv is None:
+            self.corner_uv = None
+        else:
+            t = _array(uv, "uv", 2, "[u, v] pairs")
+            if len(t) != len(v):
+                raise SceneError(f"uv must have one row a vertex ({len(v)}), got {len(t)}")
+            if not np.all(np.isfinite(t)):
+                raise SceneError(f"uv[{int(np.argwhere(~np.isfinite(t))[0][0])}] must be finite")
+            self.corner_uv = jnp.asarray(np.ascontiguousarray(t[f].reshape(-1, 6).T), dtype)
         if not self.smooth:
             if normals is not None:
                 raise SceneError("normals: given, but smooth is False (flat shading uses face normals)")
@@ -401,14 +417,22 @@ class Mesh(AbstractObject):
         `corner_normals`, ``(9, faces)``), None where flat."""
         return None if self.corner_normals is None else self.corner_normals.T.reshape(-1, 3, 3)
 
+    @property
+    def uv(self) -> Float[Array, "f 3 2"] | None:
+        """The corners' texture coordinates ``(faces, 3, 2)`` (stored as `corner_uv`,
+        ``(6, faces)``), None where the mesh has none."""
+        return None if self.corner_uv is None else self.corner_uv.T.reshape(-1, 3, 2)
+
     @classmethod
     def from_file(cls, path, material: Material | None = None, smooth: bool = True) -> "Mesh":
         """The mesh in the file `path` (OBJ, PLY, STL, glTF/GLB, and the other formats
         trimesh reads; several meshes in one file are joined, polygons triangulated).
         Smooth: the file's own vertex normals where it stores one mesh (OBJ, PLY) or
         every mesh (glTF/GLB) with a normal per vertex, else normals computed from the
-        geometry (`Mesh`). Raises
-        `SceneError` naming the file."""
+        geometry (`Mesh`). Texture coordinates: the file's, where trimesh reads one per
+        vertex (OBJ ``vt``, glTF ``TEXCOORD_0``, PLY ``s t``), with ``v`` turned so that
+        the texture's row 0 is the top of its image (``v = 1 - v_file``: files put
+        ``v = 0`` at the bottom). Raises `SceneError` naming the file."""
         path = os.fspath(path)
         try:
             import trimesh
@@ -429,8 +453,9 @@ class Mesh(AbstractObject):
             if faces.size == 0:
                 raise SceneError(f"mesh file {path!r} holds no triangles")
             stored = np.asarray(mesh.vertices, np.float64), faces, None
+        uv = _file_uv(path, stored[0], stored[1])
         try:
-            return cls(stored[0], stored[1], material, smooth=smooth, normals=stored[2])
+            return cls(stored[0], stored[1], material, smooth=smooth, normals=stored[2], uv=uv)
         except SceneError as e:
             raise SceneError(f"mesh file {path!r}: {e}") from None
 
@@ -440,7 +465,7 @@ class Mesh(AbstractObject):
         if not isinstance(smooth, bool):
             raise SceneError(f"{path}.smooth must be true or false, got {smooth!r}")
         if "file" in extra:
-            given = sorted(set(extra) & {"vertices", "faces", "normals"})
+            given = sorted(set(extra) & {"vertices", "faces", "normals", "uv"})
             if given:
                 raise SceneError(
                     f"{path}: give file or vertices and faces, not both (got file and {given[0]})"
@@ -463,6 +488,7 @@ class Mesh(AbstractObject):
                 material,
                 smooth=smooth,
                 normals=None if "normals" not in extra else _nested(extra["normals"], f"{path}.normals"),
+                uv=None if "uv" not in extra else _nested(extra["uv"], f"{path}.uv"),
             )
             return cast_floats(mesh, dtype)
         except SceneError as e:
@@ -471,10 +497,13 @@ class Mesh(AbstractObject):
     def extra_json(self) -> dict:
         tri = np.asarray(self.triangles, np.float64)
         normals = None if self.normals is None else np.asarray(self.normals, np.float64)
-        vertices, faces, vn = _soup_to_indexed(tri, normals)
+        uv = None if self.uv is None else np.asarray(self.uv, np.float64)
+        vertices, faces, vn, vt = _soup_to_indexed(tri, normals, uv)
         out = {"vertices": vertices.tolist(), "faces": faces.tolist(), "smooth": self.smooth}
         if vn is not None:
             out["normals"] = vn.tolist()
+        if vt is not None:
+            out["uv"] = vt.tolist()
         return out
 
     @property
@@ -483,6 +512,11 @@ class Mesh(AbstractObject):
         return not self.smooth
 
     def check(self, path: str) -> None:
+        if self.material.textures and self.corner_uv is None:
+            raise SceneError(
+                f"{path}.material.{self.material.textures[0]} is a Texture, but the mesh has no texture "
+                "coordinates (uv: one [u, v] a vertex, or a mesh file that stores them)"
+            )
         for name in ("corners", "corner_normals"):
             x = getattr(self, name)
             if x is None:
@@ -529,7 +563,7 @@ class Mesh(AbstractObject):
         the mesh is smooth ``()``; the object axis last."""
         f = max(o.corners.shape[1] for o in objects)
         f = CHUNK * math.ceil(f / CHUNK)
-        corners, swaps, faces, normals, smooth = [], [], [], [], []
+        corners, swaps, faces, normals, smooth, uvs = [], [], [], [], [], []
         for o in objects:
             tri = o.corners
             if tri.shape[1] < f:
@@ -545,9 +579,12 @@ class Mesh(AbstractObject):
                 n = o.corner_normals
                 normals.append(n if n.shape[1] == f else jnp.pad(n, ((0, 0), (0, f - n.shape[1]))))
             smooth.append(jnp.asarray(o.smooth))
+            uv = jnp.zeros((6, f), tri.dtype) if o.corner_uv is None else o.corner_uv
+            uvs.append(uv if uv.shape[1] == f else jnp.pad(uv, ((0, 0), (0, f - uv.shape[1]))))
+        parts = (corners, swaps, faces, normals, smooth, uvs)
         if len(objects) == 1:  # no copy into a stacked array
-            return tuple(x[0][..., None] for x in (corners, swaps, faces, normals, smooth))
-        return tuple(jnp.stack(x, axis=-1) for x in (corners, swaps, faces, normals, smooth))
+            return tuple(x[0][..., None] for x in parts)
+        return tuple(jnp.stack(x, axis=-1) for x in parts)
 
     @classmethod
     def distance(cls, params, origin, direction):
@@ -572,33 +609,73 @@ class Mesh(AbstractObject):
         """The hit triangle's normal (smooth: its corner normals interpolated at the hit
         point's barycentric coordinates), turned towards the eye by the side of the
         triangle the ray arrives at."""
-        corners, _, faces, normals, smooth = params
-        f, m = corners.shape[-2], corners.shape[-1]
-        index = jnp.clip(primitive, 0, f - 1) * m + jnp.clip(which, 0, m - 1)
-
-        def rows(x):
-            flat = x.reshape(x.shape[0], -1)
-            return tuple(jnp.take(flat[r], index) for r in range(x.shape[0]))
-
-        corner = rows(corners)
-        a, b, c = corner[0:3], corner[3:6], corner[6:9]
+        corners, _, faces, normals, smooth, _ = params
+        rows, (b0, b1, b2) = _at_hit(params, which, primitive, position)
+        m = corners.shape[-1]
         geometric = rows(faces)
         towards = jnp.where(_vec.dot(geometric, direction) > 0, -1, 1).astype(position[0].dtype)
         flat = _vec.scale(geometric, towards)
         n = rows(normals)
-        e1, e2, w = _vec.sub(b, a), _vec.sub(c, a), _vec.sub(position, a)
-        d00, d01, d11 = _vec.dot(e1, e1), _vec.dot(e1, e2), _vec.dot(e2, e2)
-        d20, d21 = _vec.dot(w, e1), _vec.dot(w, e2)
-        denom = d00 * d11 - d01 * d01
-        inv = 1 / jnp.where(denom > 0, denom, 1)
-        b1 = (d11 * d20 - d01 * d21) * inv
-        b2 = (d00 * d21 - d01 * d20) * inv
-        b0 = 1 - b1 - b2
         interp = _vec.add(_vec.add(_vec.scale(n[0:3], b0), _vec.scale(n[3:6], b1)), _vec.scale(n[6:9], b2))
         interp = _vec.scale(interp, jnp.where(_vec.dot(interp, geometric) < 0, -1, 1).astype(b0.dtype))
         unit, length = _vec.normalise(interp)
         use = (jnp.take(smooth, jnp.clip(which, 0, m - 1)) & (length > 0),) * 3
         return tuple(jnp.where(u, x * towards, g) for u, x, g in zip(use, unit, flat))
+
+
+    @classmethod
+    def texcoords(cls, params, which, primitive, position):
+        """The hit triangle's corner texture coordinates, interpolated at the hit point's
+        barycentric coordinates."""
+        rows, (b0, b1, b2) = _at_hit(params, which, primitive, position)
+        t = rows(params[5])
+        return b0 * t[0] + b1 * t[2] + b2 * t[4], b0 * t[1] + b1 * t[3] + b2 * t[5]
+
+
+def _at_hit(params, which, primitive, position):
+    """``(rows, barycentrics)``: a function that reads a packed ``(r, f, objects)`` array
+    at each sample's hit triangle (a tuple of r per-sample arrays), and the hit point's
+    barycentric coordinates in it."""
+    corners = params[0]
+    f, m = corners.shape[-2], corners.shape[-1]
+    index = jnp.clip(primitive, 0, f - 1) * m + jnp.clip(which, 0, m - 1)
+
+    def rows(x):
+        flat = x.reshape(x.shape[0], -1)
+        return tuple(jnp.take(flat[r], index) for r in range(x.shape[0]))
+
+    corner = rows(corners)
+    a, b, c = corner[0:3], corner[3:6], corner[6:9]
+    e1, e2, w = _vec.sub(b, a), _vec.sub(c, a), _vec.sub(position, a)
+    d00, d01, d11 = _vec.dot(e1, e1), _vec.dot(e1, e2), _vec.dot(e2, e2)
+    d20, d21 = _vec.dot(w, e1), _vec.dot(w, e2)
+    denom = d00 * d11 - d01 * d01
+    inv = 1 / jnp.where(denom > 0, denom, 1)
+    b1 = (d11 * d20 - d01 * d21) * inv
+    b2 = (d00 * d21 - d01 * d20) * inv
+    return rows, (1 - b1 - b2, b1, b2)
+
+
+def _file_uv(path: str, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray | None:
+    """The texture coordinates a mesh file stores, one a vertex of `vertices` and
+    `faces` as read (``v`` turned: ``1 - v``), where trimesh reads the same vertices and
+    faces with them; None otherwise."""
+    try:
+        import trimesh
+
+        mesh = trimesh.load(path, force="mesh", process=False)
+        uv = getattr(getattr(mesh, "visual", None), "uv", None)
+        if uv is None:
+            return None
+        uv = np.asarray(uv, np.float64)
+        same = (
+            uv.shape == (len(vertices), 2)
+            and np.array_equal(np.asarray(mesh.faces), np.asarray(faces))
+            and np.allclose(np.asarray(mesh.vertices, np.float64), vertices)
+        )
+        return np.stack([uv[:, 0], 1 - uv[:, 1]], axis=1) if same else None
+    except Exception:  # no coordinates where trimesh reads none
+        return None
 
 
 def _stored_normals(path: str):

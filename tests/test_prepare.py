@@ -92,7 +92,7 @@ def test_g_buffers_of_one_layout_share_a_structure_and_equal_a_constructed_one()
     s = sphere_on_plane(size=8)
     first, again = dt.trace(s, samples=2), dt.trace(s, samples=2)
     assert jax.tree.structure(first) == jax.tree.structure(again)
-    fields = [again.object_id, again.position, again.normal, again.ndotl, again.log_rdote, again.visible]
+    fields = [again.object_id, again.position, again.normal, again.ndotl, again.log_rdote, again.visible, again.texcoord]
     static = dict(height=8, width=8, samples=2, adaptive=False, n_objects=3, effects=again.effects)
     built = dt.GBuffer(*fields, again.edge_pixels, **static)
     assert jax.tree.structure(built) == jax.tree.structure(again)

@@ -202,15 +202,46 @@ def test_bad_textures_in_a_scene_file_get_one_line_naming_the_texel(tmp_path, ch
         dt.scene_from_dict(d, base=str(tmp_path))
 
 
-def test_a_texture_on_a_kind_without_coordinates_is_refused():
+def test_a_mesh_maps_its_uv_as_a_plane_maps_its_axes(tmp_path):
+    import trimesh
+
+    tex = dt.Texture(np.random.default_rng(5).uniform(0.1, 0.9, (6, 8, 3)))
+    material = dt.Material(tex, 0.3, 20.0)
+    corners = [[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]]
+    faces = [[0, 1, 2], [0, 2, 3]]
+    quad = dt.Mesh(corners, faces, material, smooth=False, uv=[[0, 1], [1, 1], [1, 0], [0, 0]])
+    plane = dt.Plane((-1, 1, 0), (0, 0, -1), material, u_axis=(0.5, 0, 0), v_axis=(0, -0.5, 0))
+    cam = dt.Camera(eye=(0.2, 0.1, -2.0), look_at=(0, 0, 0), fov=40, width=24, height=24)
+    lights = [dt.PointLight((0.5, 0.6, -1.5))]
+    want = dt.render(dt.Scene(cam, [plane], lights, ambient=0.1))
+    np.testing.assert_allclose(
+        dt.render(dt.Scene(cam, [quad], lights, ambient=0.1)), want, rtol=1e-12, atol=1e-13
+    )
+    # An OBJ file's vt (v = 0 at the image's bottom) is turned so that row 0 is the top.
+    vt = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
+    obj = trimesh.Trimesh(
+        np.array(corners, float), np.array(faces), visual=trimesh.visual.TextureVisuals(uv=vt), process=False
+    )
+    obj.export(tmp_path / "quad.obj")
+    read = dt.Mesh.from_file(tmp_path / "quad.obj", material, smooth=False)
+    np.testing.assert_array_equal(np.asarray(read.uv), np.asarray(quad.uv))
+    scene = dt.Scene(cam, [read], lights, ambient=0.1)
+    np.testing.assert_allclose(dt.render(scene), want, rtol=1e-12, atol=1e-13)
+    dt.save_scene(scene, tmp_path / "s.json")  # written inline with its uv: loads back bit for bit
+    np.testing.assert_array_equal(dt.render(dt.load_scene(tmp_path / "s.json")), dt.render(scene))
+
+
+def test_a_texture_on_a_mesh_without_coordinates_is_refused():
     mesh = dt.Mesh(
         [[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]], dt.Material(ci=dt.Texture(np.full((2, 2, 3), 0.5)))
     )
     scene = dt.Scene(dt.Camera(), [mesh], [dt.PointLight((0, 0, -5))])
     with pytest.raises(
-        dt.SceneError, match=r"objects\[0\].material.ci is a Texture, but a mesh maps no texture coordinates"
+        dt.SceneError, match=r"objects\[0\].material.ci is a Texture, but the mesh has no texture coordinates"
     ):
         dt.render(scene)
+    with pytest.raises(dt.SceneError, match=r"uv must have one row a vertex \(3\), got 2"):
+        dt.Mesh([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]], uv=[[0, 0], [1, 0]])
     with pytest.raises(ValueError, match=r"shape \(height, width, 3\)"):
         dt.Material(ci=dt.Texture(np.zeros((2, 2))))
     with pytest.raises(ValueError, match=r"shape \(height, width\)"):

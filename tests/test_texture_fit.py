@@ -208,3 +208,18 @@ def test_the_command_line_writes_the_texture_its_error_map_and_the_residual(tmp_
     )
     err = capsys.readouterr().err
     assert code == 2 and err.count("\n") == 1 and "--out-dir" in err, err
+
+
+def test_a_textured_mesh_fits_as_the_plane_does():
+    scene, true = wall(size=24, texels=6)
+    plane = scene.objects[0]
+    corners = [[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]]
+    quad = dt.Mesh(
+        corners, [[0, 1, 2], [0, 2, 3]], plane.material, smooth=False, uv=[[0, 1], [1, 1], [1, 0], [0, 0]]
+    )
+    meshed = dt.Scene(scene.camera, [quad], scene.lights, ambient=scene.ambient)
+    target = dt.render(meshed)  # the quad is the plane's first tile (the plane goes on beyond it)
+    r = fitting.fit_texture(start_of(meshed), target, errors=False)
+    det = r.determined["ci"]
+    assert det.sum() > 0.5 * det.size
+    np.testing.assert_allclose(r.textures["ci"][det], true[det], atol=1e-9)
