@@ -65,12 +65,19 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 fig, axes = plt.subplots(1, 4, figsize=(13, 2.6))
-zmap = np.where(det, (fitted - true) / se, np.nan)
+
+
+def rgb_mean(x):
+    """The mean over the determined channels of each texel (NaN where none is)."""
+    n = det.sum(-1)
+    return np.where(n > 0, np.where(det, x, 0.0).sum(-1) / np.maximum(n, 1), np.nan)
+
+
 panels = [
     (true, "true texture"),
     (np.where(det, fitted, 0.0), "fitted (black: not determined)"),
-    (np.nanmean(np.where(det, se, np.nan), -1), "standard error (mean of RGB)"),
-    (np.nanmean(zmap, -1), "(fit - truth) / s.e. (mean of RGB)"),
+    (rgb_mean(se), "standard error (mean of RGB)"),
+    (rgb_mean(np.where(det, (fitted - true) / np.where(det, se, 1.0), 0.0)), "(fit - truth) / s.e. (mean of RGB)"),
 ]
 for ax, (img, title) in zip(axes, panels):
     im = ax.imshow(img if img.ndim == 3 else img, cmap=None if img.ndim == 3 else "viridis")
