@@ -32,6 +32,7 @@ pass on the kept G-buffer, and J and J^T are its forward- and reverse-mode deriv
 import dataclasses
 import math
 import time
+from collections.abc import Sequence
 
 import equinox as eqx
 import jax
@@ -81,10 +82,12 @@ class TextureFit:
     - `steps`, `converged`, `cg_steps` (the most iterations a conjugate-gradient solve
       for the errors took), `timings` (seconds: trace, solve, errors), `warnings`.
     - `residual`: ``model - target`` ``(height, width, 3)``, linear, on the pixels the
-      fit used (0 elsewhere).
+      fit used (0 elsewhere); a list of them, one a view, for several views.
+    - `views`: each view's `fitting.Goodness` (`goodness` is the first misfit's, else the
+      first view's). With several views `scene` is the list of the fitted views.
     """
 
-    scene: dt.Scene
+    scene: dt.Scene | list
     textures: dict
     standard_errors: dict
     values: dict
@@ -100,7 +103,8 @@ class TextureFit:
     cg_steps: int
     timings: dict
     warnings: list
-    residual: np.ndarray
+    residual: np.ndarray | list
+    views: list
 
     def __str__(self) -> str:
         lines = [
@@ -174,7 +178,7 @@ def _choose_object(scene: dt.Scene, object) -> int:
 
 
 def fit_texture(
-    scene: dt.Scene,
+    scene: dt.Scene | Sequence[dt.Scene],
     target,
     *,
     object: int | None = None,
@@ -193,7 +197,11 @@ def fit_texture(
     `target`; the rest of the scene is held at `scene`'s values.
 
     - `scene`: the start; the fitted object's free textures are `difftrace.Texture`
-      values (their size is the fitted resolution, their texels the start).
+      values (their size is the fitted resolution, their texels the start). Or a list of
+      views (scenes with the fitted object at the same index, their own cameras, lights
+      and other objects; the fitted values start from the first's) with a list of
+      targets, one a view: one set of values explains them all, and each texel is
+      determined by the pixels of every view that see it.
     - `target`: a `fitting.Target`, an image ``(height, width, 3)`` (linear) or a path.
     - `object`: the index of the object (default: the only textured one).
     - `free`: its coefficients to fit, from "ci", "cs", "es" (default: its textured
@@ -211,10 +219,35 @@ def fit_texture(
       of conjugate gradients at the solution; `spacing` even, at least 2).
     """
     t0 = time.perf_counter()
-    dt.check_scene(scene)
+    scenes = [scene] if isinstance(scene, dt.Scene) else list(scene)
+    targets = [target] if isinstance(scene, dt.Scene) else list(target)
+    if not scenes or not all(isinstance(x, dt.Scene) for x in scenes):
+        raise ValueError("fit_texture: scene must be a difftrace.Scene or a sequence of them (views)")
+    if len(targets) != len(scenes):
+        raise ValueError(f"fit_texture: {len(scenes)} views need as many targets, got {len(targets)}")
+    for v, x in enumerate(scenes):
+        try:
+            dt.check_scene(x)
+        except dt.SceneError as e:
+            raise dt.SceneError(f"views[{v}]: {e}" if len(scenes) > 1 else str(e)) from None
+    scene = scenes[0]
     index = _choose_object(scene, object)
     obj = scene.objects[index]
     mat = obj.material
+    for v, x in enumerate(scenes[1:], 1):
+        other = x.objects[index] if index < len(x.objects) else None
+        if (
+            type(other) is not type(obj)
+            or jax.tree.structure(other.material) != jax.tree.structure(mat)
+            or any(
+                np.shape(a) != np.shape(b)
+                for a, b in zip(jax.tree.leaves(other.material), jax.tree.leaves(mat))
+            )
+        ):
+            raise ValueError(
+                f"fit_texture: views[{v}].objects[{index}] must be the fitted object of views[0] (the same kind, "
+                "with textures of the same sizes); its values are taken from views[0]"
+            )
     free = tuple(mat.textures) if free is None else tuple(free)
     for k in free:
         if k not in _KINDS:
@@ -233,16 +266,26 @@ def fit_texture(
         raise ValueError(f"fit_texture: spacing must be an even integer >= 2, got {spacing!r}")
     if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
         raise ValueError(f"fit_texture: max_steps must be an integer >= 1, got {max_steps!r}")
-    if not isinstance(target, Target):
-        if isinstance(target, (str, bytes)) or hasattr(target, "__fspath__"):
-            target = load_target(target, scene)
-        else:
-            target = make_target(target, scene)
+    for v, (x, t) in enumerate(zip(scenes, targets)):
+        if not isinstance(t, Target):
+            name = "target" if len(scenes) == 1 else f"targets[{v}]"
+            if isinstance(t, (str, bytes)) or hasattr(t, "__fspath__"):
+                targets[v] = load_target(t, x)
+            else:
+                targets[v] = make_target(t, x, name=name)
     dtype = scene.dtype
     wrap = type(obj).texture_wrap
-    fx = dt.effects(scene, specular=True, ambient=True, channels=3)
-    gb = dt.trace(scene, samples=samples, adaptive=adaptive, effects=fx)
-    weight = jnp.where(target.clipped, 0.0, target.weight).astype(dtype)  # censored channels: left out
+    gbs = tuple(
+        dt.trace(
+            x,
+            samples=samples,
+            adaptive=adaptive,
+            effects=dt.effects(x, specular=True, ambient=True, channels=3),
+        )
+        for x in scenes
+    )
+    # Censored channels are left out.
+    weights = [jnp.where(t.clipped, 0.0, t.weight).astype(dtype) for t in targets]
     lam = float(smoothness)
     t_trace = time.perf_counter() - t0
 
@@ -255,11 +298,12 @@ def fit_texture(
         for k, v in start.items()
     }
     ones = {k: jnp.ones_like(v) for k, v in theta0.items()}
+    images = tuple(t.image.astype(dtype) for t in targets)
     base = _Problem(
-        gb,
-        scene,
-        target.image.astype(dtype),
-        jnp.sqrt(weight),
+        gbs,
+        tuple(scenes),
+        images,
+        tuple(jnp.sqrt(w) for w in weights),
         theta0,
         ones,
         ones,
@@ -269,25 +313,30 @@ def fit_texture(
         wrap,
         lam,
     )
-    # A texel is fitted where the light reaches it and the pixels that see it add up to
-    # two pixels' worth of its bilinear weight (`MIN_COVERAGE`): finer than that,
-    # neighbouring texels trade off against each other and the image does not determine
-    # them. Pixels that
-    # see a texel not fitted are left out (their value depends on it); that may leave
-    # a texel below the threshold, so the two are decided in turn until they agree.
-    used = weight > 0
-    # Both only shrink, so this ends; each round is two compiled passes.
+    # A texel is fitted where the light reaches it and the pixels that see it (in every
+    # view) add up to two pixels' worth of its bilinear weight (`MIN_COVERAGE`): finer
+    # than that, neighbouring texels trade off against each other and the image does
+    # not determine them. Pixels that see a texel not fitted are left out (their value
+    # depends on it); that may leave a texel below the threshold, so the two are decided
+    # in turn until they agree. Both only shrink, so this ends; each round is two
+    # compiled passes.
+    used = tuple(w > 0 for w in weights)
     while True:
         diag, coverage = _columns(base, used)
         top = max(float(jnp.max(diag[k])) for k in maps)
         seen = {k: (diag[k] > UNSEEN * top) & (coverage[k] >= MIN_COVERAGE) for k in maps}
         if lam > 0:
             break
-        keep = used & ~_touching(base, {k: ~seen[k] for k in maps})
-        if bool(jnp.all(keep == used)):
+        touched = _touching(base, {k: ~seen[k] for k in maps})
+        keep = tuple(u & ~t for u, t in zip(used, touched))
+        if all(bool(jnp.all(a == b)) for a, b in zip(keep, used)):
             break
         used = keep
-        base = eqx.tree_at(lambda q: q.sqrt_weight, base, jnp.sqrt(jnp.where(used, weight, 0.0)))
+        base = eqx.tree_at(
+            lambda q: q.sqrt_weights,
+            base,
+            tuple(jnp.sqrt(jnp.where(u, w, 0.0)) for u, w in zip(used, weights)),
+        )
         if top == 0:
             break
     if not any(bool(jnp.any(v)) for v in seen.values()):
@@ -296,7 +345,7 @@ def fit_texture(
             "one for two pixels' worth of its bilinear weight (check the camera, the lights, and the texture's size)"
         )
     seen = {k: np.asarray(v) for k, v in seen.items()}
-    weight = jnp.where(used, weight, 0.0)
+    weights = [jnp.where(u, w, 0.0) for u, w in zip(used, weights)]
     if lam > 0:  # the prior ties every texel to its neighbours: its diagonal joins the scale
         for k in maps:
             diag[k] = diag[k] + lam * 4.0
@@ -323,24 +372,28 @@ def fit_texture(
     steps = int(sol.stats["num_steps"])
     converged = bool(sol.result == optx.RESULTS.successful)
 
-    physical = problem.physical
-    p = physical(theta)
-    fitted_scene = _with(scene, index, p)
-    model = dt.shade(gb, fitted_scene)
+    p = problem.physical(theta)
+    fitted_scenes = [_with(x, index, p) for x in scenes]
+    models = [dt.shade(g, x) for g, x in zip(gbs, fitted_scenes)]
     r_data = np.asarray(problem.data_residual(theta))
     n_fitted = sum(int(np.sum(np.asarray(fitted[k]))) for k in maps)  # entries: a ci texel counts 3
     n_fitted += sum(1 for k in free if k not in maps)
-    used = int(np.sum(np.asarray(weight) > 0))
-    dof = used - n_fitted
-    goodness = assess(
-        eqx.tree_at(lambda t: t.weight, target, weight),
-        model,
-        gb,
-        noise=noise,
-        n_free=n_fitted,
-        n_objects=len(scene.objects),
-        dtype=dtype,
-    )
+    n_used = sum(int(np.sum(np.asarray(w) > 0)) for w in weights)
+    dof = n_used - n_fitted
+    # Each view's verdict; the parameters are shared, so each view is charged its share of them.
+    views = [
+        assess(
+            eqx.tree_at(lambda t: t.weight, t, w),
+            model,
+            g,
+            noise=noise,
+            n_free=round(n_fitted * int(np.sum(np.asarray(w) > 0)) / max(n_used, 1)),
+            n_objects=len(x.objects),
+            dtype=dtype,
+        )
+        for t, w, model, g, x in zip(targets, weights, models, gbs, scenes)
+    ]
+    goodness = next((g for g in views if g.verdict == "misfit"), views[0])
     if noise is not None:
         sigma = float(noise)
     else:
@@ -359,8 +412,7 @@ def fit_texture(
     for k in maps:
         textures[k] = np.asarray(p[k])
         if errors:
-            se = se_tex[k]
-            standard_errors[k] = np.where(np.asarray(mask[k]) > 0, se, np.nan)
+            standard_errors[k] = np.where(np.asarray(mask[k]) > 0, se_tex[k], np.nan)
         else:
             standard_errors[k] = np.full(textures[k].shape, np.nan)
     values = {k: float(p[k]) for k in free if k not in maps}
@@ -368,22 +420,22 @@ def fit_texture(
     determined = {k: np.asarray(fitted[k]) for k in maps}
     n_det = int(sum(int(v.sum()) for v in determined.values()))
     n_unseen = sum(int((~seen[k]).sum()) for k in maps)
+    why = "(seen by no pixel, or by less than two pixels' worth)"
     if n_unseen and lam == 0:
         warnings.append(
-            f"{n_unseen} texel values are not determined by the target (seen by no pixel, or by less than a "
-            "two pixels' worth): they keep their start values and have no standard error (see `determined`; "
-            "smoothness > 0 fills them from their neighbours)"
+            f"{n_unseen} texel values are not determined by the target {why}: they keep their start values and "
+            "have no standard error (see `determined`; smoothness > 0 fills them from their neighbours)"
         )
     elif n_unseen:
         warnings.append(
-            f"{n_unseen} texel values are not determined by the target (seen by no pixel, or by less than "
-            f"two pixels' worth): their values and standard errors come from the smoothness prior alone "
-            f"(weight {lam:g})"
+            f"{n_unseen} texel values are not determined by the target {why}: their values and standard errors "
+            f"come from the smoothness prior alone (weight {lam:g})"
         )
     if not converged:
         warnings.append(f"the solver did not converge in {steps} steps (max_steps = {max_steps})")
-    if goodness.warning() is not None:
-        warnings.append(goodness.warning())
+    for v, g in enumerate(views):
+        if g.warning() is not None:
+            warnings.append(g.warning() if len(views) == 1 else f"view {v}: {g.warning()}")
     if weak:
         warnings.append(
             f"{weak} texel values are weakly determined: their standard errors are over "
@@ -395,11 +447,15 @@ def fit_texture(
             f"the standard errors are estimated to within {100 * probing_error:.0f}% only (probing at spacing "
             f"{spacing}); a larger spacing makes them more exact"
         )
-    n_clipped = int(np.sum(np.asarray(target.clipped)))
+    n_clipped = sum(int(np.sum(np.asarray(t.clipped))) for t in targets)
     if n_clipped:
         warnings.append(f"{n_clipped} clipped (censored) channels of the target are left out of the fit")
+    residuals = [
+        np.where(np.asarray(w) > 0, np.asarray(model - image), 0.0)
+        for w, model, image in zip(weights, models, images)
+    ]
     return TextureFit(
-        scene=fitted_scene,
+        scene=fitted_scenes[0] if len(scenes) == 1 else fitted_scenes,
         textures=textures,
         standard_errors=standard_errors,
         values=values,
@@ -415,18 +471,19 @@ def fit_texture(
         cg_steps=cg_steps,
         timings={"trace": t_trace, "solve": t_solve, "errors": t_err},
         warnings=warnings,
-        residual=np.where(np.asarray(weight) > 0, np.asarray(model - problem.image), 0.0),
+        residual=residuals[0] if len(scenes) == 1 else residuals,
+        views=views,
     )
 
 
 class _Problem(eqx.Module):
-    """What every residual of a texture fit reads: the kept G-buffer, the scene, the
-    target, the start, the variables' scale and which entries are fitted."""
+    """What every residual of a texture fit reads: per view the kept G-buffer, the scene
+    and the target; the start, the variables' scale and which entries are fitted."""
 
-    gbuffer: dt.GBuffer
-    scene: dt.Scene
-    image: jax.Array
-    sqrt_weight: jax.Array
+    gbuffers: tuple
+    scenes: tuple
+    images: tuple
+    sqrt_weights: tuple
     theta0: dict
     scale: dict
     mask: dict
@@ -443,8 +500,12 @@ class _Problem(eqx.Module):
         return {k: jnp.where(self.mask[k] > 0, y[k] / self.scale[k], self.theta0[k]) for k in self.free}
 
     def data_residual(self, theta):
-        model = dt.shade(self.gbuffer, _with(self.scene, self.index, self.physical(theta)))
-        return (self.sqrt_weight * (model - self.image)).reshape(-1)
+        p = self.physical(theta)
+        parts = []
+        for gb, scene, image, sw in zip(self.gbuffers, self.scenes, self.images, self.sqrt_weights):
+            model = dt.shade(gb, _with(scene, self.index, p))
+            parts.append((sw * (model - image)).reshape(-1))
+        return parts[0] if len(parts) == 1 else jnp.concatenate(parts)
 
     def residual(self, y):
         theta = self.unscale(y)
@@ -468,12 +529,12 @@ def _residual(y, problem: _Problem):
 
 
 @eqx.filter_jit
-def _columns(problem: _Problem, used):
+def _columns(problem: _Problem, used: tuple):
     """Per free entry at the start: the squared norm of its column of J (for a texture,
     bounded from above by the row sums of its block of J^T J: its entries share one sign,
     since each texel's bilinear weights are >= 0, and so are the light it gets, the
     highlight and minus its derivative in es), and for a texture the pixels' worth of
-    bilinear weight that sees each texel (`used` pixels' channels only)."""
+    bilinear weight that sees each texel (`used` pixels' channels only, per view)."""
     theta0 = problem.theta0
     _, jvp_fn = jax.linearize(problem.data_residual, theta0)
     vjp_fn = jax.linear_transpose(jvp_fn, theta0)
@@ -484,25 +545,26 @@ def _columns(problem: _Problem, used):
         diag[k] = jnp.abs(vjp_fn(jvp_fn(unit))[0][k]) if k in problem.maps else jnp.sum(jvp_fn(unit) ** 2)
     # Coverage: the derivative of the image, lit by an ambient light of 1 alone, w.r.t. a
     # texture of ci on the object (nothing else reflecting).
-    flat = _ambient_only(problem)
     coverage = {}
     for k in problem.maps:
         shape = theta0[k].shape[:2]
+        cov = 0
+        for gb, scene, u in zip(problem.gbuffers, problem.scenes, used):
+            flat = _ambient_only(scene)
 
-        def seen_by(t):
-            textured = eqx.tree_at(
-                lambda s: s.objects[problem.index].material, flat, dt.Material(dt.Texture(t), 0.0, 1.0)
-            )
-            return jnp.sum(jnp.where(used, dt.shade(problem.gbuffer, textured), 0.0))
+            def seen_by(t, gb=gb, flat=flat, u=u):
+                textured = eqx.tree_at(
+                    lambda s: s.objects[problem.index].material, flat, dt.Material(dt.Texture(t), 0.0, 1.0)
+                )
+                return jnp.sum(jnp.where(u, dt.shade(gb, textured), 0.0))
 
-        cov = jax.grad(seen_by)(jnp.zeros(shape + (3,), flat.dtype))
+            cov = cov + jax.grad(seen_by)(jnp.zeros(shape + (3,), flat.dtype))
         coverage[k] = cov if theta0[k].ndim == 3 else jnp.min(cov, axis=-1)
     return diag, coverage
 
 
-def _ambient_only(problem: _Problem) -> dt.Scene:
+def _ambient_only(scene: dt.Scene) -> dt.Scene:
     """The scene lit by an ambient light of 1 alone, every material black with ci 0."""
-    scene = problem.scene
     lights = [
         eqx.tree_at(lambda light: light.intensity, light, jnp.zeros(3, scene.dtype)) for light in scene.lights
     ]
@@ -515,20 +577,23 @@ def _ambient_only(problem: _Problem) -> dt.Scene:
 
 
 @eqx.filter_jit
-def _touching(problem: _Problem, unfitted: dict):
-    """Per pixel and channel, whether it sees one of the `unfitted` texels (per free
-    texture, boolean, its shape): their ci, with an ambient light of 1 alone."""
-    flat = _ambient_only(problem)
-    out = jnp.zeros(problem.image.shape, bool)
-    for k in problem.maps:
-        t = unfitted[k].astype(problem.image.dtype)
-        t = t if t.ndim == 3 else jnp.broadcast_to(t[..., None], t.shape + (3,))
-        textured = eqx.tree_at(
-            lambda s: s.objects[problem.index].material, flat, dt.Material(dt.Texture(t), 0.0, 1.0)
-        )
-        seen = dt.shade(problem.gbuffer, textured) > 0
-        out = out | (seen if unfitted[k].ndim == 3 else jnp.any(seen, axis=-1, keepdims=True))
-    return out
+def _touching(problem: _Problem, unfitted: dict) -> tuple:
+    """Per view, per pixel and channel, whether it sees one of the `unfitted` texels (per
+    free texture, boolean, its shape): their ci, with an ambient light of 1 alone."""
+    out = []
+    for gb, scene, image in zip(problem.gbuffers, problem.scenes, problem.images):
+        flat = _ambient_only(scene)
+        touched = jnp.zeros(image.shape, bool)
+        for k in problem.maps:
+            t = unfitted[k].astype(image.dtype)
+            t = t if t.ndim == 3 else jnp.broadcast_to(t[..., None], t.shape + (3,))
+            textured = eqx.tree_at(
+                lambda s: s.objects[problem.index].material, flat, dt.Material(dt.Texture(t), 0.0, 1.0)
+            )
+            seen = dt.shade(gb, textured) > 0
+            touched = touched | (seen if unfitted[k].ndim == 3 else jnp.any(seen, axis=-1, keepdims=True))
+        out.append(touched)
+    return tuple(out)
 
 
 @eqx.filter_jit

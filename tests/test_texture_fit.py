@@ -223,3 +223,34 @@ def test_a_textured_mesh_fits_as_the_plane_does():
     det = r.determined["ci"]
     assert det.sum() > 0.5 * det.size
     np.testing.assert_allclose(r.textures["ci"][det], true[det], atol=1e-9)
+
+
+def test_views_together_determine_more_texels_and_shrink_the_errors_where_they_overlap():
+    # A ball seen from two sides, 70 degrees apart: each view alone determines its side;
+    # together they determine both, and where both see a texel its error is smaller.
+    rng = np.random.default_rng(6)
+    true = rng.uniform(0.2, 0.8, (8, 16, 3))
+    ball = dt.Sphere((0, 0, 0), 1.0, dt.Material(dt.Texture(true), 0.0, 10.0))
+
+    def view(angle):
+        eye = (3.2 * np.sin(angle), 0.4, -3.2 * np.cos(angle))
+        cam = dt.Camera(eye=eye, look_at=(0, 0, 0), fov=42, width=40, height=40)
+        return dt.Scene(cam, [ball], [dt.PointLight((2 * eye[0], 3.0, 2 * eye[2]))], ambient=0.3)
+
+    views = [view(-0.6), view(0.6)]
+    noise = 0.01
+    targets = [np.asarray(dt.render(v)) + noise * rng.normal(size=(40, 40, 3)) for v in views]
+    starts = [start_of(v) for v in views]
+    alone = [fitting.fit_texture(s, t, noise=noise) for s, t in zip(starts, targets)]
+    both = fitting.fit_texture(starts, targets, noise=noise)
+    d0, d1, d = alone[0].determined["ci"], alone[1].determined["ci"], both.determined["ci"]
+    assert np.all(d[d0 | d1]) and d.sum() > max(d0.sum(), d1.sum())
+    overlap = d0 & d1
+    assert overlap.sum() > 12
+    for single in alone:
+        ratio = both.standard_errors["ci"][overlap] / single.standard_errors["ci"][overlap]
+        # Below 1 at every overlapping texel, and by much where both views see it well.
+        assert np.all(ratio < 1) and np.median(ratio) < 0.85, (ratio.max(), np.median(ratio))
+    z = (both.textures["ci"] - true)[d] / both.standard_errors["ci"][d]
+    assert np.sqrt(np.mean(z**2)) < 1.5 and all(g.verdict == "consistent" for g in both.views)
+    assert isinstance(both.scene, list) and len(both.residual) == 2
