@@ -85,6 +85,7 @@ class TextureFit:
       fit used (0 elsewhere); a list of them, one a view, for several views.
     - `views`: each view's `fitting.Goodness` (`goodness` is the first misfit's, else the
       first view's). With several views `scene` is the list of the fitted views.
+    - `devices`: how many devices the pixels were spread over (`mesh`).
     """
 
     scene: dt.Scene | list
@@ -105,6 +106,7 @@ class TextureFit:
     warnings: list
     residual: np.ndarray | list
     views: list
+    devices: int = 1
 
     def __str__(self) -> str:
         lines = [
@@ -192,6 +194,7 @@ def fit_texture(
     atol: float = 1e-12,
     errors: bool = True,
     spacing: int = 8,
+    mesh=None,
 ) -> TextureFit:
     """Fit every texel of one object's texture(s), and its free scalar coefficients, to
     `target`; the rest of the scene is held at `scene`'s values.
@@ -217,6 +220,10 @@ def fit_texture(
     - `samples`, `adaptive`: the box filter of the target's render (as for `fit`).
     - `errors`: compute the standard-error maps (`spacing`^2 + 2 solves per free scalar
       of conjugate gradients at the solution; `spacing` even, at least 2).
+    - `mesh`: a 1-D `jax.sharding.Mesh` of this process's devices to spread the pixels
+      over (each view's samples and image rows split between them; the texels and
+      scalars on every device); XLA partitions each program over it. Default: one
+      device.
     """
     t0 = time.perf_counter()
     scenes = [scene] if isinstance(scene, dt.Scene) else list(scene)
@@ -299,6 +306,8 @@ def fit_texture(
     }
     ones = {k: jnp.ones_like(v) for k, v in theta0.items()}
     images = tuple(t.image.astype(dtype) for t in targets)
+    if mesh is not None:
+        gbs, images, weights = _spread(mesh, gbs, images, weights)
     base = _Problem(
         gbs,
         tuple(scenes),
@@ -470,10 +479,42 @@ def fit_texture(
         converged=converged,
         cg_steps=cg_steps,
         timings={"trace": t_trace, "solve": t_solve, "errors": t_err},
+        devices=1 if mesh is None else int(mesh.devices.size),
         warnings=warnings,
         residual=residuals[0] if len(scenes) == 1 else residuals,
         views=views,
     )
+
+
+def _spread(mesh, gbs, images, weights):
+    """The views' G-buffers (their per-sample arrays, split along the samples), images
+    and weights (split along the rows) placed over the devices of `mesh`, a 1-D
+    `jax.sharding.Mesh` of this process's devices; what does not split evenly, and
+    everything else, on every device."""
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    if not isinstance(mesh, jax.sharding.Mesh) or len(mesh.axis_names) != 1:
+        raise ValueError(f"fit_texture: mesh must be a 1-D jax.sharding.Mesh, got {mesh!r}")
+    local = set(jax.local_devices())
+    if not all(d in local for d in mesh.devices.flat):
+        raise ValueError("fit_texture: mesh must be made of this process's devices (jax.local_devices())")
+    (axis,) = mesh.axis_names
+    count = mesh.devices.size
+
+    def put(x, along):
+        if not eqx.is_array(x):
+            return x
+        if x.ndim and along is not None and x.shape[along] % count == 0 and x.shape[along] >= count:
+            spec = [None] * x.ndim
+            spec[along] = axis
+            return jax.device_put(x, NamedSharding(mesh, PartitionSpec(*spec)))
+        return jax.device_put(x, NamedSharding(mesh, PartitionSpec()))
+
+    out = []
+    for gb in gbs:
+        n = gb.object_id.shape[0]
+        out.append(jax.tree.map(lambda x, n=n: put(x, -1 if x.ndim and x.shape[-1] == n else None), gb))
+    return tuple(out), tuple(put(x, 0) for x in images), [put(w, 0) for w in weights]
 
 
 class _Problem(eqx.Module):
