@@ -220,10 +220,11 @@ def fit_texture(
     - `samples`, `adaptive`: the box filter of the target's render (as for `fit`).
     - `errors`: compute the standard-error maps (`spacing`^2 + 2 solves per free scalar
       of conjugate gradients at the solution; `spacing` even, at least 2).
-    - `mesh`: a 1-D `jax.sharding.Mesh` of this process's devices to spread the pixels
-      over (each view's samples and image rows split between them; the texels and
-      scalars on every device); XLA partitions each program over it. Default: one
-      device.
+    - `mesh`: a 1-D `jax.sharding.Mesh` to spread the pixels over (each view's samples
+      and image rows split between its devices; the texels and scalars on every one);
+      XLA partitions each program over it. Several processes (`jax.distributed`): each
+      calls `fit_texture` with the same arguments and a mesh of `jax.devices()`, and
+      gets the whole result. Default: one device.
     """
     t0 = time.perf_counter()
     scenes = [scene] if isinstance(scene, dt.Scene) else list(scene)
@@ -306,6 +307,7 @@ def fit_texture(
     }
     ones = {k: jnp.ones_like(v) for k, v in theta0.items()}
     images = tuple(t.image.astype(dtype) for t in targets)
+    local_gbs = gbs  # whole, in this process: the report reads them
     if mesh is not None:
         gbs, images, weights = _spread(mesh, gbs, images, weights)
     base = _Problem(
@@ -332,13 +334,13 @@ def fit_texture(
     used = tuple(w > 0 for w in weights)
     while True:
         diag, coverage = _columns(base, used)
-        top = max(float(jnp.max(diag[k])) for k in maps)
+        top = max(float(_host(jnp.max(diag[k]))) for k in maps)
         seen = {k: (diag[k] > UNSEEN * top) & (coverage[k] >= MIN_COVERAGE) for k in maps}
         if lam > 0:
             break
         touched = _touching(base, {k: ~seen[k] for k in maps})
         keep = tuple(u & ~t for u, t in zip(used, touched))
-        if all(bool(jnp.all(a == b)) for a, b in zip(keep, used)):
+        if all(bool(_host(jnp.all(a == b))) for a, b in zip(keep, used)):
             break
         used = keep
         base = eqx.tree_at(
@@ -348,18 +350,18 @@ def fit_texture(
         )
         if top == 0:
             break
-    if not any(bool(jnp.any(v)) for v in seen.values()):
+    if not any(bool(_host(jnp.any(v))) for v in seen.values()):
         raise ValueError(
             f"fit_texture: no texel of objects[{index}]'s texture is determined by the target: no lit pixel sees "
             "one for two pixels' worth of its bilinear weight (check the camera, the lights, and the texture's size)"
         )
-    seen = {k: np.asarray(v) for k, v in seen.items()}
+    seen = {k: _host(v) for k, v in seen.items()}
     weights = [jnp.where(u, w, 0.0) for u, w in zip(used, weights)]
     if lam > 0:  # the prior ties every texel to its neighbours: its diagonal joins the scale
         for k in maps:
             diag[k] = diag[k] + lam * 4.0
     fitted = {k: (jnp.asarray(seen[k]) if lam == 0 else jnp.ones(seen[k].shape, bool)) for k in maps}
-    if unseen_scalars := [k for k in free if k not in maps and float(diag[k]) <= UNSEEN * top]:
+    if unseen_scalars := [k for k in free if k not in maps and float(_host(diag[k])) <= UNSEEN * top]:
         raise ValueError(
             f"fit_texture: the target does not depend on objects[{index}].material.{unseen_scalars[0]} "
             "(no highlight or light reaches its pixels); leave it out of free"
@@ -381,26 +383,30 @@ def fit_texture(
     steps = int(sol.stats["num_steps"])
     converged = bool(sol.result == optx.RESULTS.successful)
 
-    p = problem.physical(theta)
+    # The report is made on the host from whole arrays (the values, then each view's
+    # model image shaded from its whole G-buffer).
+    p = {k: jnp.asarray(_host(v)) for k, v in problem.physical(theta).items()}
     fitted_scenes = [_with(x, index, p) for x in scenes]
-    models = [dt.shade(g, x) for g, x in zip(gbs, fitted_scenes)]
-    r_data = np.asarray(problem.data_residual(theta))
-    n_fitted = sum(int(np.sum(np.asarray(fitted[k]))) for k in maps)  # entries: a ci texel counts 3
+    models = [np.asarray(dt.shade(g, x)) for g, x in zip(local_gbs, fitted_scenes)]
+    weights = [_host(w) for w in weights]
+    images = [np.asarray(t.image) for t in targets]
+    r_data = np.concatenate([(np.sqrt(w) * (m - i)).reshape(-1) for w, m, i in zip(weights, models, images)])
+    n_fitted = sum(int(np.sum(_host(fitted[k]))) for k in maps)  # entries: a ci texel counts 3
     n_fitted += sum(1 for k in free if k not in maps)
-    n_used = sum(int(np.sum(np.asarray(w) > 0)) for w in weights)
+    n_used = sum(int(np.sum(w > 0)) for w in weights)
     dof = n_used - n_fitted
     # Each view's verdict; the parameters are shared, so each view is charged its share of them.
     views = [
         assess(
-            eqx.tree_at(lambda t: t.weight, t, w),
+            eqx.tree_at(lambda t: t.weight, t, jnp.asarray(w)),
             model,
             g,
             noise=noise,
-            n_free=round(n_fitted * int(np.sum(np.asarray(w) > 0)) / max(n_used, 1)),
+            n_free=round(n_fitted * int(np.sum(w > 0)) / max(n_used, 1)),
             n_objects=len(x.objects),
             dtype=dtype,
         )
-        for t, w, model, g, x in zip(targets, weights, models, gbs, scenes)
+        for t, w, model, g, x in zip(targets, weights, models, local_gbs, scenes)
     ]
     goodness = next((g for g in views if g.verdict == "misfit"), views[0])
     if noise is not None:
@@ -419,14 +425,14 @@ def fit_texture(
 
     textures, standard_errors = {}, {}
     for k in maps:
-        textures[k] = np.asarray(p[k])
+        textures[k] = _host(p[k])
         if errors:
-            standard_errors[k] = np.where(np.asarray(mask[k]) > 0, se_tex[k], np.nan)
+            standard_errors[k] = np.where(_host(mask[k]) > 0, se_tex[k], np.nan)
         else:
             standard_errors[k] = np.full(textures[k].shape, np.nan)
-    values = {k: float(p[k]) for k in free if k not in maps}
+    values = {k: float(_host(p[k])) for k in free if k not in maps}
     errs = {k: float(se_val.get(k, np.nan)) for k in values}
-    determined = {k: np.asarray(fitted[k]) for k in maps}
+    determined = {k: _host(fitted[k]) for k in maps}
     n_det = int(sum(int(v.sum()) for v in determined.values()))
     n_unseen = sum(int((~seen[k]).sum()) for k in maps)
     why = "(seen by no pixel, or by less than two pixels' worth)"
@@ -459,10 +465,7 @@ def fit_texture(
     n_clipped = sum(int(np.sum(np.asarray(t.clipped))) for t in targets)
     if n_clipped:
         warnings.append(f"{n_clipped} clipped (censored) channels of the target are left out of the fit")
-    residuals = [
-        np.where(np.asarray(w) > 0, np.asarray(model - image), 0.0)
-        for w, model, image in zip(weights, models, images)
-    ]
+    residuals = [np.where(w > 0, model - image, 0.0) for w, model, image in zip(weights, models, images)]
     return TextureFit(
         scene=fitted_scenes[0] if len(scenes) == 1 else fitted_scenes,
         textures=textures,
@@ -486,17 +489,28 @@ def fit_texture(
     )
 
 
+def _host(x) -> np.ndarray:
+    """`x` on the host, whole: an array spread over several processes' devices is
+    gathered (a fully replicated one read from this process's copy)."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        if x.is_fully_replicated:
+            return np.asarray(x.addressable_data(0))
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(x)
+
+
 def _spread(mesh, gbs, images, weights):
     """The views' G-buffers (their per-sample arrays, split along the samples), images
     and weights (split along the rows) placed over the devices of `mesh`, a 1-D
-    `jax.sharding.Mesh` of this process's devices; what does not split evenly, and
-    everything else, on every device."""
+    `jax.sharding.Mesh` (of this process's devices, or, with several processes, of
+    theirs); what does not split evenly, and everything else, on every device."""
     from jax.sharding import NamedSharding, PartitionSpec
 
     if not isinstance(mesh, jax.sharding.Mesh) or len(mesh.axis_names) != 1:
         raise ValueError(f"fit_texture: mesh must be a 1-D jax.sharding.Mesh, got {mesh!r}")
-    local = set(jax.local_devices())
-    if not all(d in local for d in mesh.devices.flat):
+    if jax.process_count() == 1 and not set(mesh.devices.flat) <= set(jax.local_devices()):
         raise ValueError("fit_texture: mesh must be made of this process's devices (jax.local_devices())")
     (axis,) = mesh.axis_names
     count = mesh.devices.size
@@ -504,11 +518,13 @@ def _spread(mesh, gbs, images, weights):
     def put(x, along):
         if not eqx.is_array(x):
             return x
+        spec = [None] * x.ndim
         if x.ndim and along is not None and x.shape[along] % count == 0 and x.shape[along] >= count:
-            spec = [None] * x.ndim
             spec[along] = axis
-            return jax.device_put(x, NamedSharding(mesh, PartitionSpec(*spec)))
-        return jax.device_put(x, NamedSharding(mesh, PartitionSpec()))
+        sharding = NamedSharding(mesh, PartitionSpec(*spec))
+        # From the whole array, which every process holds (each traced every view).
+        whole = np.asarray(x)
+        return jax.make_array_from_callback(whole.shape, sharding, lambda index: whole[index])
 
     out = []
     for gb in gbs:
@@ -718,8 +734,8 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
         probes.append(dict(zeros, **{k: np.ones(y[k].shape, zeros[k].dtype)}))
     stacked = {k: jnp.asarray(np.stack([pr[k] for pr in probes])) for k in free}
     values, counts = _probe_solves(problem, y, stacked)
-    x = {k: np.asarray(v) for k, v in values.items()}
-    cg_steps = int(np.max(np.asarray(counts)))
+    x = {k: _host(v) for k, v in values.items()}
+    cg_steps = int(np.max(_host(counts)))
     n_cls = len(blocks) * spacing * spacing
     # The scalars' columns of the inverse: at the texels (X_t) and at the scalars (their block).
     xt = (
@@ -762,22 +778,22 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
     fine, coarse = diagonal(spacing), diagonal(spacing // 2)
     se_tex, worst, weak = {}, 0.0, 0
     for k in maps:
-        sc = np.asarray(scale[k]).reshape(-1)
-        fitted = np.asarray(mask[k]).reshape(-1) > 0
+        sc = _host(scale[k]).reshape(-1)
+        fitted = _host(mask[k]).reshape(-1) > 0
         # In the scaled variables an entry alone would have a variance of about 1.
         weak += int(np.sum(fitted & (fine[k] > WEAK)))
         var = np.maximum(fine[k], 0) / sc**2
         var_c = np.maximum(coarse[k], 0) / sc**2
         se = sigma * np.sqrt(var)
         if k == "es":
-            se = se * np.exp(np.asarray(theta[k])).reshape(-1)
+            se = se * np.exp(_host(theta[k])).reshape(-1)
         se_tex[k] = se.reshape(y[k].shape)
-        ok = (np.asarray(mask[k]).reshape(-1) > 0) & (var > 0)
+        ok = (_host(mask[k]).reshape(-1) > 0) & (var > 0)
         if ok.any():
             worst = max(worst, float(np.max(np.abs(np.sqrt(var_c[ok] / var[ok]) - 1))))
     se_val = {}
     for s, k in enumerate(scalars):
-        var = float(x[k][n_cls + s]) / float(scale[k]) ** 2
+        var = float(x[k][n_cls + s]) / float(_host(scale[k])) ** 2
         se = sigma * math.sqrt(max(var, 0.0))
-        se_val[k] = se * float(jnp.exp(theta[k])) if k == "es" else se
+        se_val[k] = se * float(np.exp(_host(theta[k]))) if k == "es" else se
     return se_tex, se_val, worst, cg_steps, weak

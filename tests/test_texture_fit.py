@@ -301,3 +301,67 @@ def test_the_pixels_spread_over_two_devices_give_the_one_device_answer():
         timeout=600,
     )
     assert out.returncode == 0 and "ok 2 devices" in out.stdout, out.stdout + out.stderr[-3000:]
+
+
+_PROCESS = """
+import sys
+pid, port, tests, out = int(sys.argv[1]), sys.argv[2], sys.argv[3], sys.argv[4]
+import jax
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_cpu_collectives_implementation", "gloo")
+jax.distributed.initialize(coordinator_address=f"localhost:{port}", num_processes=2, process_id=pid)
+import numpy as np
+from jax.sharding import Mesh
+sys.path.insert(0, tests)
+import difftrace as dt
+import fitting
+from test_texture_fit import start_of, wall
+
+assert len(jax.devices()) == 2 and len(jax.local_devices()) == 1
+scene, true = wall(size=32, texels=8)
+target = np.asarray(dt.render(scene)) + 0.01 * np.random.default_rng(0).normal(size=(32, 32, 3))
+r = fitting.fit_texture(start_of(scene), target, noise=0.01, mesh=Mesh(np.array(jax.devices()), ("pixels",)))
+np.save(out, np.stack([r.textures["ci"], r.standard_errors["ci"]]))
+print("ok", pid, r.devices, flush=True)
+"""
+
+
+def test_two_processes_under_jax_distributed_give_the_one_process_answer(tmp_path):
+    # Two OS processes on localhost, one CPU device each, the pixels spread over both
+    # (jax.distributed, gloo collectives): each gets the texels and errors of one process.
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = str(s.getsockname()[1])
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_"))}
+    here = os.path.dirname(__file__)
+    outs = [tmp_path / f"p{i}.npy" for i in range(2)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", _PROCESS, str(i), port, here, str(outs[i])],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        for i in range(2)
+    ]
+    try:
+        logs = [p.communicate(timeout=300) for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    for i, (p, (out, err)) in enumerate(zip(procs, logs)):
+        assert p.returncode == 0 and f"ok {i} 2" in out, out + err[-3000:]
+    scene, _ = wall(size=32, texels=8)
+    target = np.asarray(dt.render(scene)) + 0.01 * np.random.default_rng(0).normal(size=(32, 32, 3))
+    one = fitting.fit_texture(start_of(scene), target, noise=0.01)
+    d = one.determined["ci"]
+    for path in outs:
+        got = np.load(path)
+        assert np.max(np.abs(got[0] - one.textures["ci"])[d]) < 1e-9
+        assert np.max(np.abs(got[1] / one.standard_errors["ci"] - 1)[d]) < 1e-6
