@@ -10,7 +10,7 @@ is the first call of `fitting.fit_texture` with `errors=False` (tracing, compili
 solving), "solve s" the steady solve; "CG / step" the conjugate-gradient iterations of
 the first Levenberg-Marquardt step's normal equations (solved apart, with the fit's
 tolerances); "errors s" the standard-error map by probing (spacing 8: 64 solves),
-"CG / probe" the most iterations one took, "probing" the bound on its relative error
+"CG / probe" the most iterations one took, "probing" the estimate of its relative error
 the fit reports. "RSS MB" is the process's peak resident memory after the row.
 
 Adam (optax) minimises the same sum of squares over the texels (clipped to [0, 1]

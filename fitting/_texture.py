@@ -25,8 +25,12 @@ pass on the kept G-buffer, and J and J^T are its forward- and reverse-mode deriv
   inverse of a banded, diagonally dominant matrix decays away from its diagonal, so the
   entries of same-coloured texels, `spacing` apart, are small; the coupling through
   the free scalars, which does not decay, is removed exactly (their columns of the
-  inverse, one solve each). The result states the estimate's own error: the change from
-  probing at half the spacing (the same solves, summed), which bounds it.
+  inverse, one solve each). The result states an estimate of its own error: the change
+  from probing at half the spacing (the same solves, summed); against a dense inverse
+  the actual error was below it in the tests.
+- Views: several scenes and targets share the values; the residual joins theirs.
+- Devices: the pixels may be spread over a mesh of devices, of one process or of
+  several; the report is made on the host from whole arrays.
 """
 
 import dataclasses
@@ -78,7 +82,8 @@ class TextureFit:
     - `noise`: the noise standard deviation the errors are scaled by (given, or
       estimated from the residual); `goodness`: the goodness of fit (`fitting.Goodness`).
     - `probing_error`: the largest relative change of a standard error between probing
-      at `spacing` and at half of it (a bound on the estimate's own error).
+      at `spacing` and at half of it (an estimate of the errors' own relative error,
+      above the actual one in the tests).
     - `steps`, `converged`, `cg_steps` (the most iterations a conjugate-gradient solve
       for the errors took), `timings` (seconds: trace, solve, errors), `warnings`.
     - `residual`: ``model - target`` ``(height, width, 3)``, linear, on the pixels the
