@@ -225,6 +225,10 @@ def test_a_mesh_maps_its_uv_as_a_plane_maps_its_axes(tmp_path):
     obj.export(tmp_path / "quad.obj")
     read = dt.Mesh.from_file(tmp_path / "quad.obj", material, smooth=False)
     np.testing.assert_array_equal(np.asarray(read.uv), np.asarray(quad.uv))
+    for kind in ("glb", "ply"):  # the same coordinates, whatever the format's own convention
+        obj.export(tmp_path / f"quad.{kind}")
+        other = dt.Mesh.from_file(tmp_path / f"quad.{kind}", material, smooth=True)
+        np.testing.assert_allclose(np.asarray(other.uv), np.asarray(quad.uv), atol=1e-7)
     scene = dt.Scene(cam, [read], lights, ambient=0.1)
     np.testing.assert_allclose(dt.render(scene), want, rtol=1e-12, atol=1e-13)
     dt.save_scene(scene, tmp_path / "s.json")  # written inline with its uv: loads back bit for bit

@@ -256,53 +256,6 @@ def test_views_together_determine_more_texels_and_shrink_the_errors_where_they_o
     assert isinstance(both.scene, list) and len(both.residual) == 2
 
 
-_SHARDED = """
-import os, sys
-os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
-import jax
-import numpy as np
-from jax.sharding import Mesh
-jax.config.update("jax_enable_x64", True)
-sys.path.insert(0, sys.argv[1])
-import difftrace as dt
-import fitting
-from test_texture_fit import start_of, wall
-
-scene, true = wall(size=32, texels=8)
-target = np.asarray(dt.render(scene)) + 0.01 * np.random.default_rng(0).normal(size=(32, 32, 3))
-one = fitting.fit_texture(start_of(scene), target, noise=0.01)
-from fitting import _texture
-solve, placed = _texture._solve, []
-def spy(problem, *args):
-    placed.append(problem.gbuffers[0].ndotl.sharding)
-    return solve(problem, *args)
-_texture._solve = spy
-two = fitting.fit_texture(start_of(scene), target, noise=0.01, mesh=Mesh(np.array(jax.devices()), ("pixels",)))
-d = one.determined["ci"]
-assert two.devices == 2 and np.array_equal(d, two.determined["ci"])
-assert len(placed[0].device_set) == 2 and not placed[0].is_fully_replicated  # the samples split
-assert np.max(np.abs(one.textures["ci"] - two.textures["ci"])[d]) < 1e-9
-assert np.max(np.abs(one.standard_errors["ci"] / two.standard_errors["ci"] - 1)[d]) < 1e-6
-print("ok", len(jax.devices()), "devices")
-"""
-
-
-def test_the_pixels_spread_over_two_devices_give_the_one_device_answer():
-    import os
-    import subprocess
-    import sys
-
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    out = subprocess.run(
-        [sys.executable, "-c", _SHARDED, os.path.dirname(__file__)],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=600,
-    )
-    assert out.returncode == 0 and "ok 2 devices" in out.stdout, out.stdout + out.stderr[-3000:]
-
-
 _PROCESS = """
 import sys
 pid, port, tests, out = int(sys.argv[1]), sys.argv[2], sys.argv[3], sys.argv[4]
@@ -317,10 +270,22 @@ import difftrace as dt
 import fitting
 from test_texture_fit import start_of, wall
 
+from fitting import _texture
+
 assert len(jax.devices()) == 2 and len(jax.local_devices()) == 1
+solve, placed = _texture._solve, []
+
+
+def spy(problem, *args):
+    placed.append(problem.gbuffers[0].ndotl.sharding)
+    return solve(problem, *args)
+
+
+_texture._solve = spy
 scene, true = wall(size=32, texels=8)
 target = np.asarray(dt.render(scene)) + 0.01 * np.random.default_rng(0).normal(size=(32, 32, 3))
 r = fitting.fit_texture(start_of(scene), target, noise=0.01, mesh=Mesh(np.array(jax.devices()), ("pixels",)))
+assert len(placed[0].device_set) == 2 and not placed[0].is_fully_replicated  # the samples split
 np.save(out, np.stack([r.textures["ci"], r.standard_errors["ci"]]))
 print("ok", pid, r.devices, flush=True)
 """
@@ -328,7 +293,8 @@ print("ok", pid, r.devices, flush=True)
 
 def test_two_processes_under_jax_distributed_give_the_one_process_answer(tmp_path):
     # Two OS processes on localhost, one CPU device each, the pixels spread over both
-    # (jax.distributed, gloo collectives): each gets the texels and errors of one process.
+    # (jax.distributed, gloo collectives; the G-buffer reaches the solve split): each
+    # gets the texels and errors of one process.
     import os
     import socket
     import subprocess
