@@ -682,8 +682,10 @@ def _probe_solves(problem: _Problem, y, probes):
         return {k: out[k] * mask[k] + v[k] * (1 - mask[k]) if k in maps else out[k] for k in v}
 
     op = lx.FunctionLinearOperator(normal, jax.eval_shape(lambda: y), tags=lx.positive_semidefinite_tag)
-    # lineax's tolerances are per entry: a probe's zeros need the absolute one.
-    cg = lx.CG(rtol=1e-8, atol=1e-10, max_steps=2000)
+    # lineax's tolerances are per entry: a probe's zeros need the absolute one. An error
+    # needs a few digits: these moved the errors by 2e-7 relative against rtol 1e-8,
+    # far below the probing's own (about 1e-2), in two thirds of the iterations.
+    cg = lx.CG(rtol=1e-4, atol=1e-6, max_steps=2000)
 
     def one(b):
         sol = lx.linear_solve(op, b, cg, throw=False)
