@@ -443,6 +443,7 @@ class Mesh(AbstractObject):
         if not os.path.isfile(path):
             raise SceneError(f"mesh file {path!r} could not be read: no such file")
         stored = _stored_normals(path) if smooth else None
+        mesh = None
         if stored is None:
             try:
                 mesh = trimesh.load(path, force="mesh", process=False)
@@ -453,7 +454,7 @@ class Mesh(AbstractObject):
             if faces.size == 0:
                 raise SceneError(f"mesh file {path!r} holds no triangles")
             stored = np.asarray(mesh.vertices, np.float64), faces, None
-        uv = _file_uv(path, stored[0], stored[1])
+        uv = _file_uv(path, stored[0], stored[1], mesh)
         try:
             return cls(stored[0], stored[1], material, smooth=smooth, normals=stored[2], uv=uv)
         except SceneError as e:
@@ -656,14 +657,16 @@ def _at_hit(params, which, primitive, position):
     return rows, (1 - b1 - b2, b1, b2)
 
 
-def _file_uv(path: str, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray | None:
+def _file_uv(path: str, vertices: np.ndarray, faces: np.ndarray, mesh=None) -> np.ndarray | None:
     """The texture coordinates a mesh file stores, one a vertex of `vertices` and
     `faces` as read (``v`` turned: ``1 - v``), where trimesh reads the same vertices and
-    faces with them; None otherwise."""
+    faces with them; None otherwise. `mesh`: the file as trimesh loaded it, if it was
+    (else it is loaded here)."""
     try:
         import trimesh
 
-        mesh = trimesh.load(path, force="mesh", process=False)
+        if mesh is None:
+            mesh = trimesh.load(path, force="mesh", process=False)
         uv = getattr(getattr(mesh, "visual", None), "uv", None)
         if uv is None:
             return None

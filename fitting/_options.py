@@ -7,10 +7,14 @@ import numbers
 __all__ = ["check_options"]
 
 
-def check_options(*, solver, solvers, start, starts, noise=None, max_steps=256, rtol=1e-10, atol=1e-10):
-    if solver not in solvers:
+def check_options(
+    *, solver=None, solvers=None, start=None, starts=None, noise=None, max_steps=256, rtol=1e-10, atol=1e-10
+):
+    """Raise `ValueError` for a bad option; `solver` and `start` are checked against
+    `solvers` and `starts` where the driver has a choice of them (those given)."""
+    if solvers is not None and solver not in solvers:
         raise ValueError(f"solver must be one of {', '.join(solvers)}, got {solver!r}")
-    if start not in starts:
+    if starts is not None and start not in starts:
         raise ValueError(f"start must be one of {', '.join(starts)}, got {start!r}")
     if noise is not None and not (
         isinstance(noise, numbers.Real) and math.isfinite(float(noise)) and float(noise) > 0

@@ -48,6 +48,7 @@ import optimistix as optx
 import difftrace as dt
 
 from ._goodness import Goodness, assess
+from ._options import check_options
 from ._params import ES_RANGE, reflect
 from ._target import Target, load_target, make_target
 
@@ -279,6 +280,10 @@ def fit_texture(
         raise ValueError(f"fit_texture: spacing must be an even integer >= 2, got {spacing!r}")
     if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
         raise ValueError(f"fit_texture: max_steps must be an integer >= 1, got {max_steps!r}")
+    try:  # the tolerances as every driver checks them
+        check_options(rtol=rtol, atol=atol)
+    except ValueError as e:
+        raise ValueError(f"fit_texture: {e}") from None
     for v, (x, t) in enumerate(zip(scenes, targets)):
         if not isinstance(t, Target):
             name = "target" if len(scenes) == 1 else f"targets[{v}]"
@@ -329,32 +334,7 @@ def fit_texture(
         wrap,
         lam,
     )
-    # A texel is fitted where the light reaches it and the pixels that see it (in every
-    # view) add up to two pixels' worth of its bilinear weight (`MIN_COVERAGE`): finer
-    # than that, neighbouring texels trade off against each other and the image does
-    # not determine them. Pixels that see a texel not fitted are left out (their value
-    # depends on it); that may leave a texel below the threshold, so the two are decided
-    # in turn until they agree. Both only shrink, so this ends; each round is two
-    # compiled passes.
-    used = tuple(w > 0 for w in weights)
-    while True:
-        diag, coverage = _columns(base, used)
-        top = max(float(_host(jnp.max(diag[k]))) for k in maps)
-        seen = {k: (diag[k] > UNSEEN * top) & (coverage[k] >= MIN_COVERAGE) for k in maps}
-        if lam > 0:
-            break
-        touched = _touching(base, {k: ~seen[k] for k in maps})
-        keep = tuple(u & ~t for u, t in zip(used, touched))
-        if all(bool(_host(jnp.all(a == b))) for a, b in zip(keep, used)):
-            break
-        used = keep
-        base = eqx.tree_at(
-            lambda q: q.sqrt_weights,
-            base,
-            tuple(jnp.sqrt(jnp.where(u, w, 0.0)) for u, w in zip(used, weights)),
-        )
-        if top == 0:
-            break
+    base, diag, seen, used, top = _determined(base, weights, lam)
     if not any(bool(_host(jnp.any(v))) for v in seen.values()):
         raise ValueError(
             f"fit_texture: no texel of objects[{index}]'s texture is determined by the target: no lit pixel sees "
@@ -492,6 +472,41 @@ def fit_texture(
         residual=residuals[0] if len(scenes) == 1 else residuals,
         views=views,
     )
+
+
+def _determined(base: "_Problem", weights, lam: float):
+    """Which texels the target determines, and which pixels the fit uses: ``(problem
+    with those pixels' weights, the columns' squared norms, the determined texels per
+    texture, the used pixels per view, the largest norm)``.
+
+    A texel is fitted where the light reaches it and the pixels that see it (in every
+    view) add up to two pixels' worth of its bilinear weight (`MIN_COVERAGE`): finer
+    than that, neighbouring texels trade off against each other and the image does not
+    determine them. Pixels that see a texel not fitted are left out (their value depends
+    on it); that may leave a texel below the threshold, so the two are decided in turn
+    until they agree. Both only shrink, so this ends; each round is two compiled
+    passes. With a smoothness prior every texel is fitted and every pixel used."""
+    maps = base.maps
+    used = tuple(w > 0 for w in weights)
+    while True:
+        diag, coverage = _columns(base, used)
+        top = max(float(_host(jnp.max(diag[k]))) for k in maps)
+        seen = {k: (diag[k] > UNSEEN * top) & (coverage[k] >= MIN_COVERAGE) for k in maps}
+        if lam > 0:
+            break
+        touched = _touching(base, {k: ~seen[k] for k in maps})
+        keep = tuple(u & ~t for u, t in zip(used, touched))
+        if all(bool(_host(jnp.all(a == b))) for a, b in zip(keep, used)):
+            break
+        used = keep
+        base = eqx.tree_at(
+            lambda q: q.sqrt_weights,
+            base,
+            tuple(jnp.sqrt(jnp.where(u, w, 0.0)) for u, w in zip(used, weights)),
+        )
+        if top == 0:
+            break
+    return base, diag, seen, used, top
 
 
 def _host(x) -> np.ndarray:
@@ -756,30 +771,31 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
         else None
     )
 
+    # Each class solve read at its block, less the low-rank part's sum over the class
+    # (``(L 1_C)_e``, removed once here for both spacings).
+    parts = []
+    for bk, (k, c) in enumerate(blocks):
+        i, j, _ = where[k]
+        mine = in_block(k, c)
+        for a in range(spacing):
+            for b in range(spacing):
+                sol = x[k][index[(bk, a, b)]].reshape(-1)
+                if scalars:
+                    cls = mine & (i % spacing == a) & (j % spacing == b)
+                    sol = sol - xt[k] @ (s_inv @ xt[k][cls].sum(axis=0))  # X_t^T 1_C
+                parts.append((k, mine, a, b, sol))
+
     def diagonal(space):
         """Per texture (flat), the probing estimate at spacing `space` (a divisor of
         `spacing`: its classes are unions of the solved ones)."""
-        out = {}
-        for k in maps:
+        out = {k: np.zeros(where[k][0].shape) for k in maps}
+        for k, mine, a, b, sol in parts:
             i, j, _ = where[k]
-            est = np.zeros(i.shape)
-            for bk, (kk, c) in enumerate(blocks):
-                if kk != k:
-                    continue
-                mine = in_block(k, c)
-                for a in range(spacing):
-                    for b in range(spacing):
-                        sol = x[k][index[(bk, a, b)]].reshape(-1)
-                        here = mine & (i % space == a % space) & (j % space == b % space)
-                        est = np.where(here, est + sol, est)
-                        if scalars:  # the low-rank part's off-diagonal sum over this fine class
-                            cls = mine & (i % spacing == a) & (j % spacing == b)
-                            total = xt[k][cls].sum(axis=0)  # X_t^T 1_C
-                            low = xt[k] @ (s_inv @ total)
-                            est = np.where(here, est - low, est)
-            if scalars:
-                est = est + np.einsum("ei,ij,ej->e", xt[k], s_inv, xt[k])  # its diagonal, exactly
-            out[k] = est
+            here = mine & (i % space == a % space) & (j % space == b % space)
+            out[k] = np.where(here, out[k] + sol, out[k])
+        if scalars:  # the low-rank part's diagonal, exactly
+            for k in maps:
+                out[k] = out[k] + np.einsum("ei,ij,ej->e", xt[k], s_inv, xt[k])
         return out
 
     fine, coarse = diagonal(spacing), diagonal(spacing // 2)
