@@ -187,7 +187,18 @@ class Plane(AbstractObject):
 def default_axes(normal: Float[Array, "3"]) -> tuple[Float[Array, "3"], Float[Array, "3"]]:
     """Unit texture axes in the plane of `normal`, ``u x v`` along it: ``u = a x n``
     normalised, ``v = n x u``, with ``a = -z`` unless the normal is near the z axis
-    (then ``a = -y``)."""
+    (then ``a = -y``). A concrete normal's axes are computed on the host, in float64
+    (a plane is made before any program runs: no device work for it)."""
+    if is_concrete(normal):
+        n = np.asarray(normal, np.float64)
+        length = np.linalg.norm(n)
+        n = n / length if length > 0 else n
+        a = np.array([0.0, -1.0, 0.0]) if abs(n[2]) >= 0.9 else np.array([0.0, 0.0, -1.0])
+        u = np.cross(a, n)
+        length = np.linalg.norm(u)
+        u = u / length if length > 0 else u
+        dtype = jnp.asarray(normal).dtype
+        return jnp.asarray(u, dtype), jnp.asarray(np.cross(n, u), dtype)
     n = safe_normalise(normal)[0]
     near_z = jnp.abs(n[2]) >= 0.9
     a = jnp.where(near_z, jnp.asarray([0.0, -1.0, 0.0], n.dtype), jnp.asarray([0.0, 0.0, -1.0], n.dtype))

@@ -176,12 +176,23 @@ def _percent(se, value) -> str:
     return f"{100 * se / abs(value):.3g}%"
 
 
+def code_value(code) -> int:
+    """A result code's number, read on the host (comparing the items themselves runs an
+    equality program on the device, compiled the first time)."""
+    return int(np.asarray(getattr(code, "_value", code)))
+
+
+def is_success(code) -> bool:
+    """Whether an optimistix result code is "successful"."""
+    return code_value(code) == code_value(optx.RESULTS.successful)
+
+
 def result_name(code) -> str:
     """optimistix's name for a result code ("successful", "nonlinear_max_steps_reached",
     "nonfinite", ...: every code has one), never its whole multi-line message."""
     table = getattr(optx.RESULTS, "_name_to_item", {})
     for name, item in table.items():
-        if code == item:
+        if code_value(code) == code_value(item):
             return name
     return (str(code).strip().splitlines() or ["unknown"])[0][:120]
 
@@ -342,7 +353,7 @@ def build_result(
                         f"objects[{o}].cs and objects[{o}].es are strongly correlated (r = {r:.3f}): "
                         "the image barely tells them apart"
                     )
-    success = bool(code == optx.RESULTS.successful)
+    success = is_success(code)
     result = "successful" if success else result_name(code)
     if not success:
         warnings.append(f"the solver did not converge: {result}")

@@ -50,6 +50,7 @@ import difftrace as dt
 from ._goodness import Goodness, assess
 from ._options import check_options
 from ._params import ES_RANGE, reflect
+from ._report import is_success
 from ._target import Target, load_target, make_target
 
 __all__ = ["TextureFit", "fit_texture"]
@@ -366,7 +367,7 @@ def fit_texture(
     jax.block_until_ready(theta)
     t_solve = time.perf_counter() - t1
     steps = int(sol.stats["num_steps"])
-    converged = bool(sol.result == optx.RESULTS.successful)
+    converged = is_success(sol.result)
 
     # The report is made on the host from whole arrays (the values, then each view's
     # model image shaded from its whole G-buffer).

@@ -126,6 +126,6 @@ def test_a_first_fit_compiles_few_programs_and_none_twice(tmp_path):
     assert r.returncode == 0 and line, r.stderr[-2000:]
     got = json.loads(line[0][len("COUNT "):])
     names = [name for name, _ in got["named"]]
-    assert got["code"] == 0 and got["programs"] <= 30, got
+    assert got["code"] == 0 and got["programs"] <= 20, got  # this fit compiles 17
     big = [x for x in names if x in ("jit(_run)", "jit(_start)", "jit(stats)", "jit(_nearest)", "jit(_shade_program)")]
     assert sorted(big) == sorted(set(big)) and len(big) == 5, names
