@@ -4,7 +4,9 @@ Both read the scene's numbers on the host. Fetched leaf by leaf (`jax.device_get
 pytree), three spheres and two lights took 0.7 ms, and the checks and the decision
 another 1.5 ms: more than shading the image. Here the leaves come over in one transfer
 (one compiled concatenation), and the outcome is remembered for the last few distinct
-scenes, keyed by the scene's structure and the exact bytes of its numbers: rendering an
+scenes, keyed by the scene's structure and a digest of the exact bytes of its numbers (a
+256-bit BLAKE2b: a key is a few hundred bytes whatever the scene holds, where the bytes
+themselves would keep a copy of every mesh's corners per remembered scene): rendering an
 unchanged scene again (a sweep over sample counts, a benchmark, an animation of the
 camera's image size) repeats neither. A changed number is a new key, checked afresh.
 
@@ -16,6 +18,7 @@ byte path.
 """
 
 import collections
+import hashlib
 import math
 
 import jax
@@ -47,7 +50,7 @@ def _host_scene(scene: Scene, flat=None) -> tuple[tuple, Scene]:
     flat = np.asarray(_ravel(leaves))
     shapes = tuple(np.shape(x) for x in leaves)
     dtypes = tuple(np.dtype(x.dtype) for x in leaves)  # a scene's leaves are arrays
-    key = (treedef, shapes, dtypes, flat.tobytes())
+    key = (treedef, shapes, dtypes, hashlib.blake2b(np.ascontiguousarray(flat).data, digest_size=32).digest())
     parts, start = [], 0
     for shape, dtype in zip(shapes, dtypes):
         size = math.prod(shape)

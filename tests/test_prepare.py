@@ -1,10 +1,13 @@
 """`render`'s checks and effects decision on concrete scenes, remembered per distinct scene."""
 
+import pickle
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import trimesh
 
 import difftrace as dt
 from difftrace import _prepare
@@ -57,6 +60,20 @@ def test_memory_is_bounded():
     for i in range(_prepare._REMEMBERED + 5):
         _prepare.prepare(eqx.tree_at(lambda t: t.ambient, base, base.ambient * (1 + 0.01 * i)))
     assert len(_prepare._seen) == _prepare._REMEMBERED
+
+
+def test_a_remembered_scene_keeps_no_copy_of_its_numbers():
+    # A mesh's corners are most of a scene's bytes: the remembered keys hold a digest of
+    # them, so rendering many variants of a large scene does not keep a copy of each.
+    ball = trimesh.creation.icosphere(subdivisions=4)
+    mesh = dt.Mesh(np.asarray(ball.vertices), np.asarray(ball.faces))
+    base = dt.Scene(dt.Camera(eye=(0, 0, -4), width=4, height=4), [mesh], [dt.PointLight((2, 2, -3))])
+    _prepare._seen.clear()
+    for i in range(3):
+        _prepare.prepare(eqx.tree_at(lambda t: t.ambient, base, jnp.full(3, 0.1 * i)))
+    assert len(_prepare._seen) == 3
+    held = [len(pickle.dumps(key[1:])) for key in _prepare._seen]
+    assert max(held) < 2000, held  # the corners alone are 5120 x 18 numbers
 
 
 def test_the_same_scene_object_again_skips_the_transfer(monkeypatch):
