@@ -23,7 +23,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from . import _embree, _vec
-from ._scene import AbstractObject, ArrayLike, Material, _float, cast_floats, register
+from ._scene import AbstractObject, ArrayLike, Material, cast_floats, register
 from ._validate import SceneError, _fmt, is_concrete
 
 __all__ = ["Mesh", "CHUNK"]
@@ -167,18 +167,45 @@ def _ahead(t, det, bounded: bool, xp=jnp):
 # Construction (concrete numbers, numpy, float64).
 
 
-def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted vertex normals of vertices merged by position (zero where a vertex
-    has no face with area): the sum of the faces' cross products at each vertex."""
+def _gathered(values: np.ndarray, faces: list[np.ndarray]) -> list[list[np.ndarray]]:
+    """Per face corner k (index arrays `faces`) and per column c of `values` ``(n, c)``:
+    the corners' values, each a contiguous 1-D array (the column-first layout of the
+    geometry pass; gathering whole rows and transposing is several times slower)."""
+    cols = [np.ascontiguousarray(values[:, c]) for c in range(values.shape[1])]
+    return [[col[fk] for col in cols] for fk in faces]
+
+
+def _cross(a: list[np.ndarray], b: list[np.ndarray]) -> list[np.ndarray]:
+    """Cross products of 3-vectors given as component arrays, as `np.cross` computes
+    them (the same products and differences: the same bits)."""
+    return [a[(k + 1) % 3] * b[(k + 2) % 3] - a[(k + 2) % 3] * b[(k + 1) % 3] for k in range(3)]
+
+
+def _vertex_normals(vertices: np.ndarray, faces: list[np.ndarray], cross: list[np.ndarray]) -> list[list[np.ndarray]]:
+    """Area-weighted unit normals at each face corner (`_gathered`'s layout), of
+    vertices merged by position (zero where a vertex has no face with area): the sum of
+    the faces' cross products `cross` at each vertex, added in face order, corner by
+    corner."""
     merged = merged_positions(vertices)
-    v = vertices[faces]
-    cross = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
-    sums = np.zeros((merged.max() + 1, 3))
-    for k in range(3):
-        np.add.at(sums, merged[faces[:, k]], cross)
-    length = np.linalg.norm(sums, axis=1, keepdims=True)
-    unit = np.divide(sums, length, out=np.zeros_like(sums), where=length > 0)
-    return unit[merged]
+    ids = [merged[fk] for fk in faces]
+    n = int(merged.max()) + 1
+    every = np.concatenate(ids)
+    sums = [np.bincount(every, weights=np.tile(c, 3), minlength=n) for c in cross]
+    length = np.sqrt(sums[0] * sums[0] + sums[1] * sums[1] + sums[2] * sums[2])  # as np.linalg.norm adds
+    ok = length > 0
+    safe = np.where(ok, length, 1.0)
+    unit = [np.where(ok, c / safe, 0.0) for c in sums]
+    return [[u[i] for u in unit] for i in ids]
+
+
+def _rows_first(per_corner: list[list[np.ndarray]], dtype) -> Array:
+    """`_gathered`'s corner values as the ``(corners * columns, faces)`` array the
+    geometry pass reads (A's columns, then B's, then C's), in `dtype`."""
+    rows = [c for corner in per_corner for c in corner]
+    out = np.empty((len(rows), len(rows[0])), dtype)
+    for r, x in enumerate(rows):
+        out[r] = x
+    return jnp.asarray(out)
 
 
 def _array(x, name: str, cols: int, what: str) -> np.ndarray:
@@ -323,6 +350,15 @@ def _convexity(corners) -> tuple[bool, np.ndarray, np.ndarray]:
     return out
 
 
+def _dtype_of(x):
+    """The float dtype a mesh built from `x` is stored in: `x`'s own where it is a
+    float array, else the default float dtype (as `_scene._float` decides)."""
+    dtype = getattr(x, "dtype", None)
+    if dtype is None or not jnp.issubdtype(dtype, jnp.inexact) or getattr(x, "weak_type", False):
+        return jnp.result_type(float)
+    return jax.dtypes.canonicalize_dtype(dtype)
+
+
 @register
 class Mesh(AbstractObject):
     """A triangle mesh: `vertices` ``(n, 3)``, `faces` ``(m, 3)`` vertex indices.
@@ -365,17 +401,22 @@ class Mesh(AbstractObject):
             raise SceneError(f"smooth must be True or False, got {smooth!r}")
         v = _rows(vertices, "vertices")
         f = _faces(faces, len(v))
-        corner = v[f]
-        area = np.linalg.norm(np.cross(corner[:, 1] - corner[:, 0], corner[:, 2] - corner[:, 0]), axis=1)
-        keep = area > 0
+        fk = [np.ascontiguousarray(f[:, k]) for k in range(3)]
+        corner = _gathered(v, fk)
+        cross = _cross([b - a for a, b in zip(corner[0], corner[1])], [c - a for a, c in zip(corner[0], corner[2])])
+        keep = cross[0] * cross[0] + cross[1] * cross[1] + cross[2] * cross[2] > 0
         if not np.any(keep):
             raise SceneError(f"faces: every one of the {len(f)} faces has zero area")
-        f, corner = f[keep], corner[keep]
-        dtype = _float(vertices).dtype if hasattr(vertices, "dtype") else jnp.result_type(float)
-        self.corners = jnp.asarray(np.ascontiguousarray(corner.reshape(-1, 9).T), dtype)
-        if len(corner) >= _BRUTE_WARN and not _embree.wanted(len(corner)):
+        if not np.all(keep):
+            fk = [x[keep] for x in fk]
+            corner = [[x[keep] for x in c] for c in corner]
+            cross = [x[keep] for x in cross]
+        dtype = np.dtype(_dtype_of(vertices))
+        self.corners = _rows_first(corner, dtype)
+        faces_kept = len(fk[0])
+        if faces_kept >= _BRUTE_WARN and not _embree.wanted(faces_kept):
             warnings.warn(
-                f"a mesh of {len(corner)} triangles is traced by brute force in JAX (embreex is "
+                f"a mesh of {faces_kept} triangles is traced by brute force in JAX (embreex is "
                 f"{'turned off by DIFFTRACE_MESH_ENGINE' if _embree.installed() else 'not installed'}): "
                 "its trace time grows with its triangles (docs/meshes.md, 'What a trace costs')",
                 stacklevel=2,
@@ -390,20 +431,20 @@ class Mesh(AbstractObject):
                 raise SceneError(f"uv must have one row a vertex ({len(v)}), got {len(t)}")
             if not np.all(np.isfinite(t)):
                 raise SceneError(f"uv[{int(np.argwhere(~np.isfinite(t))[0][0])}] must be finite")
-            self.corner_uv = jnp.asarray(np.ascontiguousarray(t[f].reshape(-1, 6).T), dtype)
+            self.corner_uv = _rows_first(_gathered(t, fk), dtype)
         if not self.smooth:
             if normals is not None:
                 raise SceneError("normals: given, but smooth is False (flat shading uses face normals)")
             self.corner_normals = None
             return
         if normals is None:
-            per_corner = _vertex_normals(v, f)[f]
+            per_corner = _vertex_normals(v, fk, cross)
         else:
             n = _rows(normals, "normals")
             if len(n) != len(v):
                 raise SceneError(f"normals must have one row a vertex ({len(v)}), got {len(n)}")
-            per_corner = n[f]
-        self.corner_normals = jnp.asarray(np.ascontiguousarray(per_corner.reshape(-1, 9).T), dtype)
+            per_corner = _gathered(n, fk)
+        self.corner_normals = _rows_first(per_corner, dtype)
 
     @property
     def triangles(self) -> Float[Array, "f 3 3"]:
