@@ -170,7 +170,7 @@ def test_bad_batch_input():
 _MULTI = textwrap.dedent(
     """
     import os, sys
-    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
     import jax
     jax.config.update("jax_enable_x64", True)
     import numpy as np
@@ -178,28 +178,27 @@ _MULTI = textwrap.dedent(
     sys.path.insert(0, sys.argv[1])
     from test_batch import family, poor
     import difftrace as dt, fitting
-    assert len(jax.devices()) == 4, jax.devices()
+    assert len(jax.devices()) == 2, jax.devices()
     truths = family(6, size=16)
     targets = [dt.render(s) for s in truths]
     starts = [poor(s) for s in truths]
     kw = dict(truths=truths, noise=0.01)  # a given sigma: standard errors not from rounding
     one = fitting.fit_batch(starts, targets, mesh=Mesh(np.array(jax.devices()[:1]), ("batch",)), **kw)
     # One mode: both share the multi-device path (chunks round-robin over the devices);
-    # "map" against single fits is test_each_member_equals_its_own_fit[map].
-    for mode in ("vmap",):
-        four = fitting.fit_batch(starts, targets, mode=mode, **kw)  # the default mesh: all 4 devices
-        assert four.devices == 4 and one.devices == 1
-        assert four.chunk == 2  # 6 members over 4 devices: at most 2 per program call
-        np.testing.assert_allclose(four.values, one.values, rtol=0, atol=1e-9)
-        np.testing.assert_allclose(four.stderr, one.stderr, rtol=1e-6)
-        assert [r.steps for r in four] == [r.steps for r in one]
-        assert max(r.max_relative_error() for r in four) < 1e-6
-        print("ok", four.summary())
+    # "map" against single fits is test_each_member_equals_its_own_fit[map]. Three chunks
+    # of 2 over 2 devices: the first device runs two (one compiled program a device).
+    two = fitting.fit_batch(starts, targets, mode="vmap", chunk=2, **kw)  # the default mesh: both devices
+    assert two.devices == 2 and one.devices == 1 and two.chunk == 2
+    np.testing.assert_allclose(two.values, one.values, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(two.stderr, one.stderr, rtol=1e-6)
+    assert [r.steps for r in two] == [r.steps for r in one]
+    assert max(r.max_relative_error() for r in two) < 1e-6
+    print("ok", two.summary())
     """
 )
 
 
-def test_four_host_devices_give_the_single_device_answers():
+def test_two_host_devices_give_the_single_device_answers():
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)
     out = subprocess.run(
@@ -210,7 +209,7 @@ def test_four_host_devices_give_the_single_device_answers():
         timeout=600,
     )
     assert out.returncode == 0, out.stdout + out.stderr
-    assert "ok 6 fits on 4 device(s) (vmap)" in out.stdout, out.stdout
+    assert "ok 6 fits on 2 device(s) (vmap)" in out.stdout, out.stdout
 
 
 def test_sixteen_noisy_members_stop_by_their_own_criterion():
