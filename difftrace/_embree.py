@@ -49,6 +49,31 @@ STEP = 2.0**-16
 _MAX_ROUNDS = 32  # then the rays left are decided by the exact test on every triangle
 
 
+#: Rays a query thread takes at least (embreex traces one ray at a time without holding
+#: Python's lock: a query split over the cores runs in parallel).
+_MIN_RAYS_A_THREAD = 8192
+_POOL: list = []
+
+
+def _pool():
+    """The threads that share Embree's queries, one a core (made at first use)."""
+    if not _POOL:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL.append(ThreadPoolExecutor(max_workers=_THREADS, thread_name_prefix="difftrace-embree"))
+    return _POOL[0]
+
+
+_THREADS = max(1, min(os.cpu_count() or 1, 16))
+
+
+def _parts(n: int) -> list[slice]:
+    """`n` rays in contiguous parts, one a query thread (one part for few rays)."""
+    k = max(1, min(_THREADS, n // _MIN_RAYS_A_THREAD))
+    edges = np.linspace(0, n, k + 1).astype(int)
+    return [slice(a, b) for a, b in zip(edges[:-1], edges[1:])]
+
+
 def installed() -> bool:
     try:
         import embreex.rtcore_scene  # noqa: F401
@@ -105,7 +130,9 @@ class _Engine:
         self.lo, self.hi = self.lo - pad, self.hi + pad
         self.scene = rtcore_scene.EmbreeScene()
         TriangleMesh(self.scene, np.ascontiguousarray(_grown(tri, self.scale), np.float32))
-        self.lock = threading.Lock()  # one query at a time on the scene
+        # embreex builds the hierarchy at a scene's first query; made here, once, so that
+        # later queries only read the scene and may run side by side.
+        self.scene.run(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32), output=1)
         self._rings = None
 
     def rings(self):
@@ -133,10 +160,16 @@ class _Engine:
         ``(t, face)``, face -1 where there is none."""
         start = (o + d * lo[:, None]).astype(np.float32)
         span = np.minimum(hi - lo, 3e38).astype(np.float32)
-        with self.lock:
-            r = self.scene.run(start, np.ascontiguousarray(d, np.float32), dists=span, output=1)
-        face = np.where(r["geomID"] >= 0, r["primID"], -1)
-        return lo + r["tfar"].astype(np.float64), face
+        d = np.ascontiguousarray(d, np.float32)
+        parts = _parts(len(start))
+
+        def query(part):
+            r = self.scene.run(start[part], d[part], dists=span[part], output=1)
+            return r["tfar"], np.where(r["geomID"] >= 0, r["primID"], -1)
+
+        found = list(_pool().map(query, parts)) if len(parts) > 1 else [query(parts[0])]
+        t, face = (np.concatenate(x) for x in zip(*found))
+        return lo + t.astype(np.float64), face
 
     def _exact(self, o, d, faces):
         """`_mesh._crossing` of rays ``(o, d)`` (rows) and triangles `faces`: (T, det, inside)."""
@@ -274,19 +307,46 @@ _KEEP = 8
 _lock = threading.Lock()
 
 
+#: Odd multipliers of the fingerprint's lanes (per row of bits, and per face: `_fingerprint`).
+_LANES = ((0x9E3779B1, 0x85EBCA77), (0xC2B2AE3D, 0x27D4EB2F))
+
+
+def _mix(x):
+    """murmur3's 32-bit finaliser: each output bit depends on every input bit."""
+    x = x ^ (x >> 16)
+    x = x * jnp.uint32(0x85EBCA6B)
+    x = x ^ (x >> 13)
+    x = x * jnp.uint32(0xC2B2AE35)
+    return x ^ (x >> 16)
+
+
 def _fingerprint(corners):
-    """A checksum of the corners: per row of `pack`'s ``(9, f)`` corners, their sum
-    weighted by position (1, 2, ...), and their count (computed inside the program, a few ms at
-    10^6 faces; handing the corners themselves to a callback copies them, some 20 ms).
-    Two programs may round it differently: `_register` then finds the same corners
-    under the other key and builds nothing."""
-    real = jnp.where(jnp.isnan(corners), 0, corners)
-    w = jnp.arange(1, corners.shape[-1] + 1, dtype=corners.dtype)
-    return jnp.concatenate([jnp.sum(real * w, axis=-1), jnp.asarray([corners.shape[-1]], corners.dtype)])
+    """An exact checksum of the corners' bits, computed inside the program (handing the
+    corners themselves to a callback copies them, some 20 ms at 10^6 faces): per lane,
+    ``sum_i F(i) * sum_r R_r * bits[r, i]`` in wrapping 32-bit integers, with odd face
+    weights ``F(i) = mix(i + seed) | 1`` and odd row weights ``R_r``, and the face count.
+    Integer sums do not depend on their order, so every program computes the same
+    value; a change of any single value always changes every lane (its weight is odd),
+    and other changes collide with chance about 2^-32 a lane. A float sum of the
+    corners could not be trusted here: its rounding (about 1e-4 of the sum, at 10^6
+    faces) hid a vertex moved by 1% of the mesh's size in 2 of 20 tries, and the host
+    then traced the old mesh."""
+    bits = jax.lax.bitcast_convert_type(corners, jnp.uint32)  # (9, f), or (9, f, 2) for float64
+    if bits.ndim == 3:
+        bits = jnp.moveaxis(bits, -1, 1).reshape(-1, corners.shape[-1])
+    rows, faces = bits.shape
+    index = jnp.arange(faces, dtype=jnp.uint32)
+    lanes = []
+    for seed, step in _LANES:
+        r = (jnp.arange(1, rows + 1, dtype=jnp.uint32) * jnp.uint32(step)) | jnp.uint32(1)
+        f = _mix(index + jnp.uint32(seed)) | jnp.uint32(1)
+        per_face = jnp.sum(bits * r[:, None], axis=0, dtype=jnp.uint32)
+        lanes.append(jnp.sum(per_face * f, dtype=jnp.uint32))
+    return jnp.stack([*lanes, jnp.uint32(faces)])
 
 
 def _key(fp) -> tuple:
-    return tuple(float(x) for x in np.asarray(fp))
+    return tuple(int(x) for x in np.asarray(fp))
 
 
 def _known(fp):

@@ -252,3 +252,46 @@ def test_an_unknown_engine_setting_is_named_with_its_value():
     )
     assert out.returncode == 0, out.stderr
     assert "DIFFTRACE_MESH_ENGINE must be 'auto' or 'jax', got 'embree': using 'auto'" in out.stderr
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_the_host_knows_a_mesh_by_every_bit_of_its_corners(dtype):
+    # The host keeps each mesh's engine under a checksum of its corners computed in the
+    # program: any one value changed by its last bit must give another checksum (else
+    # the host traces the old mesh), and every program must compute the same one.
+    rng = np.random.default_rng(3)
+    corners = rng.normal(size=(9, 200_000)).astype(dtype)
+    corners[:, -100:] = np.nan  # `pack`'s padding
+    base = np.asarray(jax.jit(_embree._fingerprint)(jnp.asarray(corners)))
+    np.testing.assert_array_equal(np.asarray(_embree._fingerprint(jnp.asarray(corners))), base)
+    inside = jax.jit(lambda c: _embree._fingerprint(jnp.concatenate([c, c])[: c.shape[0]] * 1))
+    np.testing.assert_array_equal(np.asarray(inside(jnp.asarray(corners))), base)
+    for _ in range(30):
+        r, i = rng.integers(9), rng.integers(200_000 - 100)
+        moved = corners.copy()
+        moved[r, i] = np.nextafter(moved[r, i], np.inf, dtype=dtype)
+        other = np.asarray(jax.jit(_embree._fingerprint)(jnp.asarray(moved)))
+        assert np.all(other[:-1] != base[:-1]), (r, i)
+    swapped = corners.copy()
+    swapped[:, [5, 7]] = swapped[:, [7, 5]]  # the same triangles in another order
+    assert not np.array_equal(np.asarray(jax.jit(_embree._fingerprint)(jnp.asarray(swapped))), base)
+
+
+def test_a_vertex_moved_after_a_render_is_traced_where_it_now_is():
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+    v, f = np.asarray(ball.vertices), np.asarray(ball.faces)
+    k = int(np.argmin(v[:, 2]))  # the vertex nearest the rays' side
+    o = np.tile([[0.0, 0.0, -3.0]], (64, 1)) + np.c_[np.linspace(-0.05, 0.05, 64), np.zeros((64, 2))]
+    o = o + v[k] * [1, 1, 0]
+    d = np.tile([[0.0, 0.0, 1.0]], (64, 1))
+    first = None
+    for shift in (0.0, 1e-3, 2e-3):
+        w = v.copy()
+        w[k, 2] -= shift
+        brute, host = _engines(dt.Mesh(w, f))
+        tb, fb = (np.asarray(x) for x in brute(o, d))
+        th, fh = (np.asarray(x) for x in host(o, d))
+        np.testing.assert_array_equal(fh, fb)
+        np.testing.assert_allclose(th, tb, rtol=1e-12)
+        first = tb if first is None else first
+    assert np.min(first - tb) > 1e-3  # the rays did meet the moved vertex's triangles
