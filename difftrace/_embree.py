@@ -147,12 +147,15 @@ class _Engine:
 
     def _box(self, o, d):
         """Entry and exit of each ray into the mesh's padded box (in units of `d`; NaN
-        from a zero component along an axis is ignored, as `fmin`/`fmax` do)."""
+        from a zero component along an axis is ignored, as `fmin`/`fmax` do). Written
+        per axis: a reduction over the rows' three columns is several times slower."""
+        near, far = np.full(len(o), np.nan), np.full(len(o), np.nan)  # fmax(nan, x) is x
         with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1 / d
-            a, b = (self.lo - o) * inv, (self.hi - o) * inv
-        near = np.fmax.reduce(np.fmin(a, b), axis=1)
-        far = np.fmin.reduce(np.fmax(a, b), axis=1)
+            for k in range(3):
+                inv = 1 / d[:, k]
+                a, b = (self.lo[k] - o[:, k]) * inv, (self.hi[k] - o[:, k]) * inv
+                np.fmax(near, np.fmin(a, b), out=near)
+                np.fmin(far, np.fmax(a, b), out=far)
         return np.fmax(near, 0), far
 
     def _propose(self, o, d, lo, hi):
