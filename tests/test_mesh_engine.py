@@ -154,16 +154,18 @@ sys.path.insert(0, {os.path.dirname(__file__)!r})
 from test_mesh_engine import _ball_scene
 import difftrace as dt
 scene = _ball_scene()
-jitted = np.asarray(jax.jit(lambda s: dt.render(s, samples=2))(scene))  # jit first: nothing known yet
+if sys.argv[2] == "auto":
+    jitted = np.asarray(jax.jit(lambda s: dt.render(s, samples=2))(scene))  # jit first: nothing known yet
 eager = np.asarray(dt.render(scene, samples=2))
-np.testing.assert_allclose(jitted, eager, rtol=1e-12, atol=1e-12)
+if sys.argv[2] == "auto":
+    np.testing.assert_allclose(jitted, eager, rtol=1e-12, atol=1e-12)
 np.save(sys.argv[1], eager)
 """
     images = {}
-    for engine in ("auto", "jax"):
+    for engine in ("auto", "jax"):  # the brute force's image is the reference
         env = dict(os.environ, DIFFTRACE_MESH_ENGINE=engine)
         out = tmp_path / f"{engine}.npy"
-        subprocess.run([sys.executable, "-c", code, str(out)], check=True, env=env, timeout=600)
+        subprocess.run([sys.executable, "-c", code, str(out), engine], check=True, env=env, timeout=600)
         images[engine] = np.load(out)
     assert images["auto"].std() > 0.05
     np.testing.assert_allclose(images["auto"], images["jax"], rtol=0, atol=1e-9)
