@@ -139,7 +139,7 @@ class _Engine:
         """``(corner_vertex (f, 3), start (v+1,), faces)``: each triangle's vertex ids (by
         position) and, per vertex, the triangles around it (``faces[start[v]:start[v+1]]``)."""
         if self._rings is None:
-            vid = _mesh.merged_positions(self.corners.T.reshape(-1, 3))
+            vid = _mesh.corner_ids(self.corners).reshape(-1)
             order = np.argsort(vid, kind="stable")
             start = np.searchsorted(vid[order], np.arange(vid.max() + 2))
             self._rings = vid.reshape(-1, 3), start, (order // 3).astype(np.int64)

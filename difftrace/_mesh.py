@@ -10,6 +10,8 @@ slips between them. Brute force over the triangles here; large meshes are traced
 Embree's proposals, decided by the same test (`_embree`, ``docs/meshes.md``).
 """
 
+import collections
+import hashlib
 import math
 import os
 import warnings
@@ -275,21 +277,50 @@ _convex_cache: dict[int, tuple[object, bool, np.ndarray, np.ndarray]] = {}
 def merged_positions(points: np.ndarray) -> np.ndarray:
     """An id per row of `points` ``(n, 3)``, equal for bit-identical rows (a lexical sort
     of the rows' bit patterns; ``np.unique(axis=0)`` is several times slower at 10^6
-    rows)."""
+    rows). 32-bit rows sort on two keys (x and y packed into one), others on three."""
     rows = np.ascontiguousarray(points + 0.0)  # -0.0 becomes 0.0: one position
     bits = rows.view(np.dtype(f"u{rows.dtype.itemsize}")).reshape(len(rows), -1)
-    order = np.lexsort(bits.T[::-1])
-    s = bits[order]
-    new = np.concatenate([[True], np.any(s[1:] != s[:-1], axis=1)])
+    if rows.dtype.itemsize == 4:
+        keys = [(bits[:, 0].astype(np.uint64) << np.uint64(32)) | bits[:, 1], bits[:, 2]]
+    else:
+        keys = [bits[:, 0], bits[:, 1], bits[:, 2]]
+    order = np.lexsort(keys[::-1])
+    new = np.zeros(len(rows), bool)
+    new[0] = True
+    for k in keys:
+        s = k[order]
+        new[1:] |= s[1:] != s[:-1]
     ids = np.empty(len(rows), np.int64)
     ids[order] = np.cumsum(new) - 1
     return ids
 
 
-def _closed_convex(triangles: np.ndarray):
-    """Whether the soup is one closed, consistently wound, convex surface; with its
-    outward unit face normals and a point of each face (for the eye-inside test)."""
-    faces = merged_positions(triangles.reshape(-1, 3)).reshape(-1, 3)
+_MERGED: collections.OrderedDict = collections.OrderedDict()  # digest of corners -> ids
+_MERGED_KEEP = 4
+
+
+def corner_ids(corners: np.ndarray) -> np.ndarray:
+    """`merged_positions` of a mesh's corners ``(9, f)`` (A, B, C) as one id per face
+    corner ``(f, 3)``, remembered for the last few meshes by a digest of their bytes:
+    the effects decision and the host engine ask it of the same mesh, and at 10^6 faces
+    the sort costs seconds where the digest costs tens of milliseconds."""
+    c = np.ascontiguousarray(corners)
+    key = (c.shape, c.dtype.str, hashlib.blake2b(c.data, digest_size=32).digest())
+    ids = _MERGED.get(key)
+    if ids is None:
+        ids = merged_positions(c.T.reshape(-1, 3)).reshape(-1, 3)
+        _MERGED[key] = ids
+        while len(_MERGED) > _MERGED_KEEP:
+            _MERGED.popitem(last=False)
+    else:
+        _MERGED.move_to_end(key)
+    return ids
+
+
+def _closed_convex(triangles: np.ndarray, faces: np.ndarray):
+    """Whether the soup ``(f, 3, 3)`` is one closed, consistently wound, convex surface;
+    with its outward unit face normals and a point of each face (for the eye-inside
+    test). `faces`: its corners' merged ids ``(f, 3)`` (`corner_ids`)."""
     nf = len(faces)
     a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
     vertices = np.zeros((int(faces.max()) + 1, 3))
@@ -343,8 +374,9 @@ def _convexity(corners) -> tuple[bool, np.ndarray, np.ndarray]:
     hit = _convex_cache.get(key)
     if hit is not None and hit[0] is corners:
         return hit[1:]
-    out = _closed_convex(np.asarray(corners, np.float64).T.reshape(-1, 3, 3))
-    if len(_convex_cache) >= 64:
+    host = np.asarray(corners)
+    out = _closed_convex(host.astype(np.float64).T.reshape(-1, 3, 3), corner_ids(host))
+    if len(_convex_cache) >= 8:  # each holds its corners and two (f, 3) float64 arrays
         _convex_cache.clear()
     _convex_cache[key] = (corners, *out)
     return out
