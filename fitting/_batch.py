@@ -85,19 +85,18 @@ def _as_members(scenes, targets):
     return scenes, out
 
 
-def _union_effects(scenes):
+def _union_effects(scenes, ambient_free=False):
     """The effects every member needs (each light's shadow rays tested against every
     object that may occlude it in any member), with the specular term and three
-    channels kept for fitting."""
+    channels kept for fitting (and the ambient term where it is free, even at 0)."""
     fxs = [dt.effects(s) for s in _distinct(scenes)]
     n_objects = len(scenes[0].objects)
     occluders = tuple(
         tuple(sorted(set().union(*(f.occluders_of(k, n_objects) for f in fxs))))
         for k in range(len(fxs[0].shadows))
     )
-    return dt.effects(
-        scenes[0], occluders=occluders, specular=True, ambient=any(f.ambient for f in fxs), channels=3
-    )
+    ambient = ambient_free or any(f.ambient for f in fxs)
+    return dt.effects(scenes[0], occluders=occluders, specular=True, ambient=ambient, channels=3)
 
 
 def _distinct(scenes):
@@ -128,7 +127,7 @@ def _member(gb: dt.GBuffer, target: Target) -> _Member:
     return _Member(gb, rows, chunk_object, fields, rms_scale(target))
 
 
-def stack_problems(scenes, targets, *, free=("ci", "cs", "es"), common_scale=False):
+def stack_problems(scenes, targets, *, free=("ci", "cs", "es"), common_scale=False, lighting=False):
     """Trace every member once and stack their compacted problems: ``(problem, layout)``,
     where `problem` is a `Problem` whose array leaves have a leading member axis.
 
@@ -145,11 +144,11 @@ def stack_problems(scenes, targets, *, free=("ci", "cs", "es"), common_scale=Fal
     for s in _distinct(scenes):
         dt.check_scene(s)
     layout = make_layout(scenes[0], free)
-    if layout.has_lighting:
+    if layout.has_lighting and not lighting:
         raise ValueError(
-            "fit_batch and fit_joint fit materials only; free light intensities or ambient with fitting.fit"
+            "fit_joint fits materials only; free light intensities or ambient with fitting.fit or fitting.fit_batch"
         )
-    fx = _union_effects(scenes)
+    fx = _union_effects(scenes, ambient_free=bool(layout.ambient))
     traced = {}
     members = []
     for s, t in zip(scenes, targets, strict=True):
@@ -454,7 +453,8 @@ def fit_batch(
     - `targets`: an array ``(fits, height, width, 3)``, or a sequence of images,
       `Target`s or paths.
     - `free`, `solver` ("lm", "gn", "dogleg"), `start`, `max_steps`, `rtol`, `atol`,
-      `noise`: as in `fitting.fit`, for every member.
+      `noise`: as in `fitting.fit`, for every member (free light intensities and the
+      ambient light included: each member fits its own, with a dense J as in `fit`).
     - `truths`: one true scene per target (or one for all), for the errors.
     - `chunk`: most fits per call of the compiled program on one device (memory grows
       with it).
@@ -473,7 +473,7 @@ def fit_batch(
         raise ValueError(f"mode must be 'auto', 'map' or 'vmap', got {mode!r}")
     t0 = time.perf_counter()
     scenes, targets = _as_members(scenes, targets)
-    problem, layout = stack_problems(scenes, targets, free=free)
+    problem, layout = stack_problems(scenes, targets, free=free, lighting=True)
     B = problem.scale.shape[0]
     mesh = default_mesh() if mesh is None else mesh
     devices = list(mesh.devices.flat)
@@ -682,7 +682,8 @@ def fit_joint(
     and their places are the same in every view, and `scenes[0]`'s materials are the
     start). Every view's residual is in units of the rms of all targets together, so the
     views are weighted alike, as for one noise level. The result's `scene` is
-    `scenes[0]` with the fitted materials; its standard errors use every view.
+    `scenes[0]` with the fitted materials; its standard errors use every view. Only
+    materials are free here (each view has lights of its own).
     """
     _check_options(solver, start, noise, max_steps, rtol, atol)
     scenes, targets = _as_members(scenes, targets)

@@ -149,6 +149,24 @@ def test_joint_fit_recovers_truth_and_errors_shrink_with_views():
     np.testing.assert_allclose(one.stderr, alone.stderr, rtol=1e-4)
 
 
+def test_members_with_free_lighting_equal_their_own_fits():
+    # A light's intensity and the ambient light free with the materials: J is dense (they
+    # touch every object's pixels); each member fits its own lighting, as `fit` does.
+    truths = family(3, size=20)
+    rng = np.random.default_rng(1)
+    targets = [np.asarray(dt.render(s)) + 0.01 * rng.normal(size=(20, 20, 3)) for s in truths]
+    starts = [poor(s) for s in truths]
+    free = {0: ("ci", "cs", "es"), 1: ("ci", "cs", "es"), 2: ("ci", "cs", "es"), "intensity": [1], "ambient": True}
+    batch = fitting.fit_batch(starts, targets, free=free, mode="vmap", noise=0.01, truths=truths)
+    assert "lights[1].intensity[2]" in batch[0].names and "ambient[0]" in batch[0].names
+    for a, s, t, tr in zip(batch, starts, targets, truths):
+        assert_same_fit(a, fitting.fit(s, t, free=free, noise=0.01, truth=tr))
+        seen = np.isfinite(a.stderr)  # a value the image does not determine has none
+        assert a.success and np.all(np.abs(a.values - a.truth)[seen] < 5 * a.stderr[seen]), a.summary()
+    with pytest.raises(ValueError, match="fit_joint fits materials only"):
+        fitting.fit_joint(starts, targets, free=free)
+
+
 def test_bad_batch_input():
     truths = family(2)
     targets = [dt.render(s) for s in truths]

@@ -398,8 +398,8 @@ def test_free_lighting_bad_inputs(truth, target):
         fitting.fit(truth, target, free={"intensity": [5]})
     with pytest.raises(ValueError, match="'varpro' fits materials only"):
         fitting.fit(truth, target, free=("ci", "intensity"), solver="varpro")
-    with pytest.raises(ValueError, match="fit materials only"):
-        fitting.fit_batch(truth, [target], free=("ci", "intensity"))
+    with pytest.raises(ValueError, match="fit_joint fits materials only"):
+        fitting.fit_joint([truth], [target], free=("ci", "intensity"))
 
 
 def test_weakly_determined_parameters_are_flagged():
