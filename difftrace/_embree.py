@@ -307,6 +307,10 @@ class _Engine:
 
 _engines: collections.OrderedDict = collections.OrderedDict()  # fingerprint -> engine
 _KEEP = 8
+#: The engines kept hold at most this many triangles together (the most recently used
+#: always stays): an engine of 1.3 million faces held 262 MB here (its copy of the mesh, the
+#: grown copy, Embree's hierarchy, the triangles around each vertex).
+KEEP_FACES = 4_000_000
 _lock = threading.Lock()
 
 
@@ -368,9 +372,13 @@ def _register(fp, corners, swaps):
     engine = same[0] if same else _Engine(np.ascontiguousarray(corners), np.ascontiguousarray(swaps))
     with _lock:
         _engines[_key(fp)] = engine
-        while len(_engines) > _KEEP:
+        while len(_engines) > 1 and (len(_engines) > _KEEP or _faces_kept() > KEEP_FACES):
             _engines.popitem(last=False)
     return np.int32(0)
+
+
+def _faces_kept() -> int:
+    return sum(e.corners.shape[1] for e in {id(e): e for e in _engines.values()}.values())
 
 
 def _get(fp) -> _Engine:

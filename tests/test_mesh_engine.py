@@ -297,3 +297,24 @@ def test_a_vertex_moved_after_a_render_is_traced_where_it_now_is():
         np.testing.assert_allclose(th, tb, rtol=1e-12)
         first = tb if first is None else first
     assert np.min(first - tb) > 1e-3  # the rays did meet the moved vertex's triangles
+
+
+def test_the_host_keeps_engines_within_a_budget_of_triangles(monkeypatch):
+    monkeypatch.setattr(_embree, "KEEP_FACES", 3000)
+    _embree._engines.clear()
+    ball = trimesh.creation.icosphere(subdivisions=3)  # 1,280 faces
+    v, f = np.asarray(ball.vertices), np.asarray(ball.faces)
+    fingerprint = jax.jit(_embree._fingerprint)
+
+    def register(k):
+        params = _params(dt.Mesh(v + k, f))
+        fp = np.asarray(fingerprint(params[0]))
+        _embree._register(fp, np.asarray(params[0]), np.asarray(params[1]))
+        return _embree._key(fp)
+
+    for k in range(4):
+        newest = register(k)
+        assert len(_embree._engines) == min(k + 1, 2)  # 2 x 1,280 fit in 3,000; 3 do not
+    monkeypatch.setattr(_embree, "KEEP_FACES", 1000)
+    newest = register(9)
+    assert list(_embree._engines) == [newest]  # the newest stays, whatever its size
