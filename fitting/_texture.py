@@ -684,6 +684,9 @@ def _solve(problem: _Problem, y0, max_steps, rtol, atol):
     )
 
 
+_PROBES_AT_ONCE = 4
+
+
 @eqx.filter_jit
 def _probe_solves(problem: _Problem, y, probes):
     """``(J^T J)^-1 b`` at `y` for every probe `b` (stacked), by conjugate gradients;
@@ -707,7 +710,9 @@ def _probe_solves(problem: _Problem, y, probes):
         sol = lx.linear_solve(op, b, cg, throw=False)
         return sol.value, sol.stats["num_steps"]
 
-    return jax.vmap(one)(probes)
+    # Four probes side by side at a time: all of them at once ran 1.45x slower here (64
+    # probes of a 256x256 image: 8.2-9.0 s against 5.1-6.0), the same numbers.
+    return jax.lax.map(one, probes, batch_size=_PROBES_AT_ONCE)
 
 
 def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
