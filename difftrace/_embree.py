@@ -93,22 +93,31 @@ def wanted(faces: int) -> bool:
     return _ENABLED and faces >= MIN_FACES
 
 
-def _grown(tri: np.ndarray, scale: float) -> np.ndarray:
-    """Each triangle ``(f, 3, 3)`` grown within its plane: every edge moved outward by at
-    least its margin (each corner along its angle's bisector by margin/sin(half angle),
-    the sine floored at 1/8 for slivers, which only grows them more)."""
-    out = np.empty_like(tri)
-    longest = np.max(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2), axis=1)
+def _grown(rows: np.ndarray, scale: float) -> np.ndarray:
+    """Each triangle of the corners `rows` ``(9, f)`` (float64) grown within its plane,
+    as Embree's float32 triangles ``(f, 3, 3)``: every edge moved outward by at least its
+    margin (each corner along its angle's bisector by margin/sin(half angle), the sine
+    floored at 1/8 for slivers, which only grows them more). Worked per coordinate, on
+    contiguous rows of the faces."""
+
+    def norm(x):
+        return np.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])  # as np.linalg.norm adds
+
+    corner = [rows[3 * k : 3 * k + 3] for k in range(3)]
+    longest = np.maximum(np.maximum(norm(corner[0] - corner[2]), norm(corner[1] - corner[0])), norm(corner[2] - corner[1]))
     margin = GROW * longest + GROW_FLOOR * scale
+    out = np.empty((rows.shape[1], 3, 3), np.float32)
     for k in range(3):
-        v, a, b = tri[:, k], tri[:, (k + 1) % 3], tri[:, (k + 2) % 3]
+        v, a, b = corner[k], corner[(k + 1) % 3], corner[(k + 2) % 3]
         ea, eb = a - v, b - v
-        ea /= np.maximum(np.linalg.norm(ea, axis=1, keepdims=True), 1e-300)
-        eb /= np.maximum(np.linalg.norm(eb, axis=1, keepdims=True), 1e-300)
+        ea /= np.maximum(norm(ea), 1e-300)
+        eb /= np.maximum(norm(eb), 1e-300)
         inward = ea + eb
-        inward /= np.maximum(np.linalg.norm(inward, axis=1, keepdims=True), 1e-300)
-        half_sine = np.sqrt(np.clip((1 - np.sum(ea * eb, axis=1)) / 2, 0, 1))
-        out[:, k] = v - inward * (margin / np.maximum(half_sine, 1 / 8))[:, None]
+        inward /= np.maximum(norm(inward), 1e-300)
+        half_sine = np.sqrt(np.clip((1 - (ea[0] * eb[0] + ea[1] * eb[1] + ea[2] * eb[2])) / 2, 0, 1))
+        step = margin / np.maximum(half_sine, 1 / 8)
+        for c in range(3):
+            out[:, k, c] = v[c] - inward[c] * step
     return out
 
 
@@ -123,13 +132,14 @@ class _Engine:
 
         self.corners, self.swaps = corners, swaps  # (9, f), (3, f)
         self.rows = np.ascontiguousarray(np.concatenate([corners, swaps.astype(corners.dtype)]).T)  # (f, 12)
-        tri = corners.T.reshape(-1, 3, 3).astype(np.float64)
-        self.lo, self.hi = tri.reshape(-1, 3).min(axis=0), tri.reshape(-1, 3).max(axis=0)
+        rows = corners.astype(np.float64)  # (9, f)
+        self.lo = np.array([rows[c::3].min() for c in range(3)])  # rows c, c+3, c+6: coordinate c
+        self.hi = np.array([rows[c::3].max() for c in range(3)])
         self.scale = float(np.max(np.abs(np.concatenate([self.lo, self.hi]))) + np.max(self.hi - self.lo))
         pad = 2 * GROW_FLOOR * self.scale + GROW * float(np.max(self.hi - self.lo))
         self.lo, self.hi = self.lo - pad, self.hi + pad
         self.scene = rtcore_scene.EmbreeScene()
-        TriangleMesh(self.scene, np.ascontiguousarray(_grown(tri, self.scale), np.float32))
+        TriangleMesh(self.scene, _grown(rows, self.scale))
         # embreex builds the hierarchy at a scene's first query; made here, once, so that
         # later queries only read the scene and may run side by side.
         self.scene.run(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32), output=1)
