@@ -56,12 +56,13 @@ _POOL: list = []
 
 
 def _pool():
-    """The threads that share Embree's queries, one a core (made at first use)."""
-    if not _POOL:
+    """The threads that share Embree's queries, one a core (made at first use, and anew
+    in a forked child, which has none of its parent's threads)."""
+    if not _POOL or _POOL[0][0] != os.getpid():
         from concurrent.futures import ThreadPoolExecutor
 
-        _POOL.append(ThreadPoolExecutor(max_workers=_THREADS, thread_name_prefix="difftrace-embree"))
-    return _POOL[0]
+        _POOL[:] = [(os.getpid(), ThreadPoolExecutor(max_workers=_THREADS, thread_name_prefix="difftrace-embree"))]
+    return _POOL[0][1]
 
 
 _THREADS = max(1, min(os.cpu_count() or 1, 16))
