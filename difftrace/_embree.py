@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _mesh
+from . import _mesh, _vec
 
 __all__: list[str] = []
 
@@ -52,7 +52,8 @@ _MAX_ROUNDS = 32  # then the rays left are decided by the exact test on every tr
 #: Rays a query thread takes at least (embreex traces one ray at a time without holding
 #: Python's lock: a query split over the cores runs in parallel).
 _MIN_RAYS_A_THREAD = 8192
-_POOL: list = []
+_THREADS = max(1, min(os.cpu_count() or 1, 16))
+_POOL: list = []  # [(pid, executor)]
 
 
 def _pool():
@@ -63,9 +64,6 @@ def _pool():
 
         _POOL[:] = [(os.getpid(), ThreadPoolExecutor(max_workers=_THREADS, thread_name_prefix="difftrace-embree"))]
     return _POOL[0][1]
-
-
-_THREADS = max(1, min(os.cpu_count() or 1, 16))
 
 
 def _parts(n: int) -> list[slice]:
@@ -102,7 +100,7 @@ def _grown(rows: np.ndarray, scale: float) -> np.ndarray:
     contiguous rows of the faces."""
 
     def norm(x):
-        return np.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])  # as np.linalg.norm adds
+        return np.sqrt(_vec.dot(tuple(x), tuple(x)))  # x*x + y*y + z*z in that order, as np.linalg.norm adds
 
     corner = [rows[3 * k : 3 * k + 3] for k in range(3)]
     longest = np.maximum(np.maximum(norm(corner[0] - corner[2]), norm(corner[1] - corner[0])), norm(corner[2] - corner[1]))
@@ -115,7 +113,7 @@ def _grown(rows: np.ndarray, scale: float) -> np.ndarray:
         eb /= np.maximum(norm(eb), 1e-300)
         inward = ea + eb
         inward /= np.maximum(norm(inward), 1e-300)
-        half_sine = np.sqrt(np.clip((1 - (ea[0] * eb[0] + ea[1] * eb[1] + ea[2] * eb[2])) / 2, 0, 1))
+        half_sine = np.sqrt(np.clip((1 - _vec.dot(tuple(ea), tuple(eb))) / 2, 0, 1))
         step = margin / np.maximum(half_sine, 1 / 8)
         for c in range(3):
             out[:, k, c] = v[c] - inward[c] * step
@@ -133,14 +131,14 @@ class _Engine:
 
         self.corners, self.swaps = corners, swaps  # (9, f), (3, f)
         self.rows = np.ascontiguousarray(np.concatenate([corners, swaps.astype(corners.dtype)]).T)  # (f, 12)
-        rows = corners.astype(np.float64)  # (9, f)
-        self.lo = np.array([rows[c::3].min() for c in range(3)])  # rows c, c+3, c+6: coordinate c
-        self.hi = np.array([rows[c::3].max() for c in range(3)])
+        exact = corners.astype(np.float64)  # (9, f)
+        self.lo = np.array([exact[c::3].min() for c in range(3)])  # rows c, c+3, c+6: coordinate c
+        self.hi = np.array([exact[c::3].max() for c in range(3)])
         self.scale = float(np.max(np.abs(np.concatenate([self.lo, self.hi]))) + np.max(self.hi - self.lo))
         pad = 2 * GROW_FLOOR * self.scale + GROW * float(np.max(self.hi - self.lo))
         self.lo, self.hi = self.lo - pad, self.hi + pad
         self.scene = rtcore_scene.EmbreeScene()
-        TriangleMesh(self.scene, _grown(rows, self.scale))
+        TriangleMesh(self.scene, _grown(exact, self.scale))
         # embreex builds the hierarchy at a scene's first query; made here, once, so that
         # later queries only read the scene and may run side by side.
         self.scene.run(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32), output=1)
@@ -378,18 +376,15 @@ def _register(fp, corners, swaps):
     corners, swaps = np.asarray(corners), np.asarray(swaps)
     real = corners.shape[1] - int(np.count_nonzero(np.isnan(corners[0])))  # `pack` pads at the end
     corners, swaps = corners[:, :real], swaps[:, :real]
-    with _lock:
-        same = [e for e in _engines.values() if np.array_equal(e.corners, corners) and np.array_equal(e.swaps, swaps)]
-    engine = same[0] if same else _Engine(np.ascontiguousarray(corners), np.ascontiguousarray(swaps))
+    # The key is exact (`_fingerprint`): the same corners are always under one key.
+    engine = _Engine(np.ascontiguousarray(corners), np.ascontiguousarray(swaps))
     with _lock:
         _engines[_key(fp)] = engine
-        while len(_engines) > 1 and (len(_engines) > _KEEP or _faces_kept() > KEEP_FACES):
+        while len(_engines) > 1 and (
+            len(_engines) > _KEEP or sum(e.corners.shape[1] for e in _engines.values()) > KEEP_FACES
+        ):
             _engines.popitem(last=False)
     return np.int32(0)
-
-
-def _faces_kept() -> int:
-    return sum(e.corners.shape[1] for e in {id(e): e for e in _engines.values()}.values())
 
 
 def _get(fp) -> _Engine:

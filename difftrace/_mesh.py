@@ -25,7 +25,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from . import _embree, _vec
-from ._scene import AbstractObject, ArrayLike, Material, cast_floats, register
+from ._scene import AbstractObject, ArrayLike, Material, cast_floats, float_dtype, register
 from ._validate import SceneError, _fmt, is_concrete
 
 __all__ = ["Mesh", "CHUNK"]
@@ -169,21 +169,15 @@ def _ahead(t, det, bounded: bool, xp=jnp):
 # Construction (concrete numbers, numpy, float64).
 
 
-def _gathered(values: np.ndarray, faces: list[np.ndarray]) -> list[list[np.ndarray]]:
+def _gathered(values: np.ndarray, faces: list[np.ndarray]) -> list[tuple[np.ndarray, ...]]:
     """Per face corner k (index arrays `faces`) and per column c of `values` ``(n, c)``:
     the corners' values, each a contiguous 1-D array (the column-first layout of the
     geometry pass; gathering whole rows and transposing is several times slower)."""
     cols = [np.ascontiguousarray(values[:, c]) for c in range(values.shape[1])]
-    return [[col[fk] for col in cols] for fk in faces]
+    return [tuple(col[fk] for col in cols) for fk in faces]
 
 
-def _cross(a: list[np.ndarray], b: list[np.ndarray]) -> list[np.ndarray]:
-    """Cross products of 3-vectors given as component arrays, as `np.cross` computes
-    them (the same products and differences: the same bits)."""
-    return [a[(k + 1) % 3] * b[(k + 2) % 3] - a[(k + 2) % 3] * b[(k + 1) % 3] for k in range(3)]
-
-
-def _vertex_normals(vertices: np.ndarray, faces: list[np.ndarray], cross: list[np.ndarray]) -> list[list[np.ndarray]]:
+def _vertex_normals(vertices: np.ndarray, faces: list[np.ndarray], cross: _vec.Vec3) -> list[tuple[np.ndarray, ...]]:
     """Area-weighted unit normals at each face corner (`_gathered`'s layout), of
     vertices merged by position (zero where a vertex has no face with area): the sum of
     the faces' cross products `cross` at each vertex, added in face order, corner by
@@ -192,15 +186,15 @@ def _vertex_normals(vertices: np.ndarray, faces: list[np.ndarray], cross: list[n
     ids = [merged[fk] for fk in faces]
     n = int(merged.max()) + 1
     every = np.concatenate(ids)
-    sums = [np.bincount(every, weights=np.tile(c, 3), minlength=n) for c in cross]
-    length = np.sqrt(sums[0] * sums[0] + sums[1] * sums[1] + sums[2] * sums[2])  # as np.linalg.norm adds
+    sums = tuple(np.bincount(every, weights=np.tile(c, 3), minlength=n) for c in cross)
+    length = np.sqrt(_vec.dot(sums, sums))  # x*x + y*y + z*z in that order, as np.linalg.norm adds
     ok = length > 0
     safe = np.where(ok, length, 1.0)
     unit = [np.where(ok, c / safe, 0.0) for c in sums]
-    return [[u[i] for u in unit] for i in ids]
+    return [tuple(u[i] for u in unit) for i in ids]
 
 
-def _rows_first(per_corner: list[list[np.ndarray]], dtype) -> Array:
+def _rows_first(per_corner: list[tuple[np.ndarray, ...]], dtype) -> Array:
     """`_gathered`'s corner values as the ``(corners * columns, faces)`` array the
     geometry pass reads (A's columns, then B's, then C's), in `dtype`."""
     rows = [c for corner in per_corner for c in corner]
@@ -382,15 +376,6 @@ def _convexity(corners) -> tuple[bool, np.ndarray, np.ndarray]:
     return out
 
 
-def _dtype_of(x):
-    """The float dtype a mesh built from `x` is stored in: `x`'s own where it is a
-    float array, else the default float dtype (as `_scene._float` decides)."""
-    dtype = getattr(x, "dtype", None)
-    if dtype is None or not jnp.issubdtype(dtype, jnp.inexact) or getattr(x, "weak_type", False):
-        return jnp.result_type(float)
-    return jax.dtypes.canonicalize_dtype(dtype)
-
-
 @register
 class Mesh(AbstractObject):
     """A triangle mesh: `vertices` ``(n, 3)``, `faces` ``(m, 3)`` vertex indices.
@@ -435,15 +420,15 @@ class Mesh(AbstractObject):
         f = _faces(faces, len(v))
         fk = [np.ascontiguousarray(f[:, k]) for k in range(3)]
         corner = _gathered(v, fk)
-        cross = _cross([b - a for a, b in zip(corner[0], corner[1])], [c - a for a, c in zip(corner[0], corner[2])])
-        keep = cross[0] * cross[0] + cross[1] * cross[1] + cross[2] * cross[2] > 0
+        cross = _vec.cross(_vec.sub(corner[1], corner[0]), _vec.sub(corner[2], corner[0]))  # np.cross's bits
+        keep = _vec.dot(cross, cross) > 0
         if not np.any(keep):
             raise SceneError(f"faces: every one of the {len(f)} faces has zero area")
         if not np.all(keep):
             fk = [x[keep] for x in fk]
-            corner = [[x[keep] for x in c] for c in corner]
-            cross = [x[keep] for x in cross]
-        dtype = np.dtype(_dtype_of(vertices))
+            corner = [tuple(x[keep] for x in c) for c in corner]
+            cross = tuple(x[keep] for x in cross)
+        dtype = np.dtype(float_dtype(vertices))
         self.corners = _rows_first(corner, dtype)
         faces_kept = len(fk[0])
         if faces_kept >= _BRUTE_WARN and not _embree.wanted(faces_kept):

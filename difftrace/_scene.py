@@ -12,6 +12,7 @@ from typing import ClassVar
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike as _ArrayLike, Float
 
 from ._ops import select_rows
@@ -34,12 +35,20 @@ __all__ = [
 ArrayLike = _ArrayLike | Sequence[float] | Sequence[int]
 
 
+def float_dtype(x) -> np.dtype:
+    """The dtype `_float` gives `x`: its own where it is a float array (not weakly
+    typed), else the default float dtype; read without converting `x`."""
+    dtype = getattr(x, "dtype", None)
+    if dtype is None or not jnp.issubdtype(dtype, jnp.inexact) or getattr(x, "weak_type", False):
+        return np.dtype(jnp.result_type(float))
+    return np.dtype(jax.dtypes.canonicalize_dtype(dtype))
+
+
 def _float(x: ArrayLike) -> Array:
     """An inexact array: keeps a float dtype given, else the default float dtype."""
     x = jnp.asarray(x)
-    if not jnp.issubdtype(x.dtype, jnp.inexact) or getattr(x, "weak_type", False):
-        x = x.astype(jnp.result_type(float))
-    return x
+    dtype = float_dtype(x)
+    return x.astype(dtype) if x.dtype != dtype or getattr(x, "weak_type", False) else x
 
 
 def _scalar(x: ArrayLike) -> Float[Array, ""]:

@@ -127,7 +127,7 @@ def _member(gb: dt.GBuffer, target: Target) -> _Member:
     return _Member(gb, rows, chunk_object, fields, rms_scale(target))
 
 
-def stack_problems(scenes, targets, *, free=("ci", "cs", "es"), common_scale=False, lighting=False):
+def stack_problems(scenes, targets, *, free=("ci", "cs", "es"), common_scale=False):
     """Trace every member once and stack their compacted problems: ``(problem, layout)``,
     where `problem` is a `Problem` whose array leaves have a leading member axis.
 
@@ -144,10 +144,6 @@ def stack_problems(scenes, targets, *, free=("ci", "cs", "es"), common_scale=Fal
     for s in _distinct(scenes):
         dt.check_scene(s)
     layout = make_layout(scenes[0], free)
-    if layout.has_lighting and not lighting:
-        raise ValueError(
-            "fit_joint fits materials only; free light intensities or ambient with fitting.fit or fitting.fit_batch"
-        )
     fx = _union_effects(scenes, ambient_free=bool(layout.ambient))
     traced = {}
     members = []
@@ -473,7 +469,7 @@ def fit_batch(
         raise ValueError(f"mode must be 'auto', 'map' or 'vmap', got {mode!r}")
     t0 = time.perf_counter()
     scenes, targets = _as_members(scenes, targets)
-    problem, layout = stack_problems(scenes, targets, free=free, lighting=True)
+    problem, layout = stack_problems(scenes, targets, free=free)
     B = problem.scale.shape[0]
     mesh = default_mesh() if mesh is None else mesh
     devices = list(mesh.devices.flat)
@@ -687,6 +683,10 @@ def fit_joint(
     """
     _check_options(solver, start, noise, max_steps, rtol, atol)
     scenes, targets = _as_members(scenes, targets)
+    if make_layout(scenes[0], free).has_lighting:
+        raise ValueError(
+            "fit_joint fits materials only; free light intensities or ambient with fitting.fit or fitting.fit_batch"
+        )
     problems, layout = stack_problems(scenes, targets, free=free, common_scale=True)
     fn = _joint_fit(solver, start, max_steps, rtol, atol)
     from ._fit import _timed
