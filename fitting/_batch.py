@@ -685,7 +685,8 @@ def fit_joint(
     scenes, targets = _as_members(scenes, targets)
     if make_layout(scenes[0], free).has_lighting:
         raise ValueError(
-            "fit_joint fits materials only; free light intensities or ambient with fitting.fit or fitting.fit_batch"
+            f"fit_joint fits materials only, got free={free!r}; free light intensities or ambient with "
+            "fitting.fit or fitting.fit_batch"
         )
     problems, layout = stack_problems(scenes, targets, free=free, common_scale=True)
     fn = _joint_fit(solver, start, max_steps, rtol, atol)
