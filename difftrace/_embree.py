@@ -125,11 +125,13 @@ class _Engine:
     (`pack`'s corners and edge orders, unchanged), and the triangles around each
     vertex position (built when first needed)."""
 
-    def __init__(self, corners: np.ndarray, swaps: np.ndarray):
+    def __init__(self, corners: np.ndarray):
         from embreex import rtcore_scene
         from embreex.mesh_construction import TriangleMesh
 
-        self.corners, self.swaps = corners, swaps  # (9, f), (3, f)
+        swaps = np.stack(_mesh.edge_swaps(corners))  # (3, f), as `Mesh.pack` has them
+        self.corners = corners  # (9, f)
+        self.edge_bits = (swaps[0] | (swaps[1] << 1) | (swaps[2] << 2)).astype(np.int8)  # (f,)
         self.rows = np.ascontiguousarray(np.concatenate([corners, swaps.astype(corners.dtype)]).T)  # (f, 12)
         exact = corners.astype(np.float64)  # (9, f)
         self.lo = np.array([exact[c::3].min() for c in range(3)])  # rows c, c+3, c+6: coordinate c
@@ -207,9 +209,9 @@ class _Engine:
         return ray, ring[first + offset]
 
     def first(self, o, d, bounded: bool = False):
-        """Each ray's first proposal: ``(lo, t, face)``, the ray's entry into the mesh's
-        box and Embree's nearest grown triangle beyond it (up to ``t = 1`` where
-        `bounded`; face -1: none)."""
+        """Each ray's first proposal: ``(t, face)``, Embree's nearest grown triangle
+        beyond the ray's entry into the mesh's box (up to ``t = 1`` where `bounded`;
+        face -1: none)."""
         lo, hi = self._box(o, d)
         if bounded:
             hi = np.minimum(hi, 1.0)
@@ -370,14 +372,13 @@ def _known(fp):
         return np.bool_(_key(fp) in _engines)
 
 
-def _register(fp, corners, swaps):
+def _register(fp, corners):
     if _known(fp):  # under `jax.vmap` both branches of `_ready`'s cond run
         return np.int32(0)
-    corners, swaps = np.asarray(corners), np.asarray(swaps)
+    corners = np.asarray(corners)
     real = corners.shape[1] - int(np.count_nonzero(np.isnan(corners[0])))  # `pack` pads at the end
-    corners, swaps = corners[:, :real], swaps[:, :real]
     # The key is exact (`_fingerprint`): the same corners are always under one key.
-    engine = _Engine(np.ascontiguousarray(corners), np.ascontiguousarray(swaps))
+    engine = _Engine(np.ascontiguousarray(corners[:, :real]))
     with _lock:
         _engines[_key(fp)] = engine
         while len(_engines) > 1 and (
@@ -394,7 +395,7 @@ def _get(fp) -> _Engine:
         return _engines[key]
 
 
-def _ready(corners, swaps):
+def _ready(corners):
     """The mesh's fingerprint, once its engine is on the host (built from the corners the
     first time they are seen: only then are they handed over)."""
     fp = _fingerprint(corners)
@@ -403,7 +404,7 @@ def _ready(corners, swaps):
         known,
         lambda: jnp.int32(0),
         lambda: jax.pure_callback(
-            _register, jax.ShapeDtypeStruct((), jnp.int32), fp, corners, swaps, vmap_method="sequential"
+            _register, jax.ShapeDtypeStruct((), jnp.int32), fp, corners, vmap_method="sequential"
         ),
     )
     return fp + done.astype(fp.dtype)  # a data dependency: the engine exists before it is asked
@@ -421,18 +422,25 @@ def _rays(origin, direction):
 def _proposed(params, origin, direction, bounded: bool):
     """The rays, their fingerprinted mesh, and each ray's first proposal and its exact
     test: ``(shape, fp, o, d, tp, face, T, det, inside)``."""
-    corners, swaps = (jax.lax.stop_gradient(p) for p in params[:2])
-    fp = _ready(corners, swaps)
+    corners = jax.lax.stop_gradient(params[0])
+    fp = _ready(corners)
     shape, o, d = _rays(origin, direction)
     n = o.shape[0]
 
     def host(fp, o, d):
-        t, face = _get(fp).first(np.asarray(o, np.float64), np.asarray(d, np.float64), bounded)
-        return t.astype(o.dtype), face.astype(np.int32)
+        engine = _get(fp)
+        t, face = engine.first(np.asarray(o, np.float64), np.asarray(d, np.float64), bounded)
+        return t.astype(o.dtype), face.astype(np.int32), engine.edge_bits[np.maximum(face, 0)]
 
-    tp, face = jax.pure_callback(
+    # The proposed triangles' edge orders come from the host, which has them for every
+    # triangle: `pack`'s, computed over the whole mesh in every program, go unused.
+    tp, face, bits = jax.pure_callback(
         host,
-        (jax.ShapeDtypeStruct((n,), o.dtype), jax.ShapeDtypeStruct((n,), jnp.int32)),
+        (
+            jax.ShapeDtypeStruct((n,), o.dtype),
+            jax.ShapeDtypeStruct((n,), jnp.int32),
+            jax.ShapeDtypeStruct((n,), jnp.int8),
+        ),
         fp,
         o,
         d,
@@ -440,7 +448,7 @@ def _proposed(params, origin, direction, bounded: bool):
     )
     k = jnp.clip(face, 0, corners.shape[-1] - 1)
     rows = tuple(jnp.take(corners[r], k) for r in range(9))
-    edges = tuple(jnp.take(swaps[r], k) for r in range(3))
+    edges = tuple((bits & (1 << r)) != 0 for r in range(3))
     ot, dt = tuple(o.T), tuple(d.T)
     t, det, inside = _mesh._crossing(_mesh._frame(dt), ot, rows, edges)
     return shape, fp, o, d, tp, face, t, det, inside & (face >= 0)

@@ -103,6 +103,14 @@ def _lexless(p, q):
     return (p[0] < q[0]) | ((p[0] == q[0]) & ((p[1] < q[1]) | ((p[1] == q[1]) & (p[2] < q[2]))))
 
 
+def edge_swaps(corners) -> tuple:
+    """Which way round `_edge` takes each edge's endpoints (edges CB, AC, BA) of triangles
+    with corner rows `corners` (9 rows, A B C; arrays of JAX or numpy, or tuples of them):
+    a function of each triangle's corners alone (`Mesh.pack`, and the host engine's copy)."""
+    a, b, c = (tuple(corners[3 * i + k] for k in range(3)) for i in range(3))
+    return ~_lexless(c, b), ~_lexless(a, c), ~_lexless(b, a)
+
+
 def _loop(params, origin, direction, step, init):
     """Fold ``step(carry, T, det, inside, face)`` over every triangle of one mesh
     (`pack`'s slice), `CHUNK` triangles a step of a `jax.lax.scan`."""
@@ -401,6 +409,7 @@ class Mesh(AbstractObject):
     texture_wrap: ClassVar[tuple[bool, bool]] = (True, True)
     trace_order: ClassVar[int] = 2
     primitives: ClassVar[bool] = True
+    culls_idle_rays: ClassVar[bool] = True  # the host engine skips them before tracing
     self_shadow_why: ClassVar[str] = (
         "may shadow itself (only a flat, closed, convex mesh seen from outside cannot)"
     )
@@ -629,7 +638,7 @@ class Mesh(AbstractObject):
                 tri = jnp.pad(tri, ((0, 0), (0, f - tri.shape[1])), constant_values=jnp.nan)
             a, b, c = (_vec.split(tri[3 * i : 3 * i + 3]) for i in range(3))
             corners.append(tri)
-            swaps.append(jnp.stack([~_lexless(c, b), ~_lexless(a, c), ~_lexless(b, a)]))
+            swaps.append(jnp.stack(edge_swaps(tri)))
             unit, _ = _vec.normalise(_vec.cross(_vec.sub(b, a), _vec.sub(c, a)))
             faces.append(jnp.stack(unit))
             if o.corner_normals is None:

@@ -231,12 +231,25 @@ def _occlusion(scene: Scene, fx: Effects, object_id, position: _vec.Vec3, normal
     normal = tuple(jax.lax.stop_gradient(x) for x in normal)
     scale = 1 + jnp.maximum(jnp.maximum(jnp.abs(position[0]), jnp.abs(position[1])), jnp.abs(position[2]))
     lift = _vec.scale(normal, 1e-4 * scale)
+    hit = object_id < len(scene.objects)
     blocked = []
     for k, light in enumerate(scene.lights):
         if fx.shadows[k]:
             packed = _pack(scene, fx.occluders_of(k, len(scene.objects)))  # see `difftrace.effects`
             delta, bounded = _to_light(light, position)
-            blocked.append(_blocked(packed, position, delta, bounded, object_id, lift))
+            if not any(kind.culls_idle_rays for kind in packed.kinds):
+                blocked.append(_blocked(packed, position, delta, bounded, object_id, lift))
+                continue
+            # Only a light in front of the surface can be shadowed (`_lighting`): a sample
+            # that hits nothing, or whose normal faces clearly away from the light (N.L
+            # below -1e-4, far beyond the rounding by which the lighting program's N.L may
+            # differ), casts no shadow ray. Its segment starts at infinity, which a kind
+            # that `culls_idle_rays` skips, and its answer is False whatever a kind's
+            # test makes of it.
+            facing = _vec.dot(normal, delta)
+            cast = hit & ~((facing < 0) & (facing * facing > 1e-8 * _vec.dot(delta, delta)))
+            origin = tuple(jnp.where(cast, x, jnp.inf) for x in position)
+            blocked.append(_blocked(packed, origin, delta, bounded, object_id, lift) & cast)
     return tuple(blocked)
 
 

@@ -215,6 +215,12 @@ class AbstractObject(eqx.Module):
     #: implements `hit`, and its normals are found from the primitive hit.
     primitives: ClassVar[bool] = False
 
+    #: Whether `blocks` costs less for segments that start at infinity (it culls them:
+    #: a large mesh's host engine does): the geometry pass then starts there the shadow
+    #: rays that cannot matter (from samples that miss, or face away from the light),
+    #: for every kind it tests them against; their answers are masked, whatever they are.
+    culls_idle_rays: ClassVar[bool] = False
+
     @classmethod
     def hit(cls, params, origin, direction):
         """``(distance, primitive)``: `distance` and, per ray, the index of the primitive

@@ -309,7 +309,7 @@ def test_the_host_keeps_engines_within_a_budget_of_triangles(monkeypatch):
     def register(k):
         params = _params(dt.Mesh(v + k, f))
         fp = np.asarray(fingerprint(params[0]))
-        _embree._register(fp, np.asarray(params[0]), np.asarray(params[1]))
+        _embree._register(fp, np.asarray(params[0]))
         return _embree._key(fp)
 
     for k in range(4):
@@ -318,3 +318,41 @@ def test_the_host_keeps_engines_within_a_budget_of_triangles(monkeypatch):
     monkeypatch.setattr(_embree, "KEEP_FACES", 1000)
     newest = register(9)
     assert list(_embree._engines) == [newest]  # the newest stays, whatever its size
+
+
+def test_shadow_rays_are_cast_only_from_hits_that_face_the_light(monkeypatch):
+    # A sample that misses, or whose normal faces away from a light, cannot be shadowed
+    # from it: the host engine is not asked about its shadow ray. The G-buffer's
+    # visibility is still that of testing every sample.
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.8)  # 1,280 faces, closed, convex
+    v, f = np.asarray(ball.vertices), np.asarray(ball.faces)
+    light = np.array([3.0, 1.0, 1.0])  # to the side: about half of what the eye sees is lit
+    scene = dt.Scene(
+        dt.Camera(eye=(0, 1.2, 4), look_at=(0, 0, 0), fov=35, width=32, height=32),
+        [dt.Mesh(v, f, smooth=False)],
+        [dt.PointLight(tuple(light), 1.0)],
+    ).astype(jnp.float64)
+    asked = []
+    first = _embree._Engine.first
+
+    def counted(self, o, d, bounded=False):
+        if bounded:  # a point light's shadow segments
+            asked.append(int(np.sum(np.all(np.isfinite(o), axis=1))))
+        return first(self, o, d, bounded)
+
+    monkeypatch.setattr(_embree._Engine, "first", counted)
+    fx = dt.effects(scene, shadows=True)
+    gb = dt.trace(scene, effects=fx)
+    hit = np.asarray(gb.object_id) == 0
+    position, normal = np.asarray(gb.position), np.asarray(gb.normal)
+    facing = np.sum(normal * (light[:, None] - position), axis=0)
+    front = hit & (facing > 0)
+    assert len(asked) == 1 and 0.2 * hit.sum() < front.sum() <= asked[0] < 0.8 * hit.sum()
+    assert asked[0] <= np.sum(hit & (facing > -1e-3 * np.linalg.norm(light[:, None] - position, axis=0)))
+    # A convex ball seen from outside shadows none of its lit points; an unlit one is "visible" too
+    # (N.L <= 0 is never shadowed): every sample is.
+    assert np.asarray(gb.visible).all()
+    # The image with the shadow rays is the one without them (the ball cannot shadow itself).
+    np.testing.assert_allclose(
+        np.asarray(dt.render(scene, effects=fx)), np.asarray(dt.render(scene)), rtol=0, atol=1e-12
+    )
