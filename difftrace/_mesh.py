@@ -26,7 +26,7 @@ from jaxtyping import Array, Bool, Float
 
 from . import _embree, _vec
 from ._scene import AbstractObject, ArrayLike, Material, cast_floats, float_dtype, register
-from ._validate import SceneError, _fmt, is_concrete
+from ._validate import SceneError, _fmt, is_placed
 
 __all__ = ["Mesh", "CHUNK"]
 
@@ -601,7 +601,7 @@ class Mesh(AbstractObject):
         """Only a flat-shaded, closed, convex mesh seen from outside cannot (a lit
         point's segment to the light leaves it); a smooth one can, where its shading
         normal faces a light that its triangle faces away from."""
-        if self.smooth or not is_concrete((self, eye)):
+        if self.smooth or not is_placed(self, eye):
             return True
         convex, outward, point = _convexity(self.corners)
         if not convex:

@@ -10,7 +10,7 @@ from jaxtyping import Array, Bool, Float
 from . import _vec
 from ._safe import safe_divide, safe_normalise
 from ._scene import AbstractObject, ArrayLike, Material, PointLight, _vec3, register
-from ._validate import _finite, _nonzero_vec, is_concrete
+from ._validate import _finite, _nonzero_vec, is_concrete, is_placed
 
 __all__ = ["Plane", "plane_blocks", "ray_plane"]
 
@@ -124,14 +124,14 @@ class Plane(AbstractObject):
         """The eye and the light strictly on one side: a visible point is on the eye's
         side (a point beyond the plane is hidden by it: every camera ray starts at the
         eye), and the segment from there to a light on that side stays on it."""
-        if not is_concrete((self, light, eye)):
+        if not is_placed(self, light, eye):
             return False
         return self._side_of_light(light) * self._offset(eye) > 0
 
     def cannot_occlude(self, receiver: AbstractObject, light) -> bool:
         """A receiver wholly on the light's side: every segment from it to the light stays
         on that side of the plane."""
-        if not is_concrete((self, receiver, light)):
+        if not is_placed(self, receiver, light):
             return False
         bounds = receiver.bounding_sphere()
         if bounds is None:

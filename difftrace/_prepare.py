@@ -87,10 +87,44 @@ def _remember(memo: collections.OrderedDict, key, value) -> None:
         memo.popitem(last=False)
 
 
-def checked_effects(scene: Scene, flat, effects: Effects | None) -> Effects | None:
+def checked_effects(scene: Scene, flat, effects: Effects | None) -> Effects:
     """What `render` and `trace` do first: a concrete scene is checked (`prepare`) and,
-    unless `effects` is given, its effects decided; a traced scene passes unchecked."""
+    unless `effects` is given, its effects decided; a traced scene passes unchecked, its
+    effects decided (`traced_effects`) unless given."""
     if not is_concrete(flat[0]):
-        return effects
+        return traced_effects(scene, flat) if effects is None else effects
     decided = prepare(scene, flat)
     return decided if effects is None else effects
+
+
+_traced: collections.OrderedDict = collections.OrderedDict()  # (key, (concrete leaves, effects))
+
+
+def traced_effects(scene: Scene, flat) -> Effects:
+    """`difftrace.effects` of a scene with traced leaves (under `jax.grad` of a material,
+    `jax.vmap`, `jax.jit`), remembered for the last few.
+
+    The decision reads only the concrete leaves (a traced one is taken as anything it
+    could be), so it is a function of the tree's structure, the traced leaves' shapes
+    and types, and the concrete leaves themselves: the key, with concrete JAX arrays
+    (immutable) by identity and held, so that their ids stay theirs. Under an eager
+    `jax.grad` of the materials the geometry is the same arrays at every call: the
+    decision (0.7 ms for three spheres and two lights, redone in every call before)
+    is made once. A scene with a concrete numpy leaf is decided afresh each time."""
+    leaves, treedef = flat
+    parts = []
+    for x in leaves:
+        if isinstance(x, jax.core.Tracer):
+            parts.append((np.shape(x), np.dtype(x.dtype)))
+        elif isinstance(x, jax.Array):
+            parts.append(id(x))
+        else:
+            return decide_effects(scene)
+    key = (treedef, tuple(parts))
+    got = _traced.get(key)
+    if got is not None:
+        _traced.move_to_end(key)
+        return got[1]
+    fx = decide_effects(scene)
+    _remember(_traced, key, ([x for x in leaves if not isinstance(x, jax.core.Tracer)], fx))
+    return fx

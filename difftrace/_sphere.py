@@ -10,7 +10,7 @@ from jaxtyping import Array, Bool, Float
 from . import _vec
 from ._safe import safe_sqrt
 from ._scene import AbstractObject, ArrayLike, Material, _scalar, _vec3, register
-from ._validate import _finite, _positive, is_concrete
+from ._validate import _finite, _positive, is_placed
 
 __all__ = ["Sphere", "ray_sphere", "sphere_blocks"]
 
@@ -82,7 +82,7 @@ class Sphere(AbstractObject):
     def may_shadow_itself(self, eye) -> bool:
         """Convex: seen from outside, a lit point's segment to the light leaves it; with
         the eye inside, it shadows its own inside from every light outside it."""
-        if not is_concrete((self, eye)):
+        if not is_placed(self, eye):
             return True
         oc = np.asarray(eye, np.float64) - np.asarray(self.center, np.float64)
         r = float(self.radius)

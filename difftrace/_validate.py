@@ -3,6 +3,8 @@
 Run at the boundary (loading a file, `render` on concrete values), never inside `jit`.
 """
 
+import dataclasses
+
 import jax
 import numpy as np
 
@@ -72,6 +74,24 @@ def _coefficient(path, x, check, *bounds):
 
 def is_concrete(tree) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree))
+
+
+#: The fields no geometric rule reads: what shades an object, how bright a light is.
+_NOT_PLACING = ("material", "intensity")
+
+
+def is_placed(*things) -> bool:
+    """Whether what places `things` (objects, lights, points) is concrete: every leaf but
+    an object's material and a light's intensity. The effects decision's geometric rules
+    ask this, so that a traced material (under `jax.grad`) keeps the pruning its
+    concrete geometry allows."""
+    kept = [
+        [getattr(t, f.name) for f in dataclasses.fields(t) if f.name not in _NOT_PLACING]
+        if dataclasses.is_dataclass(t)
+        else t
+        for t in things
+    ]
+    return is_concrete(kept)
 
 
 def check_scene(scene: Scene) -> Scene:

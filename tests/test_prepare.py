@@ -115,3 +115,32 @@ def test_g_buffers_of_one_layout_share_a_structure_and_equal_a_constructed_one()
     assert jax.tree.structure(built) == jax.tree.structure(again)
     for a, b in zip(jax.tree.leaves(built), jax.tree.leaves(first)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_a_traced_scene_is_decided_once_per_geometry(monkeypatch):
+    # Under an eager jax.grad of the materials the geometry is the same arrays at every
+    # call: its effects are decided once. Other geometry (a light moved under the plane)
+    # is decided afresh, and each gets the shadow rays its own geometry calls for.
+    a = sphere_on_plane(size=8)
+    b = eqx.tree_at(lambda t: t.lights[0].position, a, jnp.asarray([2.0, -4.0, 3.0]))
+    assert dt.effects(a).occluders != dt.effects(b).occluders
+    calls = []
+    real = _prepare.decide_effects
+    monkeypatch.setattr(_prepare, "decide_effects", lambda s: calls.append(1) or real(s))
+    _prepare._traced.clear()
+    seen = []
+
+    def loss(mats, s):
+        traced = s.with_materials(mats)
+        seen.append(_prepare.checked_effects(traced, jax.tree.flatten(traced), None))
+        return jnp.sum(dt.render(traced) ** 2)
+
+    for s in (a, b, a, b, a):
+        mats = [o.material for o in s.objects]
+        g = jax.grad(loss)(mats, s)
+        forced = jax.grad(lambda m: jnp.sum(dt.render(s.with_materials(m), effects=dt.effects(s, shadows=True)) ** 2))(mats)
+        for x, y in zip(jax.tree.leaves(g), jax.tree.leaves(forced)):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-12, atol=1e-14)
+    assert len(calls) == 2  # a's and b's geometry, once each
+    for s, fx in zip((a, b, a, b, a), seen):
+        assert fx.occluders == dt.effects(s).occluders and fx.specular and fx.ambient
