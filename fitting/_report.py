@@ -130,6 +130,46 @@ def _covariance(H, keep, sigma, dtype):
     return cov, idx[weak]
 
 
+#: Standard errors that allowing for the parameters on their bounds widens by more than
+#: this factor are named in a warning.
+_WIDER = 1.1
+
+
+def _allowing_for_bounds(H, keep, unident, at_bound, names, sigma, dtype, held):
+    """The covariance of the `keep` parameters with those on their bounds free as well
+    (``sigma^2 (J^T J)^-1`` over both, the kept block), and a warning naming the
+    standard errors that this widens, or None.
+
+    Held at its bound, a parameter passes none of its uncertainty to the others; but a
+    bound reached by a fit is not known to be the truth (a faint highlight: cs at 1 with
+    a sharper es fits as well as the true cs = 0.24 with es = 18), and a correlated
+    parameter's error bar held that way can exclude its true value by several standard
+    errors. Marginal over the bounded ones, the error bars cover it. Where the bounded
+    parameters make J^T J numerically singular, the held covariance `held` stays."""
+    bounded = [i for i in (names.index(nme) for nme in at_bound) if i not in unident]
+    if not bounded:
+        return held, None
+    wide = keep.copy()
+    wide[bounded] = True
+    cov_w, undetermined = _covariance(H, wide, sigma, dtype)
+    if len(undetermined):
+        return held, None
+    inner = np.flatnonzero(keep[np.flatnonzero(wide)])  # the kept parameters' rows in cov_w
+    cov = cov_w[np.ix_(inner, inner)]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.sqrt(np.diag(cov) / np.diag(held))
+    grown = [names[i] for i, r in zip(np.flatnonzero(keep), ratio) if np.isfinite(r) and r > _WIDER]
+    if not grown:
+        return cov, None
+    free = [names[i] for i in bounded]
+    return cov, (
+        f"the standard errors of {', '.join(grown)} allow for {', '.join(free)}, which ended on "
+        f"{'its bound' if len(free) == 1 else 'their bounds'} and may belong inside (the image "
+        f"barely tells them apart): held there, they would be up to {float(np.nanmax(ratio)):.3g} "
+        "times smaller"
+    )
+
+
 def gauss_newton_step(st: Stats, p, kinds, free) -> np.ndarray:
     """The Gauss-Newton step ``-(J^T J)^+ J^T r`` at physical `p` over the `free`
     parameters (those with a standard error: off their bounds and determined), the
@@ -332,9 +372,14 @@ def build_result(
                 f"its derivatives point to ({', '.join(far)}): these values are not the fit their error "
                 f"bars describe; {why}"
             )
-        with np.errstate(invalid="ignore", divide="ignore"):
-            c = cov / np.outer(se, se)
         ki = np.flatnonzero(keep)
+        cov_k, widened = _allowing_for_bounds(H, keep, unident, at_bound, names, sigma, dtype, cov)
+        if widened:
+            warnings.append(widened)
+        se = np.sqrt(np.maximum(np.diag(cov_k), 0))
+        stderr[keep] = se
+        with np.errstate(invalid="ignore", divide="ignore"):
+            c = cov_k / np.outer(se, se)
         corr[np.ix_(ki, ki)] = c
         for i in ki:
             if np.isfinite(stderr[i]) and stderr[i] > _WEAK * abs(vals[i]):

@@ -242,3 +242,38 @@ def test_an_8bit_target_of_the_right_model_is_consistent(tmp_path):
     assert given.goodness.verdict == "consistent", str(given.goodness)
     off = fitting.fit(s, path)
     assert off.goodness.verdict == "misfit" and off.goodness.edge_share > 0.9, str(off.goodness)
+
+
+def test_error_bars_allow_for_a_parameter_that_ended_on_its_bound():
+    # The true cs = 1 sits on its bound; in this noise draw the fit ends there. Held at
+    # 1, cs would pass none of its uncertainty to the es it trades off against; a bound
+    # reached by a fit is not known to be the truth, so es's error bar is marginal over
+    # cs: sigma * sqrt((J^T J)^-1) over (ci, cs, es), with J by forward mode through
+    # `render` here (independent of the fit's coloured Jacobian).
+    import jax
+
+    sigma = 0.05
+    truth = sphere(cs=1.0, es=20.0)
+    r = fitting.fit(truth, noisy(truth, sigma, 0), noise=sigma, truth=truth)
+    assert r.at_bound == ["objects[0].cs"], r.summary()
+    v = r.values
+    i = r.names.index("objects[0].es")
+
+    def image(q):
+        return dt.render(truth.with_materials([dt.Material(q[:3], q[3], q[4])])).ravel()
+
+    J = np.asarray(jax.jacfwd(image)(jnp.asarray(v)))
+    marginal = sigma * np.sqrt(np.diag(np.linalg.inv(J.T @ J)))
+    held = sigma * np.sqrt(np.diag(np.linalg.inv(np.delete(np.delete(J.T @ J, 3, 0), 3, 1))))
+    kept = [0, 1, 2, 4]
+    np.testing.assert_allclose(r.stderr[kept], marginal[kept], rtol=1e-6)
+    assert np.isnan(r.stderr[3])
+    assert r.stderr[i] > 1.2 * held[3], (r.stderr[i], held[3])  # 1.35x here
+    assert abs(r.values[i] - 20.0) < 3 * r.stderr[i]
+    ratio = float(np.max(marginal[kept] / held))
+    assert any(
+        w.startswith("the standard errors of objects[0].es allow for objects[0].cs, which ended on its bound")
+        and f"up to {ratio:.3g} times smaller" in w
+        for w in r.warnings
+    ), r.summary()
+    no_number_words(r)
