@@ -626,21 +626,20 @@ class Mesh(AbstractObject):
         corners are NaN (never inside: every comparison with NaN is false; a triangle
         of zeros is not safe, as its edge functions can come out as rounding errors of
         one sign where products are fused): the corners ``(9, f)`` (A, B, C), which way round each edge's
-        endpoints are taken ``(3, f)`` (edges CB, AC, BA; see `_edge`), the unit face
-        normals ``(3, f)``, the corner normals ``(9, f)`` (zero where flat) and whether
-        the mesh is smooth ``()``; the object axis last."""
+        endpoints are taken ``(3, f)`` (edges CB, AC, BA; see `_edge`), the corner
+        normals ``(9, f)`` (zero where flat), whether the mesh is smooth ``()`` and the
+        corners' texture coordinates ``(6, f)``; the object axis last. (A hit
+        triangle's face normal is computed from its corners where it is hit: over every
+        triangle it cost 5 ms a program at 1.3M faces.)"""
         f = max(o.corners.shape[1] for o in objects)
         f = CHUNK * math.ceil(f / CHUNK)
-        corners, swaps, faces, normals, smooth, uvs = [], [], [], [], [], []
+        corners, swaps, normals, smooth, uvs = [], [], [], [], []
         for o in objects:
             tri = o.corners
             if tri.shape[1] < f:
                 tri = jnp.pad(tri, ((0, 0), (0, f - tri.shape[1])), constant_values=jnp.nan)
-            a, b, c = (_vec.split(tri[3 * i : 3 * i + 3]) for i in range(3))
             corners.append(tri)
             swaps.append(jnp.stack(edge_swaps(tri)))
-            unit, _ = _vec.normalise(_vec.cross(_vec.sub(b, a), _vec.sub(c, a)))
-            faces.append(jnp.stack(unit))
             if o.corner_normals is None:
                 normals.append(jnp.zeros((9, f), tri.dtype))
             else:
@@ -649,7 +648,7 @@ class Mesh(AbstractObject):
             smooth.append(jnp.asarray(o.smooth))
             uv = jnp.zeros((6, f), tri.dtype) if o.corner_uv is None else o.corner_uv
             uvs.append(uv if uv.shape[1] == f else jnp.pad(uv, ((0, 0), (0, f - uv.shape[1]))))
-        parts = (corners, swaps, faces, normals, smooth, uvs)
+        parts = (corners, swaps, normals, smooth, uvs)
         if len(objects) == 1:  # no copy into a stacked array
             return tuple(x[0][..., None] for x in parts)
         return tuple(jnp.stack(x, axis=-1) for x in parts)
@@ -677,10 +676,10 @@ class Mesh(AbstractObject):
         """The hit triangle's normal (smooth: its corner normals interpolated at the hit
         point's barycentric coordinates), turned towards the eye by the side of the
         triangle the ray arrives at."""
-        corners, _, faces, normals, smooth, _ = params
-        rows, (b0, b1, b2) = _at_hit(params, which, primitive, position)
+        corners, _, normals, smooth, _ = params
+        rows, (b0, b1, b2), (a, b, c) = _at_hit(params, which, primitive, position)
         m = corners.shape[-1]
-        geometric = rows(faces)
+        geometric, _ = _vec.normalise(_vec.cross(_vec.sub(b, a), _vec.sub(c, a)))
         towards = jnp.where(_vec.dot(geometric, direction) > 0, -1, 1).astype(position[0].dtype)
         flat = _vec.scale(geometric, towards)
         n = rows(normals)
@@ -695,15 +694,15 @@ class Mesh(AbstractObject):
     def texcoords(cls, params, which, primitive, position):
         """The hit triangle's corner texture coordinates, interpolated at the hit point's
         barycentric coordinates."""
-        rows, (b0, b1, b2) = _at_hit(params, which, primitive, position)
-        t = rows(params[5])
+        rows, (b0, b1, b2), _ = _at_hit(params, which, primitive, position)
+        t = rows(params[4])
         return b0 * t[0] + b1 * t[2] + b2 * t[4], b0 * t[1] + b1 * t[3] + b2 * t[5]
 
 
 def _at_hit(params, which, primitive, position):
-    """``(rows, barycentrics)``: a function that reads a packed ``(r, f, objects)`` array
-    at each sample's hit triangle (a tuple of r per-sample arrays), and the hit point's
-    barycentric coordinates in it."""
+    """``(rows, barycentrics, corners)``: a function that reads a packed ``(r, f,
+    objects)`` array at each sample's hit triangle (a tuple of r per-sample arrays), the
+    hit point's barycentric coordinates in it, and its corners A, B, C (3-vectors)."""
     corners = params[0]
     f, m = corners.shape[-2], corners.shape[-1]
     index = jnp.clip(primitive, 0, f - 1) * m + jnp.clip(which, 0, m - 1)
@@ -721,7 +720,7 @@ def _at_hit(params, which, primitive, position):
     inv = 1 / jnp.where(denom > 0, denom, 1)
     b1 = (d11 * d20 - d01 * d21) * inv
     b2 = (d00 * d21 - d01 * d20) * inv
-    return rows, (1 - b1 - b2, b1, b2)
+    return rows, (1 - b1 - b2, b1, b2), (a, b, c)
 
 
 def _file_uv(path: str, vertices: np.ndarray, faces: np.ndarray, mesh=None) -> np.ndarray | None:
