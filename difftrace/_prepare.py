@@ -11,8 +11,10 @@ unchanged scene again (a sweep over sample counts, a benchmark, an animation of 
 camera's image size) repeats neither. A changed number is a new key, checked afresh.
 
 The very same scene again (the same leaf objects, all of them immutable JAX arrays) is
-known without the transfer: the outcome is also remembered by the leaves' identities,
-holding the leaves so that their ids stay theirs (three spheres: a few us against 0.2 ms).
+known without the transfer: the outcome is also remembered by the leaves' identities
+(three spheres: a few us against 0.2 ms), with weak references that confirm them: an id
+is only its leaf's while the leaf lives, and the memory holds no leaf alive (holding
+them, 20 renders of a deforming 327,680-face mesh kept every frame's corners).
 A leaf that is a numpy array (mutable: `eqx.tree_at` can put one in) always takes the
 byte path.
 """
@@ -20,6 +22,7 @@ byte path.
 import collections
 import hashlib
 import math
+import weakref
 
 import jax
 import jax.numpy as jnp
@@ -33,7 +36,7 @@ __all__ = ["checked_effects", "prepare"]
 
 _REMEMBERED = 32
 _seen: collections.OrderedDict = collections.OrderedDict()  # by structure and bytes
-_same: collections.OrderedDict = collections.OrderedDict()  # by leaf identity: (leaves, effects)
+_same: collections.OrderedDict = collections.OrderedDict()  # by leaf identity: (weak refs, effects)
 
 
 @jax.jit
@@ -65,9 +68,10 @@ def prepare(scene: Scene, flat=None) -> Effects:
     `flat`: the scene already flattened (`jax.tree.flatten`), if at hand."""
     leaves, treedef = jax.tree.flatten(scene) if flat is None else flat
     same = (treedef, tuple(map(id, leaves))) if all(isinstance(x, jax.Array) for x in leaves) else None
-    if same is not None and same in _same:
-        _same.move_to_end(same)
-        return _same[same][1]
+    if same is not None:
+        fx = _alive(_same, same, leaves)
+        if fx is not None:
+            return fx
     key, host = _host_scene(scene, (leaves, treedef))
     fx = _seen.get(key)
     if fx is None:
@@ -77,7 +81,26 @@ def prepare(scene: Scene, flat=None) -> Effects:
     else:
         _seen.move_to_end(key)
     if same is not None:
-        _remember(_same, same, (leaves, fx))
+        _remember(_same, same, (_refs(leaves), fx))
+    return fx
+
+
+def _refs(leaves) -> tuple:
+    return tuple(weakref.ref(x) for x in leaves)
+
+
+def _alive(memo: collections.OrderedDict, key, leaves):
+    """The effects remembered under `key` (which holds the ids of `leaves`) if every
+    weak reference still names its leaf (else the entry is stale: a leaf died and its id
+    went to another object), or None."""
+    got = memo.get(key)
+    if got is None:
+        return None
+    refs, fx = got
+    if len(refs) != len(leaves) or any(r() is not x for r, x in zip(refs, leaves)):
+        del memo[key]
+        return None
+    memo.move_to_end(key)
     return fx
 
 
@@ -97,7 +120,7 @@ def checked_effects(scene: Scene, flat, effects: Effects | None) -> Effects:
     return decided if effects is None else effects
 
 
-_traced: collections.OrderedDict = collections.OrderedDict()  # (key, (concrete leaves, effects))
+_traced: collections.OrderedDict = collections.OrderedDict()  # (key, (weak refs to the concrete leaves, effects))
 
 
 def traced_effects(scene: Scene, flat) -> Effects:
@@ -107,7 +130,7 @@ def traced_effects(scene: Scene, flat) -> Effects:
     The decision reads only the concrete leaves (a traced one is taken as anything it
     could be), so it is a function of the tree's structure, the traced leaves' shapes
     and types, and the concrete leaves themselves: the key, with concrete JAX arrays
-    (immutable) by identity and held, so that their ids stay theirs. Under an eager
+    (immutable) by identity, confirmed by weak references (as `prepare`). Under an eager
     `jax.grad` of the materials the geometry is the same arrays at every call: the
     decision (0.7 ms for three spheres and two lights, redone in every call before)
     is made once. A scene with a concrete numpy leaf is decided afresh each time."""
@@ -121,10 +144,9 @@ def traced_effects(scene: Scene, flat) -> Effects:
         else:
             return decide_effects(scene)
     key = (treedef, tuple(parts))
-    got = _traced.get(key)
-    if got is not None:
-        _traced.move_to_end(key)
-        return got[1]
-    fx = decide_effects(scene)
-    _remember(_traced, key, ([x for x in leaves if not isinstance(x, jax.core.Tracer)], fx))
+    concrete = [x for x in leaves if not isinstance(x, jax.core.Tracer)]
+    fx = _alive(_traced, key, concrete)
+    if fx is None:
+        fx = decide_effects(scene)
+        _remember(_traced, key, (_refs(concrete), fx))
     return fx

@@ -144,3 +144,29 @@ def test_a_traced_scene_is_decided_once_per_geometry(monkeypatch):
     assert len(calls) == 2  # a's and b's geometry, once each
     for s, fx in zip((a, b, a, b, a), seen):
         assert fx.occluders == dt.effects(s).occluders and fx.specular and fx.ambient
+
+
+def test_the_memory_of_recent_scenes_keeps_no_leaf_alive(monkeypatch):
+    # Known by their leaves' identities, the last scenes are remembered with weak
+    # references: a deforming mesh rendered frame by frame does not keep every frame's
+    # corners (20 frames of 327,680 faces held 224 MB of them).
+    import gc
+    import weakref
+
+    base = sphere_on_plane(size=8)
+    refs = []
+    for i in range(3):
+        s = eqx.tree_at(lambda t: t.objects[0].center, base, base.objects[0].center + jnp.asarray([0.01 * i, 0, 0]))
+        refs.append(weakref.ref(s.objects[0].center))
+        dt.render(s)
+        jax.grad(lambda m, s=s: jnp.sum(dt.render(s.with_materials(m))))([o.material for o in s.objects])
+        del s
+    gc.collect()
+    assert all(r() is None for r in refs)
+    # A remembered scene is still known by identity while it lives.
+    calls = []
+    real = _prepare._host_scene
+    monkeypatch.setattr(_prepare, "_host_scene", lambda *a: calls.append(1) or real(*a))
+    _prepare.prepare(base)
+    _prepare.prepare(base)
+    assert len(calls) <= 1
