@@ -330,14 +330,19 @@ def test_shadow_rays_are_cast_only_from_hits_that_face_the_light(monkeypatch):
     scene = dt.Scene(
         dt.Camera(eye=(0, 1.2, 4), look_at=(0, 0, 0), fov=35, width=32, height=32),
         [dt.Mesh(v, f, smooth=False)],
-        [dt.PointLight(tuple(light), 1.0)],
+        [dt.PointLight(tuple(light), 1.0), dt.DirectionalLight((0.0, -1.0, 0.0), 0.5)],
     ).astype(jnp.float64)
-    asked = []
+    asked, towards_sun = [], []
     first = _embree._Engine.first
 
     def counted(self, o, d, bounded=False):
-        if bounded:  # a point light's shadow segments
-            asked.append(int(np.sum(np.all(np.isfinite(o), axis=1))))
+        cast = int(np.sum(np.all(np.isfinite(o), axis=1)))
+        if bounded:  # the point light's shadow segments
+            asked.append(cast)
+        elif not np.allclose(d, d[:1]):  # primary rays; the directional light's share one d
+            pass
+        else:
+            towards_sun.append(cast)
         return first(self, o, d, bounded)
 
     monkeypatch.setattr(_embree._Engine, "first", counted)
@@ -349,6 +354,9 @@ def test_shadow_rays_are_cast_only_from_hits_that_face_the_light(monkeypatch):
     front = hit & (facing > 0)
     assert len(asked) == 1 and 0.2 * hit.sum() < front.sum() <= asked[0] < 0.8 * hit.sum()
     assert asked[0] <= np.sum(hit & (facing > -1e-3 * np.linalg.norm(light[:, None] - position, axis=0)))
+    # The directional light shines from above: only the upper half of the ball faces it.
+    lit_from_above = hit & (normal[1] > 0)
+    assert len(towards_sun) == 1 and 0 < lit_from_above.sum() <= towards_sun[0] < hit.sum()
     # A convex ball seen from outside shadows none of its lit points; an unlit one is "visible" too
     # (N.L <= 0 is never shadowed): every sample is.
     assert np.asarray(gb.visible).all()
