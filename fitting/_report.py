@@ -401,7 +401,17 @@ def build_result(
     success = is_success(code)
     result = "successful" if success else result_name(code)
     if not success:
-        warnings.append(f"the solver did not converge: {result}")
+        why = f"the solver did not converge: {result}"
+        if np.isfinite(remaining) and remaining <= SHORT:
+            held = f", with {', '.join(at_bound)} held on its bound" if len(at_bound) == 1 else (
+                f", with {', '.join(at_bound)} held on their bounds" if at_bound else ""
+            )
+            size = f"{remaining:.2g} standard errors" if remaining > 0 else "within rounding"
+            why += (
+                f"; the Gauss-Newton step from the values{held} is {size}: they are the least-squares "
+                "minimum to that precision, though the solver's own tolerance was not met"
+            )
+        warnings.append(why)
     if goodness is not None and goodness.warning() is not None:
         warnings.append(goodness.warning())
     if goodness is not None and goodness.rounding > 0 and not goodness.rounding < goodness.noise:

@@ -277,3 +277,21 @@ def test_error_bars_allow_for_a_parameter_that_ended_on_its_bound():
         for w in r.warnings
     ), r.summary()
     no_number_words(r)
+
+
+def test_a_solver_out_of_steps_at_the_minimum_says_so():
+    # Out of steps is not always short of the minimum: where the last Gauss-Newton step
+    # is within fitting.SHORT standard errors, the warning says the values are the
+    # minimum to that precision; where it is not, it says nothing of the kind.
+    truth = sphere()
+    start = truth.with_materials([dt.Material(0.5, 0.2, 10.0)])
+    target = noisy(truth, 0.01, 1)
+    near = fitting.fit(start, target, noise=0.01, max_steps=1, start="scene", restart=False)
+    far = fitting.fit(start, target, noise=0.01, max_steps=2, start="scene", restart=False)
+    (w,) = [w for w in near.warnings if w.startswith("the solver did not converge")]
+    assert not near.success and near.remaining <= fitting.SHORT, near.summary()
+    assert f"the Gauss-Newton step from the values is {near.remaining:.2g} standard errors" in w, w
+    assert "least-squares minimum to that precision" in w
+    (w,) = [w for w in far.warnings if w.startswith("the solver did not converge")]
+    assert far.remaining > fitting.SHORT and w == "the solver did not converge: nonlinear_max_steps_reached", w
+    no_number_words(near)
