@@ -77,6 +77,21 @@ class FitResult:
             raise ValueError("no true values are known for this fit")
         return float(np.max(np.abs(self.values - self.truth) / np.maximum(np.abs(self.truth), 1e-12)))
 
+    def _against_truth(self) -> str:
+        """The largest relative error over the parameters whose truth is not 0, and the
+        largest difference where it is 0 (a relative error there is no number to read:
+        cs = 3.6e-7 for a true 0 came out as 3.6e5)."""
+        t, v = np.asarray(self.truth, np.float64), np.asarray(self.values, np.float64)
+        zero = np.abs(t) < 1e-12
+        diff = np.abs(v - t)
+        parts = []
+        if (~zero).any():
+            parts.append(f"max relative error against the truth: {np.max(diff[~zero] / np.abs(t[~zero])):.3g}")
+        if zero.any():
+            k = np.flatnonzero(zero)[np.argmax(diff[zero])]
+            parts.append(f"where the truth is 0, the largest difference: {diff[k]:.3g} ({self.names[k]})")
+        return "; ".join(parts)
+
     def summary(self) -> str:
         """A table: per parameter, true value (if known), start, fitted ± standard error."""
         head = f"{'parameter':<18} {'true':>10} {'start':>10} {'fitted':>12} {'± stderr':>10}"
@@ -99,7 +114,7 @@ class FitResult:
         if self.goodness is not None:
             lines.append(str(self.goodness))
         if self.truth is not None:
-            lines.append(f"max relative error against the truth: {self.max_relative_error():.3g}")
+            lines.append(self._against_truth())
         for w in self.warnings:
             lines.append(f"warning: {w}")
         return "\n".join(lines)

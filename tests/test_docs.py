@@ -59,7 +59,8 @@ def test_readme_python_runs_as_printed_and_gets_the_answer(tmp_path):
     check = (
         "\nimport json, numpy as np\n"
         "rel = np.abs(result.values - result.truth) / np.maximum(np.abs(result.truth), 1e-12)\n"
-        "print('FACTS', json.dumps(dict(names=result.names, rel=rel.tolist(), verdict=result.goodness.verdict,"
+        "print('FACTS', json.dumps(dict(names=result.names, rel=rel.tolist(), values=result.values.tolist(), summary=result.summary(),"
+        " verdict=result.goodness.verdict,"
         " success=result.success, warnings=result.warnings)))\n"
     )
     r = run_in_empty_folder(code + check, tmp_path)
@@ -69,6 +70,14 @@ def test_readme_python_runs_as_printed_and_gets_the_answer(tmp_path):
     for name, rel in zip(facts["names"], facts["rel"]):
         if name not in ("objects[1].cs", "objects[1].es"):  # cs true 0, es without a highlight
             assert rel < 2e-3, (name, rel)
+    i = facts["names"].index("objects[1].cs")
+    assert abs(facts["values"][i]) < 1e-6, facts["values"][i]  # true 0
+    assert any(w.startswith("objects[1].es is weakly determined") for w in facts["warnings"]), facts["warnings"]
+    # The summary's line against the truth: relative errors where the truth is not 0,
+    # a difference where it is (a relative error of 3.6e-7 against 0 read as 3.6e5).
+    (line,) = [x for x in facts["summary"].splitlines() if x.startswith("max relative error against the truth")]
+    rel = float(line.split(": ")[1].split(";")[0])
+    assert rel < 3e-3 and "where the truth is 0, the largest difference" in line and "(objects[1].cs)" in line, line
     assert any("rounding to its codes" in w for w in facts["warnings"]), facts["warnings"]
     assert sorted(os.listdir(tmp_path)) == ["result.json", "scene.json", "target.png"]
 
