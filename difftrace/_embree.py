@@ -129,10 +129,10 @@ class _Engine:
         from embreex import rtcore_scene
         from embreex.mesh_construction import TriangleMesh
 
-        swaps = np.stack(_mesh.edge_swaps(corners))  # (3, f), as `Mesh.pack` has them
+        swaps = _mesh.edge_swaps(corners)  # as `Mesh.pack` has them
         self.corners = corners  # (9, f)
         self.edge_bits = (swaps[0] | (swaps[1] << 1) | (swaps[2] << 2)).astype(np.int8)  # (f,)
-        self.rows = np.ascontiguousarray(np.concatenate([corners, swaps.astype(corners.dtype)]).T)  # (f, 12)
+        self.rows = np.ascontiguousarray(corners.T)  # (f, 9): a triangle's corners in one row
         exact = corners.astype(np.float64)  # (9, f)
         self.lo = np.array([exact[c::3].min() for c in range(3)])  # rows c, c+3, c+6: coordinate c
         self.hi = np.array([exact[c::3].max() for c in range(3)])
@@ -188,8 +188,7 @@ class _Engine:
     def _exact(self, o, d, faces):
         """`_mesh._crossing` of rays ``(o, d)`` (rows) and triangles `faces`: (T, det, inside)."""
         dtype = self.corners.dtype
-        rows = self.rows[faces].T
-        corners, swaps = tuple(rows[:9]), tuple(rows[9:] != 0)
+        corners, swaps = tuple(self.rows[faces].T), _edge_orders(self.edge_bits[faces])
         origin = tuple(o[:, k].astype(dtype) for k in range(3))
         direction = tuple(d[:, k].astype(dtype) for k in range(3))
         with np.errstate(all="ignore"):
@@ -410,6 +409,11 @@ def _ready(corners):
     return fp + done.astype(fp.dtype)  # a data dependency: the engine exists before it is asked
 
 
+def _edge_orders(bits):
+    """`_mesh.edge_swaps` of triangles from their `_Engine.edge_bits` (numpy or JAX)."""
+    return tuple((bits & (1 << r)) != 0 for r in range(3))
+
+
 def _rays(origin, direction):
     shape = jnp.broadcast_shapes(*(jnp.shape(x) for x in (*origin, *direction)))
     o, d = (
@@ -448,7 +452,7 @@ def _proposed(params, origin, direction, bounded: bool):
     )
     k = jnp.clip(face, 0, corners.shape[-1] - 1)
     rows = tuple(jnp.take(corners[r], k) for r in range(9))
-    edges = tuple((bits & (1 << r)) != 0 for r in range(3))
+    edges = _edge_orders(bits)
     ot, dt = tuple(o.T), tuple(d.T)
     t, det, inside = _mesh._crossing(_mesh._frame(dt), ot, rows, edges)
     return shape, fp, o, d, tp, face, t, det, inside & (face >= 0)

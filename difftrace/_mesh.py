@@ -628,9 +628,9 @@ class Mesh(AbstractObject):
         one sign where products are fused): the corners ``(9, f)`` (A, B, C), which way round each edge's
         endpoints are taken ``(3, f)`` (edges CB, AC, BA; see `_edge`), the corner
         normals ``(9, f)`` (zero where flat), whether the mesh is smooth ``()`` and the
-        corners' texture coordinates ``(6, f)``; the object axis last. (A hit
-        triangle's face normal is computed from its corners where it is hit: over every
-        triangle it cost 5 ms a program at 1.3M faces.)"""
+        corners' texture coordinates ``(6, f)``; the object axis last. (No face normals:
+        a hit triangle's is computed from its corners where it is hit, not for every
+        triangle in each program.)"""
         f = max(o.corners.shape[1] for o in objects)
         f = CHUNK * math.ceil(f / CHUNK)
         corners, swaps, normals, smooth, uvs = [], [], [], [], []

@@ -13,8 +13,8 @@ camera's image size) repeats neither. A changed number is a new key, checked afr
 The very same scene again (the same leaf objects, all of them immutable JAX arrays) is
 known without the transfer: the outcome is also remembered by the leaves' identities
 (three spheres: a few us against 0.2 ms), with weak references that confirm them: an id
-is only its leaf's while the leaf lives, and the memory holds no leaf alive (holding
-them, 20 renders of a deforming 327,680-face mesh kept every frame's corners).
+is only its leaf's while the leaf lives, and the memory keeps no leaf alive (a deforming
+mesh rendered frame by frame would otherwise keep every frame's corners).
 A leaf that is a numpy array (mutable: `eqx.tree_at` can put one in) always takes the
 byte path.
 """
@@ -131,9 +131,9 @@ def traced_effects(scene: Scene, flat) -> Effects:
     could be), so it is a function of the tree's structure, the traced leaves' shapes
     and types, and the concrete leaves themselves: the key, with concrete JAX arrays
     (immutable) by identity, confirmed by weak references (as `prepare`). Under an eager
-    `jax.grad` of the materials the geometry is the same arrays at every call: the
-    decision (0.7 ms for three spheres and two lights, redone in every call before)
-    is made once. A scene with a concrete numpy leaf is decided afresh each time."""
+    `jax.grad` of the materials the geometry is the same arrays at every call, so the
+    decision (0.7 ms for three spheres and two lights) is made once. A scene with a
+    concrete numpy leaf is decided afresh each time."""
     leaves, treedef = flat
     parts = []
     for x in leaves:

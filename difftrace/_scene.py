@@ -35,6 +35,11 @@ __all__ = [
 ArrayLike = _ArrayLike | Sequence[float] | Sequence[int]
 
 
+#: The fields of an object or a light that only shading reads (what shades an object, how
+#: bright a light is); the others place them.
+SHADING_FIELDS = ("material", "intensity")
+
+
 def float_dtype(x) -> np.dtype:
     """The dtype `_float` gives `x`: its own where it is a float array (not weakly
     typed), else the default float dtype; read without converting `x`."""

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._adaptive import _capacity, _edge_list, _edges, _join, facets
-from ._effects import Effects, effects as decide_effects, for_any_materials
+from ._effects import Effects, for_any_materials
 from ._gbuffer import GBuffer, _gbuffer, _no_edge_pixels
 from ._passes import _trace_samples
 from ._prepare import checked_effects
@@ -46,12 +46,13 @@ def trace(
     given = effects
     effects = checked_effects(scene, flat, effects)
     if given is None:
-        effects = for_any_materials(decide_effects(scene) if effects is None else effects, scene)
+        effects = for_any_materials(effects, scene)
     return trace_flat(scene, flat, samples=samples, adaptive=adaptive, effects=effects, capacity=capacity)
 
 
-def trace_flat(scene: Scene, flat, *, samples=1, adaptive=False, effects=None, capacity=None) -> GBuffer:
-    """`trace`, given also the scene flattened (`_program.flatten`), as `render` has it."""
+def trace_flat(scene: Scene, flat, *, samples=1, adaptive=False, effects: Effects, capacity=None) -> GBuffer:
+    """`trace`, given also the scene flattened (`_program.flatten`), as `render` has it,
+    and the effects decided (`_prepare.checked_effects`)."""
     samples = int(samples)
     if samples < 1:
         raise ValueError(f"samples must be >= 1, got {samples}")
@@ -61,7 +62,7 @@ def trace_flat(scene: Scene, flat, *, samples=1, adaptive=False, effects=None, c
         isinstance(capacity, bool) or not isinstance(capacity, (int, np.integer)) or capacity < 1
     ):
         raise ValueError(f"capacity must be an integer >= 1 (edge pixels refined), got {capacity!r}")
-    fx = decide_effects(scene) if effects is None else effects
+    fx = effects
     if len(fx.shadows) != len(scene.lights):
         raise ValueError(f"effects.shadows has {len(fx.shadows)} flags for {len(scene.lights)} lights")
     h, w = scene.camera.height, scene.camera.width

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from ._ops import materialise
+from ._scene import SHADING_FIELDS
 
 __all__: list[str] = []
 
@@ -28,9 +29,7 @@ def _roles(treedef) -> tuple[tuple[bool, ...], tuple[bool, ...]]:
             jax.tree.unflatten(treedef, range(treedef.num_leaves))
         )[0]
     ]
-    shading = tuple(
-        "material" in p or p[0] in ("ambient", "background") or p[-1] == "intensity" for p in names
-    )
+    shading = tuple(any(f in p for f in SHADING_FIELDS) or p[0] in ("ambient", "background") for p in names)
     placing = tuple(p[0] == "lights" and p[-1] in ("position", "direction") for p in names)
     return shading, placing
 

@@ -8,7 +8,7 @@ import dataclasses
 import jax
 import numpy as np
 
-from ._scene import OBJECT_KINDS, DirectionalLight, PointLight, Scene, unknown_kind
+from ._scene import OBJECT_KINDS, SHADING_FIELDS, DirectionalLight, PointLight, Scene, unknown_kind
 from ._texture import Texture
 
 __all__ = ["SceneError", "check_scene"]
@@ -76,17 +76,13 @@ def is_concrete(tree) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree))
 
 
-#: The fields no geometric rule reads: what shades an object, how bright a light is.
-_NOT_PLACING = ("material", "intensity")
-
-
 def is_placed(*things) -> bool:
     """Whether what places `things` (objects, lights, points) is concrete: every leaf but
     an object's material and a light's intensity. The effects decision's geometric rules
     ask this, so that a traced material (under `jax.grad`) keeps the pruning its
     concrete geometry allows."""
     kept = [
-        [getattr(t, f.name) for f in dataclasses.fields(t) if f.name not in _NOT_PLACING]
+        [getattr(t, f.name) for f in dataclasses.fields(t) if f.name not in SHADING_FIELDS]
         if dataclasses.is_dataclass(t)
         else t
         for t in things

@@ -142,7 +142,7 @@ def _allowing_for_bounds(H, keep, unident, at_bound, names, sigma, dtype, held):
 
     Held at its bound, a parameter passes none of its uncertainty to the others; but a
     bound reached by a fit is not known to be the truth (a faint highlight: cs at 1 with
-    a sharper es fits as well as the true cs = 0.24 with es = 18), and a correlated
+    a sharper es can fit as well as a smaller true cs with a broader one), and a correlated
     parameter's error bar held that way can exclude its true value by several standard
     errors. Marginal over the bounded ones, the error bars cover it. Where the bounded
     parameters make J^T J numerically singular, the held covariance `held` stays."""
@@ -164,10 +164,14 @@ def _allowing_for_bounds(H, keep, unident, at_bound, names, sigma, dtype, held):
     free = [names[i] for i in bounded]
     return cov, (
         f"the standard errors of {', '.join(grown)} allow for {', '.join(free)}, which ended on "
-        f"{'its bound' if len(free) == 1 else 'their bounds'} and may belong inside (the image "
+        f"{_bounds_word(free)} and may belong inside (the image "
         f"barely tells them apart): held there, they would be up to {float(np.nanmax(ratio)):.3g} "
         "times smaller"
     )
+
+
+def _bounds_word(names) -> str:
+    return "its bound" if len(names) == 1 else "their bounds"
 
 
 def gauss_newton_step(st: Stats, p, kinds, free) -> np.ndarray:
@@ -403,9 +407,7 @@ def build_result(
     if not success:
         why = f"the solver did not converge: {result}"
         if np.isfinite(remaining) and remaining <= SHORT:
-            held = f", with {', '.join(at_bound)} held on its bound" if len(at_bound) == 1 else (
-                f", with {', '.join(at_bound)} held on their bounds" if at_bound else ""
-            )
+            held = f", with {', '.join(at_bound)} held on {_bounds_word(at_bound)}" if at_bound else ""
             size = f"{remaining:.2g} standard errors" if remaining > 0 else "within rounding"
             why += (
                 f"; the Gauss-Newton step from the values{held} is {size}: they are the least-squares "

@@ -79,8 +79,8 @@ class FitResult:
 
     def _against_truth(self) -> str:
         """The largest relative error over the parameters whose truth is not 0, and the
-        largest difference where it is 0 (a relative error there is no number to read:
-        cs = 3.6e-7 for a true 0 came out as 3.6e5)."""
+        largest difference where it is 0 (a relative error against 0 is no number to
+        read: a cs of 3.6e-7 for a true 0 would print as 3.6e5)."""
         t, v = np.asarray(self.truth, np.float64), np.asarray(self.values, np.float64)
         zero = np.abs(t) < 1e-12
         diff = np.abs(v - t)

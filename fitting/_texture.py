@@ -710,8 +710,8 @@ def _probe_solves(problem: _Problem, y, probes):
         sol = lx.linear_solve(op, b, cg, throw=False)
         return sol.value, sol.stats["num_steps"]
 
-    # Four probes side by side at a time: all of them at once ran 1.45x slower here (64
-    # probes of a 256x256 image: 8.2-9.0 s against 5.1-6.0), the same numbers.
+    # Four probes side by side at a time: all of them at once is slower, and holds every
+    # probe's working arrays together (`benchmarks/texture_fit.py`, `errors s`).
     return jax.lax.map(one, probes, batch_size=_PROBES_AT_ONCE)
 
 
