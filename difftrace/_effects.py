@@ -13,6 +13,7 @@ import numpy as np
 
 from ._scene import Scene, unknown_kind
 from ._texture import Texture
+from ._validate import check_leaves
 
 __all__ = ["Effects", "effects", "for_any_materials", "missing_for"]
 
@@ -170,6 +171,7 @@ def effects(
     why = unknown_kind(scene.objects, scene.lights)  # a traced scene is unchecked: never guess a kind
     if why is not None:
         raise TypeError(why)
+    check_leaves(scene)
     reasons = []
     n_lights = len(scene.lights)
     if _concrete(scene):

@@ -30,7 +30,7 @@ import numpy as np
 
 from ._effects import Effects, effects as decide_effects
 from ._scene import Scene
-from ._validate import check_scene, is_concrete
+from ._validate import check_leaves, check_scene, is_concrete
 
 __all__ = ["checked_effects", "prepare"]
 
@@ -72,6 +72,7 @@ def prepare(scene: Scene, flat=None) -> Effects:
         fx = _alive(_same, same, leaves)
         if fx is not None:
             return fx
+    check_leaves(scene, (leaves, treedef))  # arrays of the fields' shapes, before they are read
     key, host = _host_scene(scene, (leaves, treedef))
     fx = _seen.get(key)
     if fx is None:
@@ -142,11 +143,13 @@ def traced_effects(scene: Scene, flat) -> Effects:
         elif isinstance(x, jax.Array):
             parts.append(id(x))
         else:
+            check_leaves(scene, flat)
             return decide_effects(scene)
     key = (treedef, tuple(parts))
     concrete = [x for x in leaves if not isinstance(x, jax.core.Tracer)]
     fx = _alive(_traced, key, concrete)
     if fx is None:
+        check_leaves(scene, flat)
         fx = decide_effects(scene)
         _remember(_traced, key, (_refs(concrete), fx))
     return fx

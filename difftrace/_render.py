@@ -15,7 +15,7 @@ from ._shading import brightness
 from ._texture import Texture, sample
 from ._tiles import MAX_SAMPLES, check_size, render_tiled
 from ._trace import trace_flat
-from ._validate import is_concrete
+from ._validate import check_leaves, is_concrete
 
 __all__ = ["render", "shade", "shade_samples"]
 
@@ -99,13 +99,15 @@ def shade(gbuffer: GBuffer, scene: Scene) -> Float[Array, "height width 3"]:
     scenes that need no more: a concrete `scene` needing a pruned effect (cs != 0
     without the specular term, say) raises `ValueError`.
     """
+    flat = flatten(scene)
+    check_leaves(scene, flat)
     why = missing_for(gbuffer.effects, scene)
     if why is not None:
         raise ValueError(
             f"shade: {why}, which this G-buffer was traced without (its effects were pruned for "
             "other values); trace it with the default effects (difftrace.trace(scene))"
         )
-    return _shade_program(flatten(scene), gbuffer)
+    return _shade_program(flat, gbuffer)
 
 
 @scene_program

@@ -4,14 +4,28 @@ Run at the boundary (loading a file, `render` on concrete values), never inside 
 """
 
 import dataclasses
+import functools
 
+import equinox as eqx
 import jax
 import numpy as np
 
-from ._scene import OBJECT_KINDS, SHADING_FIELDS, DirectionalLight, PointLight, Scene, unknown_kind
-from ._texture import Texture
+from ._scene import (
+    OBJECT_KINDS,
+    SHADING_FIELDS,
+    DirectionalLight,
+    PointLight,
+    Scene,
+    _rgb,
+    _rgb_or_texture,
+    _scalar,
+    _scalar_or_texture,
+    _vec3,
+    unknown_kind,
+)
+from ._texture import Texture, _values
 
-__all__ = ["SceneError", "check_scene"]
+__all__ = ["SceneError", "check_leaves", "check_scene"]
 
 
 class SceneError(ValueError):
@@ -72,6 +86,113 @@ def _coefficient(path, x, check, *bounds):
         check(f"{path}.values[{i}, {j}]", values[i, j], *bounds)
 
 
+# What each converting field holds once its constructor has run: (shapes, in words).
+_HOLDS = {
+    _scalar: ({()}, "a scalar array, shape ()"),
+    _scalar_or_texture: ({()}, "a scalar array, shape (), or a Texture"),
+    _vec3: ({(3,)}, "an array of 3 components, shape (3,)"),
+    _rgb: ({(3,)}, "an RGB array, shape (3,)"),
+    _rgb_or_texture: ({(3,)}, "an RGB array, shape (3,), or a Texture"),
+}
+
+
+_checked: dict = {}  # (structure, leaf shapes) of scenes that passed: most recent last
+
+
+def check_leaves(scene: Scene, flat=None) -> None:
+    """Raise `SceneError` where a field holds what its constructor would not have made:
+    a Python number or list, or an array of another shape. Values put in with
+    `eqx.tree_at` skip the constructors' conversions (a number to an array, a grey
+    scalar to an RGB triple); this names the field, the value and what to write
+    instead. Reads only types and shapes, so it also runs on traced scenes; a structure
+    and shapes that passed are remembered (`flat`: the scene flattened, if at hand)."""
+    leaves, treedef = jax.tree.flatten(scene) if flat is None else flat
+    key = (treedef, tuple(getattr(x, "shape", None) for x in leaves))
+    if key in _checked:
+        return
+    _check_module(scene, "")
+    _checked[key] = None
+    if len(_checked) > 64:
+        del _checked[next(iter(_checked))]
+
+
+@functools.cache
+def _plan(kind: type) -> tuple:
+    """Per module class: its non-static fields, with their converters."""
+    return tuple(
+        (f.name, f.metadata.get("converter")) for f in dataclasses.fields(kind) if not f.metadata.get("static")
+    )
+
+
+def _check_module(module, path: str) -> None:
+    for name, conv in _plan(type(module)):
+        value = getattr(module, name)
+        if conv in _HOLDS:
+            if type(value) in _ARRAY_TYPES or _is_array(value):
+                shape = value.shape
+                if shape in _HOLDS[conv][0]:
+                    continue
+            elif isinstance(value, Texture) and conv in (_rgb_or_texture, _scalar_or_texture):
+                _check_module(value, f"{path}{name}.")
+                continue
+            _refuse(f"{path}{name}", value, conv)
+        elif conv is _values:
+            if not _is_array(value) or len(_shape(value)) not in (2, 3):
+                raise SceneError(f"{path}{name} must be an array of shape (height, width[, 3]), got {_shown(value)}")
+        elif isinstance(value, eqx.Module):
+            _check_module(value, f"{path}{name}.")
+        elif isinstance(value, (list, tuple)) and name in ("objects", "lights"):
+            for i, v in enumerate(value):
+                if isinstance(v, eqx.Module):
+                    _check_module(v, f"{path}{name}[{i}].")
+
+
+def _refuse(where: str, value, conv) -> None:
+    shapes, words = _HOLDS[conv]
+    shape = _shape(value)
+    hint = ""
+    if shape in shapes:
+        hint = f": give jnp.asarray({value!r})"
+    elif shape == () and (3,) in shapes:
+        hint = ": a grey value is jnp.full(3, value)"
+    raise SceneError(
+        f"{where} must be {words}, got {_shown(value)} (eqx.tree_at puts values in as given, "
+        f"without the constructor's conversion{hint})"
+    )
+
+
+def _shape(x):
+    if _is_array(x):
+        return tuple(np.shape(x))
+    if isinstance(x, (int, float)):
+        return ()
+    if isinstance(x, (list, tuple)) and all(isinstance(v, (int, float)) for v in x):
+        return (len(x),)
+    return None
+
+
+_ARRAY_TYPES: set = set()  # the concrete classes seen to be arrays (a set lookup, not an ABC check)
+
+
+def _is_array(x) -> bool:
+    if isinstance(x, (jax.Array, np.ndarray, np.generic)):
+        _ARRAY_TYPES.add(type(x))
+        return True
+    return False
+
+
+def _shown(x) -> str:
+    if _is_array(x):
+        return f"an array of shape {tuple(np.shape(x))}"
+    name = type(x).__name__
+    article = "an" if name[0] in "aeiou" else "a"
+    if _shape(x) is not None:
+        return f"{x!r} ({article} {name})"
+    if isinstance(x, (list, tuple)):
+        return f"{article} {name} of {len(x)} values"
+    return f"{article} {name}"
+
+
 def is_concrete(tree) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree))
 
@@ -92,6 +213,7 @@ def is_placed(*things) -> bool:
 
 def check_scene(scene: Scene) -> Scene:
     """Raise `SceneError` for the first bad value in `scene`; return it unchanged if fine."""
+    check_leaves(scene)
     original = scene
     scene = jax.device_get(scene)  # one transfer of every leaf, then plain numpy
     cam = scene.camera

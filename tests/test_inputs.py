@@ -150,3 +150,42 @@ def test_an_object_or_light_of_no_known_kind_is_refused_never_taken_for_a_plane(
         jax.jit(lambda s: dt.render(s))(odd)
     with pytest.raises(dt.SceneError, match=r"objects\[3\]"):
         dt.scene_to_dict(odd)
+
+
+@pytest.mark.parametrize(
+    "where, value, field, hint",
+    [
+        (lambda s: s.objects[0].radius, 1.02, "objects[0].radius", "jnp.asarray(1.02)"),
+        (lambda s: s.objects[0].material.es, 20, "objects[0].material.es", "jnp.asarray(20)"),
+        (lambda s: s.ambient, 0.1, "ambient", "jnp.full(3, value)"),
+        (lambda s: s.objects[0].material.ci, np.float64(0.5), "objects[0].material.ci", "jnp.full(3, value)"),
+        (lambda s: s.lights[0].position, [0.0, 4.0, 4.0], "lights[0].position", "jnp.asarray"),
+        (lambda s: s.camera.eye, np.zeros(2), "camera.eye", "shape (2,)"),
+    ],
+)
+def test_a_value_put_in_past_the_constructor_is_named_not_a_traceback(where, value, field, hint):
+    """`eqx.tree_at` skips the constructors' conversions: every entry point, eager,
+    under `jax.jit` and under `jax.grad`, names the field (no IndexError or
+    AttributeError from inside a program)."""
+    import equinox as eqx
+    import jax
+
+    scene = dt.example_scene("one_sphere", size=16)
+    gb = dt.trace(scene)
+    bad = eqx.tree_at(where, scene, value)
+    calls = {
+        "render": lambda: dt.render(bad),
+        "trace": lambda: dt.trace(bad),
+        "shade": lambda: dt.shade(gb, bad),
+        "effects": lambda: dt.effects(bad),
+        "check_scene": lambda: dt.check_scene(bad),
+        "fit": lambda: fitting.fit(bad, np.asarray(dt.render(scene))),
+    }
+    if not isinstance(value, (int, float, np.floating)) or field in ("ambient", "objects[0].material.ci"):
+        # A traced Python number is a scalar array: only a wrong shape is wrong under a transformation.
+        calls["jit(render)"] = lambda: jax.jit(dt.render)(bad)
+    for name, call in calls.items():
+        with pytest.raises(dt.SceneError) as e:
+            call()
+        assert field + " must be" in str(e.value) and (hint in str(e.value) or name == "jit(render)"), (name, e.value)
+    assert dt.render(scene).shape == (16, 16, 3)  # the good scene still renders
