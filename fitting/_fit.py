@@ -244,7 +244,7 @@ def _fit(scene, target, free, solver, start, samples, adaptive, max_steps, rtol,
         progress=progress, structured=structured,
     )
     result = _fit_problem(problem, scene, features, start=start, **options)
-    if result.goodness.verdict == "misfit" and start != "varpro" and restart:
+    if result.goodness.verdict == "misfit" and not result.goodness.understated() and start != "varpro" and restart:
         # A start of the user's that ends in a misfit may be a local minimum: try the
         # start that needs no guess (same problem, same trace), and keep the better.
         again = _fit_problem(problem, scene, features, start="varpro", **options)

@@ -14,6 +14,11 @@ than their error bars. This module compares the residual with the noise:
   (Immerkaer, "Fast noise variance estimation", 1996), which cancels locally linear
   shading, taken only inside objects (never across a silhouette or shadow border).
 
+A given noise is checked against that estimate too: a misfit whose residual is at the
+target's own noise is the noise given being too small, and a residual well below the
+noise given (chi^2 improbably small) means the standard errors, which scale with it,
+are too wide.
+
 Where the residual concentrates says why: on silhouettes and shadow borders (geometry
 or antialiasing of the model differs from the target's), on pixels the model sees as
 background, or spread over the objects (a local minimum, or light the equation cannot
@@ -34,7 +39,8 @@ _MASK_GAIN = 6.0 * 0.6744897501960817
 # Without a given noise, a residual rms above this multiple of the estimated noise is a
 # misfit (the estimate is biased up by the shading's curvature, never down).
 _RATIO = 1.5
-# With a given noise, chi^2 this improbable (upper tail) is a misfit.
+# With a given noise, chi^2 this improbable (upper tail) is a misfit; this improbable in
+# the lower tail, with the residual under 1 / _RATIO of the noise, the noise is overstated.
 _P_MISFIT = 1e-4
 # Where the squared residual near edges is this many times their share of pixels (or
 # 90% of it), and at least half of it, the residual is "at the edges".
@@ -61,6 +67,10 @@ class Goodness:
     - `chi2`, `dof`, `p_value`: with the noise given, ``sum(r^2) / noise^2``, its
       degrees of freedom (used channels minus free parameters) and the probability of
       a chi^2 at least this large if the model were right (NaN without a given noise).
+    - `estimated_noise`: the noise level estimated from the target alone (the same as
+      `noise` when none is given; NaN where too few smooth pixels allow it).
+    - `floor`: the residual rms that the arithmetic's rounding alone can leave (a
+      residual below it is an exact fit, whatever the noise).
     - `edge_fraction`, `edge_share`: the share of used pixels within two pixels of a
       silhouette or shadow border of the model, and the share of the squared residual
       there.
@@ -82,6 +92,8 @@ class Goodness:
     background_share: float
     cause: str
     rounding: float = 0.0
+    estimated_noise: float = float("nan")
+    floor: float = 0.0
 
     def to_dict(self) -> dict:
         """The fields as JSON values (None for a number that is not finite)."""
@@ -102,10 +114,59 @@ class Goodness:
             line += f", chi^2/dof {self.chi2 / max(self.dof, 1):.4g} (p = {self.p_value:.2g})"
         return line
 
+    def overstated(self) -> bool:
+        """Whether the residual is well below the noise given (chi^2 improbably small,
+        the residual under 1 / 1.5 of the noise): the target is less noisy than that."""
+        return (
+            self.noise_source == "given"
+            and math.isfinite(self.p_value)
+            and _chi2_sf(self.chi2, self.dof, lower=True) < _P_MISFIT
+            and self.ratio < 1 / _RATIO
+        )
+
+    def understated(self) -> bool:
+        """Whether a misfit against the noise given is a residual at the noise estimated
+        from the target alone, that noise 1.5x or more the noise given: the model
+        explains the target, and the noise given is too small for it."""
+        if self.verdict != "misfit" or self.noise_source != "given" or not math.isfinite(self.estimated_noise):
+            return False
+        given = math.hypot(self.noise, self.rounding)
+        own = math.hypot(self.estimated_noise, self.rounding)
+        return own >= _RATIO * given and self.rms <= _RATIO * own
+
     def warning(self) -> str | None:
-        """The warning a misfit gives (None otherwise)."""
+        """The warning a misfit, or a noise given far from the residual, gives (None
+        otherwise)."""
+        if self.understated():
+            return (
+                f"the residual (rms {self.rms:.3g}) is {self.ratio:.3g}x the noise given ({self.noise:.3g}; "
+                f"chi^2/dof = {self.chi2 / max(self.dof, 1):.3g}) but at the noise estimated from the target "
+                f"alone ({self.estimated_noise:.3g}): the model explains the target, the noise given is too small "
+                f"for it, and the standard errors, which scale with the noise given, are about {self.ratio:.3g}x "
+                "narrower than this residual supports (without `noise` the fit uses the target's own estimate)"
+            )
         if self.verdict != "misfit":
-            return None
+            if not self.overstated():
+                return None
+            if self.rms <= self.floor:
+                return (
+                    f"the target is fitted exactly, to the arithmetic's rounding (residual rms under "
+                    f"{self.floor:.1g}), far below the noise given ({self.noise:.3g}): the standard errors are "
+                    "those that noise would give, not this target's"
+                )
+            wider = 1 / self.ratio
+            own = (
+                f" (estimated from the target alone: {self.estimated_noise:.3g})"
+                if math.isfinite(self.estimated_noise)
+                else ""
+            )
+            return (
+                f"the residual (rms {self.rms:.3g}) is {self.ratio:.3g}x the noise given ({self.noise:.3g}; "
+                f"chi^2/dof = {self.chi2 / max(self.dof, 1):.3g}): the target is less noisy than that{own}, "
+                "and the standard errors, which scale with the noise given, are "
+                + ("more than 100x" if wider > 100 else f"about {wider:.3g}x")
+                + " wider than this residual supports"
+            )
         how = (
             f"; chi^2/dof = {self.chi2 / max(self.dof, 1):.3g}, p = {self.p_value:.2g}"
             if math.isfinite(self.p_value)
@@ -120,13 +181,14 @@ class Goodness:
         )
 
 
-def _chi2_sf(x: float, k: int) -> float:
-    """P(chi^2_k >= x), Wilson and Hilferty's normal approximation (relative error of
-    the tail well under 1% for k >= 30, the sizes of an image's residual)."""
+def _chi2_sf(x: float, k: int, lower: bool = False) -> float:
+    """P(chi^2_k >= x) (`lower`: P(chi^2_k <= x)), Wilson and Hilferty's normal
+    approximation (relative error of the tail well under 1% for k >= 30, the sizes of an
+    image's residual)."""
     if k <= 0:
         return float("nan")
     z = ((x / k) ** (1 / 3) - (1 - 2 / (9 * k))) / math.sqrt(2 / (9 * k))
-    return 0.5 * math.erfc(z / math.sqrt(2))
+    return 0.5 * math.erfc((-z if lower else z) / math.sqrt(2))
 
 
 def estimate_noise(image, usable) -> float:
@@ -235,12 +297,12 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
     else:
         edge_share = background_share = 0.0
 
+    # Inside objects only: `edges` marks every pixel next to another object or shadow state.
+    estimated = estimate_noise(img, used & ~clipped & (hit & ~edges)[..., None])
     if noise is not None:
         sigma, source = float(noise), "given"
     else:
-        # Inside objects only: `edges` marks every pixel next to another object or shadow state.
-        smooth = used & ~clipped & (hit & ~edges)[..., None]
-        sigma, source = estimate_noise(img, smooth), "estimated from the target"
+        sigma, source = estimated, "estimated from the target"
         if not math.isfinite(sigma):
             source = "unavailable"
     # A quantised target (an 8-bit PNG) carries rounding noise of variance step^2 / 12
@@ -280,7 +342,11 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
             "it is spread over the objects' surfaces: a local minimum (try start='varpro'), or light the "
             "model does not produce (other lights, materials or effects in the target)"
         )
-    return Goodness(
+    g = Goodness(
         verdict, rms, sigma, source, ratio, chi2, dof, p, edge_fraction, edge_share, background_share, cause,
-        math.sqrt(q2_mean),
+        math.sqrt(q2_mean), estimated, floor,
     )
+    if g.understated():
+        cause = f"the residual is at the noise estimated from the target alone ({estimated:.3g}): the noise given is too small"
+        g = dataclasses.replace(g, cause=cause)
+    return g

@@ -103,7 +103,9 @@ class FitResult:
             lines.append(f"{n:<18} {true} {self.start[i]:10.5g} {self.values[i]:12.7g} {se}{mark}")
         lines.append("")
         status = "converged" if self.success else "NOT converged"
-        if self.goodness is not None and self.goodness.verdict == "misfit":
+        if self.goodness is not None and self.goodness.understated():
+            status += " (its residual above the noise given, at the target's own)"
+        elif self.goodness is not None and self.goodness.verdict == "misfit":
             status += " to a MISFIT"
         if self.remaining > SHORT:
             status += f", {self.remaining:.2g} standard errors SHORT of the minimum"

@@ -107,6 +107,31 @@ def test_a_misplaced_sphere_is_a_misfit_at_its_silhouette():
         no_number_words(r)
 
 
+def test_a_noise_given_far_from_the_targets_own_says_which_way():
+    truth = sphere()
+    target = noisy(truth, 0.01, 2)
+    over = fitting.fit(truth, target, noise=0.1)  # 10x the target's noise
+    g = over.goodness
+    assert g.verdict == "consistent" and g.overstated() and not g.understated(), over.summary()
+    assert 0.009 < g.estimated_noise < 0.011
+    (w,) = [w for w in over.warnings if "less noisy" in w]
+    assert "wider than this residual supports" in w and "about 10" in w, w
+    under = fitting.fit(truth, target, noise=0.001, start="scene")  # a tenth of it
+    g = under.goodness
+    assert g.verdict == "misfit" and g.understated() and not g.overstated(), under.summary()
+    (w,) = [w for w in under.warnings if "noise given is too small" in w]
+    assert "narrower than this residual supports" in w, w
+    assert not any("does not explain" in w or "restarted" in w for w in under.warnings), under.summary()
+    assert "MISFIT" not in under.summary()
+    right = fitting.fit(truth, target, noise=0.01)
+    assert not right.goodness.overstated() and not right.goodness.understated()
+    assert not any("noise given" in w for w in right.warnings), right.summary()
+    # A misfit is not taken for a small noise: the target's own noise is the given one.
+    pixel = 2 * 5 * np.tan(np.radians(15)) / SIZE
+    off = fitting.fit(truth, noisy(sphere(center=(2 * pixel, 0.0, 0.0)), 0.01, 3), noise=0.01)
+    assert off.goodness.verdict == "misfit" and not off.goodness.understated()
+
+
 def test_an_antialiased_target_fitted_without_antialiasing_is_a_misfit():
     truth = sphere()
     target = dt.render(truth, samples=4, adaptive=True)
