@@ -260,6 +260,11 @@ def _fit(scene, target, free, solver, start, samples, adaptive, max_steps, rtol,
         result.warnings.append(
             f"a restart from start='varpro' reached no lower cost ({again.cost:.3g} against {result.cost:.3g})"
         )
+    elif result.goodness.verdict == "misfit" and not result.goodness.understated() and start != "varpro":
+        result.warnings.append(
+            f"start={start!r} ended in a misfit: it may be a local minimum; start='varpro' needs no guess "
+            "(restart=True tries it)"
+        )
     return result
 
 

@@ -339,8 +339,8 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
         )
     else:
         cause = (
-            "it is spread over the objects' surfaces: a local minimum (try start='varpro'), or light the "
-            "model does not produce (other lights, materials or effects in the target)"
+            "it is spread over the objects' surfaces: light the model does not produce (other lights, "
+            "materials or effects in the target), or a local minimum"
         )
     g = Goodness(
         verdict, rms, sigma, source, ratio, chi2, dof, p, edge_fraction, edge_share, background_share, cause,

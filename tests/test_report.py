@@ -150,6 +150,7 @@ def test_a_local_minimum_from_a_far_start_restarts_from_varpro():
     stuck = fitting.fit(far, target, start="scene", truth=truth, restart=False)
     assert stuck.goodness.verdict == "misfit", stuck.summary()
     assert any("local minimum" in w for w in stuck.warnings)
+    assert any("start='varpro' needs no guess" in w for w in stuck.warnings), stuck.summary()
     assert stuck.max_relative_error() > 0.1
     no_number_words(stuck)
     fixed = fitting.fit(far, target, start="scene", truth=truth)
