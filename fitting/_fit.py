@@ -4,6 +4,7 @@
 `fit` wraps them with a start, timings, the covariance and the warnings.
 """
 
+import contextlib
 import time
 
 import equinox as eqx
@@ -38,19 +39,35 @@ def make_problem(scene: dt.Scene, target, *, free=("ci", "cs", "es"), samples=1,
     `target`: a `Target`, an image array (linear, ``(height, width, 3)``) or a path.
     The G-buffer keeps the specular term and three channels whatever the scene's start
     values are (a start with cs = 0 must not prune the highlight it is fitting).
+
+    The scene must be concrete: its geometry decides which pixels are fitted and how
+    they are laid out. The target may be traced (`jax.grad`, `jax.jit` or `jax.vmap` of
+    a fit with respect to its image): inside `jax.jit` the geometry pass, the layout and
+    the target's mask are still computed while tracing, from the concrete scene.
     """
-    dt.check_scene(scene)
-    layout = make_layout(scene, free)
-    if not isinstance(target, Target):
-        if isinstance(target, (str, bytes)) or hasattr(target, "__fspath__"):
-            target = load_target(target, scene)
-        else:
-            target = make_target(target, scene)
-    # Where the ambient light is free, its term stays in the program even if it starts at 0.
-    fx = dt.effects(scene, specular=True, channels=3, ambient=True if layout.ambient else None)
-    gb = dt.trace(scene, samples=samples, adaptive=adaptive, effects=fx)
-    scale = device_array(rms_scale(target), target.image.dtype)
-    return Problem(scene, gb, target, compact(gb, target), scale, layout)
+    leaves = jax.tree.leaves(scene)
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        raise ValueError(
+            "make_problem needs a concrete scene (its geometry decides which pixels are fitted): under "
+            "jax.jit, jax.vmap or jax.grad, close over the scene and trace the target, or fit each scene "
+            "with fitting.fit_batch"
+        )
+    traced = isinstance(target, jax.core.Tracer) or isinstance(getattr(target, "image", None), jax.core.Tracer)
+    # Under `jax.jit` everything but the target is known while tracing; computed so (only
+    # then: inside this context JAX compiles each program again).
+    with jax.ensure_compile_time_eval() if traced else contextlib.nullcontext():
+        dt.check_scene(scene)
+        layout = make_layout(scene, free)
+        if not isinstance(target, Target):
+            if isinstance(target, (str, bytes)) or hasattr(target, "__fspath__"):
+                target = load_target(target, scene)
+            else:
+                target = make_target(target, scene)
+        # Where the ambient light is free, its term stays in the program even if it starts at 0.
+        fx = dt.effects(scene, specular=True, channels=3, ambient=True if layout.ambient else None)
+        gb = dt.trace(scene, samples=samples, adaptive=adaptive, effects=fx)
+        scale = device_array(rms_scale(target), target.image.dtype)
+        return Problem(scene, gb, target, compact(gb, target), scale, layout)
 
 
 def check_truth(truth, scene: dt.Scene) -> None:

@@ -437,6 +437,28 @@ def test_make_problem_under_grad_of_the_target():
         jax.grad(lambda img: fitted_ci(img[:8]))(image)
 
 
+def test_make_problem_under_jit_and_vmap_of_the_target():
+    # jax.jit first (a fresh trace, no eager call before): the geometry, layout and mask
+    # come from the concrete scene while tracing; only the image is traced.
+    truth = one_sphere(16, ci=(0.9, 0.5, 0.2), cs=0.4, es=25.0, ambient=0.05, light=(-3.0, 3.0, 4.0))
+    image = dt.render(truth)
+    layout = fitting.make_layout(truth, ("ci", "cs", "es"))
+    theta0 = layout.from_physical(layout.read(truth.with_materials([dt.Material(0.5, 0.2, 10.0)])))
+
+    def fitted(img):
+        return layout.to_physical(fitting.solve(fitting.make_problem(truth, img), theta0).value)
+
+    np.testing.assert_allclose(jax.jit(fitted)(image), layout.read(truth), atol=1e-8)
+    bright = jnp.stack([image, 1.1 * image])
+    both = jax.jit(jax.vmap(fitted))(bright)
+    np.testing.assert_allclose(both[0], layout.read(truth), atol=1e-8)
+    np.testing.assert_allclose(both[1], fitted(1.1 * image), atol=1e-8)
+    g = jax.jit(jax.grad(lambda img: fitted(img)[0]))(image)
+    np.testing.assert_allclose(g, jax.grad(lambda img: fitted(img)[0])(image), rtol=1e-6, atol=1e-12)
+    with pytest.raises(ValueError, match="make_problem needs a concrete scene"):
+        jax.jit(lambda s: fitting.make_problem(s, image).scale)(truth)
+
+
 def test_compiled_programs_are_kept_least_recently_used_and_bounded():
     from fitting._compile import CompileCache
 
