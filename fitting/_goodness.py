@@ -268,6 +268,28 @@ def pixel_geometry(gbuffer):
     return oid, edges
 
 
+# Half of the squared residual in at most this share of the pixels is "in a few pixels"
+# (under Gaussian noise half of it lies in about a quarter of them).
+_FEW = 0.01
+
+
+def _few_pixels(per_px, used_px, total):
+    """``(m, (row, column) of the largest)`` where half of the squared residual lies in
+    ``m`` pixels, at most `_FEW` of the used ones; else None."""
+    n = int(used_px.sum())
+    if total <= 0 or n == 0:
+        return None
+    flat = np.where(used_px, per_px, 0.0).ravel()
+    k = max(1, int(_FEW * n))
+    top = np.argpartition(flat, -k)[-k:] if k < flat.size else np.arange(flat.size)
+    top = top[np.argsort(flat[top])[::-1]]
+    m = int(np.searchsorted(np.cumsum(flat[top]), 0.5 * total) + 1)
+    if m > k:
+        return None
+    r, c = np.unravel_index(int(top[0]), per_px.shape)
+    return m, (int(r), int(c))
+
+
 def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodness:
     """The `Goodness` of a fit whose model image is `model` ``(h, w, 3)`` (linear) for
     `target` (a `fitting.Target`), with the geometry of `gbuffer`; `noise`: the noise
@@ -331,6 +353,14 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
             f"({100 * edge_fraction:.0f}% of the pixels): the model's geometry or antialiasing differs from the "
             "target's (fit with the samples and adaptive setting the target was rendered with; check the "
             "camera, object and light positions)"
+        )
+    elif (few := _few_pixels(per_px, used_px, total)) is not None:
+        m, (r, c) = few
+        cause = (
+            f"half of it lies in {m} pixel{'s' if m > 1 else ''} ({100 * m / n_used:.2g}% of the pixels; the "
+            f"largest at row {r}, column {c}): outliers the model cannot produce (hot pixels, specks, a "
+            "marker, or a small object missing from the scene); mask them (`mask=` of fitting.make_target) "
+            "or add what is missing"
         )
     elif background_share >= 0.5:
         cause = (

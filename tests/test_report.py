@@ -132,6 +132,24 @@ def test_a_noise_given_far_from_the_targets_own_says_which_way():
     assert off.goodness.verdict == "misfit" and not off.goodness.understated()
 
 
+def test_a_few_hot_pixels_are_named_and_masking_them_is_consistent():
+    truth = sphere()
+    target = noisy(truth, 0.01, 7)
+    rows, cols = np.array([20, 24, 30, 12, 40]), np.array([22, 25, 18, 30, 9])
+    target[rows, cols] += 1.0  # five hot pixels, 0.2% of the image
+    r = fitting.fit(truth, target)
+    g = r.goodness
+    assert g.verdict == "misfit", r.summary()
+    assert "half of it lies in" in g.cause and "outliers" in g.cause, g.cause
+    worst = re.search(r"largest at row (\d+), column (\d+)", g.cause).groups()
+    assert (int(worst[0]), int(worst[1])) in set(zip(rows.tolist(), cols.tolist())), g.cause
+    mask = np.ones((SIZE, SIZE), bool)
+    mask[rows, cols] = False
+    masked = fitting.fit(truth, fitting.make_target(target, truth, mask=mask), truth=truth)
+    assert masked.goodness.verdict == "consistent", masked.summary()
+    assert np.all(np.abs(masked.values - masked.truth) < 5 * masked.stderr), masked.summary()
+
+
 def test_an_antialiased_target_fitted_without_antialiasing_is_a_misfit():
     truth = sphere()
     target = dt.render(truth, samples=4, adaptive=True)
