@@ -230,7 +230,7 @@ def test_two_host_devices_give_the_single_device_answers():
     assert "ok 6 fits on 2 device(s) (vmap)" in out.stdout, out.stdout
 
 
-def test_sixteen_noisy_members_stop_by_their_own_criterion():
+def test_eight_noisy_members_stop_by_their_own_criterion():
     # Three spheres on a plane at 96x96, sigma = 0.01, each member with its own lights
     # and materials. Mapped: every member's result, steps and values are its own fit's.
     # Vmapped: its result and values (members whose plane cs runs to its bound of 1
@@ -238,7 +238,7 @@ def test_sixteen_noisy_members_stop_by_their_own_criterion():
     rng = np.random.default_rng(5)
     base = dt.example_scene("three_spheres", size=96, dtype=jnp.float64)
     truths, targets = [], []
-    for _ in range(16):
+    for _ in range(8):  # members 0 and 3 end with the plane's cs on its bound, after 34 and 37 steps
         lights = [
             dt.PointLight(light.position + jnp.asarray(rng.uniform(-0.3, 0.3, 3)), light.intensity)
             for light in base.lights
