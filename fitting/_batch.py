@@ -19,6 +19,7 @@ Jacobian of `fitting._jacobian` applies unchanged to each member.
 """
 
 import dataclasses
+import math
 import time
 
 import equinox as eqx
@@ -33,6 +34,7 @@ import difftrace as dt
 from . import _jacobian, _report, _varpro
 from ._compile import CompileCache
 from ._fit import STARTS, _interior, goodness_of, polish
+from ._goodness import rounding, target_noise
 from ._options import check_options
 from ._params import make_layout
 from ._residual import CHUNK, Compact, Problem, compact_rows, take_rows
@@ -47,6 +49,10 @@ _ROUND = 8  # solver steps per round of a vmapped batch
 # On this 2-core CPU, vmapped members beat a loop of fits 1.6x at 64x64 (~4k hit samples)
 # and lost 1.6x at 256x256 (~50k), where mapped members ran at the loop's speed.
 _MAP_ABOVE = 16384
+
+
+# Estimated noise levels of joint views within this factor of each other are taken as one.
+_ALIKE = 1.2
 
 
 def _as_members(scenes, targets):
@@ -127,13 +133,16 @@ def _member(gb: dt.GBuffer, target: Target) -> _Member:
     return _Member(gb, rows, chunk_object, fields, rms_scale(target))
 
 
-def stack_problems(scenes, targets, *, free=("ci", "cs", "es"), common_scale=False):
+def stack_problems(scenes, targets, *, free=("ci", "cs", "es"), common_scale=False, view_noise=None):
     """Trace every member once and stack their compacted problems: ``(problem, layout)``,
     where `problem` is a `Problem` whose array leaves have a leading member axis.
 
     `scenes`: one `Scene` for all targets, or one per target (all of one structure).
     `common_scale`: divide every member's residual by the rms of all targets together
-    (joint fits: one noise level for every view) instead of each by its own.
+    (joint fits: one noise level for every view) instead of each by its own;
+    `view_noise` (with it): each member's noise level, its residual then divided by that
+    rms times its level over their root mean square (each view weighted by the inverse
+    of its noise variance).
     Each member keeps its own blocked layout (`fitting._residual.compact`), padded with
     empty chunks (weight 0) to the most chunks of any member. The leaves are numpy
     arrays (one host copy; fits move chunks of it to the devices). The stacked G-buffer
@@ -157,6 +166,11 @@ def stack_problems(scenes, targets, *, free=("ci", "cs", "es"), common_scale=Fal
         num = sum(float(np.sum(np.asarray(t.image)[np.asarray(t.weight) > 0] ** 2)) for t in targets)
         den = sum(int(np.sum(np.asarray(t.weight) > 0)) for t in targets)
         joint = np.sqrt(num / max(den, 1))
+        joint = joint if joint > 0 else 1.0
+        if view_noise is None:
+            view_noise = np.ones(len(members))
+        view_noise = np.asarray(view_noise, np.float64)
+        relative = view_noise / np.sqrt(np.mean(view_noise**2))
     dtype = scenes[0].dtype
     B = len(members)
     stacked = {k: np.zeros((B, 3, M), v.dtype) for k, v in members[0].fields.items()}
@@ -172,7 +186,7 @@ def stack_problems(scenes, targets, *, free=("ci", "cs", "es"), common_scale=Fal
         # are lit by nothing.
         gb = m.gbuffer.take(rows, object_id=np.repeat(chunk_object[i], CHUNK), surface=False)
         gbuffers.append(jax.tree.map(np.asarray, gb))
-        scales.append((joint if joint > 0 else 1.0) if common_scale else m.scale)
+        scales.append(joint * relative[i] if common_scale else m.scale)
         members[i] = None  # done with it
     # A batch of G-buffers: the members' G-buffers (one static layout) with their leaves
     # stacked along a leading member axis, as `vmap` would return them.
@@ -669,39 +683,73 @@ def fit_joint(
     max_steps: int = 256,
     rtol: float = 1e-10,
     atol: float = 1e-10,
-    noise: float | None = None,
+    noise=None,
     truth=None,
 ) -> FitResult:
     """Fit one set of materials to several images of it together.
 
     `scenes[i]` describes how `targets[i]` was taken (its camera and lights; the objects
     and their places are the same in every view, and `scenes[0]`'s materials are the
-    start). Every view's residual is in units of the rms of all targets together, so the
-    views are weighted alike, as for one noise level. The result's `scene` is
-    `scenes[0]` with the fitted materials; its standard errors use every view. Only
-    materials are free here (each view has lights of its own).
+    start). The result's `scene` is `scenes[0]` with the fitted materials; its standard
+    errors use every view. Only materials are free here (each view has lights of its
+    own).
+
+    Each view's residual is weighted by the inverse of its noise variance: `noise` is
+    one standard deviation for every view, or one a view; without it, each view's is
+    estimated from its own target (as the goodness of fit does), and levels within 20%
+    of each other are taken as one (the estimates' own spread). The standard errors are
+    then those of the weighted fit, scaled by the noise given or by the weighted
+    residual.
     """
-    _check_options(solver, start, noise, max_steps, rtol, atol)
+    per_view = noise is not None and not isinstance(noise, (int, float, np.integer, np.floating))
     scenes, targets = _as_members(scenes, targets)
-    if make_layout(scenes[0], free).has_lighting:
+    if per_view:
+        noise = [float(x) for x in noise]
+        if len(noise) != len(scenes):
+            raise ValueError(f"fit_joint: noise has {len(noise)} values for {len(scenes)} views: give one, or one a view")
+        for x in noise:
+            _check_options(solver, start, x, max_steps, rtol, atol)
+    else:
+        _check_options(solver, start, noise, max_steps, rtol, atol)
+    layout = make_layout(scenes[0], free)
+    if layout.has_lighting:
         raise ValueError(
             f"fit_joint fits materials only, got free={free!r}; free light intensities or ambient with "
             "fitting.fit or fitting.fit_batch"
         )
-    problems, layout = stack_problems(scenes, targets, free=free, common_scale=True)
+    for s in _distinct(scenes):
+        dt.check_scene(s)
+    fx = _union_effects(scenes, ambient_free=bool(layout.ambient))
+    traced = {}
+    for s in scenes:
+        if id(s) not in traced:
+            traced[id(s)] = dt.trace(s, effects=fx)
+    gbs = [traced[id(s)] for s in scenes]
+    if per_view:
+        levels = noise
+    elif noise is not None:
+        levels = [float(noise)] * len(scenes)
+    else:
+        # The target's own noise and, for a quantised one, its rounding.
+        levels = [math.hypot(target_noise(t, g, len(s.objects)), rounding(t)) for s, t, g in zip(scenes, targets, gbs)]
+        if not all(np.isfinite(levels)) or max(levels) <= _ALIKE * min(levels):
+            levels = [1.0] * len(scenes)
+    problems, layout = stack_problems(scenes, targets, free=free, common_scale=True, view_noise=levels)
     fn = _joint_fit(solver, start, max_steps, rtol, atol)
     from ._fit import _timed
 
     (p, p0, code, steps, st), t_compile, t_run = _timed(("joint", fn), fn, problems)
     first = scenes[0]
     pb = Problem(first, None, None, None, problems.scale[0], layout)
-    fx = problems.compact.gbuffer.effects
     views = []
-    for k, (s, t) in enumerate(zip(scenes, targets, strict=True)):
-        g = goodness_of(dt.trace(s, effects=fx), t, layout.apply(jnp.asarray(p), s), noise, layout.size)
-        views.append(dataclasses.replace(g, cause=f"in view {k}, {g.cause}"))
+    for k, (s, t, g) in enumerate(zip(scenes, targets, gbs, strict=True)):
+        v_noise = noise[k] if per_view else noise
+        good = goodness_of(g, t, layout.apply(jnp.asarray(p), s), v_noise, layout.size)
+        views.append(dataclasses.replace(good, cause=f"in view {k}, {good.cause}"))
     # The view that fits worst speaks for the fit (a misfit first, then the largest ratio).
     worst = max(views, key=lambda g: (g.verdict == "misfit", np.nan_to_num(g.ratio, nan=-1.0)))
+    # In the weighted units every view's noise is view 0's over its scale.
+    noise = noise[0] if per_view else noise
     return _report.build_result(
         st, pb, p, p0, code, int(steps), solver, t_compile, t_run, noise, truth, goodness=worst
     )

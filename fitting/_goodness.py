@@ -32,7 +32,7 @@ import numpy as np
 
 from ._target import rms_scale
 
-__all__ = ["Goodness", "assess", "estimate_noise"]
+__all__ = ["Goodness", "assess", "estimate_noise", "rounding", "target_noise"]
 
 # The mask's L2 norm is 6; the median of |N(0, 1)| is 0.6745.
 _MASK_GAIN = 6.0 * 0.6744897501960817
@@ -290,6 +290,35 @@ def _few_pixels(per_px, used_px, total):
     return m, (int(r), int(c))
 
 
+def _target_noise(img, used, clipped, hit, edges) -> float:
+    # Inside objects only: `edges` marks every pixel next to another object or shadow state.
+    return estimate_noise(img, used & ~clipped & (hit & ~edges)[..., None])
+
+
+def rounding(target) -> float:
+    """The rms rounding error of a quantised target (one code step over sqrt(12), over
+    the used channels); 0 for an exact one."""
+    if target.step is None:
+        return 0.0
+    used = np.asarray(target.weight) > 0
+    q2 = np.asarray(target.step, np.float64) ** 2 / 12
+    return math.sqrt(float(q2[used].mean())) if used.any() else 0.0
+
+
+def target_noise(target, gbuffer, n_objects: int) -> float:
+    """The noise standard deviation of `target` (a `fitting.Target`) estimated from the
+    target alone, over the smooth pixels of the objects of `gbuffer` (its geometry
+    pass); NaN where too few are smooth. The estimate `assess` compares with."""
+    oid, edges = pixel_geometry(gbuffer)
+    return _target_noise(
+        np.asarray(target.image, np.float64),
+        np.asarray(target.weight) > 0,
+        np.asarray(target.clipped, bool),
+        oid < n_objects,
+        edges,
+    )
+
+
 def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodness:
     """The `Goodness` of a fit whose model image is `model` ``(h, w, 3)`` (linear) for
     `target` (a `fitting.Target`), with the geometry of `gbuffer`; `noise`: the noise
@@ -319,8 +348,7 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
     else:
         edge_share = background_share = 0.0
 
-    # Inside objects only: `edges` marks every pixel next to another object or shadow state.
-    estimated = estimate_noise(img, used & ~clipped & (hit & ~edges)[..., None])
+    estimated = _target_noise(img, used, clipped, hit, edges)
     if noise is not None:
         sigma, source = float(noise), "given"
     else:
@@ -331,7 +359,7 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
     # per channel besides the noise: structured on smooth shading, so the estimate from
     # the target's second differences misses it.
     q2 = np.zeros_like(img) if target.step is None else np.asarray(target.step, np.float64) ** 2 / 12
-    q2_mean = float(q2[used].mean()) if m else 0.0
+    q2_mean = rounding(target) ** 2
     # Rounding: a residual at the arithmetic's precision is no misfit, whatever the noise.
     floor = 1e-2 * math.sqrt(float(np.finfo(dtype).eps)) * rms_scale(target)
     ref = max(math.sqrt(sigma**2 + q2_mean), floor) if math.isfinite(sigma) else float("nan")

@@ -130,6 +130,47 @@ def test_batch_reports_what_single_fits_report():
     assert batch[1].warnings == single.warnings
 
 
+def test_joint_views_of_unequal_noise_are_weighted_by_it():
+    # Two views of one sphere, the one that sees the highlight well 15x noisier. The
+    # standard errors are the weighted fit's, sqrt(diag((sum_v J_v^T J_v / sigma_v^2)^-1)),
+    # with J from jacfwd through render (independent of the fit's coloured J); without
+    # `noise` the levels are estimated from each target.
+    import jax
+
+    def view(light):
+        return dt.Scene(
+            dt.Camera(eye=(0.0, 0.0, 5.0), fov=30.0, width=32, height=32),
+            [dt.Sphere((0.0, 0.0, 0.0), 1.0, dt.Material((0.8, 0.5, 0.3), 0.5, 20.0))],
+            [dt.PointLight(light, 1.0)],
+            ambient=0.1,
+        ).astype(jnp.float64)
+
+    views, sigmas = [view((-3.0, 0.0, 4.0)), view((0.5, 1.0, 5.0))], [0.002, 0.03]
+    rng = np.random.default_rng(2)
+    targets = [np.asarray(dt.render(v)) + s * rng.normal(size=(32, 32, 3)) for v, s in zip(views, sigmas)]
+    given = fitting.fit_joint(views, targets, noise=sigmas, truth=views[0])
+    layout = fitting.make_layout(views[0], ("ci", "cs", "es"))
+
+    def info(p):
+        total = 0
+        for v, s in zip(views, sigmas):
+            J = jax.jacfwd(lambda q, v=v: dt.render(layout.apply(q, v)).reshape(-1))(p)
+            total = total + J.T @ J / s**2
+        return total
+
+    crb = np.sqrt(np.diag(np.linalg.inv(np.asarray(info(jnp.asarray(given.values))))))
+    np.testing.assert_allclose(given.stderr, crb, rtol=1e-3)
+    assert np.all(np.abs(given.values - given.truth) < 5 * given.stderr), given.summary()
+    estimated = fitting.fit_joint(views, targets, truth=views[0])
+    np.testing.assert_allclose(estimated.stderr, crb, rtol=0.15)
+    alike = fitting.fit_joint(views, targets, noise=0.02)  # one level for both: another fit
+    assert np.max(np.abs(alike.stderr / crb - 1)) > 0.3
+    with pytest.raises(ValueError, match="noise has 3 values for 2 views"):
+        fitting.fit_joint(views, targets, noise=[0.01, 0.01, 0.01])
+    with pytest.raises(ValueError, match="noise"):
+        fitting.fit_joint(views, targets, noise=[0.01, -1.0])
+
+
 def test_joint_fit_recovers_truth_and_errors_shrink_with_views():
     views = family(4, seed=4)
     truth_mats = [o.material for o in views[0].objects]
