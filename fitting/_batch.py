@@ -21,6 +21,7 @@ Jacobian of `fitting._jacobian` applies unchanged to each member.
 import dataclasses
 import math
 import time
+from collections.abc import Sequence
 
 import equinox as eqx
 import jax
@@ -427,6 +428,19 @@ class BatchResult:
         )
 
 
+def _per_member(noise, n: int, what: str, member: str) -> list:
+    """`noise` (None, one standard deviation, or one a member) as a list of `n`."""
+    if noise is None or isinstance(noise, (int, float, np.integer, np.floating)):
+        return [noise] * n
+    out = list(noise)
+    if len(out) != n:
+        raise ValueError(f"{what}: noise has {len(out)} values for {n} {member}s: give one, or one a {member}")
+    for i, x in enumerate(out):
+        if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)):
+            raise ValueError(f"{what}: noise[{i}] must be a number (a standard deviation), got {x!r}")
+    return [float(x) for x in out]
+
+
 def _check_options(solver, start, noise, max_steps, rtol, atol):
     if solver not in _BATCH_SOLVERS:
         raise ValueError(
@@ -449,7 +463,7 @@ def fit_batch(
     max_steps: int = 256,
     rtol: float = 1e-10,
     atol: float = 1e-10,
-    noise: float | None = None,
+    noise: float | Sequence | None = None,
     truths=None,
     chunk: int = 64,
     mesh: Mesh | None = None,
@@ -463,8 +477,9 @@ def fit_batch(
     - `targets`: an array ``(fits, height, width, 3)``, or a sequence of images,
       `Target`s or paths.
     - `free`, `solver` ("lm", "gn", "dogleg"), `start`, `max_steps`, `rtol`, `atol`,
-      `noise`: as in `fitting.fit`, for every member (free light intensities and the
-      ambient light included: each member fits its own, with a dense J as in `fit`).
+      `noise`: as in `fitting.fit` (free light intensities and the ambient light
+      included: each member fits its own, with a dense J as in `fit`); `noise` is one
+      standard deviation for every member, or one a member.
     - `truths`: one true scene per target (or one for all), for the errors.
     - `chunk`: most fits per call of the compiled program on one device (memory grows
       with it).
@@ -478,11 +493,13 @@ def fit_batch(
       cache misses. "auto" (default): "vmap", except on CPU devices for members of more
       than `_MAP_ABOVE` hit samples (measured here: docs/benchmarks.md).
     """
-    _check_options(solver, start, noise, max_steps, rtol, atol)
     if mode not in ("auto", "map", "vmap"):
         raise ValueError(f"mode must be 'auto', 'map' or 'vmap', got {mode!r}")
     t0 = time.perf_counter()
     scenes, targets = _as_members(scenes, targets)
+    noise = _per_member(noise, len(targets), "fit_batch", "target")
+    for x in set(noise):
+        _check_options(solver, start, x, max_steps, rtol, atol)
     problem, layout = stack_problems(scenes, targets, free=free)
     B = problem.scale.shape[0]
     mesh = default_mesh() if mesh is None else mesh
@@ -611,9 +628,9 @@ def _member_results(
 
         def rebuild(p, st, n, i=i, pb=pb, code=code, scene_i=scene_i):
             fitted_i = layout.apply(jnp.asarray(p), scenes[i]) if n else scene_i
-            good = goodness_of(geometry[id(scenes[i])], targets[i], fitted_i, noise, layout.size)
+            good = goodness_of(geometry[id(scenes[i])], targets[i], fitted_i, noise[i], layout.size)
             return _report.build_result(
-                st, pb, p, p0s[i], code, int(steps[i]) + n, solver, compile_s, run_s, noise, truth_vecs[i],
+                st, pb, p, p0s[i], code, int(steps[i]) + n, solver, compile_s, run_s, noise[i], truth_vecs[i],
                 fitted=fitted_i, goodness=good,
             )
 
@@ -683,7 +700,7 @@ def fit_joint(
     max_steps: int = 256,
     rtol: float = 1e-10,
     atol: float = 1e-10,
-    noise=None,
+    noise: float | Sequence | None = None,
     truth=None,
 ) -> FitResult:
     """Fit one set of materials to several images of it together.
@@ -701,16 +718,10 @@ def fit_joint(
     then those of the weighted fit, scaled by the noise given or by the weighted
     residual.
     """
-    per_view = noise is not None and not isinstance(noise, (int, float, np.integer, np.floating))
     scenes, targets = _as_members(scenes, targets)
-    if per_view:
-        noise = [float(x) for x in noise]
-        if len(noise) != len(scenes):
-            raise ValueError(f"fit_joint: noise has {len(noise)} values for {len(scenes)} views: give one, or one a view")
-        for x in noise:
-            _check_options(solver, start, x, max_steps, rtol, atol)
-    else:
-        _check_options(solver, start, noise, max_steps, rtol, atol)
+    noise = _per_member(noise, len(scenes), "fit_joint", "view")
+    for x in set(noise):
+        _check_options(solver, start, x, max_steps, rtol, atol)
     layout = make_layout(scenes[0], free)
     if layout.has_lighting:
         raise ValueError(
@@ -725,10 +736,8 @@ def fit_joint(
         if id(s) not in traced:
             traced[id(s)] = dt.trace(s, effects=fx)
     gbs = [traced[id(s)] for s in scenes]
-    if per_view:
+    if noise[0] is not None:
         levels = noise
-    elif noise is not None:
-        levels = [float(noise)] * len(scenes)
     else:
         # The target's own noise and, for a quantised one, its rounding.
         levels = [math.hypot(target_noise(t, g, len(s.objects)), rounding(t)) for s, t, g in zip(scenes, targets, gbs)]
@@ -743,13 +752,12 @@ def fit_joint(
     pb = Problem(first, None, None, None, problems.scale[0], layout)
     views = []
     for k, (s, t, g) in enumerate(zip(scenes, targets, gbs, strict=True)):
-        v_noise = noise[k] if per_view else noise
-        good = goodness_of(g, t, layout.apply(jnp.asarray(p), s), v_noise, layout.size)
+        good = goodness_of(g, t, layout.apply(jnp.asarray(p), s), noise[k], layout.size)
         views.append(dataclasses.replace(good, cause=f"in view {k}, {good.cause}"))
     # The view that fits worst speaks for the fit (a misfit first, then the largest ratio).
     worst = max(views, key=lambda g: (g.verdict == "misfit", np.nan_to_num(g.ratio, nan=-1.0)))
     # In the weighted units every view's noise is view 0's over its scale.
-    noise = noise[0] if per_view else noise
+    noise = noise[0]
     return _report.build_result(
         st, pb, p, p0, code, int(steps), solver, t_compile, t_run, noise, truth, goodness=worst
     )

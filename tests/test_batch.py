@@ -171,6 +171,20 @@ def test_joint_views_of_unequal_noise_are_weighted_by_it():
         fitting.fit_joint(views, targets, noise=[0.01, -1.0])
 
 
+def test_batch_members_take_their_own_noise(members):
+    truths, targets = members
+    sigmas = [0.01, 0.02, 0.005, 0.01, 0.03]
+    batch = fitting.fit_batch([poor(s) for s in truths], targets, noise=sigmas)
+    for r, s, t, sigma in zip(batch, truths, targets, sigmas):
+        alone = fitting.fit(poor(s), t, noise=sigma)
+        np.testing.assert_allclose(r.stderr, alone.stderr, rtol=1e-5)
+        assert r.goodness.noise == sigma and r.warnings == alone.warnings
+    with pytest.raises(ValueError, match="noise has 2 values for 5 targets"):
+        fitting.fit_batch(truths, targets, noise=[0.01, 0.01])
+    with pytest.raises(ValueError, match=r"noise\[1\] must be a number"):
+        fitting.fit_batch(truths, targets, noise=[0.01, "0.01", 0.01, 0.01, 0.01])
+
+
 def test_joint_fit_recovers_truth_and_errors_shrink_with_views():
     views = family(4, seed=4)
     truth_mats = [o.material for o in views[0].objects]
