@@ -119,8 +119,9 @@ def _parser():
     t.add_argument(
         "--object",
         type=int,
+        nargs="+",
         metavar="I",
-        help="the object whose texture is fitted (default: the only textured one)",
+        help="the objects whose textures are fitted, together (default: every textured one)",
     )
     t.add_argument(
         "--free", metavar="KINDS", help="its coefficients to fit, e.g. ci,cs,es (default: its textured ones)"
@@ -252,7 +253,7 @@ def _texture(args, dt, np) -> int:
     r = fit_texture(
         scene,
         args.target,
-        object=args.object,
+        object=None if args.object is None else (args.object[0] if len(args.object) == 1 else args.object),
         free=free,
         noise=args.noise,
         smoothness=args.smoothness,
@@ -269,10 +270,11 @@ def _texture(args, dt, np) -> int:
 
     for k, tex in r.textures.items():
         se = r.standard_errors[k]
-        for name, values in ((k, tex), (f"{k}_stderr", se)):
+        stem = k.replace("objects[", "object").replace("].", "_")  # "ci", or "object2_ci" for several objects
+        for name, values in ((stem, tex), (f"{stem}_stderr", se)):
             path = os.path.join(args.out_dir, name + ".npy")
             np.save(path, values)
-            image = scaled(values) if name.endswith("stderr") or k == "es" else values
+            image = scaled(values) if name.endswith("stderr") or k.endswith("es") else values
             dt.write_image(
                 os.path.join(args.out_dir, name + ".png"),
                 np.repeat(image[..., None], 3, -1) if image.ndim == 2 else image,

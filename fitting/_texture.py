@@ -75,8 +75,10 @@ class TextureFit:
     """What `fit_texture` found.
 
     - `scene`: the scene with the fitted values.
-    - `textures`, `standard_errors`: per free texture (by coefficient name), the fitted
-      texels and their standard errors (NaN where the image determines no value).
+    - `textures`, `standard_errors`: per free texture, the fitted texels and their
+      standard errors (NaN where the image determines no value), keyed by the
+      coefficient's name ("ci") where one object is fitted, else by the object's too
+      ("objects[2].ci"); `values`, `errors`, `determined` are keyed alike.
     - `values`, `errors`: the free scalar coefficients and their standard errors.
     - `determined`: per free texture, of its texels' shape (``(height, width, 3)`` for
       ci), True where the image (or the smoothness prior) determines the value;
@@ -142,16 +144,26 @@ def _to_theta(kind: str, p):
     return jnp.log(p) if kind == "es" else p
 
 
-def _with(scene: dt.Scene, index: int, physical: dict) -> dt.Scene:
-    m = scene.objects[index].material
-    parts = {}
-    for k in _KINDS:
-        v = getattr(m, k)
-        if k in physical:
-            parts[k] = dt.Texture(physical[k]) if isinstance(v, dt.Texture) else physical[k]
-        else:
-            parts[k] = v
-    return eqx.tree_at(lambda s: s.objects[index].material, scene, dt.Material(**parts))
+def _with(scene: dt.Scene, physical: dict) -> dt.Scene:
+    """`scene` with the values of `physical` (keyed by (object index, coefficient))."""
+    for index in sorted({i for i, _ in physical}):
+        m = scene.objects[index].material
+        parts = {}
+        for k in _KINDS:
+            v = getattr(m, k)
+            if (index, k) in physical:
+                value = physical[(index, k)]
+                parts[k] = dt.Texture(value) if isinstance(v, dt.Texture) else value
+            else:
+                parts[k] = v
+        scene = eqx.tree_at(lambda s, index=index: s.objects[index].material, scene, dt.Material(**parts))
+    return scene
+
+
+def _name(key, single: bool) -> str:
+    """A free value's name in the result: its coefficient where one object is fitted,
+    else ``objects[i].ci``."""
+    return key[1] if single else f"objects[{key[0]}].{key[1]}"
 
 
 def _neighbour_differences(values, wrap):
@@ -166,24 +178,24 @@ def _neighbour_differences(values, wrap):
     return jnp.concatenate([du.reshape(-1), dv.reshape(-1)])
 
 
-def _choose_object(scene: dt.Scene, object) -> int:
-    textured = [i for i, o in enumerate(scene.objects) if o.material.textures]
+def _choose_objects(scene: dt.Scene, object) -> tuple:
+    """The indices of the fitted objects: `object` (an index or a sequence of them), or
+    every textured object."""
     if object is None:
-        if len(textured) != 1:
+        textured = tuple(i for i, o in enumerate(scene.objects) if o.material.textures)
+        if not textured:
+            raise ValueError("fit_texture: the scene has no textured object (give a coefficient a difftrace.Texture)")
+        return textured
+    many = object if isinstance(object, (list, tuple)) else [object]
+    for x in many:
+        if isinstance(x, bool) or not isinstance(x, (int, np.integer)) or not 0 <= x < len(scene.objects):
             raise ValueError(
-                "fit_texture: give object= (the index of the object whose texture is fitted); the scene has "
-                f"{len(textured)} textured objects {textured}"
+                f"fit_texture: object must be an index into scene.objects (0..{len(scene.objects) - 1}), got "
+                f"{object!r} (or a sequence of indices)"
             )
-        return textured[0]
-    if (
-        isinstance(object, bool)
-        or not isinstance(object, (int, np.integer))
-        or not 0 <= object < len(scene.objects)
-    ):
-        raise ValueError(
-            f"fit_texture: object must be an index into scene.objects (0..{len(scene.objects) - 1}), got {object!r}"
-        )
-    return int(object)
+    if not many or len(set(many)) != len(many):
+        raise ValueError(f"fit_texture: object must name each fitted object once, got {object!r}")
+    return tuple(int(x) for x in many)
 
 
 def fit_texture(
@@ -203,8 +215,8 @@ def fit_texture(
     spacing: int = 8,
     mesh=None,
 ) -> TextureFit:
-    """Fit every texel of one object's texture(s), and its free scalar coefficients, to
-    `target`; the rest of the scene is held at `scene`'s values.
+    """Fit every texel of the textures of one or several objects, and their free scalar
+    coefficients, to `target`; the rest of the scene is held at `scene`'s values.
 
     - `scene`: the start; the fitted object's free textures are `difftrace.Texture`
       values (their size is the fitted resolution, their texels the start). Or a list of
@@ -213,9 +225,12 @@ def fit_texture(
       targets, one a view: one set of values explains them all, and each texel is
       determined by the pixels of every view that see it.
     - `target`: a `fitting.Target`, an image ``(height, width, 3)`` (linear) or a path.
-    - `object`: the index of the object (default: the only textured one).
-    - `free`: its coefficients to fit, from "ci", "cs", "es" (default: its textured
-      ones). A textured coefficient is fitted texel by texel, a scalar as one value.
+    - `object`: the index of the fitted object, or a sequence of them (default: every
+      textured object, or those `free` names). Their values are fitted together (one
+      residual over every pixel); the rest of the scene is held.
+    - `free`: the coefficients to fit, from "ci", "cs", "es", for every fitted object,
+      or ``{object index: kinds}`` (default: each object's textured ones). A textured
+      coefficient is fitted texel by texel, a scalar as one value.
     - `noise`: the target's noise standard deviation, if known: the standard errors are
       scaled by it, and the goodness of fit is a chi^2 test. Otherwise the errors are
       scaled by the residual's own rms (per degree of freedom).
@@ -246,33 +261,42 @@ def fit_texture(
         except dt.SceneError as e:
             raise dt.SceneError(f"views[{v}]: {e}" if len(scenes) > 1 else str(e)) from None
     scene = scenes[0]
-    index = _choose_object(scene, object)
-    obj = scene.objects[index]
-    mat = obj.material
-    for v, x in enumerate(scenes[1:], 1):
-        other = x.objects[index] if index < len(x.objects) else None
-        if (
-            type(other) is not type(obj)
-            or jax.tree.structure(other.material) != jax.tree.structure(mat)
-            or any(
-                np.shape(a) != np.shape(b)
-                for a, b in zip(jax.tree.leaves(other.material), jax.tree.leaves(mat))
-            )
-        ):
+    indices = _choose_objects(scene, sorted(free) if isinstance(free, dict) and object is None else object)
+    for index in indices:
+        obj, mat = scene.objects[index], scene.objects[index].material
+        for v, x in enumerate(scenes[1:], 1):
+            other = x.objects[index] if index < len(x.objects) else None
+            if (
+                type(other) is not type(obj)
+                or jax.tree.structure(other.material) != jax.tree.structure(mat)
+                or any(
+                    np.shape(a) != np.shape(b)
+                    for a, b in zip(jax.tree.leaves(other.material), jax.tree.leaves(mat))
+                )
+            ):
+                raise ValueError(
+                    f"fit_texture: views[{v}].objects[{index}] must be the fitted object of views[0] (the same "
+                    "kind, with textures of the same sizes); its values are taken from views[0]"
+                )
+    kinds = {}
+    for index in indices:
+        mat = scene.objects[index].material
+        given = free.get(index, ()) if isinstance(free, dict) else free
+        kinds[index] = tuple(mat.textures) if given is None else tuple(given)
+        for k in kinds[index]:
+            if k not in _KINDS:
+                raise ValueError(f"fit_texture: free entries must be 'ci', 'cs' or 'es', got {k!r}")
+        if not any(isinstance(getattr(mat, k), dt.Texture) for k in kinds[index]):
             raise ValueError(
-                f"fit_texture: views[{v}].objects[{index}] must be the fitted object of views[0] (the same kind, "
-                "with textures of the same sizes); its values are taken from views[0]"
+                f"fit_texture: objects[{index}] has no free texture (free = {kinds[index]}; its textured "
+                f"coefficients: {list(mat.textures)}); give a coefficient a difftrace.Texture as the start, or "
+                "use fitting.fit"
             )
-    free = tuple(mat.textures) if free is None else tuple(free)
-    for k in free:
-        if k not in _KINDS:
-            raise ValueError(f"fit_texture: free entries must be 'ci', 'cs' or 'es', got {k!r}")
-    maps = [k for k in free if isinstance(getattr(mat, k), dt.Texture)]
-    if not maps:
-        raise ValueError(
-            f"fit_texture: objects[{index}] has no free texture (free = {free}; its textured coefficients: "
-            f"{list(mat.textures)}); give a coefficient a difftrace.Texture as the start, or use fitting.fit"
-        )
+    if isinstance(free, dict) and set(free) - set(indices):
+        raise ValueError(f"fit_texture: free names objects {sorted(set(free) - set(indices))} that are not fitted")
+    free = tuple((i, k) for i in indices for k in kinds[i])
+    maps = [key for key in free if isinstance(getattr(scene.objects[key[0]].material, key[1]), dt.Texture)]
+    single = len(indices) == 1
     if noise is not None and not (math.isfinite(float(noise)) and float(noise) > 0):
         raise ValueError(f"fit_texture: noise must be a finite number > 0, got {noise!r}")
     if not (math.isfinite(float(smoothness)) and float(smoothness) >= 0):
@@ -293,7 +317,7 @@ def fit_texture(
             else:
                 targets[v] = make_target(t, x, name=name)
     dtype = scene.dtype
-    wrap = type(obj).texture_wrap
+    wrap = tuple((i, type(scene.objects[i]).texture_wrap) for i in indices)
     gbs = tuple(
         dt.trace(
             x,
@@ -308,11 +332,15 @@ def fit_texture(
     lam = float(smoothness)
     t_trace = time.perf_counter() - t0
 
-    start = {k: (getattr(mat, k).values if k in maps else getattr(mat, k)) for k in free}
+    start = {
+        k: (getattr(scene.objects[k[0]].material, k[1]).values if k in maps else getattr(
+            scene.objects[k[0]].material, k[1]))
+        for k in free
+    }
     # A start on a bound of [0, 1] is moved just inside: the reflection has no slope there.
     theta0 = {
         k: _to_theta(
-            k, jnp.asarray(v, dtype) if k == "es" else jnp.clip(jnp.asarray(v, dtype), _EDGE, 1 - _EDGE)
+            k[1], jnp.asarray(v, dtype) if k[1] == "es" else jnp.clip(jnp.asarray(v, dtype), _EDGE, 1 - _EDGE)
         )
         for k, v in start.items()
     }
@@ -329,7 +357,7 @@ def fit_texture(
         theta0,
         ones,
         ones,
-        index,
+        indices,
         tuple(free),
         tuple(maps),
         wrap,
@@ -338,7 +366,7 @@ def fit_texture(
     base, diag, seen, used, top = _determined(base, weights, lam)
     if not any(bool(_host(jnp.any(v))) for v in seen.values()):
         raise ValueError(
-            f"fit_texture: no texel of objects[{index}]'s texture is determined by the target: no lit pixel sees "
+            f"fit_texture: no texel of objects{list(indices)}'s textures is determined by the target: no lit pixel sees "
             "one for two pixels' worth of its bilinear weight (check the camera, the lights, and the texture's size)"
         )
     seen = {k: _host(v) for k, v in seen.items()}
@@ -349,7 +377,8 @@ def fit_texture(
     fitted = {k: (jnp.asarray(seen[k]) if lam == 0 else jnp.ones(seen[k].shape, bool)) for k in maps}
     if unseen_scalars := [k for k in free if k not in maps and float(_host(diag[k])) <= UNSEEN * top]:
         raise ValueError(
-            f"fit_texture: the target does not depend on objects[{index}].material.{unseen_scalars[0]} "
+            f"fit_texture: the target does not depend on objects[{unseen_scalars[0][0]}].material."
+            f"{unseen_scalars[0][1]} "
             "(no highlight or light reaches its pixels); leave it out of free"
         )
     scale = {
@@ -372,7 +401,7 @@ def fit_texture(
     # The report is made on the host from whole arrays (the values, then each view's
     # model image shaded from its whole G-buffer).
     p = {k: jnp.asarray(_host(v)) for k, v in problem.physical(theta).items()}
-    fitted_scenes = [_with(x, index, p) for x in scenes]
+    fitted_scenes = [_with(x, p) for x in scenes]
     models = [np.asarray(dt.shade(g, x)) for g, x in zip(local_gbs, fitted_scenes)]
     weights = [_host(w) for w in weights]
     images = [np.asarray(t.image) for t in targets]
@@ -411,14 +440,15 @@ def fit_texture(
 
     textures, standard_errors = {}, {}
     for k in maps:
-        textures[k] = _host(p[k])
+        name = _name(k, single)
+        textures[name] = _host(p[k])
         if errors:
-            standard_errors[k] = np.where(_host(mask[k]) > 0, se_tex[k], np.nan)
+            standard_errors[name] = np.where(_host(mask[k]) > 0, se_tex[k], np.nan)
         else:
-            standard_errors[k] = np.full(textures[k].shape, np.nan)
-    values = {k: float(_host(p[k])) for k in free if k not in maps}
-    errs = {k: float(se_val.get(k, np.nan)) for k in values}
-    determined = {k: _host(fitted[k]) for k in maps}
+            standard_errors[name] = np.full(textures[name].shape, np.nan)
+    values = {_name(k, single): float(_host(p[k])) for k in free if k not in maps}
+    errs = {_name(k, single): float(se_val.get(k, np.nan)) for k in free if k not in maps}
+    determined = {_name(k, single): _host(fitted[k]) for k in maps}
     n_det = int(sum(int(v.sum()) for v in determined.values()))
     n_unseen = sum(int((~seen[k]).sum()) for k in maps)
     why = "(seen by no pixel, or by less than two pixels' worth)"
@@ -565,14 +595,14 @@ class _Problem(eqx.Module):
     theta0: dict
     scale: dict
     mask: dict
-    index: int = eqx.field(static=True)
+    indices: tuple = eqx.field(static=True)
     free: tuple = eqx.field(static=True)
     maps: tuple = eqx.field(static=True)
     wrap: tuple = eqx.field(static=True)
     smoothness: float = eqx.field(static=True)
 
     def physical(self, theta):
-        return {k: _to_physical(k, v) for k, v in theta.items()}
+        return {k: _to_physical(k[1], v) for k, v in theta.items()}
 
     def unscale(self, y):
         return {k: jnp.where(self.mask[k] > 0, y[k] / self.scale[k], self.theta0[k]) for k in self.free}
@@ -581,7 +611,7 @@ class _Problem(eqx.Module):
         p = self.physical(theta)
         parts = []
         for gb, scene, image, sw in zip(self.gbuffers, self.scenes, self.images, self.sqrt_weights):
-            model = dt.shade(gb, _with(scene, self.index, p))
+            model = dt.shade(gb, _with(scene, p))
             parts.append((sw * (model - image)).reshape(-1))
         return parts[0] if len(parts) == 1 else jnp.concatenate(parts)
 
@@ -591,7 +621,8 @@ class _Problem(eqx.Module):
         if self.smoothness == 0:
             return r
         p = self.physical(theta)
-        prior = [_neighbour_differences(p[k], self.wrap) for k in self.maps]
+        wrap = dict(self.wrap)
+        prior = [_neighbour_differences(p[k], wrap[k[0]]) for k in self.maps]
         return jnp.concatenate([r, math.sqrt(self.smoothness) * jnp.concatenate(prior)])
 
 
@@ -619,7 +650,7 @@ def _columns(problem: _Problem, used: tuple):
     zeros = jax.tree.map(jnp.zeros_like, theta0)
     diag = {}
     for k in problem.free:
-        unit = dict(zeros, **{k: jnp.ones_like(theta0[k])})
+        unit = {**zeros, k: jnp.ones_like(theta0[k])}
         diag[k] = jnp.abs(vjp_fn(jvp_fn(unit))[0][k]) if k in problem.maps else jnp.sum(jvp_fn(unit) ** 2)
     # Coverage: the derivative of the image, lit by an ambient light of 1 alone, w.r.t. a
     # texture of ci on the object (nothing else reflecting).
@@ -632,7 +663,7 @@ def _columns(problem: _Problem, used: tuple):
 
             def seen_by(t, gb=gb, flat=flat, u=u):
                 textured = eqx.tree_at(
-                    lambda s: s.objects[problem.index].material, flat, dt.Material(dt.Texture(t), 0.0, 1.0)
+                    lambda s: s.objects[k[0]].material, flat, dt.Material(dt.Texture(t), 0.0, 1.0)
                 )
                 return jnp.sum(jnp.where(u, dt.shade(gb, textured), 0.0))
 
@@ -666,7 +697,7 @@ def _touching(problem: _Problem, unfitted: dict) -> tuple:
             t = unfitted[k].astype(image.dtype)
             t = t if t.ndim == 3 else jnp.broadcast_to(t[..., None], t.shape + (3,))
             textured = eqx.tree_at(
-                lambda s: s.objects[problem.index].material, flat, dt.Material(dt.Texture(t), 0.0, 1.0)
+                lambda s, k=k: s.objects[k[0]].material, flat, dt.Material(dt.Texture(t), 0.0, 1.0)
             )
             seen = dt.shade(gb, textured) > 0
             touched = touched | (seen if unfitted[k].ndim == 3 else jnp.any(seen, axis=-1, keepdims=True))
@@ -759,7 +790,7 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
                 index[(bk, a, b)] = len(probes)
                 probes.append(v)
     for k in scalars:
-        probes.append(dict(zeros, **{k: np.ones(y[k].shape, zeros[k].dtype)}))
+        probes.append({**zeros, k: np.ones(y[k].shape, zeros[k].dtype)})
     stacked = {k: jnp.asarray(np.stack([pr[k] for pr in probes])) for k in free}
     values, counts = _probe_solves(problem, y, stacked)
     x = {k: _host(v) for k, v in values.items()}
@@ -814,7 +845,7 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
         var = np.maximum(fine[k], 0) / sc**2
         var_c = np.maximum(coarse[k], 0) / sc**2
         se = sigma * np.sqrt(var)
-        if k == "es":
+        if k[1] == "es":
             se = se * np.exp(_host(theta[k])).reshape(-1)
         se_tex[k] = se.reshape(y[k].shape)
         ok = (_host(mask[k]).reshape(-1) > 0) & (var > 0)
@@ -824,5 +855,5 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
     for s, k in enumerate(scalars):
         var = float(x[k][n_cls + s]) / float(_host(scale[k])) ** 2
         se = sigma * math.sqrt(max(var, 0.0))
-        se_val[k] = se * float(np.exp(_host(theta[k]))) if k == "es" else se
+        se_val[k] = se * float(np.exp(_host(theta[k]))) if k[1] == "es" else se
     return se_tex, se_val, worst, cg_steps, weak

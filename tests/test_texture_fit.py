@@ -331,3 +331,47 @@ def test_two_processes_under_jax_distributed_give_the_one_process_answer(tmp_pat
         got = np.load(path)
         assert np.max(np.abs(got[0] - one.textures["ci"])[d]) < 1e-9
         assert np.max(np.abs(got[1] / one.standard_errors["ci"] - 1)[d]) < 1e-6
+
+
+def test_two_textured_objects_are_fitted_together():
+    # A wall and a floor, each with its own ci texture: fitted together (the default:
+    # every textured object), each texel recovered, the standard errors those of the
+    # joint fit. One alone, the other held at a wrong start, is a misfit.
+    rng = np.random.default_rng(3)
+    wall_ci, floor_ci = rng.uniform(0.1, 0.9, (6, 6, 3)), rng.uniform(0.1, 0.9, (6, 6, 3))
+    cam = dt.Camera(eye=(0.0, 0.0, -1.75), look_at=(0, -0.3, 0), fov=60.0, width=40, height=40)
+
+    def scene_of(a, b, cs=0.3):
+        return dt.Scene(
+            cam,
+            [
+                dt.Plane((-1.0, 1.0, 0.0), (0, 0, -1), dt.Material(dt.Texture(a), cs, 20.0),
+                         u_axis=(0.5, 0, 0), v_axis=(0, -0.5, 0)),
+                dt.Plane((-1.0, -1.0, -2.0), (0, 1, 0), dt.Material(dt.Texture(b), 0.2, 10.0),
+                         u_axis=(0.5, 0, 0), v_axis=(0, 0, 0.5)),
+            ],
+            [dt.PointLight((0.5, 0.6, -1.5), 1.0)],
+            ambient=0.15,
+        ).astype(jnp.float64)
+
+    truth = scene_of(wall_ci, floor_ci)
+    start = scene_of(np.full((6, 6, 3), 0.5), np.full((6, 6, 3), 0.5), cs=0.5)
+    clean = dt.render(truth)
+    both = fitting.fit_texture(start, clean, free={0: ("ci", "cs"), 1: ("ci",)}, errors=False)
+    assert both.converged and both.goodness.verdict == "consistent", both
+    assert set(both.textures) == {"objects[0].ci", "objects[1].ci"} and set(both.values) == {"objects[0].cs"}
+    for name, true in (("objects[0].ci", wall_ci), ("objects[1].ci", floor_ci)):
+        fitted = both.determined[name]
+        assert fitted.sum() > 30, name
+        assert np.max(np.abs(both.textures[name] - true)[fitted]) < 1e-8, name
+    assert abs(both.values["objects[0].cs"] - 0.3) < 1e-8
+    alone = fitting.fit_texture(start, clean, object=0, errors=False)
+    assert alone.goodness.verdict == "misfit", alone
+    noisy = np.asarray(clean) + 0.01 * rng.normal(size=clean.shape)
+    r = fitting.fit_texture(start, noisy, free={0: ("ci", "cs"), 1: ("ci",)}, noise=0.01, spacing=4)
+    assert r.goodness.verdict == "consistent", r
+    z = np.concatenate([
+        ((r.textures[k] - t) / r.standard_errors[k])[r.determined[k]]
+        for k, t in (("objects[0].ci", wall_ci), ("objects[1].ci", floor_ci))
+    ])
+    assert 0.75 < np.sqrt(np.mean(z**2)) < 1.3, np.sqrt(np.mean(z**2))
