@@ -221,8 +221,9 @@ def make_layout(scene: dt.Scene, free) -> Layout:
     for i, o in enumerate(scene.objects):
         if o.material.textures:
             raise ValueError(
-                f"objects[{i}].material.{o.material.textures[0]} is a texture: fit textures with "
-                "fitting.fit_texture (fit, fit_batch and fit_joint fit one value per coefficient)"
+                f"objects[{i}].material.{o.material.textures[0]} is a texture: fit textures, or other "
+                "objects with a textured one held, with fitting.fit_texture (object=..., free=...; fit, "
+                "fit_batch and fit_joint fit one value per coefficient)"
             )
     if isinstance(free, str):
         free = [f.strip() for f in free.split(",") if f.strip()]

@@ -79,7 +79,8 @@ class TextureFit:
       standard errors (NaN where the image determines no value), keyed by the
       coefficient's name ("ci") where one object is fitted, else by the object's too
       ("objects[2].ci"); `values`, `errors`, `determined` are keyed alike.
-    - `values`, `errors`: the free scalar coefficients and their standard errors.
+    - `values`, `errors`: the free coefficients that are not textures and their
+      standard errors (a number for cs and es, an RGB array for ci).
     - `determined`: per free texture, of its texels' shape (``(height, width, 3)`` for
       ci), True where the image (or the smoothness prior) determines the value;
       `n_determined` counts them.
@@ -128,7 +129,11 @@ class TextureFit:
             med = float(np.median(se[good])) if good.any() else float("nan")
             lines.append(f"  {k}: texture {tex.shape[:2]}, median standard error {med:.3g}")
         for k, v in self.values.items():
-            lines.append(f"  {k} = {v:.6g} +- {self.errors[k]:.2g}")
+            if np.ndim(v) == 0:
+                lines.append(f"  {k} = {v:.6g} +- {self.errors[k]:.2g}")
+            else:
+                shown = ", ".join(f"{a:.6g} +- {e:.2g}" for a, e in zip(np.ravel(v), np.ravel(self.errors[k])))
+                lines.append(f"  {k} = ({shown})")
         lines.append("  " + str(self.goodness))
         lines += [f"  warning: {w}" for w in self.warnings]
         return "\n".join(lines)
@@ -286,11 +291,11 @@ def fit_texture(
         for k in kinds[index]:
             if k not in _KINDS:
                 raise ValueError(f"fit_texture: free entries must be 'ci', 'cs' or 'es', got {k!r}")
-        if not any(isinstance(getattr(mat, k), dt.Texture) for k in kinds[index]):
+        if not kinds[index]:
             raise ValueError(
-                f"fit_texture: objects[{index}] has no free texture (free = {kinds[index]}; its textured "
-                f"coefficients: {list(mat.textures)}); give a coefficient a difftrace.Texture as the start, or "
-                "use fitting.fit"
+                f"fit_texture: nothing of objects[{index}] is free (free = {kinds[index]}; its textured "
+                f"coefficients: {list(mat.textures)}); give it free kinds, or a coefficient a difftrace.Texture "
+                "as the start"
             )
     if isinstance(free, dict) and set(free) - set(indices):
         raise ValueError(f"fit_texture: free names objects {sorted(set(free) - set(indices))} that are not fitted")
@@ -364,7 +369,7 @@ def fit_texture(
         lam,
     )
     base, diag, seen, used, top = _determined(base, weights, lam)
-    if not any(bool(_host(jnp.any(v))) for v in seen.values()):
+    if maps and not any(bool(_host(jnp.any(v))) for v in seen.values()):
         raise ValueError(
             f"fit_texture: no texel of objects{list(indices)}'s textures is determined by the target: no lit pixel sees "
             "one for two pixels' worth of its bilinear weight (check the camera, the lights, and the texture's size)"
@@ -375,7 +380,7 @@ def fit_texture(
         for k in maps:
             diag[k] = diag[k] + lam * 4.0
     fitted = {k: (jnp.asarray(seen[k]) if lam == 0 else jnp.ones(seen[k].shape, bool)) for k in maps}
-    if unseen_scalars := [k for k in free if k not in maps and float(_host(diag[k])) <= UNSEEN * top]:
+    if unseen_scalars := [k for k in free if k not in maps and float(np.min(_host(diag[k]))) <= UNSEEN * top]:
         raise ValueError(
             f"fit_texture: the target does not depend on objects[{unseen_scalars[0][0]}].material."
             f"{unseen_scalars[0][1]} "
@@ -446,8 +451,16 @@ def fit_texture(
             standard_errors[name] = np.where(_host(mask[k]) > 0, se_tex[k], np.nan)
         else:
             standard_errors[name] = np.full(textures[name].shape, np.nan)
-    values = {_name(k, single): float(_host(p[k])) for k in free if k not in maps}
-    errs = {_name(k, single): float(se_val.get(k, np.nan)) for k in free if k not in maps}
+    def number(v):
+        v = np.asarray(v, np.float64)
+        return float(v) if v.ndim == 0 else v
+
+    values = {_name(k, single): number(_host(p[k])) for k in free if k not in maps}
+    errs = {
+        _name(k, single): number(se_val[k]) if k in se_val else number(np.full(np.shape(p[k]), np.nan))
+        for k in free
+        if k not in maps
+    }
     determined = {_name(k, single): _host(fitted[k]) for k in maps}
     n_det = int(sum(int(v.sum()) for v in determined.values()))
     n_unseen = sum(int((~seen[k]).sum()) for k in maps)
@@ -521,7 +534,7 @@ def _determined(base: "_Problem", weights, lam: float):
     used = tuple(w > 0 for w in weights)
     while True:
         diag, coverage = _columns(base, used)
-        top = max(float(_host(jnp.max(diag[k]))) for k in maps)
+        top = max(float(_host(jnp.max(diag[k]))) for k in (maps or base.free))
         seen = {k: (diag[k] > UNSEEN * top) & (coverage[k] >= MIN_COVERAGE) for k in maps}
         if lam > 0:
             break
@@ -650,8 +663,14 @@ def _columns(problem: _Problem, used: tuple):
     zeros = jax.tree.map(jnp.zeros_like, theta0)
     diag = {}
     for k in problem.free:
-        unit = {**zeros, k: jnp.ones_like(theta0[k])}
-        diag[k] = jnp.abs(vjp_fn(jvp_fn(unit))[0][k]) if k in problem.maps else jnp.sum(jvp_fn(unit) ** 2)
+        if k in problem.maps:
+            diag[k] = jnp.abs(vjp_fn(jvp_fn({**zeros, k: jnp.ones_like(theta0[k])}))[0][k])
+        else:  # a scalar coefficient (an RGB ci: each channel its own column)
+            entries = [
+                jnp.sum(jvp_fn({**zeros, k: jnp.zeros_like(theta0[k]).at[idx].set(1.0)}) ** 2)
+                for idx in np.ndindex(theta0[k].shape)
+            ]
+            diag[k] = jnp.stack(entries).reshape(theta0[k].shape)
     # Coverage: the derivative of the image, lit by an ambient light of 1 alone, w.r.t. a
     # texture of ci on the object (nothing else reflecting).
     coverage = {}
@@ -789,8 +808,12 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
                 v[k] = sel.reshape(y[k].shape).astype(zeros[k].dtype)
                 index[(bk, a, b)] = len(probes)
                 probes.append(v)
-    for k in scalars:
-        probes.append({**zeros, k: np.ones(y[k].shape, zeros[k].dtype)})
+    # One probe an entry of each scalar coefficient (an RGB ci has three).
+    entries = [(k, idx) for k in scalars for idx in np.ndindex(y[k].shape)]
+    for k, idx in entries:
+        unit = np.zeros(y[k].shape, zeros[k].dtype)
+        unit[idx] = 1.0
+        probes.append({**zeros, k: unit})
     stacked = {k: jnp.asarray(np.stack([pr[k] for pr in probes])) for k in free}
     values, counts = _probe_solves(problem, y, stacked)
     x = {k: _host(v) for k, v in values.items()}
@@ -798,12 +821,12 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
     n_cls = len(blocks) * spacing * spacing
     # The scalars' columns of the inverse: at the texels (X_t) and at the scalars (their block).
     xt = (
-        {k: np.stack([x[k][n_cls + s].reshape(-1) for s in range(len(scalars))], -1) for k in maps}
+        {k: np.stack([x[k][n_cls + s].reshape(-1) for s in range(len(entries))], -1) for k in maps}
         if scalars
         else {}
     )
     s_inv = (
-        np.linalg.inv(np.array([[float(x[j][n_cls + s]) for j in scalars] for s in range(len(scalars))]))
+        np.linalg.inv(np.array([[float(x[j][n_cls + s][jdx]) for j, jdx in entries] for s in range(len(entries))]))
         if scalars
         else None
     )
@@ -851,9 +874,9 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
         ok = (_host(mask[k]).reshape(-1) > 0) & (var > 0)
         if ok.any():
             worst = max(worst, float(np.max(np.abs(np.sqrt(var_c[ok] / var[ok]) - 1))))
-    se_val = {}
-    for s, k in enumerate(scalars):
-        var = float(x[k][n_cls + s]) / float(_host(scale[k])) ** 2
+    se_val = {k: np.zeros(y[k].shape) for k in scalars}
+    for s, (k, idx) in enumerate(entries):
+        var = float(x[k][n_cls + s][idx]) / float(np.asarray(_host(scale[k]))[idx]) ** 2
         se = sigma * math.sqrt(max(var, 0.0))
-        se_val[k] = se * float(np.exp(_host(theta[k]))) if k[1] == "es" else se
+        se_val[k][idx] = se * float(np.exp(np.asarray(_host(theta[k]))[idx])) if k[1] == "es" else se
     return se_tex, se_val, worst, cg_steps, weak

@@ -142,7 +142,7 @@ def test_a_target_the_model_cannot_explain_says_so():
     "kw, message",
     [
         (dict(object=3), r"object must be an index into scene.objects \(0..0\), got 3"),
-        (dict(free=("cs",)), r"objects\[0\] has no free texture"),
+        (dict(free=()), r"nothing of objects\[0\] is free"),
         (dict(free=("ks",)), r"free entries must be 'ci', 'cs' or 'es', got 'ks'"),
         (dict(noise=-1.0), r"noise must be a finite number > 0, got -1.0"),
         (dict(spacing=5), r"spacing must be an even integer >= 2, got 5"),
@@ -158,7 +158,7 @@ def test_bad_arguments_get_one_line(kw, message):
 def test_the_other_drivers_refuse_a_textured_scene_and_name_fit_texture():
     scene, _ = wall(size=8, texels=4)
     with pytest.raises(
-        ValueError, match=r"objects\[0\].material.ci is a texture: fit textures with fitting.fit_texture"
+        ValueError, match=r"objects\[0\].material.ci is a texture: fit textures, .* with fitting.fit_texture"
     ):
         fitting.fit(scene, np.zeros((8, 8, 3)))
     with pytest.raises(fitting.TargetError, match="8x8"):
@@ -375,3 +375,33 @@ def test_two_textured_objects_are_fitted_together():
         for k, t in (("objects[0].ci", wall_ci), ("objects[1].ci", floor_ci))
     ])
     assert 0.75 < np.sqrt(np.mean(z**2)) < 1.3, np.sqrt(np.mean(z**2))
+
+
+def test_an_object_before_a_held_textured_wall_is_fitted_with_exact_errors():
+    # fit refuses textured scenes; fit_texture fits the ball's (RGB ci, cs, es) with the
+    # wall's texture held. Its standard errors equal sigma sqrt(diag((J^T J)^-1)), J from
+    # jacfwd through render (each channel of ci its own column).
+    scene, _ = wall(size=40)
+    ball = dt.Sphere((0.2, 0.0, -0.6), 0.3, dt.Material((0.7, 0.3, 0.2), 0.5, 25.0))
+    truth = dt.Scene(scene.camera, [scene.objects[0], ball], scene.lights, ambient=0.15).astype(jnp.float64)
+    start = truth.with_materials([truth.objects[0].material, dt.Material(0.5, 0.2, 10.0)])
+    clean = np.asarray(dt.render(truth))
+    with pytest.raises(ValueError, match="with fitting.fit_texture"):
+        fitting.fit(start, clean, free={1: ("ci", "cs", "es")})
+    exact = fitting.fit_texture(start, clean, object=1, free=("ci", "cs", "es"), errors=False)
+    np.testing.assert_allclose(exact.values["ci"], [0.7, 0.3, 0.2], atol=1e-9)
+    assert abs(exact.values["cs"] - 0.5) < 1e-9 and abs(exact.values["es"] - 25.0) < 1e-7
+    noisy = clean + 0.01 * np.random.default_rng(4).normal(size=clean.shape)
+    r = fitting.fit_texture(start, noisy, object=1, free=("ci", "cs", "es"), noise=0.01)
+    assert r.goodness.verdict == "consistent" and r.n_determined == 0, r
+
+    def image(q):
+        m = dt.Material(q[:3], q[3], q[4])
+        return dt.render(eqx.tree_at(lambda s: s.objects[1].material, r.scene, m)).reshape(-1)
+
+    q = jnp.concatenate([jnp.asarray(r.values["ci"]), jnp.asarray([r.values["cs"], r.values["es"]])])
+    J = jax.jacfwd(image)(q)
+    crb = 0.01 * np.sqrt(np.diag(np.linalg.inv(np.asarray(J.T @ J))))
+    got = np.concatenate([r.errors["ci"], [r.errors["cs"], r.errors["es"]]])
+    np.testing.assert_allclose(got, crb, rtol=1e-6)
+    assert "ci = (0.69" in str(r) and "+- 0.001" in str(r)
