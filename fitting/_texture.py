@@ -47,7 +47,8 @@ import optimistix as optx
 
 import difftrace as dt
 
-from ._goodness import Goodness, assess
+from ._batch import _ALIKE, _per_member
+from ._goodness import Goodness, assess, rounding, target_noise
 from ._options import check_options
 from ._params import ES_RANGE, reflect
 from ._report import is_success
@@ -209,7 +210,7 @@ def fit_texture(
     *,
     object: int | None = None,
     free=None,
-    noise: float | None = None,
+    noise: float | Sequence | None = None,
     smoothness: float = 0.0,
     samples: int = 1,
     adaptive: bool = False,
@@ -236,9 +237,11 @@ def fit_texture(
     - `free`: the coefficients to fit, from "ci", "cs", "es", for every fitted object,
       or ``{object index: kinds}`` (default: each object's textured ones). A textured
       coefficient is fitted texel by texel, a scalar as one value.
-    - `noise`: the target's noise standard deviation, if known: the standard errors are
-      scaled by it, and the goodness of fit is a chi^2 test. Otherwise the errors are
-      scaled by the residual's own rms (per degree of freedom).
+    - `noise`: the target's noise standard deviation, if known (one a view, or one for
+      all): the standard errors are scaled by it, and the goodness of fit is a chi^2
+      test. Otherwise the errors are scaled by the residual's own rms (per degree of
+      freedom). Several views are weighted by the inverse of their noise variances
+      (given, or estimated from each target; levels within 20% taken as one).
     - `smoothness`: the weight w of a prior ``w * sum (t_a - t_b)^2`` over neighbouring
       texels of each free texture, added to the least-squares loss
       ``sum (model - target)^2`` (0: none, and texels no pixel sees are not fitted;
@@ -302,8 +305,10 @@ def fit_texture(
     free = tuple((i, k) for i in indices for k in kinds[i])
     maps = [key for key in free if isinstance(getattr(scene.objects[key[0]].material, key[1]), dt.Texture)]
     single = len(indices) == 1
-    if noise is not None and not (math.isfinite(float(noise)) and float(noise) > 0):
-        raise ValueError(f"fit_texture: noise must be a finite number > 0, got {noise!r}")
+    noises = _per_member(noise, len(scenes), "fit_texture", "view")
+    for x in noises:
+        if x is not None and not (math.isfinite(x) and x > 0):
+            raise ValueError(f"fit_texture: noise must be a finite number > 0, got {noise!r}")
     if not (math.isfinite(float(smoothness)) and float(smoothness) >= 0):
         raise ValueError(f"fit_texture: smoothness must be a finite number >= 0, got {smoothness!r}")
     if isinstance(spacing, bool) or not isinstance(spacing, (int, np.integer)) or spacing < 2 or spacing % 2:
@@ -332,8 +337,17 @@ def fit_texture(
         )
         for x in scenes
     )
+    # Each view weighted by the inverse of its noise variance, relative to the first's
+    # (given, or estimated from each target; levels within 20% taken as one).
+    if noises[0] is not None:
+        levels = noises
+    else:
+        levels = [math.hypot(target_noise(t, g, len(x.objects)), rounding(t)) for x, t, g in zip(scenes, targets, gbs)]
+        if not all(np.isfinite(levels)) or max(levels) <= _ALIKE * min(levels):
+            levels = [1.0] * len(scenes)
+    factors = [(levels[0] / level) ** 2 for level in levels]
     # Censored channels are left out.
-    weights = [jnp.where(t.clipped, 0.0, t.weight).astype(dtype) for t in targets]
+    weights = [(f * jnp.where(t.clipped, 0.0, t.weight)).astype(dtype) for f, t in zip(factors, targets)]
     lam = float(smoothness)
     t_trace = time.perf_counter() - t0
 
@@ -412,25 +426,25 @@ def fit_texture(
     images = [np.asarray(t.image) for t in targets]
     r_data = np.concatenate([(np.sqrt(w) * (m - i)).reshape(-1) for w, m, i in zip(weights, models, images)])
     n_fitted = sum(int(np.sum(_host(fitted[k]))) for k in maps)  # entries: a ci texel counts 3
-    n_fitted += sum(1 for k in free if k not in maps)
+    n_fitted += sum(int(np.size(p[k])) for k in free if k not in maps)
     n_used = sum(int(np.sum(w > 0)) for w in weights)
     dof = n_used - n_fitted
     # Each view's verdict; the parameters are shared, so each view is charged its share of them.
     views = [
         assess(
-            eqx.tree_at(lambda t: t.weight, t, jnp.asarray(w)),
+            eqx.tree_at(lambda t: t.weight, t, jnp.asarray(w / f)),
             model,
             g,
-            noise=noise,
+            noise=v_noise,
             n_free=round(n_fitted * int(np.sum(w > 0)) / max(n_used, 1)),
             n_objects=len(x.objects),
             dtype=dtype,
         )
-        for t, w, model, g, x in zip(targets, weights, models, local_gbs, scenes)
+        for t, w, f, v_noise, model, g, x in zip(targets, weights, factors, noises, models, local_gbs, scenes)
     ]
     goodness = next((g for g in views if g.verdict == "misfit"), views[0])
-    if noise is not None:
-        sigma = float(noise)
+    if noises[0] is not None:  # the weighted residual's noise: the first view's
+        sigma = noises[0]
     else:
         sigma = math.sqrt(float(np.sum(r_data**2)) / dof) if dof > 0 else float("nan")
 

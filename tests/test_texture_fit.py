@@ -405,3 +405,41 @@ def test_an_object_before_a_held_textured_wall_is_fitted_with_exact_errors():
     got = np.concatenate([r.errors["ci"], [r.errors["cs"], r.errors["es"]]])
     np.testing.assert_allclose(got, crb, rtol=1e-6)
     assert "ci = (0.69" in str(r) and "+- 0.001" in str(r)
+
+
+def test_views_of_unequal_noise_are_weighted_by_it():
+    # The ball from two sides, one view 10x noisier: each view counts by 1/sigma^2, and
+    # the probed errors match the dense weighted inverse sqrt(diag((sum J^T J / s^2)^-1))
+    # within their stated error (noise given per view, or estimated from each target).
+    rng = np.random.default_rng(8)
+    true = rng.uniform(0.2, 0.8, (4, 8, 3))
+    ball = dt.Sphere((0, 0, 0), 1.0, dt.Material(dt.Texture(true), 0.0, 10.0))
+
+    def view(angle):
+        eye = (3.2 * np.sin(angle), 0.4, -3.2 * np.cos(angle))
+        cam = dt.Camera(eye=eye, look_at=(0, 0, 0), fov=42, width=32, height=32)
+        return dt.Scene(cam, [ball], [dt.PointLight((2 * eye[0], 3.0, 2 * eye[2]))], ambient=0.3).astype(
+            jnp.float64
+        )
+
+    views, sigmas = [view(-0.5), view(0.5)], [0.003, 0.03]
+    targets = [np.asarray(dt.render(v)) + s * rng.normal(size=(32, 32, 3)) for v, s in zip(views, sigmas)]
+    starts = [start_of(v) for v in views]
+    for noise in (sigmas, None):
+        r = fitting.fit_texture(starts, targets, noise=noise, spacing=4)
+        assert all(g.verdict == "consistent" for g in r.views), r
+        used = r.determined["ci"].reshape(-1)
+        info = 0
+        for v, s, fitted in zip(views, sigmas, r.scene):
+            J = jax.jacfwd(
+                lambda ci, fitted=fitted: dt.render(
+                    eqx.tree_at(lambda x: x.objects[0].material.ci, fitted, dt.Texture(ci))
+                ).reshape(-1)
+            )(fitted.objects[0].material.ci.values)
+            J = np.asarray(J).reshape(J.shape[0], -1)
+            J = J[np.abs(J[:, ~used]).sum(1) == 0][:, used]  # pixels that see no unfitted texel
+            info = info + J.T @ J / s**2
+        exact = np.sqrt(np.diag(np.linalg.inv(info)))
+        probed = r.standard_errors["ci"].reshape(-1)[used]
+        tol = 0.05 + 2 * r.probing_error + (0.15 if noise is None else 0.0)
+        assert np.max(np.abs(probed / exact - 1)) < tol, (noise, np.max(np.abs(probed / exact - 1)), tol)
