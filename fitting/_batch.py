@@ -19,7 +19,6 @@ Jacobian of `fitting._jacobian` applies unchanged to each member.
 """
 
 import dataclasses
-import math
 import time
 from collections.abc import Sequence
 
@@ -35,8 +34,8 @@ import difftrace as dt
 from . import _jacobian, _report, _varpro
 from ._compile import CompileCache
 from ._fit import STARTS, _interior, goodness_of, polish
-from ._goodness import rounding, target_noise
-from ._options import check_options
+from ._goodness import view_levels
+from ._options import check_options, per_member_noise
 from ._params import make_layout
 from ._residual import CHUNK, Compact, Problem, compact_rows, take_rows
 from ._result import FitResult
@@ -50,10 +49,6 @@ _ROUND = 8  # solver steps per round of a vmapped batch
 # On this 2-core CPU, vmapped members beat a loop of fits 1.6x at 64x64 (~4k hit samples)
 # and lost 1.6x at 256x256 (~50k), where mapped members ran at the loop's speed.
 _MAP_ABOVE = 16384
-
-
-# Estimated noise levels of joint views within this factor of each other are taken as one.
-_ALIKE = 1.2
 
 
 def _as_members(scenes, targets):
@@ -428,19 +423,6 @@ class BatchResult:
         )
 
 
-def _per_member(noise, n: int, what: str, member: str) -> list:
-    """`noise` (None, one standard deviation, or one a member) as a list of `n`."""
-    if noise is None or isinstance(noise, (int, float, np.integer, np.floating)):
-        return [noise] * n
-    out = list(noise)
-    if len(out) != n:
-        raise ValueError(f"{what}: noise has {len(out)} values for {n} {member}s: give one, or one a {member}")
-    for i, x in enumerate(out):
-        if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)):
-            raise ValueError(f"{what}: noise[{i}] must be a number (a standard deviation), got {x!r}")
-    return [float(x) for x in out]
-
-
 def _check_options(solver, start, noise, max_steps, rtol, atol):
     if solver not in _BATCH_SOLVERS:
         raise ValueError(
@@ -497,9 +479,8 @@ def fit_batch(
         raise ValueError(f"mode must be 'auto', 'map' or 'vmap', got {mode!r}")
     t0 = time.perf_counter()
     scenes, targets = _as_members(scenes, targets)
-    noise = _per_member(noise, len(targets), "fit_batch", "target")
-    for x in set(noise):
-        _check_options(solver, start, x, max_steps, rtol, atol)
+    noise = per_member_noise(noise, len(targets), "fit_batch", "target")
+    _check_options(solver, start, None, max_steps, rtol, atol)
     problem, layout = stack_problems(scenes, targets, free=free)
     B = problem.scale.shape[0]
     mesh = default_mesh() if mesh is None else mesh
@@ -719,9 +700,8 @@ def fit_joint(
     residual.
     """
     scenes, targets = _as_members(scenes, targets)
-    noise = _per_member(noise, len(scenes), "fit_joint", "view")
-    for x in set(noise):
-        _check_options(solver, start, x, max_steps, rtol, atol)
+    noise = per_member_noise(noise, len(scenes), "fit_joint", "view")
+    _check_options(solver, start, None, max_steps, rtol, atol)
     layout = make_layout(scenes[0], free)
     if layout.has_lighting:
         raise ValueError(
@@ -736,13 +716,7 @@ def fit_joint(
         if id(s) not in traced:
             traced[id(s)] = dt.trace(s, effects=fx)
     gbs = [traced[id(s)] for s in scenes]
-    if noise[0] is not None:
-        levels = noise
-    else:
-        # The target's own noise and, for a quantised one, its rounding.
-        levels = [math.hypot(target_noise(t, g, len(s.objects)), rounding(t)) for s, t, g in zip(scenes, targets, gbs)]
-        if not all(np.isfinite(levels)) or max(levels) <= _ALIKE * min(levels):
-            levels = [1.0] * len(scenes)
+    levels = view_levels(noise, scenes, targets, gbs)
     problems, layout = stack_problems(scenes, targets, free=free, common_scale=True, view_noise=levels)
     fn = _joint_fit(solver, start, max_steps, rtol, atol)
     from ._fit import _timed

@@ -32,7 +32,7 @@ import numpy as np
 
 from ._target import rms_scale
 
-__all__ = ["Goodness", "assess", "estimate_noise", "rounding", "target_noise"]
+__all__ = ["Goodness", "assess", "estimate_noise", "rounding", "target_noise", "view_levels"]
 
 # The mask's L2 norm is 6; the median of |N(0, 1)| is 0.6745.
 _MASK_GAIN = 6.0 * 0.6744897501960817
@@ -317,6 +317,26 @@ def target_noise(target, gbuffer, n_objects: int) -> float:
         oid < n_objects,
         edges,
     )
+
+
+# Estimated noise levels of views within this factor of each other are taken as one
+# (the estimates' own spread).
+_ALIKE = 1.2
+
+
+def view_levels(noises, scenes, targets, gbuffers) -> list:
+    """The noise level of each view of a joint fit, for weighting them: the given ones
+    (`noises`, one a view, None where not given), else each target's own estimate with
+    its rounding; all 1 where an estimate is missing or they lie within `_ALIKE` of
+    each other."""
+    if noises[0] is not None:
+        return list(noises)
+    levels = [
+        math.hypot(target_noise(t, g, len(s.objects)), rounding(t)) for s, t, g in zip(scenes, targets, gbuffers)
+    ]
+    if not all(np.isfinite(levels)) or max(levels) <= _ALIKE * min(levels):
+        return [1.0] * len(levels)
+    return levels
 
 
 def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodness:

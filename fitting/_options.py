@@ -4,7 +4,7 @@ naming it and its value, before any tracing or compiling."""
 import math
 import numbers
 
-__all__ = ["check_options"]
+__all__ = ["check_options", "per_member_noise"]
 
 
 def check_options(
@@ -31,3 +31,24 @@ def check_options(
             raise ValueError(f"{name} must be a finite number >= 0, got {tol!r}")
     if rtol == 0 and atol == 0:
         raise ValueError("rtol and atol are both 0: the solver could never stop on its tolerance")
+
+
+def per_member_noise(noise, n: int, what: str, member: str) -> list:
+    """`noise` (None, one standard deviation, or one a member: a view or a target) as a
+    list of `n`, each entry checked as `check_options` checks one."""
+    if noise is None or isinstance(noise, numbers.Real):
+        out = [noise] * n
+    else:
+        out = list(noise)
+        if len(out) != n:
+            raise ValueError(f"{what}: noise has {len(out)} values for {n} {member}s: give one, or one a {member}")
+        for i, x in enumerate(out):
+            if isinstance(x, bool) or not isinstance(x, numbers.Real):
+                raise ValueError(f"{what}: noise[{i}] must be a number (a standard deviation), got {x!r}")
+        out = [float(x) for x in out]
+    for x in set(out):
+        try:
+            check_options(noise=x)
+        except ValueError as e:
+            raise ValueError(f"{what}: {e}") from None
+    return out

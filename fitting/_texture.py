@@ -47,9 +47,8 @@ import optimistix as optx
 
 import difftrace as dt
 
-from ._batch import _ALIKE, _per_member
-from ._goodness import Goodness, assess, rounding, target_noise
-from ._options import check_options
+from ._goodness import Goodness, assess, view_levels
+from ._options import check_options, per_member_noise
 from ._params import ES_RANGE, reflect
 from ._report import is_success
 from ._target import Target, load_target, make_target
@@ -305,10 +304,7 @@ def fit_texture(
     free = tuple((i, k) for i in indices for k in kinds[i])
     maps = [key for key in free if isinstance(getattr(scene.objects[key[0]].material, key[1]), dt.Texture)]
     single = len(indices) == 1
-    noises = _per_member(noise, len(scenes), "fit_texture", "view")
-    for x in noises:
-        if x is not None and not (math.isfinite(x) and x > 0):
-            raise ValueError(f"fit_texture: noise must be a finite number > 0, got {noise!r}")
+    noises = per_member_noise(noise, len(scenes), "fit_texture", "view")
     if not (math.isfinite(float(smoothness)) and float(smoothness) >= 0):
         raise ValueError(f"fit_texture: smoothness must be a finite number >= 0, got {smoothness!r}")
     if isinstance(spacing, bool) or not isinstance(spacing, (int, np.integer)) or spacing < 2 or spacing % 2:
@@ -339,12 +335,7 @@ def fit_texture(
     )
     # Each view weighted by the inverse of its noise variance, relative to the first's
     # (given, or estimated from each target; levels within 20% taken as one).
-    if noises[0] is not None:
-        levels = noises
-    else:
-        levels = [math.hypot(target_noise(t, g, len(x.objects)), rounding(t)) for x, t, g in zip(scenes, targets, gbs)]
-        if not all(np.isfinite(levels)) or max(levels) <= _ALIKE * min(levels):
-            levels = [1.0] * len(scenes)
+    levels = view_levels(noises, scenes, targets, gbs)
     factors = [(levels[0] / level) ** 2 for level in levels]
     # Censored channels are left out.
     weights = [(f * jnp.where(t.clipped, 0.0, t.weight)).astype(dtype) for f, t in zip(factors, targets)]

@@ -144,7 +144,7 @@ def test_a_target_the_model_cannot_explain_says_so():
         (dict(object=3), r"object must be an index into scene.objects \(0..0\), got 3"),
         (dict(free=()), r"nothing of objects\[0\] is free"),
         (dict(free=("ks",)), r"free entries must be 'ci', 'cs' or 'es', got 'ks'"),
-        (dict(noise=-1.0), r"noise must be a finite number > 0, got -1.0"),
+        (dict(noise=-1.0), r"noise must be a finite number > 0 \(a standard deviation\), got -1.0"),
         (dict(spacing=5), r"spacing must be an even integer >= 2, got 5"),
         (dict(smoothness=float("nan")), r"smoothness must be a finite number >= 0, got nan"),
     ],
