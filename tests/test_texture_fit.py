@@ -26,6 +26,19 @@ def wall(size=32, texels=8, *, seed=0, cs=0.3, es=20.0):
     return dt.Scene(cam, [plane], [dt.PointLight((0.5, 0.6, -1.5), 1.0)], ambient=0.15), true
 
 
+def ball_views(true, angles, size):
+    """A ball with the ci texture `true`, seen from each angle about the vertical axis,
+    each view lit from beside its camera."""
+    ball = dt.Sphere((0, 0, 0), 1.0, dt.Material(dt.Texture(true), 0.0, 10.0))
+    out = []
+    for angle in angles:
+        eye = (3.2 * np.sin(angle), 0.4, -3.2 * np.cos(angle))
+        cam = dt.Camera(eye=eye, look_at=(0, 0, 0), fov=42, width=size, height=size)
+        lights = [dt.PointLight((2 * eye[0], 3.0, 2 * eye[2]))]
+        out.append(dt.Scene(cam, [ball], lights, ambient=0.3).astype(jnp.float64))
+    return out
+
+
 def start_of(scene, ci=0.5, cs=None, es=None):
     m = scene.objects[0].material
     shape = m.ci.values.shape
@@ -230,14 +243,7 @@ def test_views_together_determine_more_texels_and_shrink_the_errors_where_they_o
     # together they determine both, and where both see a texel its error is smaller.
     rng = np.random.default_rng(6)
     true = rng.uniform(0.2, 0.8, (8, 16, 3))
-    ball = dt.Sphere((0, 0, 0), 1.0, dt.Material(dt.Texture(true), 0.0, 10.0))
-
-    def view(angle):
-        eye = (3.2 * np.sin(angle), 0.4, -3.2 * np.cos(angle))
-        cam = dt.Camera(eye=eye, look_at=(0, 0, 0), fov=42, width=40, height=40)
-        return dt.Scene(cam, [ball], [dt.PointLight((2 * eye[0], 3.0, 2 * eye[2]))], ambient=0.3)
-
-    views = [view(-0.6), view(0.6)]
+    views = ball_views(true, (-0.6, 0.6), size=40)
     noise = 0.01
     targets = [np.asarray(dt.render(v)) + noise * rng.normal(size=(40, 40, 3)) for v in views]
     starts = [start_of(v) for v in views]
@@ -413,16 +419,7 @@ def test_views_of_unequal_noise_are_weighted_by_it():
     # within their stated error (noise given per view, or estimated from each target).
     rng = np.random.default_rng(8)
     true = rng.uniform(0.2, 0.8, (4, 8, 3))
-    ball = dt.Sphere((0, 0, 0), 1.0, dt.Material(dt.Texture(true), 0.0, 10.0))
-
-    def view(angle):
-        eye = (3.2 * np.sin(angle), 0.4, -3.2 * np.cos(angle))
-        cam = dt.Camera(eye=eye, look_at=(0, 0, 0), fov=42, width=32, height=32)
-        return dt.Scene(cam, [ball], [dt.PointLight((2 * eye[0], 3.0, 2 * eye[2]))], ambient=0.3).astype(
-            jnp.float64
-        )
-
-    views, sigmas = [view(-0.5), view(0.5)], [0.003, 0.03]
+    views, sigmas = ball_views(true, (-0.5, 0.5), size=32), [0.003, 0.03]
     targets = [np.asarray(dt.render(v)) + s * rng.normal(size=(32, 32, 3)) for v, s in zip(views, sigmas)]
     starts = [start_of(v) for v in views]
     for noise in (sigmas, None):
