@@ -3,8 +3,9 @@
     python examples/fit_texture.py [OUT_FOLDER]     (default: out/)
 
 The ball's ci is a 16 x 32 texture (longitude and latitude); the target is rendered from
-the true texture with noise of sigma = 0.01. Writes into OUT_FOLDER the fitted texture,
-its standard-error map and the residual (PNG), and, where matplotlib is installed
+the true texture with noise of sigma = 0.01. Writes into OUT_FOLDER the fitted texture and
+its standard-error map (.npy and .png), the residual (.png) and result.json
+(`TextureFit.save`), and, where matplotlib is installed
 (pip install 'difftrace-jax[plots]'), fit_texture.png: truth, fit, error map and
 (fit - truth) / standard error side by side.
 """
@@ -22,9 +23,8 @@ import fitting  # noqa: E402
 
 out = sys.argv[1] if len(sys.argv) > 1 else "out"
 os.makedirs(out, exist_ok=True)
-names = ["fit_texture_ci.png", "fit_texture_stderr.png", "fit_texture_residual.png", "fit_texture.png"]
-for name in names:
-    dt.check_writable(os.path.join(out, name), "output")
+figure = os.path.join(out, "fit_texture.png")
+dt.check_writable(figure, "output")
 
 # The truth: smooth colour waves around the ball.
 v, u = np.meshgrid((np.arange(16) + 0.5) / 16, (np.arange(32) + 0.5) / 32, indexing="ij")
@@ -44,17 +44,8 @@ fitted, se = result.textures["ci"], result.standard_errors["ci"]
 z = (fitted - true)[det] / se[det]
 print(f"{det.sum()} of {det.size} texel values determined; (fit - truth) / standard error: rms {np.sqrt(np.mean(z**2)):.2f}")
 print(f"max relative error of the determined texels: {np.max(np.abs(fitted - true)[det] / true[det]):.3g}")
-
-
-def scaled(x):
-    x = np.where(np.isfinite(x), np.abs(x), 0.0)
-    return x / x.max() if x.max() > 0 else x
-
-
-dt.write_image(os.path.join(out, names[0]), fitted)
-dt.write_image(os.path.join(out, names[1]), scaled(se))
-dt.write_image(os.path.join(out, names[2]), scaled(result.residual))
-print(f"wrote {', '.join(names[:3])} into {out}")
+# The texture, its standard errors and the residual as .npy and .png, and result.json.
+print(f"wrote {', '.join(result.save(out))} into {out}")
 
 try:
     import matplotlib
@@ -87,5 +78,5 @@ for ax, (img, title) in zip(axes, panels):
     ax.set_xlabel("u (longitude)")
     ax.set_yticks([])
 fig.tight_layout()
-fig.savefig(os.path.join(out, names[3]), dpi=110)
-print(f"wrote {names[3]}")
+fig.savefig(figure, dpi=110)
+print(f"wrote {figure}")

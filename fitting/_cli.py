@@ -260,28 +260,7 @@ def _texture(args, dt, np) -> int:
         samples=args.samples,
     )
     print(r)
-    written = []
-
-    def scaled(x):
-        x = np.where(np.isfinite(x), np.abs(x), 0.0)
-        top = float(x.max())
-        x = x / top if top > 0 else x
-        return np.repeat(x[..., None], 3, -1) if x.ndim == 2 else x
-
-    for k, tex in r.textures.items():
-        se = r.standard_errors[k]
-        stem = k.replace("objects[", "object").replace("].", "_")  # "ci", or "object2_ci" for several objects
-        for name, values in ((stem, tex), (f"{stem}_stderr", se)):
-            path = os.path.join(args.out_dir, name + ".npy")
-            np.save(path, values)
-            image = scaled(values) if name.endswith("stderr") or k.endswith("es") else values
-            dt.write_image(
-                os.path.join(args.out_dir, name + ".png"),
-                np.repeat(image[..., None], 3, -1) if image.ndim == 2 else image,
-            )
-            written += [name + ".npy", name + ".png"]
-    dt.write_image(probe, scaled(r.residual))
-    written.append("residual.png")
+    written = r.save(args.out_dir)
     print(f"wrote {', '.join(written)} into {args.out_dir}")
     return 0 if r.converged else 1
 

@@ -118,6 +118,75 @@ class TextureFit:
     views: list
     devices: int = 1
 
+    def to_dict(self) -> dict:
+        """The fit's numbers as JSON values: scalar values and errors, the verdicts, the
+        warnings and counts (the texels and their errors are arrays: `save` writes them)."""
+
+        def plain(x):
+            x = np.asarray(x, np.float64)
+            out = x.tolist()
+            if x.ndim == 0:
+                return out if math.isfinite(out) else None
+            return [v if math.isfinite(v) else None for v in out]
+
+        return {
+            "converged": bool(self.converged),
+            "steps": int(self.steps),
+            "values": {k: plain(v) for k, v in self.values.items()},
+            "errors": {k: plain(v) for k, v in self.errors.items()},
+            "textures": {k: list(np.shape(v)) for k, v in self.textures.items()},
+            "n_determined": int(self.n_determined),
+            "noise": plain(self.noise),
+            "probing_error": plain(self.probing_error),
+            "goodness": self.goodness.to_dict(),
+            "views": [g.to_dict() for g in self.views],
+            "warnings": list(self.warnings),
+            "timings": {k: float(v) for k, v in self.timings.items()},
+        }
+
+    def save(self, folder) -> list:
+        """Write the fit into `folder` (made if missing): per texture its texels and
+        standard errors as ``.npy`` (exact) and ``.png`` (the errors and es scaled to
+        their largest value), named ``ci``, ``ci_stderr`` (``object2_ci`` ... where
+        several objects were fitted); the residual's magnitude as ``residual.png``
+        (``residual_0.png`` ... for several views); `to_dict` as ``result.json``. Every
+        path is tried before any is written; returns the names written."""
+        import json
+        import os
+
+        try:
+            os.makedirs(folder, exist_ok=True)
+        except OSError as e:
+            raise ValueError(f"{str(folder)!r} could not be made: {e.strerror}") from None
+        residuals = self.residual if isinstance(self.residual, list) else [self.residual]
+        files = {}
+        for k, tex in self.textures.items():
+            stem = k.replace("objects[", "object").replace("].", "_")
+            files[stem] = (tex, k.endswith("es"))
+            files[f"{stem}_stderr"] = (self.standard_errors[k], True)
+        names = [f"{n}{ext}" for n in files for ext in (".npy", ".png")]
+        res_names = ["residual.png"] if len(residuals) == 1 else [f"residual_{v}.png" for v in range(len(residuals))]
+        names += res_names + ["result.json"]
+        for n in names:
+            dt.check_writable(os.path.join(folder, n), "folder")
+
+        def scaled(x):
+            x = np.where(np.isfinite(x), np.abs(x), 0.0)
+            top = float(x.max()) if x.size else 0.0
+            return x / top if top > 0 else x
+
+        def image(x):
+            return np.repeat(x[..., None], 3, -1) if x.ndim == 2 else x
+
+        for n, (values, scale) in files.items():
+            np.save(os.path.join(folder, n + ".npy"), values)
+            dt.write_image(os.path.join(folder, n + ".png"), image(scaled(values) if scale else values))
+        for n, res in zip(res_names, residuals):
+            dt.write_image(os.path.join(folder, n), image(scaled(res)))
+        with open(os.path.join(folder, "result.json"), "w") as f:
+            json.dump(self.to_dict(), f, indent=2)
+        return names
+
     def __str__(self) -> str:
         lines = [
             f"texture fit: {'converged' if self.converged else 'did not converge'} in {self.steps} steps; "

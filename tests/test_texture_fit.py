@@ -204,7 +204,12 @@ def test_the_command_line_writes_the_texture_its_error_map_and_the_residual(tmp_
         "ci_stderr.npy",
         "ci_stderr.png",
         "residual.png",
+        "result.json",
     ]
+    import json
+
+    saved = json.loads((out / "result.json").read_text())
+    assert saved["converged"] and saved["goodness"]["verdict"] == "consistent" and saved["textures"]["ci"] == [6, 6, 3]
     se = np.load(out / "ci_stderr.npy")
     fitted = np.load(out / "ci.npy")
     z = (fitted - true) / se
@@ -413,7 +418,7 @@ def test_an_object_before_a_held_textured_wall_is_fitted_with_exact_errors():
     assert "ci = (0.69" in str(r) and "+- 0.001" in str(r)
 
 
-def test_views_of_unequal_noise_are_weighted_by_it():
+def test_views_of_unequal_noise_are_weighted_by_it(tmp_path):
     # The ball from two sides, one view 10x noisier: each view counts by 1/sigma^2, and
     # the probed errors match the dense weighted inverse sqrt(diag((sum J^T J / s^2)^-1))
     # within their stated error (noise given per view, or estimated from each target).
@@ -440,3 +445,6 @@ def test_views_of_unequal_noise_are_weighted_by_it():
         probed = r.standard_errors["ci"].reshape(-1)[used]
         tol = 0.05 + 2 * r.probing_error + (0.15 if noise is None else 0.0)
         assert np.max(np.abs(probed / exact - 1)) < tol, (noise, np.max(np.abs(probed / exact - 1)), tol)
+    names = r.save(tmp_path / "saved")  # several views: a residual each
+    assert {"ci.npy", "ci_stderr.png", "residual_0.png", "residual_1.png", "result.json"} <= set(names)
+    assert sorted(names) == sorted(p.name for p in (tmp_path / "saved").iterdir())
