@@ -143,13 +143,11 @@ def traced_effects(scene: Scene, flat) -> Effects:
         elif isinstance(x, jax.Array):
             parts.append(id(x))
         else:
-            check_leaves(scene, flat)
-            return decide_effects(scene)
+            return decide_effects(scene)  # which checks the leaves first
     key = (treedef, tuple(parts))
     concrete = [x for x in leaves if not isinstance(x, jax.core.Tracer)]
     fx = _alive(_traced, key, concrete)
     if fx is None:
-        check_leaves(scene, flat)
         fx = decide_effects(scene)
         _remember(_traced, key, (_refs(concrete), fx))
     return fx

@@ -1,10 +1,10 @@
 """Checks of a scene's values, with messages that name the field path and the value.
 
-Run at the boundary (loading a file, `render` on concrete values), never inside `jit`.
+Run at the boundary (loading a file, `render` on concrete values), never inside `jit`;
+`check_leaves` reads only types and shapes, and runs on traced scenes too.
 """
 
 import dataclasses
-import functools
 
 import equinox as eqx
 import jax
@@ -96,7 +96,7 @@ _HOLDS = {
 }
 
 
-_checked: dict = {}  # (structure, leaf shapes) of scenes that passed: most recent last
+_checked: dict = {}  # (structure, leaf shapes) of scenes that passed, the first seen first out
 
 
 def check_leaves(scene: Scene, flat=None) -> None:
@@ -116,23 +116,15 @@ def check_leaves(scene: Scene, flat=None) -> None:
         del _checked[next(iter(_checked))]
 
 
-@functools.cache
-def _plan(kind: type) -> tuple:
-    """Per module class: its non-static fields, with their converters."""
-    return tuple(
-        (f.name, f.metadata.get("converter")) for f in dataclasses.fields(kind) if not f.metadata.get("static")
-    )
-
-
 def _check_module(module, path: str) -> None:
-    for name, conv in _plan(type(module)):
-        value = getattr(module, name)
+    for f in dataclasses.fields(module):
+        if f.metadata.get("static"):
+            continue
+        name, conv, value = f.name, f.metadata.get("converter"), getattr(module, f.name)
         if conv in _HOLDS:
-            if type(value) in _ARRAY_TYPES or _is_array(value):
-                shape = value.shape
-                if shape in _HOLDS[conv][0]:
-                    continue
-            elif isinstance(value, Texture) and conv in (_rgb_or_texture, _scalar_or_texture):
+            if _is_array(value) and value.shape in _HOLDS[conv][0]:
+                continue
+            if isinstance(value, Texture) and conv in (_rgb_or_texture, _scalar_or_texture):
                 _check_module(value, f"{path}{name}.")
                 continue
             _refuse(f"{path}{name}", value, conv)
@@ -171,14 +163,8 @@ def _shape(x):
     return None
 
 
-_ARRAY_TYPES: set = set()  # the concrete classes seen to be arrays (a set lookup, not an ABC check)
-
-
 def _is_array(x) -> bool:
-    if isinstance(x, (jax.Array, np.ndarray, np.generic)):
-        _ARRAY_TYPES.add(type(x))
-        return True
-    return False
+    return isinstance(x, (jax.Array, np.ndarray, np.generic))
 
 
 def _shown(x) -> str:

@@ -129,7 +129,22 @@ def _member(gb: dt.GBuffer, target: Target) -> _Member:
     return _Member(gb, rows, chunk_object, fields, rms_scale(target))
 
 
-def stack_problems(scenes, targets, *, free=("ci", "cs", "es"), common_scale=False, view_noise=None):
+def _trace_members(scenes, layout) -> list:
+    """Every member's G-buffer (one trace per distinct scene, checked first), with the
+    effects every member needs (`_union_effects`)."""
+    for s in _distinct(scenes):
+        dt.check_scene(s)
+    fx = _union_effects(scenes, ambient_free=bool(layout.ambient))
+    traced = {}
+    for s in scenes:
+        if id(s) not in traced:
+            traced[id(s)] = dt.trace(s, effects=fx)
+    return [traced[id(s)] for s in scenes]
+
+
+def stack_problems(
+    scenes, targets, *, free=("ci", "cs", "es"), common_scale=False, view_noise=None, gbuffers=None
+):
     """Trace every member once and stack their compacted problems: ``(problem, layout)``,
     where `problem` is a `Problem` whose array leaves have a leading member axis.
 
@@ -138,7 +153,8 @@ def stack_problems(scenes, targets, *, free=("ci", "cs", "es"), common_scale=Fal
     (joint fits: one noise level for every view) instead of each by its own;
     `view_noise` (with it): each member's noise level, its residual then divided by that
     rms times its level over their root mean square (each view weighted by the inverse
-    of its noise variance).
+    of its noise variance). `gbuffers`: the members' G-buffers, where already traced
+    (`_trace_members`).
     Each member keeps its own blocked layout (`fitting._residual.compact`), padded with
     empty chunks (weight 0) to the most chunks of any member. The leaves are numpy
     arrays (one host copy; fits move chunks of it to the devices). The stacked G-buffer
@@ -146,16 +162,10 @@ def stack_problems(scenes, targets, *, free=("ci", "cs", "es"), common_scale=Fal
     and visibility are empty.
     """
     scenes, targets = _as_members(scenes, targets)
-    for s in _distinct(scenes):
-        dt.check_scene(s)
     layout = make_layout(scenes[0], free)
-    fx = _union_effects(scenes, ambient_free=bool(layout.ambient))
-    traced = {}
-    members = []
-    for s, t in zip(scenes, targets, strict=True):
-        if id(s) not in traced:
-            traced[id(s)] = dt.trace(s, effects=fx)
-        members.append(_member(traced[id(s)], t))
+    if gbuffers is None:
+        gbuffers = _trace_members(scenes, layout)
+    members = [_member(g, t) for g, t in zip(gbuffers, targets, strict=True)]
     n_chunks = max(len(m.chunk_object) for m in members)
     M = n_chunks * CHUNK
     if common_scale:
@@ -708,16 +718,11 @@ def fit_joint(
             f"fit_joint fits materials only, got free={free!r}; free light intensities or ambient with "
             "fitting.fit or fitting.fit_batch"
         )
-    for s in _distinct(scenes):
-        dt.check_scene(s)
-    fx = _union_effects(scenes, ambient_free=bool(layout.ambient))
-    traced = {}
-    for s in scenes:
-        if id(s) not in traced:
-            traced[id(s)] = dt.trace(s, effects=fx)
-    gbs = [traced[id(s)] for s in scenes]
+    gbs = _trace_members(scenes, layout)  # for the weights, the stacked problem and the report
     levels = view_levels(noise, scenes, targets, gbs)
-    problems, layout = stack_problems(scenes, targets, free=free, common_scale=True, view_noise=levels)
+    problems, layout = stack_problems(
+        scenes, targets, free=free, common_scale=True, view_noise=levels, gbuffers=gbs
+    )
     fn = _joint_fit(solver, start, max_steps, rtol, atol)
     from ._fit import _timed
 

@@ -261,7 +261,9 @@ def _fit(scene, target, free, solver, start, samples, adaptive, max_steps, rtol,
         progress=progress, structured=structured,
     )
     result = _fit_problem(problem, scene, features, start=start, **options)
-    if result.goodness.verdict == "misfit" and not result.goodness.understated() and start != "varpro" and restart:
+    # A misfit from a start of the user's may be a local minimum (not where the noise given is too small).
+    stuck = result.goodness.verdict == "misfit" and not result.goodness.understated() and start != "varpro"
+    if stuck and restart:
         # A start of the user's that ends in a misfit may be a local minimum: try the
         # start that needs no guess (same problem, same trace), and keep the better.
         again = _fit_problem(problem, scene, features, start="varpro", **options)
@@ -277,7 +279,7 @@ def _fit(scene, target, free, solver, start, samples, adaptive, max_steps, rtol,
         result.warnings.append(
             f"a restart from start='varpro' reached no lower cost ({again.cost:.3g} against {result.cost:.3g})"
         )
-    elif result.goodness.verdict == "misfit" and not result.goodness.understated() and start != "varpro":
+    elif stuck:
         result.warnings.append(
             f"start={start!r} ended in a misfit: it may be a local minimum; start='varpro' needs no guess "
             "(restart=True tries it)"

@@ -137,47 +137,39 @@ class Goodness:
     def warning(self) -> str | None:
         """The warning a misfit, or a noise given far from the residual, gives (None
         otherwise)."""
+        chi2 = f"chi^2/dof = {self.chi2 / max(self.dof, 1):.3g}"
         if self.understated():
             return (
                 f"the residual (rms {self.rms:.3g}) is {self.ratio:.3g}x the noise given ({self.noise:.3g}; "
-                f"chi^2/dof = {self.chi2 / max(self.dof, 1):.3g}) but at the noise estimated from the target "
-                f"alone ({self.estimated_noise:.3g}): the model explains the target, the noise given is too small "
-                f"for it, and the standard errors, which scale with the noise given, are about {self.ratio:.3g}x "
-                "narrower than this residual supports (without `noise` the fit uses the target's own estimate)"
+                f"{chi2}) but at the noise estimated from the target alone ({self.estimated_noise:.3g}): the "
+                "model explains the target, the noise given is too small for it, and the standard errors, which "
+                f"scale with the noise given, are about {self.ratio:.3g}x narrower than this residual supports "
+                "(without `noise` the fit uses the target's own estimate)"
             )
-        if self.verdict != "misfit":
-            if not self.overstated():
-                return None
-            if self.rms <= self.floor:
-                return (
-                    f"the target is fitted exactly, to the arithmetic's rounding (residual rms under "
-                    f"{self.floor:.1g}), far below the noise given ({self.noise:.3g}): the standard errors are "
-                    "those that noise would give, not this target's"
-                )
-            wider = 1 / self.ratio
-            own = (
-                f" (estimated from the target alone: {self.estimated_noise:.3g})"
-                if math.isfinite(self.estimated_noise)
-                else ""
-            )
+        if self.verdict == "misfit":
+            how = f"; {chi2}, p = {self.p_value:.2g}" if math.isfinite(self.p_value) else ""
             return (
-                f"the residual (rms {self.rms:.3g}) is {self.ratio:.3g}x the noise given ({self.noise:.3g}; "
-                f"chi^2/dof = {self.chi2 / max(self.dof, 1):.3g}): the target is less noisy than that{own}, "
-                "and the standard errors, which scale with the noise given, are "
-                + ("more than 100x" if wider > 100 else f"about {wider:.3g}x")
-                + " wider than this residual supports"
+                f"the fitted model does not explain the target: the residual (rms {self.rms:.3g}) is "
+                f"{self.ratio:.3g}x the noise ({self.noise:.3g}, {self.noise_source}"
+                + (f", with the target's rounding {self.rounding:.3g}" if self.rounding > 0 else "")
+                + f"{how}); {self.cause}. "
+                "The values and standard errors describe the best fit of a model that is wrong here"
             )
-        how = (
-            f"; chi^2/dof = {self.chi2 / max(self.dof, 1):.3g}, p = {self.p_value:.2g}"
-            if math.isfinite(self.p_value)
-            else ""
-        )
+        if not self.overstated():
+            return None
+        if self.rms <= self.floor:
+            return (
+                f"the target is fitted exactly, to the arithmetic's rounding (residual rms under "
+                f"{self.floor:.1g}), far below the noise given ({self.noise:.3g}): the standard errors are "
+                "those that noise would give, not this target's"
+            )
+        own = f" (estimated from the target alone: {self.estimated_noise:.3g})" if math.isfinite(self.estimated_noise) else ""
+        wider = 1 / self.ratio
         return (
-            f"the fitted model does not explain the target: the residual (rms {self.rms:.3g}) is "
-            f"{self.ratio:.3g}x the noise ({self.noise:.3g}, {self.noise_source}"
-            + (f", with the target's rounding {self.rounding:.3g}" if self.rounding > 0 else "")
-            + f"{how}); {self.cause}. "
-            "The values and standard errors describe the best fit of a model that is wrong here"
+            f"the residual (rms {self.rms:.3g}) is {self.ratio:.3g}x the noise given ({self.noise:.3g}; {chi2}): "
+            f"the target is less noisy than that{own}, and the standard errors, which scale with the noise "
+            "given, are " + ("more than 100x" if wider > 100 else f"about {wider:.3g}x") + " wider than this "
+            "residual supports"
         )
 
 

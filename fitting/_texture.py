@@ -411,11 +411,8 @@ def fit_texture(
     lam = float(smoothness)
     t_trace = time.perf_counter() - t0
 
-    start = {
-        k: (getattr(scene.objects[k[0]].material, k[1]).values if k in maps else getattr(
-            scene.objects[k[0]].material, k[1]))
-        for k in free
-    }
+    start = {k: getattr(scene.objects[k[0]].material, k[1]) for k in free}
+    start = {k: v.values if k in maps else v for k, v in start.items()}
     # A start on a bound of [0, 1] is moved just inside: the reflection has no slope there.
     theta0 = {
         k: _to_theta(
