@@ -41,7 +41,10 @@ def per_member_noise(noise, n: int, what: str, member: str) -> list:
     else:
         out = list(noise)
         if len(out) != n:
-            raise ValueError(f"{what}: noise has {len(out)} values for {n} {member}s: give one, or one a {member}")
+            raise ValueError(
+                f"{what}: noise has {len(out)} value{'s' * (len(out) != 1)} for {n} {member}{'s' * (n != 1)}: "
+                f"give one, or one a {member}"
+            )
         for i, x in enumerate(out):
             if isinstance(x, bool) or not isinstance(x, numbers.Real):
                 raise ValueError(f"{what}: noise[{i}] must be a number (a standard deviation), got {x!r}")

@@ -157,7 +157,7 @@ class TextureFit:
         try:
             os.makedirs(folder, exist_ok=True)
         except OSError as e:
-            raise ValueError(f"{str(folder)!r} could not be made: {e.strerror}") from None
+            raise ValueError(f"folder {str(folder)!r} could not be made: {e.strerror}") from None
         residuals = self.residual if isinstance(self.residual, list) else [self.residual]
         files = {}
         for k, tex in self.textures.items():
@@ -354,6 +354,8 @@ def fit_texture(
                     f"fit_texture: views[{v}].objects[{index}] must be the fitted object of views[0] (the same "
                     "kind, with textures of the same sizes); its values are taken from views[0]"
                 )
+    if isinstance(free, dict) and set(free) - set(indices):
+        raise ValueError(f"fit_texture: free names objects {sorted(set(free) - set(indices))} that are not fitted")
     kinds = {}
     for index in indices:
         mat = scene.objects[index].material
@@ -368,8 +370,6 @@ def fit_texture(
                 f"coefficients: {list(mat.textures)}); give it free kinds, or a coefficient a difftrace.Texture "
                 "as the start"
             )
-    if isinstance(free, dict) and set(free) - set(indices):
-        raise ValueError(f"fit_texture: free names objects {sorted(set(free) - set(indices))} that are not fitted")
     free = tuple((i, k) for i in indices for k in kinds[i])
     maps = [key for key in free if isinstance(getattr(scene.objects[key[0]].material, key[1]), dt.Texture)]
     single = len(indices) == 1

@@ -156,6 +156,8 @@ def test_a_target_the_model_cannot_explain_says_so():
     [
         (dict(object=3), r"object must be an index into scene.objects \(0..0\), got 3"),
         (dict(free=()), r"nothing of objects\[0\] is free"),
+        (dict(object=0, free={3: ("ci",)}), r"free names objects \[3\] that are not fitted"),
+        (dict(noise=[0.01, 0.02]), r"noise has 2 values for 1 view: give one, or one a view"),
         (dict(free=("ks",)), r"free entries must be 'ci', 'cs' or 'es', got 'ks'"),
         (dict(noise=-1.0), r"noise must be a finite number > 0 \(a standard deviation\), got -1.0"),
         (dict(spacing=5), r"spacing must be an even integer >= 2, got 5"),
