@@ -2,8 +2,9 @@
 
 import functools
 
-import jax
 import jax.numpy as jnp
+
+from ._xla import quick_jit
 
 __all__: list[str] = []
 
@@ -23,7 +24,7 @@ def facets(scene) -> tuple[bool, ...] | None:
     return flags if any(flags) else None
 
 
-@functools.partial(jax.jit, static_argnames=("height", "width", "facetted"))
+@quick_jit(static_argnames=("height", "width", "facetted"))
 def _edges(height: int, width: int, centres, corners, facetted: tuple[bool, ...] | None = None):
     """Pixels whose corners disagree with their centre on object or shadow state, or,
     on an object with `facetted` normals (`facets`), on the normal (a crease).
@@ -48,14 +49,14 @@ def _edges(height: int, width: int, centres, corners, facetted: tuple[bool, ...]
     return edge.reshape(-1)
 
 
-@functools.partial(jax.jit, static_argnames=("capacity",))
+@quick_jit(static_argnames=("capacity",))
 def _edge_list(edge, capacity: int):
     """The flat indices of the edge pixels, padded with ``edge.size`` to `capacity`."""
     (pixels,) = jnp.nonzero(edge, size=capacity, fill_value=edge.shape[0])
     return pixels.astype(jnp.int32)
 
 
-@jax.jit
+@quick_jit
 def _join(centres, refined):
     """The adaptive G-buffer's fields: the centres' samples, then the refined ones."""
     return [jnp.concatenate([a, b], axis=-1) for a, b in zip(centres, refined)]

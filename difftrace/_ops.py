@@ -7,12 +7,13 @@ operations, which fuse into one loop over the samples. These helpers are those
 element-wise forms.
 """
 
-import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, Shaped
+
+from ._xla import quick_jit
 
 #: Per-sample programs run on a multiple of this many samples (padded, then cut): XLA's
 #: CPU loops over an odd count ran 3 to 7 times slower (the 257 x 257 pixel corners of
@@ -106,7 +107,7 @@ def take_columns(arrays, rows, fills, *, images: bool = False) -> tuple:
     return _take_columns(tuple(arrays), np.where(valid, rows, 0), valid, tuple(fills), images)
 
 
-@functools.partial(jax.jit, static_argnums=(3, 4))
+@quick_jit(static_argnums=(3, 4))
 def _take_columns(arrays, idx, keep, fills, images):
     if images:
         arrays = [x.reshape(-1, x.shape[-1]).T for x in arrays]

@@ -31,6 +31,7 @@ import numpy as np
 from ._effects import Effects, effects as decide_effects
 from ._scene import Scene
 from ._validate import check_leaves, check_scene, is_concrete
+from ._xla import quick_jit
 
 __all__ = ["checked_effects", "prepare"]
 
@@ -39,7 +40,7 @@ _seen: collections.OrderedDict = collections.OrderedDict()  # by structure and b
 _same: collections.OrderedDict = collections.OrderedDict()  # by leaf identity: (weak refs, effects)
 
 
-@jax.jit
+@quick_jit
 def _ravel(leaves):
     dtype = jnp.result_type(*leaves)
     return jnp.concatenate([jnp.ravel(x).astype(dtype) for x in leaves])

@@ -6,6 +6,9 @@ the scene against 0.025 ms with its leaves). A render calls four programs with t
 scene; flattening it once and passing the leaves (the tree's structure a static
 argument) saves that per program. Under an outer transformation the leaves are tracers
 and everything works as with `jax.jit`.
+
+Programs are compiled with `quick_options` (`_xla`), shading programs with XLA's
+defaults (``quick=False``).
 """
 
 import functools
@@ -13,6 +16,7 @@ import functools
 import jax
 
 from ._scene import Scene
+from ._xla import quick_jit
 
 __all__ = ["Flat", "flatten", "scene_program"]
 
@@ -24,18 +28,19 @@ def flatten(scene: Scene) -> Flat:
     return tuple(jax.tree.flatten(scene))
 
 
-def scene_program(fn=None, *, static_argnames: tuple[str, ...] = ()):
+def scene_program(fn=None, *, static_argnames: tuple[str, ...] = (), quick: bool = True):
     """``program(flat, *args, **static)`` runs ``fn(scene, *args, **static)`` compiled,
     `flat` being `flatten(scene)`; arguments named in `static_argnames` must be passed
-    by keyword."""
+    by keyword. `quick`: compiled with `quick_options` (False for shading)."""
     if fn is None:
-        return functools.partial(scene_program, static_argnames=static_argnames)
+        return functools.partial(scene_program, static_argnames=static_argnames, quick=quick)
 
     def compiled(leaves, *args, treedef, **kwargs):
         return fn(jax.tree.unflatten(treedef, leaves), *args, **kwargs)
 
     compiled.__name__ = compiled.__qualname__ = fn.__name__  # the program's name in jaxprs
-    compiled = jax.jit(compiled, static_argnames=("treedef",) + tuple(static_argnames))
+    static = ("treedef",) + tuple(static_argnames)
+    compiled = quick_jit(compiled, static_argnames=static) if quick else jax.jit(compiled, static_argnames=static)
 
     @functools.wraps(fn)
     def program(flat: Flat, *args, **kwargs):

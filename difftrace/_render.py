@@ -1,5 +1,7 @@
 """`render(scene) = box_filter(shade(trace(scene)))`: the geometry pass, then shading."""
 
+import functools
+
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -110,7 +112,7 @@ def shade(gbuffer: GBuffer, scene: Scene) -> Float[Array, "height width 3"]:
     return _shade_program(flat, gbuffer)
 
 
-@scene_program
+@functools.partial(scene_program, quick=False)
 def _shade_program(scene: Scene, gbuffer: GBuffer) -> Float[Array, "height width 3"]:
     values = shade_samples(gbuffer, scene)
     img = box_filter(

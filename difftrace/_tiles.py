@@ -71,7 +71,7 @@ def check_size(height: int, width: int, samples: int, itemsize: int, max_samples
         )
 
 
-@functools.partial(scene_program, static_argnames=("samples",))
+@functools.partial(scene_program, static_argnames=("samples",), quick=False)
 def _filtered(scene, gbuffer, *, samples: int):
     """The tile's samples shaded and box-filtered as `render`'s one pass does it:
     ``(pixels, 3)``."""

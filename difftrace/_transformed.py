@@ -13,6 +13,7 @@ import jax.numpy as jnp
 
 from ._ops import materialise
 from ._scene import SHADING_FIELDS
+from ._xla import quick_jit
 
 __all__: list[str] = []
 
@@ -45,7 +46,7 @@ def _stand_in(x):
     return _stand_ins[key]
 
 
-@jax.jit
+@quick_jit
 def _hold(leaves):
     return [jax.lax.stop_gradient(x) for x in leaves]
 

@@ -30,6 +30,7 @@ import optimistix as optx
 from jax.sharding import Mesh
 
 import difftrace as dt
+from difftrace._xla import quick_options
 
 from . import _jacobian, _report, _varpro
 from ._compile import CompileCache
@@ -369,7 +370,7 @@ def _compiled(name, fn, device, *args):
     def run(d):
         return fn(*eqx.combine(d, static))
 
-    return _COMPILED.get(key, lambda: jax.jit(run).lower(dyn).compile()), dyn
+    return _COMPILED.get(key, lambda: jax.jit(run).lower(dyn).compile(compiler_options=quick_options())), dyn
 
 
 def default_mesh() -> Mesh:

@@ -15,6 +15,7 @@ import optimistix as optx
 
 import difftrace as dt
 from difftrace._ops import device_array
+from difftrace._xla import quick_options
 
 from . import _jacobian, _progress, _report, _varpro
 from ._compile import CompileCache
@@ -142,7 +143,8 @@ def _timed(key, f, *args):
 
     Compiled programs are kept per (`key`, structure and shapes of the arguments), so a
     second fit of the same kind of problem (other numbers, same sizes) compiles nothing
-    and reports a compile time of 0.
+    and reports a compile time of 0. Compiled with `difftrace._xla.quick_options`: the
+    drivers' steps run as fast with them.
     """
     dyn, static = eqx.partition(args, eqx.is_array)
     leaves, treedef = jax.tree.flatten(dyn)
@@ -152,7 +154,7 @@ def _timed(key, f, *args):
 
     def build():
         _progress.phase(f"compiling ({key[0]})")
-        return eqx.filter_jit(f).lower(*args).compile()
+        return eqx.filter_jit(f).lower(*args).compile(compiler_options=quick_options())
 
     compiled = _COMPILED.get(cache_key, build)
     t1 = time.perf_counter()

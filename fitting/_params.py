@@ -17,10 +17,12 @@ the top back to es ~ 1e3. A fit that ends on an end of the range is reported.
 import dataclasses
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 import difftrace as dt
+from difftrace._validate import is_concrete
 
 __all__ = ["Layout", "make_layout", "KINDS", "LIGHTING"]
 
@@ -162,6 +164,8 @@ class Layout:
 
     def apply(self, p, scene: dt.Scene) -> dt.Scene:
         """`scene` with the free materials set from the physical vector `p`."""
+        if is_concrete((p, scene)):
+            return _apply_host(self, np.asarray(p), scene)
         return _apply(self, jnp.asarray(p), scene)
 
 
@@ -181,6 +185,33 @@ def _apply(layout: Layout, p, scene: dt.Scene) -> dt.Scene:
                           [intensity[:, j] for j in layout.lights])
     if layout.ambient:
         out = eqx.tree_at(lambda s: s.ambient, out, ambient)
+    return out
+
+
+def _apply_host(layout: Layout, p: np.ndarray, scene: dt.Scene) -> dt.Scene:
+    """`_apply` on the host (the same scene, leaves and dtypes, with no compiled program:
+    a fit's fitted scene is made once, from concrete numbers)."""
+    mats = [o.material for o in scene.objects]
+    tables = [[m.ci for m in mats], [m.cs for m in mats], [m.es for m in mats], [x.intensity for x in scene.lights]]
+    dtype = np.result_type(*[np.dtype(x.dtype) for x in sum(tables, [])], np.dtype(scene.ambient.dtype))
+    ci, cs, es = (np.array(np.stack(t), dtype) for t in tables[:3])  # (o, 3), (o,), (o,)
+    intensity = np.array(np.stack(tables[3]) if scene.lights else np.zeros((0, 3)), dtype)  # (k, 3)
+    ambient = np.array(scene.ambient, dtype)
+    n = layout.n_objects
+    for o, kind, at in layout.entries:
+        {"ci": ci, "cs": cs, "es": es}[kind][o] = p[at : at + 3] if kind == "ci" else p[at]
+    at = layout.n_materials
+    for j in layout.lights:
+        intensity[j], at = p[at : at + 3], at + 3
+    if layout.ambient:
+        ambient[:] = p[at : at + 3]
+    put = jax.device_put
+    out = scene.with_materials([dt.Material(put(ci[i]), put(cs[i]), put(es[i])) for i in range(n)])
+    if layout.lights:
+        out = eqx.tree_at(lambda s: [s.lights[j].intensity for j in layout.lights], out,
+                          [put(intensity[j]) for j in layout.lights])
+    if layout.ambient:
+        out = eqx.tree_at(lambda s: s.ambient, out, put(ambient))
     return out
 
 

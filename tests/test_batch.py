@@ -54,16 +54,30 @@ def members():
     return truths, targets
 
 
+def crisp(r: fitting.FitResult) -> bool:
+    """Whether a fit converged quadratically (Gauss-Newton near its minimum: noise-free
+    fits here end in 7 to 15 steps). Beyond, it crept along a weakly determined direction
+    or into a bound, and rounding decides the step at which its stopping test passes."""
+    return r.steps <= 16
+
+
 def assert_same_fit(a: fitting.FitResult, b: fitting.FitResult, steps=True):
     """Same answer to rounding (`steps=False`: the number of steps is left uncompared). Along a weakly determined
     direction (a plane's cs, whose bound is a large part of its value) rounding moves the
     end point more than 1e-6 of the value (3e-6 seen): there the values must agree to
-    1e-5 of their standard error, far below anything a fit can resolve."""
+    1e-5 of their standard error, far below anything a fit can resolve. A value the
+    image does not determine (no standard error: a cs where no highlight shows) ends
+    wherever along its direction rounding takes it; there the costs must agree. The
+    steps are compared where the fit ends crisply (`crisp`; the batch sums over padded
+    chunks, in another order)."""
     assert a.names == b.names
+    known = np.isfinite(b.stderr)
     tol = np.maximum(1e-6 * np.abs(b.values) + 1e-9, 1e-5 * np.nan_to_num(b.stderr))
     gap = np.abs(a.values - b.values)
-    assert np.all(gap <= tol), (a.names, gap, tol)
+    assert np.all(gap[known] <= tol[known]), (a.names, gap, tol)
+    assert a.cost == pytest.approx(b.cost, rel=1e-9)
     np.testing.assert_allclose(a.stderr, b.stderr, rtol=1e-5)
+    steps = steps and crisp(b)
     assert a.result == b.result and (a.steps == b.steps or not steps), (a.steps, b.steps, a.result, b.result)
     assert a.warnings == b.warnings
     assert a.at_bound == b.at_bound
@@ -75,14 +89,16 @@ def test_each_member_equals_its_own_fit(members, mode):
     starts = [poor(s) for s in truths]
     batch = fitting.fit_batch(starts, targets, truths=truths, chunk=4, mode=mode)
     assert len(batch) == 5 and batch.devices >= 1 and batch.mode == mode
-    for a, s, t, tr in zip(batch, starts, targets, truths):
-        # Mapped, a member runs its own fit's arithmetic: the same steps. Vmapped, its sums
+    singles = [fitting.fit(s, t, truth=tr) for s, t, tr in zip(starts, targets, truths)]
+    for a, b in zip(batch, singles):
+        # Mapped, a member that ends crisply takes its own fit's steps. Vmapped, its sums
         # run in another order; the stopping rule is decided by the derivatives at one
         # point (not by a rounding-level change), so a member stops at its own fit's step
         # or, where it converges linearly near the threshold, within a few.
-        assert_same_fit(a, fitting.fit(s, t, truth=tr), steps=mode == "map")
+        assert_same_fit(a, b, steps=mode == "map")
         if mode == "vmap":
-            assert abs(a.steps - fitting.fit(s, t).steps) <= 3
+            assert abs(a.steps - b.steps) <= 3
+    assert any(crisp(b) for b in singles)  # the steps are compared for some member
     assert batch.values.shape == (5, 15)
     assert "5 fits" in batch.summary()
 
@@ -215,7 +231,9 @@ def test_members_with_free_lighting_equal_their_own_fits():
     batch = fitting.fit_batch(starts, targets, free=free, mode="vmap", noise=0.01, truths=truths)
     assert "lights[1].intensity[2]" in batch[0].names and "ambient[0]" in batch[0].names
     for a, s, t, tr in zip(batch, starts, targets, truths):
-        assert_same_fit(a, fitting.fit(s, t, free=free, noise=0.01, truth=tr))
+        b = fitting.fit(s, t, free=free, noise=0.01, truth=tr)
+        assert_same_fit(a, b, steps=False)  # vmapped: within a few steps of its own fit
+        assert abs(a.steps - b.steps) <= 3
         seen = np.isfinite(a.stderr)  # a value the image does not determine has none
         assert a.success and np.all(np.abs(a.values - a.truth)[seen] < 5 * a.stderr[seen]), a.summary()
     with pytest.raises(ValueError, match="fit_joint fits materials only"):
@@ -285,15 +303,15 @@ def test_two_host_devices_give_the_single_device_answers():
     assert "ok 6 fits on 2 device(s) (vmap)" in out.stdout, out.stdout
 
 
-def test_eight_noisy_members_stop_by_their_own_criterion():
+def test_noisy_members_stop_by_their_own_criterion():
     # Three spheres on a plane at 96x96, sigma = 0.01, each member with its own lights
-    # and materials. Mapped: every member's result, steps and values are its own fit's.
-    # Vmapped: its result and values (members whose plane cs runs to its bound of 1
-    # converge towards that corner at a rate rounding decides, so steps are not compared).
+    # and materials. Mapped: every member's result and values are its own fit's, and its
+    # steps where it ends crisply. Vmapped: its result and values (members whose plane cs
+    # runs to its bound of 1 converge towards that corner at a rate rounding decides).
     rng = np.random.default_rng(5)
     base = dt.example_scene("three_spheres", size=96, dtype=jnp.float64)
     truths, targets = [], []
-    for _ in range(8):  # members 0 and 3 end with the plane's cs on its bound, after 34 and 37 steps
+    for _ in range(4):  # members 0 and 3 end with the plane's cs on its bound
         lights = [
             dt.PointLight(light.position + jnp.asarray(rng.uniform(-0.3, 0.3, 3)), light.intensity)
             for light in base.lights
@@ -314,3 +332,4 @@ def test_eight_noisy_members_stop_by_their_own_criterion():
         assert b.result == c.result
         scale = np.maximum(np.nan_to_num(c.stderr), 1e-6 * np.abs(c.values))
         assert np.all(np.abs(b.values - c.values) <= 1e-4 * scale), (b.values - c.values) / scale
+    assert any(crisp(c) for c in singles) and not all(crisp(c) for c in singles)

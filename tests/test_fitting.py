@@ -468,3 +468,27 @@ def test_compiled_programs_are_kept_least_recently_used_and_bounded():
         cache.get(key, lambda k=key: built.append(k) or k)
     # "a" was used again before "c" came, so "b" went first and was built again.
     assert built == ["a", "b", "c", "b"] and len(cache) == 2
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32", "mixed"])
+def test_a_layout_applied_on_the_host_equals_its_compiled_form(dtype):
+    # A fit's fitted scene is made on the host from concrete numbers (no compiled
+    # program); under a trace the compiled form is used. Both give the same leaves,
+    # dtypes and structure, for materials, light intensities and the ambient light.
+    from fitting._params import _apply
+
+    s = scene3(8) if dtype == "float64" else scene3(8).astype(jnp.float32)
+    if dtype == "mixed":
+        s = eqx.tree_at(lambda t: t.objects[1].material.es, s, jnp.asarray(20.0, jnp.float64))
+    rng = np.random.default_rng(0)
+    for free in (("ci", "cs", "es"), {0: ("es",), 2: ("ci", "cs"), "intensity": [1], "ambient": True}):
+        layout = fitting.make_layout(s, free)
+        p = jnp.asarray(rng.uniform(0.1, 0.9, layout.size))
+        host, compiled = layout.apply(p, s), _apply(layout, p, s)
+        assert jax.tree.structure(host) == jax.tree.structure(compiled)
+        for a, b in zip(jax.tree.leaves(host), jax.tree.leaves(compiled)):
+            assert a.dtype == b.dtype and a.shape == b.shape
+            np.testing.assert_array_equal(a, b)
+        traced = jax.jit(lambda q: layout.apply(q, s))(p)
+        for a, b in zip(jax.tree.leaves(traced), jax.tree.leaves(host)):
+            np.testing.assert_array_equal(a, b)

@@ -107,7 +107,10 @@ def test_texel_gradients_match_finite_differences_under_jit():
                 return loss(eqx.tree_at(where, scene, values))
 
             x0 = float(getattr(scene.objects[i].material, name).values.reshape(-1)[k])
-            np.testing.assert_allclose(flat[k], central_difference(f, x0), rtol=1e-6, atol=1e-9)
+            # A step relative to the texel (es is about 20): an absolute 1e-6 there is
+            # below the loss's rounding.
+            step = 1e-6 * max(1.0, abs(x0))
+            np.testing.assert_allclose(flat[k], central_difference(f, x0, step), rtol=1e-6, atol=1e-9)
 
 
 def test_an_untextured_scene_computes_no_texture_coordinates():

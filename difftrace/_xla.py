@@ -1,0 +1,63 @@
+"""The XLA options a program is compiled with where its speed does not depend on them.
+
+On the CPU, XLA's older loop emitter compiles a fused loop in about half the time of
+its newer one and runs the geometry pass's loops and the fitting drivers' steps as
+fast, but shading's exponentials and square roots about four times slower at
+1024x1024 (`benchmarks/startup.py` counts a fit's compile time,
+`benchmarks/profile_render.py` times each program). Programs that run once or a few
+times per fit or render (the geometry pass, the drivers, small host-side helpers) are
+compiled with `quick_options`; shading programs keep XLA's defaults. On a GPU the
+option does nothing.
+"""
+
+import functools
+
+import jax
+import numpy as np
+
+try:
+    from jax._src.core import trace_state_clean as _top_level
+except ImportError:  # a JAX without it: XLA's defaults everywhere
+
+    def _top_level() -> bool:
+        return False
+
+
+__all__ = ["quick_jit", "quick_options"]
+
+_QUICK = {"xla_cpu_use_fusion_emitters": False}
+
+
+def _probe(x):
+    return x
+
+
+@functools.cache
+def quick_options() -> dict:
+    """`_QUICK` where this XLA knows those options (a release that has dropped one
+    rejects the compile: then XLA's defaults, ``{}``). Asked once, on first use (not at
+    import: the backend is not started before a program is)."""
+    try:
+        jax.jit(_probe, compiler_options=_QUICK).lower(np.float32(0)).compile()
+    except jax.errors.JaxRuntimeError:
+        return {}
+    return dict(_QUICK)
+
+
+def quick_jit(fn=None, **jit_kwargs):
+    """`jax.jit`, with `quick_options` where it is called outside any transformation (a
+    program called inside another is compiled with that one's options, and JAX refuses
+    options there)."""
+    if fn is None:
+        return functools.partial(quick_jit, **jit_kwargs)
+    plain, made = jax.jit(fn, **jit_kwargs), []
+
+    @functools.wraps(fn)
+    def program(*args, **kwargs):
+        if not _top_level():
+            return plain(*args, **kwargs)
+        if not made:
+            made.append(jax.jit(fn, compiler_options=quick_options(), **jit_kwargs))
+        return made[0](*args, **kwargs)
+
+    return program
