@@ -1,13 +1,14 @@
 """The XLA options a program is compiled with where its speed does not depend on them.
 
 On the CPU, XLA's older loop emitter compiles a fused loop in about half the time of
-its newer one and runs the geometry pass's loops and the fitting drivers' steps as
-fast, but shading's exponentials and square roots about four times slower at
-1024x1024 (`benchmarks/startup.py` counts a fit's compile time,
-`benchmarks/profile_render.py` times each program). Programs that run once or a few
-times per fit or render (the geometry pass, the drivers, small host-side helpers) are
-compiled with `quick_options`; shading programs keep XLA's defaults. On a GPU the
-option does nothing.
+its newer one and runs the geometry pass's loops as fast, but shading's exponentials
+about four times slower at 1024x1024 and a fit's steps (shading derivatives) about
+1.3x slower (`benchmarks/startup.py` counts a fit's compile time,
+`benchmarks/profile_render.py` times each program, `benchmarks/fit_speed.py` the
+steps). The geometry pass, a fit report's statistics and small host-side helpers are
+compiled with `quick_options`; shading keeps XLA's defaults, and so do a fit's start and
+solve outside the command lines (`fitting._compile.quick_solves`). On a GPU the option
+does nothing.
 """
 
 import functools

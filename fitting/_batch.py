@@ -30,10 +30,9 @@ import optimistix as optx
 from jax.sharding import Mesh
 
 import difftrace as dt
-from difftrace._xla import quick_options
 
 from . import _jacobian, _report, _varpro
-from ._compile import CompileCache
+from ._compile import CompileCache, solve_options
 from ._fit import STARTS, _interior, goodness_of, polish
 from ._goodness import view_levels
 from ._options import check_options, per_member_noise
@@ -365,12 +364,13 @@ def _compiled(name, fn, device, *args):
     dyn, static = eqx.partition(args, eqx.is_array)
     dyn = jax.device_put(dyn, device)
     leaves, treedef = jax.tree.flatten(dyn)
-    key = (name, device, treedef, tuple((x.shape, x.dtype) for x in leaves), jax.tree.structure(static))
+    options = solve_options()
+    key = (name, device, treedef, tuple((x.shape, x.dtype) for x in leaves), jax.tree.structure(static), bool(options))
 
     def run(d):
         return fn(*eqx.combine(d, static))
 
-    return _COMPILED.get(key, lambda: jax.jit(run).lower(dyn).compile(compiler_options=quick_options())), dyn
+    return _COMPILED.get(key, lambda: jax.jit(run).lower(dyn).compile(compiler_options=options)), dyn
 
 
 def default_mesh() -> Mesh:

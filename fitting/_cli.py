@@ -185,6 +185,7 @@ def main(argv=None) -> int:
 
     import difftrace as dt
 
+    from ._compile import quick_solves
     from ._fit import fit
     from ._target import TargetError
 
@@ -192,48 +193,49 @@ def main(argv=None) -> int:
     if not args.no_cache:
         dt.use_compilation_cache()
     progress = False if getattr(args, "quiet", True) else ("steps" if args.steps else True)
-    try:
-        if args.command == "demo":
-            truth = dt.example_scene("three_spheres", size=args.size)
-            target = np.asarray(dt.render(truth))
-            if args.noise:
-                target = target + args.noise * np.random.default_rng(0).normal(size=target.shape)
-            start = truth.with_materials([dt.Material(0.5, 0.2, 10.0)] * len(truth.objects))
-            print(
-                f"difftrace demo: three spheres on a plane, two lights, {args.size}x{args.size}, float64; "
-                "fitting ci, cs, es of all 4 objects (20 parameters) with no starting guess"
+    with quick_solves():  # one fit a process: compiling is most of its time
+        try:
+            if args.command == "demo":
+                truth = dt.example_scene("three_spheres", size=args.size)
+                target = np.asarray(dt.render(truth))
+                if args.noise:
+                    target = target + args.noise * np.random.default_rng(0).normal(size=target.shape)
+                start = truth.with_materials([dt.Material(0.5, 0.2, 10.0)] * len(truth.objects))
+                print(
+                    f"difftrace demo: three spheres on a plane, two lights, {args.size}x{args.size}, float64; "
+                    "fitting ci, cs, es of all 4 objects (20 parameters) with no starting guess"
+                )
+                r = fit(start, target, solver=args.solver, truth=truth, progress=progress)
+                print(r.summary())
+                return 0
+            if args.samples < 1:
+                raise ValueError(f"--samples must be >= 1, got {args.samples}")
+            if args.command == "texture":
+                return _texture(args, dt, np)
+            if args.out:
+                dt.check_writable(args.out, "--out")
+            scene = dt.load_scene(args.scene)
+            truth = dt.load_scene(args.truth) if args.truth else None
+            r = fit(
+                scene,
+                args.target,
+                free=_free(args.free),
+                solver=args.solver,
+                start=args.start,
+                samples=args.samples,
+                noise=args.noise,
+                truth=truth,
+                max_steps=args.max_steps,
+                progress=progress,
             )
-            r = fit(start, target, solver=args.solver, truth=truth, progress=progress)
             print(r.summary())
-            return 0
-        if args.samples < 1:
-            raise ValueError(f"--samples must be >= 1, got {args.samples}")
-        if args.command == "texture":
-            return _texture(args, dt, np)
-        if args.out:
-            dt.check_writable(args.out, "--out")
-        scene = dt.load_scene(args.scene)
-        truth = dt.load_scene(args.truth) if args.truth else None
-        r = fit(
-            scene,
-            args.target,
-            free=_free(args.free),
-            solver=args.solver,
-            start=args.start,
-            samples=args.samples,
-            noise=args.noise,
-            truth=truth,
-            max_steps=args.max_steps,
-            progress=progress,
-        )
-        print(r.summary())
-        if args.out:
-            r.to_json(args.out)
-            print(f"wrote {args.out}")
-        return 0 if r.success else 1
-    except (dt.SceneError, dt.ImageError, TargetError, ValueError) as err:
-        print(f"fitting: error: {err}", file=sys.stderr)
-        return 2
+            if args.out:
+                r.to_json(args.out)
+                print(f"wrote {args.out}")
+            return 0 if r.success else 1
+        except (dt.SceneError, dt.ImageError, TargetError, ValueError) as err:
+            print(f"fitting: error: {err}", file=sys.stderr)
+            return 2
 
 
 def _texture(args, dt, np) -> int:

@@ -1,11 +1,19 @@
 """The drivers' compiled programs, kept per (what, argument structure and shapes): a
 second fit of the same kind of problem compiles nothing. Bounded: the least recently
 used program goes once `MAX_PROGRAMS` are kept (a long session fitting many sizes
-would otherwise hold every executable it ever built)."""
+would otherwise hold every executable it ever built).
+
+The start and the solve are compiled with XLA's defaults: with `quick_options` their
+shading derivatives run about 1.3x slower (`benchmarks/fit_speed.py`), for about 0.5 s
+less compiling. Inside `quick_solves` (the command lines: one fit a process, where
+compiling is most of the time) they are compiled quickly too."""
 
 import collections
+import contextlib
 
-__all__ = ["CompileCache", "MAX_PROGRAMS"]
+from difftrace._xla import quick_options
+
+__all__ = ["CompileCache", "MAX_PROGRAMS", "quick_solves", "solve_options"]
 
 MAX_PROGRAMS = 64
 
@@ -31,3 +39,22 @@ class CompileCache:
 
     def __len__(self) -> int:
         return len(self._programs)
+
+
+_quick = [False]
+
+
+@contextlib.contextmanager
+def quick_solves():
+    """Inside: the drivers' start and solve programs are compiled with `quick_options`."""
+    before = _quick[0]
+    _quick[0] = True
+    try:
+        yield
+    finally:
+        _quick[0] = before
+
+
+def solve_options() -> dict | None:
+    """The compile options of a start or solve program now (see `quick_solves`)."""
+    return quick_options() if _quick[0] else None

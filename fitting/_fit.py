@@ -18,7 +18,7 @@ from difftrace._ops import device_array
 from difftrace._xla import quick_options
 
 from . import _jacobian, _progress, _report, _varpro
-from ._compile import CompileCache
+from ._compile import CompileCache, solve_options
 from ._goodness import Goodness, assess
 from ._options import check_options
 from ._params import ES_RANGE, Layout, make_layout
@@ -138,23 +138,24 @@ def solve(
 _COMPILED = CompileCache()
 
 
-def _timed(key, f, *args):
+def _timed(key, f, *args, quick: bool = False):
     """Run `f(*args)` compiled: ``(output, compile seconds, run seconds)``.
 
     Compiled programs are kept per (`key`, structure and shapes of the arguments), so a
     second fit of the same kind of problem (other numbers, same sizes) compiles nothing
-    and reports a compile time of 0. Compiled with `difftrace._xla.quick_options`: the
-    drivers' steps run as fast with them.
+    and reports a compile time of 0. `quick`: compiled with `difftrace._xla.quick_options`
+    (the report's statistics: as fast with them); otherwise with `_compile.solve_options`.
     """
     dyn, static = eqx.partition(args, eqx.is_array)
     leaves, treedef = jax.tree.flatten(dyn)
     s_leaves, s_treedef = jax.tree.flatten(static)
-    cache_key = (key, treedef, tuple((x.shape, x.dtype) for x in leaves), s_treedef, tuple(s_leaves))
+    options = quick_options() if quick else solve_options()
+    cache_key = (key, treedef, tuple((x.shape, x.dtype) for x in leaves), s_treedef, tuple(s_leaves), bool(options))
     t0 = time.perf_counter()
 
     def build():
         _progress.phase(f"compiling ({key[0]})")
-        return eqx.filter_jit(f).lower(*args).compile(compiler_options=quick_options())
+        return eqx.filter_jit(f).lower(*args).compile(compiler_options=options)
 
     compiled = _COMPILED.get(cache_key, build)
     t1 = time.perf_counter()
@@ -310,7 +311,7 @@ def _fit_problem(
         )
     _progress.phase("reporting")
 
-    st, _, _ = _timed(("stats",), _report.stats, problem, p)
+    st, _, _ = _timed(("stats",), _report.stats, problem, p, quick=True)
 
     def result(p, st, steps):
         fitted = layout.apply(jnp.asarray(p), scene)
@@ -335,7 +336,7 @@ def polish(problem: Problem, p, st, out: FitResult, rebuild) -> FitResult:
     while out.remaining > SHORT and n < _POLISH:
         step = _report.gauss_newton_step(st, p, problem.layout.kinds(), np.isfinite(out.stderr))
         trial = jnp.asarray(np.asarray(p, np.float64) + step, jnp.asarray(p).dtype)
-        st_trial, _, _ = _timed(("stats",), _report.stats, problem, trial)
+        st_trial, _, _ = _timed(("stats",), _report.stats, problem, trial, quick=True)
         if not float(st_trial.ssq) < float(st.ssq):
             break
         p, st, n = trial, st_trial, n + 1

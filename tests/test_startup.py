@@ -9,6 +9,7 @@ import sys
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import difftrace as dt
 import fitting
@@ -129,3 +130,59 @@ def test_a_first_fit_compiles_few_programs_and_none_twice(tmp_path):
     assert got["code"] == 0 and got["programs"] <= 20, got  # this fit compiles 17
     big = [x for x in names if x in ("jit(_run)", "jit(_start)", "jit(stats)", "jit(_nearest)", "jit(_shade_program)")]
     assert sorted(big) == sorted(set(big)) and len(big) == 5, names
+
+
+def test_quick_programs_fall_back_where_xla_lacks_the_option_and_nest_under_jit(monkeypatch):
+    # `quick_options` asks XLA once whether it knows the options; a release that has
+    # dropped them gets XLA's defaults, not a failed compile. Inside another program a
+    # quick program is inlined (JAX refuses options on a nested jit).
+    import jax
+
+    from difftrace import _xla
+
+    monkeypatch.setattr(_xla, "_QUICK", {"xla_cpu_no_such_option_in_any_release": False})
+    _xla.quick_options.cache_clear()
+    try:
+        assert _xla.quick_options() == {}
+        double = _xla.quick_jit(lambda x: 2 * x)
+        assert float(double(jnp.asarray(1.5))) == 3.0
+    finally:
+        monkeypatch.undo()
+        _xla.quick_options.cache_clear()
+    assert _xla.quick_options() == _xla._QUICK
+    add = _xla.quick_jit(lambda x, y: x + y)
+    assert float(add(1.0, 2.0)) == 3.0
+    assert float(jax.jit(lambda x: add(x, 1.0) * 2)(1.0)) == 4.0
+    assert float(jax.grad(lambda x: add(x, x) ** 2)(1.0)) == 8.0
+    assert np.allclose(jax.vmap(lambda x: add(x, 1.0))(jnp.arange(3.0)), [1.0, 2.0, 3.0])
+
+
+def test_the_command_lines_compile_solves_quickly_and_leave_the_library_as_it_was(tmp_path):
+    # A command runs one fit a process: its start and solve are compiled quickly. A
+    # library user's solves keep XLA's defaults (their steps run faster), also after a
+    # command line was run in the same process.
+    from difftrace._xla import quick_options
+    from fitting import _compile
+    from fitting._cli import main
+
+    assert _compile.solve_options() is None
+    with _compile.quick_solves():
+        assert _compile.solve_options() == quick_options()
+    assert _compile.solve_options() is None
+    assert main(["fit", str(tmp_path / "missing.json"), str(tmp_path / "t.npy"), "--quiet", "--no-cache"]) == 2
+    assert _compile.solve_options() is None
+    seen = []
+
+    def fit(*args, **kwargs):
+        seen.append(_compile.solve_options())
+        raise ValueError("stopped here")
+
+    import fitting._fit
+
+    monkeypatch = pytest.MonkeyPatch()
+    monkeypatch.setattr(fitting._fit, "fit", fit)
+    try:
+        assert main(["demo", "--size", "16", "--quiet", "--no-cache"]) == 2
+    finally:
+        monkeypatch.undo()
+    assert seen == [quick_options()] and _compile.solve_options() is None
