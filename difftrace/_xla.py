@@ -17,11 +17,22 @@ import jax
 import numpy as np
 
 try:
-    from jax._src.core import trace_state_clean as _top_level
-except ImportError:  # a JAX without it: XLA's defaults everywhere
+    from jax._src.config import eager_constant_folding as _folding
+    from jax._src.core import EvalTrace as _EvalTrace, trace_ctx as _trace_ctx
+except ImportError:  # a JAX without them: XLA's defaults everywhere
+    _EvalTrace = None
 
-    def _top_level() -> bool:
+
+def _compiled_alone(args) -> bool:
+    """Whether a program called now on `args` is compiled as a program of its own:
+    outside every transformation, or on concrete arguments inside
+    `jax.ensure_compile_time_eval` (the geometry pass of a concrete scene under
+    `jax.grad` or `jax.vmap`)."""
+    if _EvalTrace is None:
         return False
+    if isinstance(_trace_ctx.trace, _EvalTrace):
+        return True
+    return bool(_folding.value) and not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(args))
 
 
 __all__ = ["quick_jit", "quick_options"]
@@ -55,7 +66,7 @@ def quick_jit(fn=None, **jit_kwargs):
 
     @functools.wraps(fn)
     def program(*args, **kwargs):
-        if not _top_level():
+        if not _compiled_alone((args, kwargs)):
             return plain(*args, **kwargs)
         if not made:
             made.append(jax.jit(fn, compiler_options=quick_options(), **jit_kwargs))

@@ -156,6 +156,16 @@ def test_quick_programs_fall_back_where_xla_lacks_the_option_and_nest_under_jit(
     assert float(jax.grad(lambda x: add(x, x) ** 2)(1.0)) == 8.0
     assert np.allclose(jax.vmap(lambda x: add(x, 1.0))(jnp.arange(3.0)), [1.0, 2.0, 3.0])
 
+    def held(x):  # concrete work inside a transformation is compiled on its own, quickly
+        with jax.ensure_compile_time_eval():
+            assert _xla._compiled_alone((jnp.asarray(1.0),))
+            y = add(jnp.asarray(1.0), jnp.asarray(2.0))
+        assert not _xla._compiled_alone((x,))
+        return x * y
+
+    assert float(jax.grad(held)(1.0)) == 3.0 and float(jax.jit(held)(1.0)) == 3.0
+    assert np.allclose(jax.vmap(held)(jnp.ones(2)), 3.0)
+
 
 def test_the_command_lines_compile_solves_quickly_and_leave_the_library_as_it_was(tmp_path):
     # A command runs one fit a process: its start and solve are compiled quickly. A
