@@ -7,7 +7,6 @@ operations, which fuse into one loop over the samples. These helpers are those
 element-wise forms.
 """
 
-
 import jax
 import jax.numpy as jnp
 import numpy as np

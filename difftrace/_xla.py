@@ -16,6 +16,10 @@ import functools
 import jax
 import numpy as np
 
+__all__ = ["quick_jit", "quick_options"]
+
+_QUICK = {"xla_cpu_use_fusion_emitters": False}
+
 try:
     from jax._src.config import eager_constant_folding as _folding
     from jax._src.core import EvalTrace as _EvalTrace, trace_ctx as _trace_ctx
@@ -35,11 +39,6 @@ def _compiled_alone(args) -> bool:
     return bool(_folding.value) and not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(args))
 
 
-__all__ = ["quick_jit", "quick_options"]
-
-_QUICK = {"xla_cpu_use_fusion_emitters": False}
-
-
 def _probe(x):
     return x
 
@@ -57,9 +56,9 @@ def quick_options() -> dict:
 
 
 def quick_jit(fn=None, **jit_kwargs):
-    """`jax.jit`, with `quick_options` where it is called outside any transformation (a
-    program called inside another is compiled with that one's options, and JAX refuses
-    options there)."""
+    """`jax.jit`, with `quick_options` where the call compiles a program of its own
+    (`_compiled_alone`); inside another program's trace it is inlined there, compiled
+    with that one's options (JAX refuses options on a nested jit)."""
     if fn is None:
         return functools.partial(quick_jit, **jit_kwargs)
     plain, made = jax.jit(fn, **jit_kwargs), []
