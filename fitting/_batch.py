@@ -32,7 +32,7 @@ from jax.sharding import Mesh
 import difftrace as dt
 
 from . import _jacobian, _report, _varpro
-from ._compile import CompileCache, solve_options
+from ._compile import CompileCache
 from ._fit import STARTS, _interior, goodness_of, polish
 from ._goodness import view_levels
 from ._options import check_options, per_member_noise
@@ -364,13 +364,12 @@ def _compiled(name, fn, device, *args):
     dyn, static = eqx.partition(args, eqx.is_array)
     dyn = jax.device_put(dyn, device)
     leaves, treedef = jax.tree.flatten(dyn)
-    options = solve_options()
-    key = (name, device, treedef, tuple((x.shape, x.dtype) for x in leaves), jax.tree.structure(static), bool(options))
+    key = (name, device, treedef, tuple((x.shape, x.dtype) for x in leaves), jax.tree.structure(static))
 
     def run(d):
         return fn(*eqx.combine(d, static))
 
-    return _COMPILED.get(key, lambda: jax.jit(run).lower(dyn).compile(compiler_options=options)), dyn
+    return _COMPILED.compiled(key, lambda: jax.jit(run).lower(dyn)), dyn
 
 
 def default_mesh() -> Mesh:

@@ -37,6 +37,13 @@ class CompileCache:
             self._programs.move_to_end(key)
         return program
 
+    def compiled(self, key, lower, *, quick: bool = False):
+        """The program for `key`: ``lower()`` (a `jax.stages.Lowered`) compiled where it
+        is not kept, with `quick_options` where `quick` (programs as fast with them),
+        else with `solve_options()`; the options are part of the key."""
+        options = quick_options() if quick else solve_options()
+        return self.get(key + (bool(options),), lambda: lower().compile(compiler_options=options))
+
     def __len__(self) -> int:
         return len(self._programs)
 

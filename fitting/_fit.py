@@ -15,10 +15,9 @@ import optimistix as optx
 
 import difftrace as dt
 from difftrace._ops import device_array
-from difftrace._xla import quick_options
 
 from . import _jacobian, _progress, _report, _varpro
-from ._compile import CompileCache, solve_options
+from ._compile import CompileCache
 from ._goodness import Goodness, assess
 from ._options import check_options
 from ._params import ES_RANGE, Layout, make_layout
@@ -144,20 +143,20 @@ def _timed(key, f, *args, quick: bool = False):
     Compiled programs are kept per (`key`, structure and shapes of the arguments), so a
     second fit of the same kind of problem (other numbers, same sizes) compiles nothing
     and reports a compile time of 0. `quick`: compiled with `difftrace._xla.quick_options`
-    (the report's statistics: as fast with them); otherwise with `_compile.solve_options`.
+    (the report's statistics: as fast with them); otherwise with `_compile.solve_options`
+    (`CompileCache.compiled`).
     """
     dyn, static = eqx.partition(args, eqx.is_array)
     leaves, treedef = jax.tree.flatten(dyn)
     s_leaves, s_treedef = jax.tree.flatten(static)
-    options = quick_options() if quick else solve_options()
-    cache_key = (key, treedef, tuple((x.shape, x.dtype) for x in leaves), s_treedef, tuple(s_leaves), bool(options))
+    cache_key = (key, treedef, tuple((x.shape, x.dtype) for x in leaves), s_treedef, tuple(s_leaves))
     t0 = time.perf_counter()
 
-    def build():
+    def lower():
         _progress.phase(f"compiling ({key[0]})")
-        return eqx.filter_jit(f).lower(*args).compile(compiler_options=options)
+        return eqx.filter_jit(f).lower(*args)
 
-    compiled = _COMPILED.get(cache_key, build)
+    compiled = _COMPILED.compiled(cache_key, lower, quick=quick)
     t1 = time.perf_counter()
     out = jax.block_until_ready(compiled(*args))
     return out, t1 - t0, time.perf_counter() - t1

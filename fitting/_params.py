@@ -156,9 +156,12 @@ class Layout:
     def tables(self, p, scene: dt.Scene):
         """``(ci (3, o), cs (o,), es (o,), intensity (3, k), ambient (3,))`` with the free
         entries taken from the physical vector `p` and the rest from `scene`."""
-        n, k = self.n_objects, self.n_lights
         flat = _flat(*scene_tables(scene), *lighting_tables(scene))
-        flat = flat.at[self._index()].set(jnp.asarray(p, flat.dtype))
+        return self._split(flat.at[self._index()].set(jnp.asarray(p, flat.dtype)))
+
+    def _split(self, flat):
+        """The tables of `tables` from the flat vector of every parameter (`_index`)."""
+        n, k = self.n_objects, self.n_lights
         ci, cs, es = flat[: 3 * n].reshape(n, 3).T, flat[3 * n : 4 * n], flat[4 * n : 5 * n]
         return ci, cs, es, flat[5 * n : 5 * n + 3 * k].reshape(k, 3).T, flat[5 * n + 3 * k :]
 
@@ -178,65 +181,53 @@ def _read(layout: Layout, scene: dt.Scene):
 
 @eqx.filter_jit
 def _apply(layout: Layout, p, scene: dt.Scene) -> dt.Scene:
-    ci, cs, es, intensity, ambient = layout.tables(p, scene)
-    out = scene.with_materials([dt.Material(ci[:, i], cs[i], es[i]) for i in range(len(scene.objects))])
-    if layout.lights:
-        out = eqx.tree_at(lambda s: [s.lights[j].intensity for j in layout.lights], out,
-                          [intensity[:, j] for j in layout.lights])
-    if layout.ambient:
-        out = eqx.tree_at(lambda s: s.ambient, out, ambient)
-    return out
+    return _with_tables(layout, scene, layout.tables(p, scene))
 
 
 def _apply_host(layout: Layout, p: np.ndarray, scene: dt.Scene) -> dt.Scene:
     """`_apply` on the host (the same scene, leaves and dtypes, with no compiled program:
     a fit's fitted scene is made once, from concrete numbers)."""
-    mats = [o.material for o in scene.objects]
-    tables = [[m.ci for m in mats], [m.cs for m in mats], [m.es for m in mats], [x.intensity for x in scene.lights]]
-    dtype = np.result_type(*[np.dtype(x.dtype) for x in sum(tables, [])], np.dtype(scene.ambient.dtype))
-    ci, cs, es = (np.array(np.stack(t), dtype) for t in tables[:3])  # (o, 3), (o,), (o,)
-    intensity = np.array(np.stack(tables[3]) if scene.lights else np.zeros((0, 3)), dtype)  # (k, 3)
-    ambient = np.array(scene.ambient, dtype)
-    n = layout.n_objects
-    for o, kind, at in layout.entries:
-        {"ci": ci, "cs": cs, "es": es}[kind][o] = p[at : at + 3] if kind == "ci" else p[at]
-    at = layout.n_materials
-    for j in layout.lights:
-        intensity[j], at = p[at : at + 3], at + 3
-    if layout.ambient:
-        ambient[:] = p[at : at + 3]
-    put = jax.device_put
-    out = scene.with_materials([dt.Material(put(ci[i]), put(cs[i]), put(es[i])) for i in range(n)])
+    flat = _flat(*scene_tables(scene, np), *lighting_tables(scene, np), xp=np)
+    flat[layout._index()] = p
+    return _with_tables(layout, scene, layout._split(flat), put=jax.device_put)
+
+
+def _with_tables(layout: Layout, scene: dt.Scene, tables, put=lambda x: x) -> dt.Scene:
+    """`scene` with every material, and the free lighting, read from `tables` (as
+    `Layout.tables` gives them), each value through `put`."""
+    ci, cs, es, intensity, ambient = tables
+    out = scene.with_materials([dt.Material(put(ci[:, i]), put(cs[i]), put(es[i])) for i in range(len(scene.objects))])
     if layout.lights:
         out = eqx.tree_at(lambda s: [s.lights[j].intensity for j in layout.lights], out,
-                          [put(intensity[j]) for j in layout.lights])
+                          [put(intensity[:, j]) for j in layout.lights])
     if layout.ambient:
         out = eqx.tree_at(lambda s: s.ambient, out, put(ambient))
     return out
 
 
-def scene_tables(scene: dt.Scene):
-    """The scene's materials as tables ``ci (3, o)``, ``cs (o,)``, ``es (o,)``."""
+def scene_tables(scene: dt.Scene, xp=jnp):
+    """The scene's materials as tables ``ci (3, o)``, ``cs (o,)``, ``es (o,)`` (`xp`:
+    ``jax.numpy``, or ``numpy`` for host copies)."""
     mats = [o.material for o in scene.objects]
     return (
-        jnp.stack([m.ci for m in mats], axis=-1),
-        jnp.stack([m.cs for m in mats]),
-        jnp.stack([m.es for m in mats]),
+        xp.stack([m.ci for m in mats], axis=-1),
+        xp.stack([m.cs for m in mats]),
+        xp.stack([m.es for m in mats]),
     )
 
 
-def lighting_tables(scene: dt.Scene):
+def lighting_tables(scene: dt.Scene, xp=jnp):
     """The scene's light intensities ``(3, k)`` and ambient light ``(3,)``."""
     k = len(scene.lights)
     dtype = scene.ambient.dtype
     intensity = (
-        jnp.stack([light.intensity for light in scene.lights], axis=-1) if k else jnp.zeros((3, 0), dtype)
+        xp.stack([light.intensity for light in scene.lights], axis=-1) if k else xp.zeros((3, 0), dtype)
     )
-    return intensity, scene.ambient
+    return intensity, xp.asarray(scene.ambient)
 
 
-def _flat(ci, cs, es, intensity, ambient):
-    return jnp.concatenate([ci.T.reshape(-1), cs, es, intensity.T.reshape(-1), ambient])
+def _flat(ci, cs, es, intensity, ambient, xp=jnp):
+    return xp.concatenate([ci.T.reshape(-1), cs, es, intensity.T.reshape(-1), ambient])
 
 
 def make_layout(scene: dt.Scene, free) -> Layout:
