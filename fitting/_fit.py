@@ -16,7 +16,7 @@ import optimistix as optx
 import difftrace as dt
 from difftrace._ops import device_array
 
-from . import _jacobian, _progress, _report, _varpro
+from . import _jacobian, _progress, _report, _solvers, _varpro
 from ._compile import CompileCache
 from ._goodness import Goodness, assess
 from ._options import check_options
@@ -112,6 +112,15 @@ def solve(
     uses optimistix's stock least-squares solvers (which materialise J through
     forward-mode products in every damped trial) for comparison.
     """
+    return _solve(
+        problem, theta0, solver=solver, max_steps=max_steps, rtol=rtol, atol=atol, adjoint=adjoint,
+        structured_solver=structured_solver, progress=progress, report=False,
+    )
+
+
+def _solve(problem, theta0, *, solver, max_steps, rtol, atol, adjoint, structured_solver, progress, report):
+    """`solve`; `report=True`: a structured solver keeps the report's `Stats` at the
+    solution (`fitting._solvers.make_solver`; not under `jax.vmap`)."""
     kw = {} if adjoint is None else {"adjoint": adjoint}
     if _is_least_squares(solver) and not structured_solver:
         s = make_solver(solver, rtol=rtol, atol=atol)
@@ -119,7 +128,7 @@ def solve(
             residual, s, theta0, args=problem, options={"jac": "fwd"}, max_steps=max_steps, throw=False, **kw
         )
     if _is_least_squares(solver):
-        s = make_solver(solver, rtol=rtol, atol=atol, structured=True, progress=progress)
+        s = make_solver(solver, rtol=rtol, atol=atol, structured=True, progress=progress, report=report)
         return optx.minimise(
             _jacobian.loss,
             s,
@@ -298,19 +307,20 @@ def _fit_problem(
     (p0, es), t_compile0, t_start = _timed(("start", layout, start), _start(layout, start), feat, scene)
     if solver == "varpro":
         config = ("varpro", layout, max_steps, rtol, atol)
-        (p, code, steps), t_compile, t_run = _timed(
+        (p, code, steps, st), t_compile, t_run = _timed(
             config, _run_varpro(layout, max_steps, rtol, atol), features(), scene, es
         )
     else:
         steps_shown = progress == "steps"
         config = (solver, max_steps, rtol, atol, steps_shown, structured)
         _progress.phase(f"solving ({solver})")
-        (p, code, steps), t_compile, t_run = _timed(
+        (p, code, steps, (st, reported)), t_compile, t_run = _timed(
             config, _run(solver, max_steps, rtol, atol, steps_shown, structured), p0, problem
         )
+        st = st if bool(reported) else None
     _progress.phase("reporting")
-
-    st, _, _ = _timed(("stats",), _report.stats, problem, p, quick=True)
+    if st is None:  # (where the solver kept none: `_run`)
+        st, _, _ = _timed(("stats",), _report.stats, problem, p, quick=True)
 
     def result(p, st, steps):
         fitted = layout.apply(jnp.asarray(p), scene)
@@ -377,17 +387,23 @@ class _run(eqx.Module):
 
     def __call__(self, p0, problem):
         theta0 = problem.layout.from_physical(_interior(problem.layout, p0))
-        sol = solve(
+        sol = _solve(
             problem,
             theta0,
             solver=self.solver,
             max_steps=self.max_steps,
             rtol=self.rtol,
             atol=self.atol,
+            adjoint=None,
             progress=self.progress,
             structured_solver=self.structured,
+            report=True,
         )
-        return problem.layout.to_physical(sol.value), sol.result, sol.stats["num_steps"]
+        # The structured solvers keep the report's arrays at the solution where it ended
+        # on their own criterion (`fitting._solvers.StructuredGaussNewton`).
+        kept = isinstance(sol.state, _solvers._State)
+        st, reported = (sol.state.report, sol.state.reported) if kept else (None, jnp.array(False))
+        return problem.layout.to_physical(sol.value), sol.result, sol.stats["num_steps"], (st, reported)
 
 
 class _run_varpro(eqx.Module):
@@ -403,4 +419,4 @@ class _run_varpro(eqx.Module):
             res_v, lm, jnp.log(es0[idx]), options={"jac": "fwd"}, max_steps=self.max_steps, throw=False
         )
         xv, esv, _ = solve_x(sol.value)
-        return _varpro.to_vector(self.layout, xv, esv, scene), sol.result, sol.stats["num_steps"]
+        return _varpro.to_vector(self.layout, xv, esv, scene), sol.result, sol.stats["num_steps"], None

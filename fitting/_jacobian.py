@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._residual import Problem, residual
+from ._residual import Problem, residual, residual_physical
 
 
 def _colours(problem: Problem):
@@ -90,24 +90,40 @@ def blocks(problem: Problem, Jc, r=None):
     """Per-object blocks of J^T J ``(k, k, 3, o)`` and, given r, of J^T r ``(k, 3, o)``,
     from the coloured Jacobian ``Jc (k, 3, m)``: chunk reductions, no loop over objects."""
     c = problem.compact
+    # Two reductions, each with its products fused in (one reduction of the products
+    # concatenated would write them all out first: it ran slower).
     H = c.object_sums(Jc[:, None] * Jc[None])
     if r is None:
         return H
     return H, c.object_sums(Jc * r.reshape(3, -1))
 
 
-def grad_and_matrix(theta, problem: Problem):
-    """``(0.5 |r|^2, J^T r, J^T J)`` at θ. Coloured and block-diagonal where
-    `structured`."""
-    fn = lambda z: residual(z, problem)  # noqa: E731
+def physical(p, problem: Problem):
+    """``(r, J^T r, J^T J, J)`` with respect to the physical parameters `p`: J is the
+    coloured ``Jc (colours, 3, m)`` where `structured` (J^T J block-diagonal), else the
+    dense ``(rows, n)`` J of forward mode."""
+    fn = lambda q: residual_physical(q, problem)  # noqa: E731
     if not structured(problem):
-        J, r = jax.jacfwd(lambda z: (fn(z), fn(z)), has_aux=True)(theta)
-        return 0.5 * jnp.sum(r * r), J.T @ r, J.T @ J
-    r, Jc = coloured_jacobian(fn, theta, problem)
+        J, r = jax.jacfwd(lambda q: (fn(q), fn(q)), has_aux=True)(p)
+        return r, J.T @ r, J.T @ J, J
+    r, Jc = coloured_jacobian(fn, p, problem)
     blocks_h, blocks_g = blocks(problem, Jc, r)
-    g = assemble(problem, blocks_g, matrix=False)
-    H = assemble(problem, blocks_h, matrix=True)
-    return 0.5 * jnp.sum(r * r), g, H
+    return r, assemble(problem, blocks_g, matrix=False), assemble(problem, blocks_h, matrix=True), Jc
+
+
+def derivatives(theta, problem: Problem):
+    """``(0.5 |r|^2, J^T r, J^T J, physical)`` at θ: the derivatives with respect to the
+    physical values (`physical`, whose outputs are the fourth item) through the chain
+    rule of `Layout.to_physical`, which maps each entry of θ on its own."""
+    p, slope = jax.jvp(problem.layout.to_physical, (theta,), (jnp.ones_like(theta),))
+    out = physical(p, problem)
+    r, g, H, _ = out
+    return 0.5 * jnp.sum(r * r), slope * g, H * slope[:, None] * slope[None, :], out
+
+
+def grad_and_matrix(theta, problem: Problem):
+    """``(0.5 |r|^2, J^T r, J^T J)`` at θ (`derivatives`)."""
+    return derivatives(theta, problem)[:3]
 
 
 def _plain_loss(theta, problem: Problem):

@@ -157,7 +157,17 @@ class Layout:
         """``(ci (3, o), cs (o,), es (o,), intensity (3, k), ambient (3,))`` with the free
         entries taken from the physical vector `p` and the rest from `scene`."""
         flat = _flat(*scene_tables(scene), *lighting_tables(scene))
-        return self._split(flat.at[self._index()].set(jnp.asarray(p, flat.dtype)))
+        return self._split(self._placed(flat, jnp.asarray(p, flat.dtype)))
+
+    def _placed(self, flat, p):
+        """`flat` with the θ-order entries `p` written at `_index` (a gather from ``p``
+        and a select, not a scatter: XLA's CPU backend compiles each scatter into a loop
+        of its own)."""
+        index = self._index()
+        source = np.full(flat.shape[0], len(index), np.int32)  # where each flat entry comes from
+        source[index] = np.arange(len(index), dtype=np.int32)
+        taken = jnp.concatenate([p, jnp.zeros((1,), p.dtype)])[source]
+        return jnp.where(source < len(index), taken, flat)
 
     def _split(self, flat):
         """The tables of `tables` from the flat vector of every parameter (`_index`)."""

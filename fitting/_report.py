@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ._jacobian import assemble, blocks, coloured_jacobian, structured
+from ._jacobian import assemble, physical, structured
 from ._params import BOUND_TOL as _BOUND_TOL, ES_RANGE, bound_sides
 from ._residual import Problem, residual_physical, row_weights
 from ._result import SHORT, FitResult
@@ -39,31 +39,55 @@ class Stats(eqx.Module):
 
 
 def stats(problem: Problem, p) -> Stats:
+    """The `Stats` at physical `p`."""
+    return stats_from(physical(p, problem), problem)
+
+
+def empty_stats(problem: Problem, p) -> Stats:
+    """`Stats` of zeros, shaped as `stats` gives them at `p` (its float arrays in the
+    residual's dtype)."""
+    n, o = problem.layout.size, problem.layout.n_objects
+    dtype = jax.eval_shape(lambda q: residual_physical(q, problem), p).dtype
+    i = jnp.zeros((), jnp.int32)
+    return Stats(
+        jnp.zeros((), dtype), i, jnp.zeros((n, n), dtype), jnp.zeros((n,), dtype), jnp.zeros((n,), jnp.int32),
+        jnp.zeros((o,), jnp.int32), jnp.zeros((o,), bool),
+    )
+
+
+def stats_from(physical_pass, problem: Problem) -> Stats:
+    """The `Stats` from `fitting._jacobian.physical`'s outputs ``(r, J^T r, J^T J, J)``
+    (the solver keeps them from its last step: `fitting._solvers.StructuredGaussNewton`)."""
+    r, g, H, J = physical_pass
+    pattern = J != 0
     n_obj = problem.layout.n_objects
-    r = residual_physical(p, problem)
     used = row_weights(problem) > 0
     c = problem.compact
     if structured(problem):
-        _, Jc = coloured_jacobian(lambda q: residual_physical(q, problem), p, problem)
-        nz = Jc != 0  # (k, 3, m)
-        blocks_h, blocks_g = blocks(problem, Jc, r)
-        H = assemble(problem, blocks_h, matrix=True)
-        g = assemble(problem, blocks_g, matrix=False)
-        nonzero = assemble(problem, c.object_sums(nz.astype(jnp.int32)), matrix=False)
-        rows = jnp.sum(c.object_sums(jnp.any(nz, axis=0).astype(jnp.int32)), axis=0)
+        # The counts in one reduction: per colour, any colour, and the used samples (a
+        # (3, m) layer with the count in its first channel).
+        seen = jnp.any(c.weight > 0, axis=0)
+        layers = jnp.concatenate(
+            [
+                pattern,
+                jnp.any(pattern, axis=0)[None],
+                jnp.stack([seen, jnp.zeros_like(seen), jnp.zeros_like(seen)])[None],
+            ]
+        )
+        counts = c.object_sums(layers.astype(jnp.int32))  # (colours + 2, 3, objects)
+        nonzero = assemble(problem, counts[:-2], matrix=False)
+        rows = jnp.sum(counts[-2], axis=0)
+        visible = counts[-1, 0] > 0
     else:
-        J = jax.jacfwd(residual_physical)(p, problem)
-        nz = J != 0
-        H = J.T @ J
-        g = J.T @ r
-        nonzero = jnp.sum(nz, axis=0, dtype=jnp.int32)
+        nonzero = jnp.sum(pattern, axis=0, dtype=jnp.int32)
         owner = jnp.asarray(problem.layout.objects()[:, None] == np.arange(n_obj))  # (n, objects)
-        rows = jnp.sum((nz.astype(jnp.int32) @ owner.astype(jnp.int32)) > 0, axis=0, dtype=jnp.int32)
-    if c is not None:
-        visible = c.object_sums(jnp.any(c.weight > 0, axis=0).astype(jnp.int32)) > 0
-    else:
-        visible = jnp.zeros((n_obj + 1,), bool).at[problem.gbuffer.object_id].set(True)[:n_obj]
-    return Stats(jnp.sum(r * r), jnp.sum(used, dtype=jnp.int32), H, g, nonzero, rows, visible)
+        rows = jnp.sum((pattern.astype(jnp.int32) @ owner.astype(jnp.int32)) > 0, axis=0, dtype=jnp.int32)
+        if c is None:
+            visible = jnp.zeros((n_obj + 1,), bool).at[problem.gbuffer.object_id].set(True)[:n_obj]
+        else:
+            visible = c.object_sums(jnp.any(c.weight > 0, axis=0).astype(jnp.int32)) > 0
+    i32 = jnp.int32
+    return Stats(jnp.sum(r * r), jnp.sum(used, dtype=i32), H, g, nonzero.astype(i32), rows.astype(i32), visible)
 
 
 def _scaled_eigh(H, idx):

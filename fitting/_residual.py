@@ -16,7 +16,6 @@ Neither unrolls a loop over objects, so compile time does not grow with their nu
 """
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike
@@ -65,10 +64,10 @@ class Compact(eqx.Module):
         """Sums of ``x (..., m)`` over each object's rows: ``(..., n_objects)`` (0 for an
         object with no rows)."""
         per = jnp.sum(self.blocked(x), axis=-1)
-        out = jax.ops.segment_sum(
-            jnp.moveaxis(per, -1, 0), self.chunk_object, num_segments=self.n_objects, indices_are_sorted=True
-        )
-        return jnp.moveaxis(out, 0, -1)
+        # A masked reduction over the (few) chunks, not a segment sum: XLA's CPU backend
+        # expands each scatter into a loop of its own, which costs compile time.
+        mine = self.chunk_object[:, None] == jnp.arange(self.n_objects)  # (chunks, n_objects)
+        return jnp.sum(jnp.where(mine, per[..., :, None], 0), axis=-2)
 
 
 def blocked_rows(ids: np.ndarray, n_objects: int, chunk: int = CHUNK):

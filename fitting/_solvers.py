@@ -34,6 +34,8 @@ class _State(eqx.Module):
     terminate: jnp.ndarray
     result: optx.RESULTS
     num_accepted_steps: jnp.ndarray
+    report: object  # `StructuredGaussNewton.report` at the accepted point that ended the solve
+    reported: jnp.ndarray  # whether `report` holds it (the solve ended on `terminate`)
 
 
 def _select(pred, a, b):
@@ -121,6 +123,14 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
     region. The step is optimistix's quasi-Newton step, except that it evaluates the
     loss, gradient and matrix together (optimistix's would linearise the loss and then
     rebuild the matrix: two passes).
+
+    Given `report` (``report(intermediates, args)``, and ``report.empty(y, args)``:
+    zeros of its structure), `derivatives` returns a fourth item, its intermediates,
+    and the step that accepts the point where the solve terminates makes ``report`` of
+    them, once (in a `jax.lax.cond`, which under `jax.vmap` would run at every step:
+    batches leave `report` out). The solution's ``state.report`` is it where
+    ``state.reported`` (not where the solve stopped at `max_steps`): a report of the
+    solution needs no second pass.
     """
 
     rtol: float
@@ -131,14 +141,24 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
     verbose: Callable
     derivatives: Callable
     judge: Callable | None
+    report: Callable | None
 
     def __init__(
-        self, derivatives, *, kind: str, rtol: float, atol: float, progress: bool = False, judge=None
+        self,
+        derivatives,
+        *,
+        kind: str,
+        rtol: float,
+        atol: float,
+        progress: bool = False,
+        judge=None,
+        report=None,
     ):
         self.rtol, self.atol, self.norm = rtol, atol, optx.max_norm
         self.verbose = progress_verbose if progress else _quiet
         self.derivatives = derivatives
         self.judge = judge
+        self.report = report
         if kind == "lm":
             self.descent, self.search = optx.DampedNewtonDescent(), optx.ClassicalTrustRegion()
         elif kind == "gn":
@@ -161,6 +181,7 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
             jnp.zeros(f_struct.shape, f_struct.dtype), jnp.zeros_like(y), eye
         )
         f_info_struct = eqx.filter_eval_shape(lambda: f_info)
+        report = None if self.report is None else self.report.empty(y, args)
         # The state as `query` returns it: some descents' `init` makes Python-float (so,
         # under x64, float64) scalars that their `query` makes in y's dtype.
         descent_state = self.descent.query(y, f_info, self.descent.init(y, f_info_struct))
@@ -174,10 +195,12 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
             terminate=jnp.array(False),
             result=optx.RESULTS.successful,
             num_accepted_steps=jnp.array(0),
+            report=report,
+            reported=jnp.array(False),
         )
 
     def step(self, fn, y, args, options, state, tags):
-        f_eval, grad, H = self.derivatives(state.y_eval, args)
+        f_eval, grad, H, *intermediates = self.derivatives(state.y_eval, args)
         # The steps run in y's dtype (a scene's materials may be of a wider one than y).
         grad, H = grad.astype(y.dtype), H.astype(y.dtype)
         scale = jnp.where(state.first_step, marquardt_scale(H), state.scale)
@@ -206,6 +229,12 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
             (state.y_eval, info, queried, done),
             (y, state.f_info, state.descent_state, jnp.array(False)),
         )
+        report, reported = state.report, state.reported
+        if self.report is not None:
+            reported = accept & done
+            report = jax.lax.cond(
+                reported, lambda: self.report(intermediates[0], args), lambda: state.report
+            )
         self.verbose(loss_this_step=("Loss on this step", f_eval))
         y_descent, descent_result = self.descent.step(step_size, descent_state)
         result = optx.RESULTS.where(search_result == optx.RESULTS.successful, descent_result, search_result)
@@ -223,6 +252,8 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
             terminate=terminate,
             result=result,
             num_accepted_steps=state.num_accepted_steps + jnp.where(accept, 1, 0),
+            report=report,
+            reported=reported,
         )
         return y, state, None
 
@@ -238,6 +269,27 @@ def structured_derivatives(theta, problem):
     from ._jacobian import grad_and_matrix
 
     return grad_and_matrix(theta, problem)
+
+
+def reporting_derivatives(theta, problem):
+    """`structured_derivatives` and the physical pass behind them (for `stats_at_end`)."""
+    from ._jacobian import derivatives
+
+    return derivatives(theta, problem)
+
+
+class _StatsAtEnd(eqx.Module):
+    """The report's `Stats` from the physical pass of the step that ended the solve."""
+
+    def __call__(self, physical_pass, problem):
+        from ._report import stats_from
+
+        return stats_from(physical_pass, problem)
+
+    def empty(self, theta, problem):
+        from ._report import empty_stats
+
+        return empty_stats(problem, problem.layout.to_physical(theta))
 
 
 def judge(theta, problem):
@@ -262,6 +314,7 @@ def make_solver(
     learning_rate: float = 0.02,
     structured: bool = False,
     progress: bool = False,
+    report: bool = False,
 ):
     """The optimistix solver for `name` (see `SOLVERS`; "varpro" runs LM on log es).
 
@@ -269,9 +322,16 @@ def make_solver(
     of `fitting._jacobian.loss`, with ``args = problem``. Otherwise they are
     optimistix's own least-squares solvers, with a Cholesky solve of the normal
     equations: with few parameters and many pixels it costs less than QR of J.
+    `report=True` (structured only): the solution's ``state.report`` holds the report's
+    `Stats` where ``state.reported`` (see `StructuredGaussNewton`; not under `jax.vmap`).
     """
     normal = lx.Normal(lx.Cholesky())
     if structured and name in ("lm", "gn", "dogleg"):
+        if report:
+            return StructuredGaussNewton(
+                reporting_derivatives, kind=name, rtol=rtol, atol=atol, progress=progress, judge=judge,
+                report=_StatsAtEnd(),
+            )
         return StructuredGaussNewton(
             structured_derivatives, kind=name, rtol=rtol, atol=atol, progress=progress, judge=judge
         )

@@ -72,7 +72,10 @@ def test_readme_python_runs_as_printed_and_gets_the_answer(tmp_path):
             assert rel < 2e-3, (name, rel)
     i = facts["names"].index("objects[1].cs")
     assert abs(facts["values"][i]) < 1e-6, facts["values"][i]  # true 0
-    assert any(w.startswith("objects[1].es is weakly determined") for w in facts["warnings"]), facts["warnings"]
+    # cs ends within rounding of 0: just above it (es weakly determined) or on it (es
+    # has no effect), as the rounding of the solve's sums goes; either is said.
+    undetermined = ("objects[1].es is weakly determined", "objects[1].es is not identifiable")
+    assert any(w.startswith(undetermined) for w in facts["warnings"]), facts["warnings"]
     # The summary's line against the truth: relative errors where the truth is not 0,
     # a difference where it is (a relative error of 3.6e-7 against 0 read as 3.6e5).
     (line,) = [x for x in facts["summary"].splitlines() if x.startswith("max relative error against the truth")]

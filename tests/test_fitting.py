@@ -145,6 +145,43 @@ def test_structured_jacobian_equals_dense(truth, free):
     np.testing.assert_array_equal(st.nonzero, (Jp != 0).sum(0))
 
 
+@pytest.mark.parametrize(
+    "free,solver", [(("ci", "cs", "es"), "lm"), ({0: ("es",), 2: ("ci", "cs")}, "gn"), ({"intensity": [0]}, "dogleg")]
+)
+def test_the_solve_keeps_the_reports_arrays_of_its_solution(truth, free, solver):
+    # A fit's report reads J^T J, J^T r and the counts of J's nonzero entries at the
+    # solution from the solve's last step (the coloured pass, and the dense one where a
+    # light is free): they equal a separate evaluation there. Stopped by max_steps, the
+    # solve keeps none, and the fit computes them apart.
+    from fitting import _fit, _report
+
+    rng = np.random.default_rng(1)
+    img = np.asarray(dt.render(truth)) + 0.01 * rng.normal(size=(24, 24, 3))
+    pb = fitting.make_problem(poor_start(truth), img, free=free)
+    theta0 = pb.layout.from_physical(pb.layout.read(poor_start(truth)))
+
+    def run(max_steps):
+        return jax.jit(
+            lambda t, pb: _fit._solve(
+                pb, t, solver=solver, max_steps=max_steps, rtol=1e-10, atol=1e-10, adjoint=None,
+                structured_solver=True, progress=False, report=True,
+            )
+        )(theta0, pb)
+
+    sol = run(256)
+    assert bool(sol.state.reported)
+    p = pb.layout.to_physical(sol.value)
+    want = jax.jit(_report.stats)(pb, p)
+    for name in ("ssq", "H", "g"):
+        np.testing.assert_allclose(getattr(sol.state.report, name), getattr(want, name), rtol=1e-12, atol=1e-13)
+    for name in ("used", "nonzero", "rows", "visible"):
+        np.testing.assert_array_equal(getattr(sol.state.report, name), getattr(want, name), err_msg=name)
+    assert not bool(run(1).state.reported)
+    short = fitting.fit(poor_start(truth), img, free=free, solver=solver, start="scene", max_steps=1, restart=False)
+    st = jax.jit(_report.stats)(pb, jnp.asarray(short.values))
+    assert short.cost == pytest.approx(0.5 * float(st.ssq) * float(pb.scale) ** 2, rel=1e-12)
+
+
 def test_minimisers_reduce_the_error(truth, target):
     # BFGS (and Adam, for comparison with Adam-based renderers) on the sum of squares.
     for solver, tol in (("bfgs", 1e-4), ("adam", 0.2)):

@@ -112,7 +112,8 @@ def test_quiet_means_nothing_on_stderr(tmp_path, capsys):
 def test_a_first_fit_compiles_few_programs_and_none_twice(tmp_path):
     # Each device operation run eagerly on a fit's host side compiles a program of its
     # own (tens of ms each on 2 cores). A fit compiles its work as a few programs (the
-    # geometry pass, the start, the solve, the report), each once.
+    # geometry pass, the start, the solve), each once; the report's arrays come from the
+    # solve's last step (no program of their own where the solve converged).
     s = sphere_on_plane(16)
     dt.save_scene(s, str(tmp_path / "s.json"))
     np.save(tmp_path / "t.npy", np.asarray(dt.render(s.astype(jnp.float64))))
@@ -127,9 +128,9 @@ def test_a_first_fit_compiles_few_programs_and_none_twice(tmp_path):
     assert r.returncode == 0 and line, r.stderr[-2000:]
     got = json.loads(line[0][len("COUNT "):])
     names = [name for name, _ in got["named"]]
-    assert got["code"] == 0 and got["programs"] <= 20, got  # this fit compiles 17
-    big = [x for x in names if x in ("jit(_run)", "jit(_start)", "jit(stats)", "jit(_nearest)", "jit(_shade_program)")]
-    assert sorted(big) == sorted(set(big)) and len(big) == 5, names
+    assert got["code"] == 0 and got["programs"] <= 18, got  # this fit compiles 16
+    big = [x for x in names if x in ("jit(_run)", "jit(_start)", "jit(_nearest)", "jit(_shade_program)")]
+    assert sorted(big) == sorted(set(big)) and len(big) == 4 and "jit(stats)" not in names, names
 
 
 def test_quick_programs_fall_back_where_xla_lacks_the_option_and_nest_under_jit(monkeypatch):
