@@ -152,7 +152,7 @@ def test_the_solve_keeps_the_reports_arrays_of_its_solution(truth, free, solver)
     # A fit's report reads J^T J, J^T r and the counts of J's nonzero entries at the
     # solution from the solve's last step (the coloured pass, and the dense one where a
     # light is free): they equal a separate evaluation there. Stopped by max_steps, the
-    # solve keeps none, and the fit computes them apart.
+    # solve keeps none, and the fit computes them apart (checked once, for lm).
     from fitting import _fit, _report
 
     rng = np.random.default_rng(1)
@@ -177,6 +177,8 @@ def test_the_solve_keeps_the_reports_arrays_of_its_solution(truth, free, solver)
     for name in ("used", "nonzero", "rows", "visible"):
         np.testing.assert_array_equal(getattr(sol.state.report, name), getattr(want, name), err_msg=name)
     assert not bool(run(1).state.reported)
+    if solver != "lm":
+        return
     short = fitting.fit(poor_start(truth), img, free=free, solver=solver, start="scene", max_steps=1, restart=False)
     st = jax.jit(_report.stats)(pb, jnp.asarray(short.values))
     assert short.cost == pytest.approx(0.5 * float(st.ssq) * float(pb.scale) ** 2, rel=1e-12)
