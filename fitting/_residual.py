@@ -64,10 +64,11 @@ class Compact(eqx.Module):
         """Sums of ``x (..., m)`` over each object's rows: ``(..., n_objects)`` (0 for an
         object with no rows)."""
         per = jnp.sum(self.blocked(x), axis=-1)
-        # A masked reduction over the (few) chunks, not a segment sum: XLA's CPU backend
-        # expands each scatter into a loop of its own, which costs compile time.
-        mine = self.chunk_object[:, None] == jnp.arange(self.n_objects)  # (chunks, n_objects)
-        return jnp.sum(jnp.where(mine, per[..., :, None], 0), axis=-2)
+        # The chunks' sums times a 0/1 matrix, not a segment sum: XLA's CPU backend
+        # expands each scatter into a loop of its own, which costs compile time (and ran
+        # slower, as did a masked sum).
+        mine = (self.chunk_object[:, None] == jnp.arange(self.n_objects)).astype(per.dtype)
+        return per @ mine
 
 
 def blocked_rows(ids: np.ndarray, n_objects: int, chunk: int = CHUNK):

@@ -110,16 +110,21 @@ class Features(eqx.Module):
     def normal_equations(self, spec):
         """Per object: the 4 x 4 Gram matrix and right-hand side of (ci_r, ci_g, ci_b, cs),
         and the constant sum of w t^2. Objects with no sample get zeros."""
+        sums = self.compact.object_sums
         D, S, t, w = self.diffuse, spec, self.t, self.w
         wD, wS = w * D, w * S
-        # One reduction for all six sums (each separate one is a program part of its own
-        # for XLA to compile).
-        sums = self.compact.object_sums(jnp.stack([wD * D, wD * S, wS * S, wD * t, wS * t, w * t * t]))
-        dd, ds, dt_ = sums[0], sums[1], sums[3]  # (3, o)
-        ss, st, const = sums[2].sum(0), sums[4].sum(0), sums[5].sum(0)  # (o,)
-        top = jnp.concatenate([dd.T[:, :, None] * jnp.eye(3, dtype=spec.dtype), ds.T[:, :, None]], axis=2)
-        G = jnp.concatenate([top, jnp.concatenate([ds.T, ss[:, None]], axis=1)[:, None, :]], axis=1)
+        dd = sums(wD * D)  # (3, o)
+        ds = sums(wD * S)
+        ss = jnp.sum(sums(wS * S), axis=0)  # (o,)
+        dt_ = sums(wD * t)
+        st = jnp.sum(sums(wS * t), axis=0)
+        o = dd.shape[-1]
+        eye3 = jnp.eye(3, dtype=spec.dtype)
+        G = jnp.zeros((o, 4, 4), spec.dtype)
+        G = G.at[:, :3, :3].set(dd.T[:, :, None] * eye3)
+        G = G.at[:, :3, 3].set(ds.T).at[:, 3, :3].set(ds.T).at[:, 3, 3].set(ss)
         b = jnp.concatenate([dt_.T, st[:, None]], axis=1)
+        const = jnp.sum(sums(w * t * t), axis=0)
         return G, b, const
 
 
