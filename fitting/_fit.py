@@ -16,7 +16,7 @@ import optimistix as optx
 import difftrace as dt
 from difftrace._ops import device_array
 
-from . import _jacobian, _progress, _report, _solvers, _varpro
+from . import _jacobian, _progress, _report, _varpro
 from ._compile import CompileCache
 from ._goodness import Goodness, assess
 from ._options import check_options
@@ -401,7 +401,7 @@ class _run(eqx.Module):
         )
         # The structured solvers keep the report's arrays at the solution where it ended
         # on their own criterion (`fitting._solvers.StructuredGaussNewton`).
-        kept = isinstance(sol.state, _solvers._State)
+        kept = self.structured and _is_least_squares(self.solver)
         st, reported = (sol.state.report, sol.state.reported) if kept else (None, jnp.array(False))
         return problem.layout.to_physical(sol.value), sol.result, sol.stats["num_steps"], (st, reported)
 

@@ -35,7 +35,11 @@ class _State(eqx.Module):
     result: optx.RESULTS
     num_accepted_steps: jnp.ndarray
     report: object  # `StructuredGaussNewton.report` at the accepted point that ended the solve
-    reported: jnp.ndarray  # whether `report` holds it (the solve ended on `terminate`)
+
+    @property
+    def reported(self):
+        """Whether `report` holds the solution's: the solve ended on its own criterion."""
+        return self.terminate
 
 
 def _select(pred, a, b):
@@ -196,7 +200,6 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
             result=optx.RESULTS.successful,
             num_accepted_steps=jnp.array(0),
             report=report,
-            reported=jnp.array(False),
         )
 
     def step(self, fn, y, args, options, state, tags):
@@ -229,12 +232,9 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
             (state.y_eval, info, queried, done),
             (y, state.f_info, state.descent_state, jnp.array(False)),
         )
-        report, reported = state.report, state.reported
-        if self.report is not None:
-            reported = accept & done
-            report = jax.lax.cond(
-                reported, lambda: self.report(intermediates[0], args), lambda: state.report
-            )
+        report = state.report
+        if self.report is not None:  # `terminate` is `accept & done`: this point ends the solve
+            report = jax.lax.cond(terminate, lambda: self.report(intermediates[0], args), lambda: state.report)
         self.verbose(loss_this_step=("Loss on this step", f_eval))
         y_descent, descent_result = self.descent.step(step_size, descent_state)
         result = optx.RESULTS.where(search_result == optx.RESULTS.successful, descent_result, search_result)
@@ -253,7 +253,6 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
             result=result,
             num_accepted_steps=state.num_accepted_steps + jnp.where(accept, 1, 0),
             report=report,
-            reported=reported,
         )
         return y, state, None
 
