@@ -1,14 +1,19 @@
-"""What the honest report costs: a whole `fitting.fit` call against its goodness-of-fit
-check alone, in the same run (prints a markdown table).
+"""What the honest report costs: a whole `fitting.fit` call against two of its checks
+alone, in the same run (prints a markdown table): the goodness of fit, and the profile
+check of the exponents' error bars (`fitting._profile`: its first stage, 5 shadings,
+which every checked fit runs; and the grid of 36 it adds for an es whose error bar
+it finds too narrow).
 
     python benchmarks/report_cost.py [--size 256] [--repeats 7]
 
-The scene is the shipped three spheres on a plane (20 free parameters, float64), fitted
-from ci = 0.5, cs = 0.2, es = 10 with the default start; times are medians of repeated
-calls after a first (compiling) one.
+The scene is the shipped three spheres on a plane (20 free parameters, float64), its
+target rendered with noise 0.01 added (given to the fit), fitted from ci = 0.5, cs =
+0.2, es = 10 with the default start; times are medians of repeated calls after a first
+(compiling) one.
 """
 
 import argparse
+import dataclasses
 import time
 
 import jax
@@ -18,7 +23,8 @@ import numpy as np  # noqa: E402
 
 import difftrace as dt  # noqa: E402
 import fitting  # noqa: E402
-from fitting._fit import goodness_of, make_problem  # noqa: E402
+from fitting import _profile, _varpro  # noqa: E402
+from fitting._fit import _timed, goodness_of, make_problem, profiled  # noqa: E402
 
 
 def median_ms(f, repeats):
@@ -37,14 +43,33 @@ def main():
     ap.add_argument("--repeats", type=int, default=7)
     a = ap.parse_args()
     truth = dt.example_scene("three_spheres", size=a.size).astype("float64")
-    target = np.asarray(dt.render(truth))
+    image = np.asarray(dt.render(truth))
+    target = image + 0.01 * np.random.default_rng(0).normal(size=image.shape)
     start = truth.with_materials([dt.Material(0.5, 0.2, 10.0)] * len(truth.objects))
     pb = make_problem(truth, target)
-    whole = median_ms(lambda: fitting.fit(start, target), a.repeats)
-    check = median_ms(lambda: goodness_of(pb.gbuffer, pb.target, truth, None, pb.layout.size), a.repeats)
-    print("| size | fit() ms | goodness check ms | share |\n|---|---:|---:|---:|")
-    print(f"| {a.size}x{a.size} | {whole:.1f} | {check:.1f} | {100 * check / whole:.0f}% |")
+    whole = median_ms(lambda: fitting.fit(start, target, noise=0.01), a.repeats)
+    check = median_ms(lambda: goodness_of(pb.gbuffer, pb.target, truth, 0.01, pb.layout.size), a.repeats)
+    result = fitting.fit(start, target, noise=0.01)
+    feat = _varpro.features(truth, pb.compact, pb.scale)
+    which = _profile.checked(pb, result)
 
+    def first():
+        out = dataclasses.replace(result, warnings=list(result.warnings), intervals={})
+        return profiled(out, pb, lambda: feat)
+
+    grid = _profile._grid(result, which, _profile.STEPS, _profile.GLOBAL)
+    fn = _profile.program(pb.layout)
+    profile = median_ms(first, a.repeats)
+    second = median_ms(lambda: _timed(("profile", pb.layout), fn, feat, result.scene, grid, quick=True), a.repeats)
+    print(
+        "| size | fit() ms | goodness check ms | share | es profile check ms | share | its grid, where it "
+        "flags an es, ms |\n|---|---:|---:|---:|---:|---:|---:|"
+    )
+    print(
+        f"| {a.size}x{a.size} | {whole:.1f} | {check:.1f} | {100 * check / whole:.0f}% | {profile:.1f} | "
+        f"{100 * profile / whole:.0f}% | {second:.1f} |"
+    )
+    print(f"\nes checked: {int(which.sum())} of {len(which)} objects; grid rows {grid.shape[0]}")
 
 if __name__ == "__main__":
     main()

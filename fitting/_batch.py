@@ -33,7 +33,7 @@ import difftrace as dt
 
 from . import _jacobian, _report, _varpro
 from ._compile import CompileCache
-from ._fit import STARTS, _interior, goodness_of, polish
+from ._fit import STARTS, _interior, goodness_of, polish, profiled
 from ._goodness import view_levels
 from ._options import check_options, per_member_noise
 from ._params import make_layout
@@ -614,18 +614,20 @@ def _member_results(
         p, code, st = _take(outs, i)
         scene_i = jax.tree.map(lambda x, i=i: jnp.asarray(x[i]), fitted)
         pb = Problem(scene_i, None, None, None, scales[i], layout)
+        own = member(i)
         if id(scenes[i]) not in geometry:
             geometry[id(scenes[i])] = dt.trace(scenes[i], effects=fx)
 
-        def rebuild(p, st, n, i=i, pb=pb, code=code, scene_i=scene_i):
+        def rebuild(p, st, n, i=i, pb=pb, code=code, scene_i=scene_i, own=own):
             fitted_i = layout.apply(jnp.asarray(p), scenes[i]) if n else scene_i
             good = goodness_of(geometry[id(scenes[i])], targets[i], fitted_i, noise[i], layout.size)
-            return _report.build_result(
+            out = _report.build_result(
                 st, pb, p, p0s[i], code, int(steps[i]) + n, solver, compile_s, run_s, noise[i], truth_vecs[i],
                 fitted=fitted_i, goodness=good,
             )
+            return profiled(out, own, lambda: _varpro.features(own.scene, own.compact, own.scale))
 
-        results.append(polish(member(i), p, st, rebuild(p, st, 0), rebuild))
+        results.append(polish(own, p, st, rebuild(p, st, 0), rebuild))
     return results
 
 
@@ -737,6 +739,11 @@ def fit_joint(
     worst = max(views, key=lambda g: (g.verdict == "misfit", np.nan_to_num(g.ratio, nan=-1.0)))
     # In the weighted units every view's noise is view 0's over its scale.
     noise = noise[0]
-    return _report.build_result(
-        st, pb, p, p0, code, int(steps), solver, t_compile, t_run, noise, truth, goodness=worst
-    )
+    result = _report.build_result(st, pb, p, p0, code, int(steps), solver, t_compile, t_run, noise, truth, goodness=worst)
+    return profiled(result, problems, lambda: _stacked_features(problems), scale=problems.scale[0])
+
+
+@eqx.filter_jit
+def _stacked_features(problems: Problem) -> _varpro.Features:
+    """The views' variable-projection features, stacked (one program)."""
+    return eqx.filter_vmap(lambda pb: _varpro.Features(pb.scene, pb.compact, pb.scale))(problems)

@@ -16,7 +16,7 @@ import optimistix as optx
 import difftrace as dt
 from difftrace._ops import device_array
 
-from . import _jacobian, _progress, _report, _varpro
+from . import _jacobian, _profile, _progress, _report, _varpro
 from ._compile import CompileCache
 from ._goodness import Goodness, assess
 from ._options import check_options
@@ -325,12 +325,30 @@ def _fit_problem(
     def result(p, st, steps):
         fitted = layout.apply(jnp.asarray(p), scene)
         good = goodness_of(problem.gbuffer, problem.target, fitted, noise, layout.size)
-        return _report.build_result(
+        out = _report.build_result(
             st, problem, p, p0, code, int(steps), solver, t_compile0 + t_compile, t_start + t_run, noise,
             truth, fitted=fitted, goodness=good,
         )
+        return profiled(out, problem, features)
 
     return polish(problem, p, st, result(p, st, steps), lambda p, st, n: result(p, st, int(steps) + n))
+
+
+def profiled(out: FitResult, problem: Problem, features, scale=None) -> FitResult:
+    """`out` with the profile check of its exponents (`fitting._profile`), where it
+    applies; `features()` gives the problem's variable-projection features, `scale` the
+    unit of its costs (default: the problem's; stacked views: the first view's)."""
+    which = _profile.checked(problem, out)
+    if not which.any():
+        return out
+    feat = features()
+
+    def evaluate(es_grid):
+        key, fn = ("profile", problem.layout), _profile.program(problem.layout)
+        return _timed(key, fn, feat, out.scene, es_grid, quick=True)[0]
+
+    sigma = out.sigma / float(problem.scale if scale is None else scale)
+    return _profile.check(out, which, evaluate, sigma, np.dtype(feat.t.dtype))
 
 
 def polish(problem: Problem, p, st, out: FitResult, rebuild) -> FitResult:

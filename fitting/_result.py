@@ -45,6 +45,13 @@ class FitResult:
       if it lowers the cost), and where it stays above, a warning says so (a float32
       solve limited by rounding, or loose `rtol`/`atol`). NaN where no standard error
       exists.
+    - `intervals`: for each object whose es has a standard error, ``name: {"68%": (low,
+      high), "95%": (low, high)}``: the es the image allows within chi^2 + 1 and + 4 of
+      the best fit, from the profile of the sum of squares over es (the best (ci, cs)
+      at each es; None for a side not reached within es in [0.1, 1e4]), and the range
+      of its cs along them. A warning names each es whose error bar is too narrow
+      (`fitting._profile`). Empty where the fit is antialiased or frees the lights,
+      and for a noise-free target (nothing to check).
     """
 
     scene: dt.Scene
@@ -67,6 +74,7 @@ class FitResult:
     truth: np.ndarray | None = None
     goodness: Goodness | None = None
     remaining: float = float("nan")
+    intervals: dict = dataclasses.field(default_factory=dict)
 
     def value(self, name: str) -> float:
         return float(self.values[self.names.index(name)])
@@ -149,6 +157,7 @@ class FitResult:
             "correlation": [[num(v) for v in row] for row in self.correlation],
             "goodness": None if self.goodness is None else self.goodness.to_dict(),
             "remaining": num(self.remaining),
+            "intervals": {k: {lv: list(b) for lv, b in v.items()} for k, v in self.intervals.items()},
             "warnings": list(self.warnings),
             "scene": dt.scene_to_dict(self.scene),
         }

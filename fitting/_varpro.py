@@ -180,6 +180,37 @@ def grid_start(feat: Features, layout: Layout, scene: dt.Scene, grid=None):
     return x, es
 
 
+def profile(feat: Features, layout: Layout, scene: dt.Scene, grid):
+    """Each object's exact best (ci, cs) at each row of per-object exponents ``grid (g,
+    o)`` (the exponents of objects whose es is held are the scene's), the sum of its
+    weighted squared residuals there, and the sum of its weighted squared target
+    values: ``(x (g, o, 4), cost (g, o), t.t (g, o))``, in the units of the features. The cost is summed from the residuals themselves, not from the
+    normal equations (whose expansion ``x.G.x - 2 b.x + t.t`` cancels to rounding
+    where the fit is close): the profile over es of each object's sum of squares."""
+    pinned, value = _pins(layout, scene)
+    es_now = jnp.stack([o.material.es for o in scene.objects])
+    free_es = jnp.asarray(_es_free(layout, len(scene.objects)))
+
+    def sums(f, es):
+        spec = f.specular(es)
+        return spec, f.normal_equations(spec)
+
+    def cost(f, x, spec):
+        return f.compact.object_sums(f.w * (f.model(x, spec) - f.t) ** 2).sum(0)
+
+    def at(row):
+        es = jnp.where(free_es, row, es_now)
+        if feat.t.ndim == 3:  # stacked views: the normal equations and the costs add up
+            spec, (G, b, tt) = jax.vmap(sums, (0, None))(feat, es)
+            x = box_lsq(G.sum(0), b.sum(0), pinned, value)
+            return x, jax.vmap(cost, (0, None, 0))(feat, x, spec).sum(0), tt.sum(0)
+        spec, (G, b, tt) = sums(feat, es)
+        x = box_lsq(G, b, pinned, value)
+        return x, cost(feat, x, spec), tt
+
+    return jax.lax.map(at, jnp.asarray(grid, feat.t.dtype))
+
+
 def project_start(feat: Features, layout: Layout, scene: dt.Scene):
     """The exact best (ci, cs) at the scene's own es: ``(x (o, 4), es (o,))``.
 

@@ -1,6 +1,7 @@
 """A fit's report never claims more than the image supports: standard errors of
 undetermined parameters, ambiguities with parameters on a bound, goodness of fit."""
 
+import json
 import re
 
 import equinox as eqx
@@ -339,3 +340,86 @@ def test_a_solver_out_of_steps_at_the_minimum_says_so():
     (w,) = [w for w in far.warnings if w.startswith("the solver did not converge")]
     assert far.remaining > fitting.SHORT and w == "the solver did not converge: nonlinear_max_steps_reached", w
     no_number_words(near)
+
+
+def spheres_on_a_plane(seed, size=64):
+    """Three spheres on a plane under two point lights, everything drawn at random (the
+    scenes where a linear error bar failed were found among such draws)."""
+    rng = np.random.default_rng(seed)
+
+    def material():
+        return dt.Material(tuple(rng.uniform(0.05, 0.95, 3)), float(rng.uniform(0.05, 0.8)), float(rng.uniform(5, 60)))
+
+    objects = []
+    for _ in range(3):
+        c = rng.uniform(-1.5, 1.5, 3)
+        c[1] = rng.uniform(-0.3, 1.0)
+        objects.append(dt.Sphere(tuple(c), float(rng.uniform(0.3, 0.8)), material()))
+    objects.append(dt.Plane((0, -1, 0), (0, 1, 0), material()))
+    lights = [
+        dt.PointLight(tuple(rng.uniform([-5, 1, -3], [5, 6, 6])), tuple(rng.uniform(0.3, 1.2, 3))) for _ in range(2)
+    ]
+    th, ph = rng.uniform(-0.8, 0.8), rng.uniform(0.1, 0.7)
+    eye = (6 * np.cos(ph) * np.sin(th), 6 * np.sin(ph), 6 * np.cos(ph) * np.cos(th))
+    camera = dt.Camera(eye=eye, look_at=(0, 0, 0), fov=50, width=size, height=size)
+    scene = dt.Scene(camera, objects, lights, ambient=float(rng.uniform(0, 0.2))).astype(jnp.float64)
+    image = np.asarray(dt.render(scene))
+    return scene, image + 0.01 * rng.normal(size=image.shape)
+
+
+def es_off(r, o):
+    """How far objects[o].es ended from the truth, in its standard errors."""
+    i = r.names.index(f"objects[{o}].es")
+    return abs(r.values[i] - r.truth[i]) / r.stderr[i]
+
+
+def test_an_exponent_the_image_does_not_bound_says_so_and_its_profile_holds_the_truth():
+    # objects[1] shows only the faint tail of its highlight: the fit ends at es = 3.5
+    # +- 3.6, cs 0.014, against a true 40.6 and 0.50, more than 10 standard errors off
+    # and no worse a fit. Its profile over es (the best ci, cs at each es) is what the
+    # image allows: the truth lies inside its 95% range, and a warning says the error
+    # bar is too narrow. The other objects' exponents are within their error bars.
+    scene, target = spheres_on_a_plane(8)
+    r = fitting.fit(scene, target, noise=0.01, truth=scene)
+    assert es_off(r, 1) > 10, r.summary()
+    lo, hi = r.intervals["objects[1].es"]["95%"]
+    assert (lo is None or lo < r.truth[r.names.index("objects[1].es")]) and hi is None, r.intervals
+    (w,) = [w for w in r.warnings if w.startswith("objects[1].es = ")]
+    assert "is too narrow an error bar (the image does not bound it" in w and "beyond 1e+04" in w, w
+    cs_lo, cs_hi = r.intervals["objects[1].cs"]["95%"]
+    assert cs_lo < r.value("objects[1].cs") < cs_hi
+    for o in (0, 2, 3):
+        assert es_off(r, o) < 3, r.summary()
+        assert not any(w.startswith(f"objects[{o}].es = ") for w in r.warnings), r.summary()
+        a, b = r.intervals[f"objects[{o}].es"]["68%"]
+        se = r.stderr[r.names.index(f"objects[{o}].es")]
+        assert a is not None and b is not None and abs((b - a) / (2 * se) - 1) < 0.25, (a, b, se)
+    no_number_words(r)
+    assert json.loads(r.to_json())["intervals"]["objects[1].es"]["95%"][1] is None
+
+
+def test_batch_and_joint_fits_check_their_exponents_too():
+    scene, target = spheres_on_a_plane(8)
+    (member,) = fitting.fit_batch([scene], [target], noise=0.01).results
+    assert any(w.startswith("objects[1].es = ") and "too narrow" in w for w in member.warnings), member.summary()
+    second = target + 0.01 * np.random.default_rng(1).normal(size=target.shape)
+    joint = fitting.fit_joint([scene, scene], [target, second], noise=0.01, truth=scene)
+    assert set(joint.intervals) == set(member.intervals), (joint.intervals, member.intervals)
+    for o in (0, 2, 3):  # two views: error bars about 1/sqrt(2) of one view's
+        a, b = joint.intervals[f"objects[{o}].es"]["68%"]
+        se = joint.stderr[joint.names.index(f"objects[{o}].es")]
+        assert abs((b - a) / (2 * se) - 1) < 0.25, (a, b, se)
+
+
+def test_a_well_determined_exponent_gets_its_error_bar_as_its_profile_and_no_warning():
+    truth = sphere()
+    r = fitting.fit(truth, noisy(truth, 0.01, 2), noise=0.01, truth=truth)
+    se = r.stderr[r.names.index("objects[0].es")]
+    es = r.value("objects[0].es")
+    for label, k in (("68%", 1), ("95%", 2)):
+        lo, hi = r.intervals["objects[0].es"][label]
+        np.testing.assert_allclose([lo, hi], [es - k * se, es + k * se], rtol=0.1 * k * se / es)
+    assert not any("too narrow an error bar" in w or "best value" in w for w in r.warnings), r.summary()
+    # A noise-free target: its sigma is rounding, which a profile cannot resolve.
+    clean = fitting.fit(truth, dt.render(truth), truth=truth)
+    assert clean.intervals == {}, clean.intervals
