@@ -2,7 +2,9 @@
 undetermined parameters, ambiguities with parameters on a bound, goodness of fit."""
 
 import json
+import os
 import re
+import sys
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -12,6 +14,9 @@ import pytest
 import difftrace as dt
 import fitting
 from fitting._goodness import _chi2_sf, estimate_noise
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data_synthetic"))
+from random_scenes import spheres_on_a_plane  # noqa: E402
 
 SIZE = 48
 
@@ -342,31 +347,6 @@ def test_a_solver_out_of_steps_at_the_minimum_says_so():
     no_number_words(near)
 
 
-def spheres_on_a_plane(seed, size=64):
-    """Three spheres on a plane under two point lights, everything drawn at random (the
-    scenes where a linear error bar failed were found among such draws)."""
-    rng = np.random.default_rng(seed)
-
-    def material():
-        return dt.Material(tuple(rng.uniform(0.05, 0.95, 3)), float(rng.uniform(0.05, 0.8)), float(rng.uniform(5, 60)))
-
-    objects = []
-    for _ in range(3):
-        c = rng.uniform(-1.5, 1.5, 3)
-        c[1] = rng.uniform(-0.3, 1.0)
-        objects.append(dt.Sphere(tuple(c), float(rng.uniform(0.3, 0.8)), material()))
-    objects.append(dt.Plane((0, -1, 0), (0, 1, 0), material()))
-    lights = [
-        dt.PointLight(tuple(rng.uniform([-5, 1, -3], [5, 6, 6])), tuple(rng.uniform(0.3, 1.2, 3))) for _ in range(2)
-    ]
-    th, ph = rng.uniform(-0.8, 0.8), rng.uniform(0.1, 0.7)
-    eye = (6 * np.cos(ph) * np.sin(th), 6 * np.sin(ph), 6 * np.cos(ph) * np.cos(th))
-    camera = dt.Camera(eye=eye, look_at=(0, 0, 0), fov=50, width=size, height=size)
-    scene = dt.Scene(camera, objects, lights, ambient=float(rng.uniform(0, 0.2))).astype(jnp.float64)
-    image = np.asarray(dt.render(scene))
-    return scene, image + 0.01 * rng.normal(size=image.shape)
-
-
 def es_off(r, o):
     """How far objects[o].es ended from the truth, in its standard errors."""
     i = r.names.index(f"objects[{o}].es")
@@ -423,3 +403,28 @@ def test_a_well_determined_exponent_gets_its_error_bar_as_its_profile_and_no_war
     # A noise-free target: its sigma is rounding, which a profile cannot resolve.
     clean = fitting.fit(truth, dt.render(truth), truth=truth)
     assert clean.intervals == {}, clean.intervals
+
+
+def test_the_profile_ranges_hold_the_truth_as_often_as_they_say_in_scenes_nobody_designed():
+    # 12 random scenes (benchmarks/coverage.py runs 60: 224 exponents, 70% and 96% in
+    # the profile's 68% and 95% ranges). The exponents the report calls too narrow are
+    # the ones whose error bars miss the truth: their profile ranges hold it.
+    every, flagged = [], []
+    for seed in range(12):
+        scene, target = spheres_on_a_plane(seed)
+        r = fitting.fit(scene, target, noise=0.01, truth=scene)
+        narrow = {w.split(" = ")[0] for w in r.warnings if "too narrow an error bar" in w}
+        for name, iv in r.intervals.items():
+            if not name.endswith(".es"):
+                continue
+            i = r.names.index(name)
+            t = r.truth[i]
+            row = [abs(t - r.values[i]) <= 2 * r.stderr[i]]
+            row += [(lo is None or lo <= t) and (hi is None or t <= hi) for lo, hi in (iv["68%"], iv["95%"])]
+            every.append(row)
+            if name in narrow:
+                flagged.append(row)
+    every, flagged = np.array(every), np.array(flagged)
+    assert len(every) >= 40 and len(flagged) >= 3, (len(every), len(flagged))
+    assert 0.55 <= every[:, 1].mean() <= 0.85 and every[:, 2].mean() >= 0.9, every.mean(0)
+    assert flagged[:, 2].all() and flagged[:, 0].mean() < 0.9, flagged
