@@ -51,14 +51,14 @@ def main():
     check = median_ms(lambda: goodness_of(pb.gbuffer, pb.target, truth, 0.01, pb.layout.size), a.repeats)
     result = fitting.fit(start, target, noise=0.01)
     feat = _varpro.features(truth, pb.compact, pb.scale)
-    which = _profile.checked(pb, result)
+    which = _profile.checked(pb, result, result.sigma / float(pb.scale))
 
     def first():
         out = dataclasses.replace(result, warnings=list(result.warnings), intervals={})
         return profiled(out, pb, lambda: feat)
 
     grid = _profile._grid(result, which, _profile.STEPS, _profile.GLOBAL)
-    fn = _profile.program(pb.layout)
+    fn = _profile.profile_program(pb.layout)
     profile = median_ms(first, a.repeats)
     second = median_ms(lambda: _timed(("profile", pb.layout), fn, feat, result.scene, grid, quick=True), a.repeats)
     print(

@@ -338,16 +338,16 @@ def profiled(out: FitResult, problem: Problem, features, scale=None) -> FitResul
     """`out` with the profile check of its exponents (`fitting._profile`), where it
     applies; `features()` gives the problem's variable-projection features, `scale` the
     unit of its costs (default: the problem's; stacked views: the first view's)."""
-    which = _profile.checked(problem, out)
+    sigma = out.sigma / float(problem.scale if scale is None else scale)
+    which = _profile.checked(problem, out, sigma)
     if not which.any():
         return out
     feat = features()
 
     def evaluate(es_grid):
-        key, fn = ("profile", problem.layout), _profile.program(problem.layout)
+        key, fn = ("profile", problem.layout), _profile.profile_program(problem.layout)
         return _timed(key, fn, feat, out.scene, es_grid, quick=True)[0]
 
-    sigma = out.sigma / float(problem.scale if scale is None else scale)
     return _profile.check(out, which, evaluate, sigma, np.dtype(feat.t.dtype))
 
 

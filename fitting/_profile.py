@@ -49,14 +49,19 @@ LABELS = ("68%", "95%")
 BETTER = 1.0
 
 
-def checked(problem, result: FitResult) -> np.ndarray:
+def checked(problem, result: FitResult, sigma: float) -> np.ndarray:
     """The objects whose es the profile checks: free, with a standard error that the
-    arithmetic resolves (a noise-free fit's is within rounding of its value)."""
+    arithmetic resolves (a noise-free fit's is within rounding of its value), where
+    `sigma` (the noise in the units of the costs) is above what rounding alone leaves
+    in any profile (`resolved` at its smallest: one value of the target's size)."""
     n = len(result.scene.objects)
     out = np.zeros(n, bool)
     if problem.compact is None or problem.layout.has_lighting:
         return out
-    eps = np.finfo(np.dtype(problem.compact.image.dtype)).eps
+    dtype = np.dtype(problem.compact.image.dtype)
+    if not (np.isfinite(sigma) and resolved(0.0, 1.0, sigma, dtype)):
+        return out
+    eps = np.finfo(dtype).eps
     for o in range(n):
         name = f"objects[{o}].es"
         if name in result.names:
@@ -84,7 +89,7 @@ def _grid(result: FitResult, which, steps, spread=()) -> np.ndarray:
     return np.where(which, np.clip(out, GLOBAL[0] / 10, GLOBAL[-1] * 10), out)
 
 
-class program(eqx.Module):
+class profile_program(eqx.Module):
     """`fitting._varpro.profile` of the fitted scene as a program: ``(cs (g, o), cost (g,
     o), t.t (o,))``."""
 
