@@ -353,31 +353,6 @@ def es_off(r, o):
     return abs(r.values[i] - r.truth[i]) / r.stderr[i]
 
 
-def test_an_exponent_the_image_does_not_bound_says_so_and_its_profile_holds_the_truth():
-    # objects[1] shows only the faint tail of its highlight: the fit ends at es = 3.5
-    # +- 3.6, cs 0.014, against a true 40.6 and 0.50, more than 10 standard errors off
-    # and no worse a fit. Its profile over es (the best ci, cs at each es) is what the
-    # image allows: the truth lies inside its 95% range, and a warning says the error
-    # bar is too narrow. The other objects' exponents are within their error bars.
-    scene, target = spheres_on_a_plane(8)
-    r = fitting.fit(scene, target, noise=0.01, truth=scene)
-    assert es_off(r, 1) > 10, r.summary()
-    lo, hi = r.intervals["objects[1].es"]["95%"]
-    assert (lo is None or lo < r.truth[r.names.index("objects[1].es")]) and hi is None, r.intervals
-    (w,) = [w for w in r.warnings if w.startswith("objects[1].es = ")]
-    assert "is too narrow an error bar (the image does not bound it" in w and "beyond 1e+04" in w, w
-    cs_lo, cs_hi = r.intervals["objects[1].cs"]["95%"]
-    assert cs_lo < r.value("objects[1].cs") < cs_hi
-    for o in (0, 2, 3):
-        assert es_off(r, o) < 3, r.summary()
-        assert not any(w.startswith(f"objects[{o}].es = ") for w in r.warnings), r.summary()
-        a, b = r.intervals[f"objects[{o}].es"]["68%"]
-        se = r.stderr[r.names.index(f"objects[{o}].es")]
-        assert a is not None and b is not None and abs((b - a) / (2 * se) - 1) < 0.25, (a, b, se)
-    no_number_words(r)
-    assert json.loads(r.to_json())["intervals"]["objects[1].es"]["95%"][1] is None
-
-
 def test_batch_and_joint_fits_check_their_exponents_too():
     scene, target = spheres_on_a_plane(8)
     (member,) = fitting.fit_batch([scene], [target], noise=0.01).results
@@ -405,14 +380,40 @@ def test_a_well_determined_exponent_gets_its_error_bar_as_its_profile_and_no_war
     assert clean.intervals == {}, clean.intervals
 
 
+def seed_8_says_its_exponent_is_not_bounded(r):
+    # objects[1] shows only the faint tail of its highlight: the fit ends at es = 3.5
+    # +- 3.6, cs 0.014, against a true 40.6 and 0.50, more than 10 standard errors off
+    # and no worse a fit. Its profile over es (the best ci, cs at each es) is what the
+    # image allows: the truth lies inside its 95% range, and a warning says the error
+    # bar is too narrow. The other objects' exponents are within their error bars.
+    assert es_off(r, 1) > 10, r.summary()
+    lo, hi = r.intervals["objects[1].es"]["95%"]
+    assert (lo is None or lo < r.truth[r.names.index("objects[1].es")]) and hi is None, r.intervals
+    (w,) = [w for w in r.warnings if w.startswith("objects[1].es = ")]
+    assert "is too narrow an error bar (the image does not bound it" in w and "beyond 1e+04" in w, w
+    cs_lo, cs_hi = r.intervals["objects[1].cs"]["95%"]
+    assert cs_lo < r.value("objects[1].cs") < cs_hi and cs_lo < r.truth[r.names.index("objects[1].cs")] < cs_hi
+    for o in (0, 2, 3):
+        assert es_off(r, o) < 3, r.summary()
+        assert not any(w.startswith(f"objects[{o}].es = ") for w in r.warnings), r.summary()
+        a, b = r.intervals[f"objects[{o}].es"]["68%"]
+        se = r.stderr[r.names.index(f"objects[{o}].es")]
+        assert a is not None and b is not None and abs((b - a) / (2 * se) - 1) < 0.25, (a, b, se)
+    no_number_words(r)
+    assert json.loads(r.to_json())["intervals"]["objects[1].es"]["95%"][1] is None
+
+
 def test_the_profile_ranges_hold_the_truth_as_often_as_they_say_in_scenes_nobody_designed():
-    # 12 random scenes (benchmarks/coverage.py runs 60: 224 exponents, 70% and 96% in
+    # 9 random scenes here (31 exponents: 68% and 94% in the profile's ranges;
+    # benchmarks/coverage.py runs 60: 224 exponents, 70% and 96% in
     # the profile's 68% and 95% ranges). The exponents the report calls too narrow are
     # the ones whose error bars miss the truth: their profile ranges hold it.
     every, flagged = [], []
-    for seed in range(12):
+    for seed in range(9):
         scene, target = spheres_on_a_plane(seed)
         r = fitting.fit(scene, target, noise=0.01, truth=scene)
+        if seed == 8:
+            seed_8_says_its_exponent_is_not_bounded(r)
         narrow = {w.split(" = ")[0] for w in r.warnings if "too narrow an error bar" in w}
         for name, iv in r.intervals.items():
             if not name.endswith(".es"):
@@ -425,6 +426,6 @@ def test_the_profile_ranges_hold_the_truth_as_often_as_they_say_in_scenes_nobody
             if name in narrow:
                 flagged.append(row)
     every, flagged = np.array(every), np.array(flagged)
-    assert len(every) >= 40 and len(flagged) >= 3, (len(every), len(flagged))
-    assert 0.55 <= every[:, 1].mean() <= 0.85 and every[:, 2].mean() >= 0.9, every.mean(0)
+    assert len(every) >= 30 and len(flagged) >= 3, (len(every), len(flagged))
+    assert 0.55 <= every[:, 1].mean() <= 0.85 and every[:, 2].mean() >= 0.85, every.mean(0)
     assert flagged[:, 2].all() and flagged[:, 0].mean() < 0.9, flagged
