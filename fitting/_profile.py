@@ -202,6 +202,8 @@ def report(result: FitResult, which, es_grid, cs, q, *, warn: bool) -> None:
                 if None in (lo2, hi2)
                 else "the sum of squares is not quadratic over the error bar"
             )
+            # This supersedes a "weakly determined" warning of the same es: it gives the range.
+            result.warnings[:] = [w for w in result.warnings if not w.startswith(f"{name} is weakly determined")]
             result.warnings.append(
                 f"{name} = {es0:.3g} ± {se:.2g} is too narrow an error bar ({why}): its profile (the best "
                 f"fit at each es) allows es from {_fmt(lo1, low)} to {_fmt(hi1, high)} within chi^2 + 1 "

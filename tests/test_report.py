@@ -50,7 +50,8 @@ def test_a_barely_visible_highlight_gets_no_tiny_error_bar():
     se = r.stderr[i]
     if np.isfinite(se):
         assert se > 0.3 * r.values[i], r.summary()
-        assert any("objects[0].es is weakly determined" in w for w in r.warnings), r.summary()
+        said = ("objects[0].es is weakly determined", "objects[0].es = ")  # or its profile's range
+        assert any(w.startswith(said) for w in r.warnings), r.summary()
     else:
         assert any("objects[0].es" in w for w in r.warnings), r.summary()
     no_number_words(r)
