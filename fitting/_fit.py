@@ -340,15 +340,24 @@ def profiled(out: FitResult, problem: Problem, features, scale=None) -> FitResul
     unit of its costs (default: the problem's; stacked views: the first view's)."""
     sigma = out.sigma / float(problem.scale if scale is None else scale)
     which = _profile.checked(problem, out, sigma)
-    if not which.any():
+    zero = _profile.on_zero(problem, out, sigma)
+    if not (which.any() or zero.any()):
         return out
     feat = features()
+    layout = problem.layout
 
     def evaluate(es_grid):
-        key, fn = ("profile", problem.layout), _profile.profile_program(problem.layout)
-        return _timed(key, fn, feat, out.scene, es_grid, quick=True)[0]
+        return _timed(("profile", layout), _profile.profile_program(layout), feat, out.scene, es_grid, quick=True)[0]
 
-    return _profile.check(out, which, evaluate, sigma, np.dtype(feat.t.dtype))
+    def evaluate_cs(es_grid, cs_values):
+        fn = _profile.cs_program(layout)
+        return _timed(("cs limits", layout), fn, feat, out.scene, es_grid, cs_values, quick=True)[0]
+
+    if which.any():
+        out = _profile.check(out, which, evaluate, sigma, np.dtype(feat.t.dtype))
+    if zero.any():
+        out = _profile.upper_limits(out, zero, evaluate_cs, sigma)
+    return out
 
 
 def polish(problem: Problem, p, st, out: FitResult, rebuild) -> FitResult:

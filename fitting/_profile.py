@@ -47,6 +47,9 @@ LEVELS = (1.0, 4.0)
 LABELS = ("68%", "95%")
 #: A grid point that fits better than the solution by this much in chi^2 is reported.
 BETTER = 1.0
+#: The values of a cs that ended on 0 at which its upper limit is sought: 0, then 1e-4
+#: to 1, 6 a decade (each at the es of `GLOBAL` and the fitted es that fits it best).
+CS_VALUES = np.concatenate([[0.0], np.geomspace(1e-4, 1.0, 25)])
 
 
 def checked(problem, result: FitResult, sigma: float) -> np.ndarray:
@@ -79,7 +82,8 @@ def _grid(result: FitResult, which, steps, spread=()) -> np.ndarray:
     es = np.array([float(o.material.es) for o in result.scene.objects])
     se = np.zeros_like(es)
     for o in np.flatnonzero(which):
-        se[o] = result.stderr[result.names.index(f"objects[{o}].es")]
+        name = f"objects[{o}].es"
+        se[o] = result.stderr[result.names.index(name)] if name in result.names else 0.0
     rows = [es]
     for k in steps:
         down = np.where(k * se < 0.5 * es, es - k * se, es * np.exp(-k * se / np.where(es > 0, es, 1)))
@@ -108,6 +112,59 @@ def resolved(cost, tt, sigma, dtype) -> bool:
     eps = float(np.finfo(dtype).eps)
     floor = 100 * eps * np.sqrt(max(cost, 0.0) * tt) + (100 * eps) ** 2 * tt
     return bool(sigma**2 > 10 * floor)
+
+
+def on_zero(problem, result: FitResult, sigma: float) -> np.ndarray:
+    """The objects whose free cs ended on its bound 0, where the arithmetic resolves the
+    noise (as in `checked`): their upper limits are sought (`upper_limits`)."""
+    n = len(result.scene.objects)
+    out = np.zeros(n, bool)
+    if problem.compact is None or problem.layout.has_lighting:
+        return out
+    if not (np.isfinite(sigma) and resolved(0.0, 1.0, sigma, np.dtype(problem.compact.image.dtype))):
+        return out
+    for o in range(n):
+        name = f"objects[{o}].cs"
+        out[o] = name in result.at_bound and result.value(name) <= 0.5
+    return out
+
+
+class cs_program(eqx.Module):
+    """`fitting._varpro.pinned_cs` of the fitted scene as a program."""
+
+    layout: Layout = eqx.field(static=True)
+
+    def __call__(self, feat, scene: dt.Scene, es_grid, cs_values):
+        return _varpro.pinned_cs(feat, self.layout, scene, es_grid, cs_values)
+
+
+def upper_limits(result: FitResult, which, evaluate, sigma) -> FitResult:
+    """`result` with, for each object of `which` (its cs ended on 0), the largest cs the
+    image allows within chi^2 + 1 and + 4 of the best fit at any es (the profile over
+    cs: at each cs the best es of the grid and the exact best ci), in
+    ``result.intervals`` as ``(0, limit)`` (None: no cs up to 1 is ruled out) and in
+    its bound warning. `evaluate(es_grid, cs_values)` runs `cs_program`."""
+    es_grid = _grid(result, which, (), GLOBAL)
+    cost, excess = (np.asarray(a, np.float64) for a in evaluate(es_grid, CS_VALUES))
+    for o in np.flatnonzero(which):
+        name = f"objects[{o}].cs"
+        total = cost[:, None, o] + excess[:, :, o]  # (es, cs)
+        best = total.min(axis=0)
+        q = (best - min(best.min(), cost[0, o])) / sigma**2
+        if not np.all(np.isfinite(q)):
+            continue
+        limits = [_crossing(CS_VALUES, q, CS_VALUES, 0, level, +1)[0] for level in LEVELS]
+        result.intervals[name] = {label: (0.0, u) for label, u in zip(LABELS, limits, strict=True)}
+        u = limits[1]
+        es_name = f"objects[{o}].es"
+        at = "at the es that fits it best" if es_name in result.names else f"es held at {es_grid[0, o]:.3g}"
+        said = (
+            f"; the image allows cs up to {u:.3g} (chi^2 + 4, about 95%, {at})"
+            if u is not None
+            else "; no cs up to 1 is ruled out (chi^2 + 4, about 95%): the image shows no highlight it needs"
+        )
+        result.warnings[:] = [w + said if w.startswith(f"{name} ended on its bound") else w for w in result.warnings]
+    return result
 
 
 def _crossing(es, q, c, start, level, step):

@@ -211,6 +211,35 @@ def profile(feat: Features, layout: Layout, scene: dt.Scene, grid):
     return jax.lax.map(at, jnp.asarray(grid, feat.t.dtype))
 
 
+def pinned_cs(feat: Features, layout: Layout, scene: dt.Scene, grid, cs_values):
+    """For each row of per-object exponents ``grid (g, o)`` (as in `profile`) and each of
+    ``cs_values (k,)``: how much each object's sum of squares with cs held at that value
+    (its ci the exact best for it) exceeds that of its best (ci, cs) at the row's es,
+    and that best's own sum of squares: ``(cost (g, o), excess (g, k, o))``.
+
+    The excess comes from the normal equations as ``d.G.d + 2 d.(G x - b)`` with ``d``
+    the change of (ci, cs) from the best ``x``: no cancellation against the target's
+    sum of squares (`profile` sums that best's residuals themselves)."""
+    pinned, value = _pins(layout, scene)
+    held = pinned.at[:, 3].set(True)
+    x_grid, cost, _ = profile(feat, layout, scene, grid)
+    es_now = jnp.stack([o.material.es for o in scene.objects])
+    free_es = jnp.asarray(_es_free(layout, len(scene.objects)))
+
+    def at(row_x):
+        row, x = row_x
+        G, b, _ = _normal_equations(feat, jnp.where(free_es, row, es_now))
+        slope = jnp.einsum("oij,oj->oi", G, x) - b
+
+        def one(v):
+            d = box_lsq(G, b, held, value.at[:, 3].set(v)) - x
+            return jnp.einsum("oi,oij,oj->o", d, G, d) + 2 * jnp.einsum("oi,oi->o", d, slope)
+
+        return jax.vmap(one)(jnp.asarray(cs_values, x.dtype))
+
+    return cost, jax.lax.map(at, (jnp.asarray(grid, feat.t.dtype), x_grid))
+
+
 def project_start(feat: Features, layout: Layout, scene: dt.Scene):
     """The exact best (ci, cs) at the scene's own es: ``(x (o, 4), es (o,))``.
 

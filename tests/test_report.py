@@ -430,3 +430,23 @@ def test_the_profile_ranges_hold_the_truth_as_often_as_they_say_in_scenes_nobody
     assert len(every) >= 30 and len(flagged) >= 3, (len(every), len(flagged))
     assert 0.55 <= every[:, 1].mean() <= 0.85 and every[:, 2].mean() >= 0.85, every.mean(0)
     assert flagged[:, 2].all() and flagged[:, 0].mean() < 0.9, flagged
+
+
+@pytest.mark.parametrize("seed", [2, 3])
+def test_a_cs_that_ended_on_zero_gets_the_upper_limit_the_image_allows(seed):
+    # A matte sphere (true cs = 0, es held), noise 0.01: cs ends on its bound 0, with no
+    # standard error. The report gives the largest cs within chi^2 + 1 and + 4 (its
+    # profile: ci solved exactly at each cs). Independent check: cs held at that limit
+    # and ci fitted again, the cost rises by 4 sigma^2 / 2.
+    truth = sphere(cs=0.0, es=20.0)
+    target = noisy(truth, 0.01, seed)
+    r = fitting.fit(truth, target, noise=0.01, free=("ci", "cs"))
+    assert r.at_bound == ["objects[0].cs"], r.summary()
+    (_, u68), (_, u95) = r.intervals["objects[0].cs"]["68%"], r.intervals["objects[0].cs"]["95%"]
+    assert 0 < u68 < u95 < 0.01, r.intervals
+    (w,) = [w for w in r.warnings if w.startswith("objects[0].cs ended on its bound")]
+    assert f"the image allows cs up to {u95:.3g} (chi^2 + 4, about 95%, es held at 20)" in w, w
+    for limit, level in ((u68, 1.0), (u95, 4.0)):
+        held = fitting.fit(truth.with_materials([dt.Material((0.8, 0.5, 0.3), limit, 20.0)]), target, noise=0.01, free=("ci",))
+        rise = 2 * (held.cost - r.cost) / 0.01**2
+        assert abs(rise - level) < 0.05 * level, (limit, rise)
