@@ -9,14 +9,19 @@ flattens out a few standard errors from the solution: the truth can lie tens of
 standard errors away with no worse a fit.
 
 With es held, brightness is linear in (ci, cs), so the profile of the sum of squares
-over es, the best (ci, cs) at each es, is exact and cheap (`fitting._varpro.profile`):
-each object's es on a grid, local (the solution plus and minus multiples of its
-standard error) and global (a log grid over the usual range of es). Where the profile
-reaches chi^2 + 1 and + 4 (about 68% and 95% for one parameter) more than 1.5 times
-farther from the solution than one and two standard errors, a warning gives the
-intervals the profile allows; a grid point that fits better than the solution says
-the fit ended off that object's best exponent. Every checked object's intervals are
-in `FitResult.intervals`.
+over es, the best (ci, cs) at each es, is exact and cheap (`fitting._varpro.profile`).
+It is evaluated first at the solution plus and minus 1.5 and 3 standard errors of es
+(`check`); where it has not reached chi^2 + 1 and + 4 there (about 68% and 95% for one
+parameter), on a grid: more multiples of the standard error and a log grid over the
+usual range of es. Where the profile reaches those levels more than 1.5 times farther
+from the solution than one and two standard errors, or never, a warning gives the
+ranges it allows; a grid point that fits better than the solution says the fit ended
+off that object's best exponent. Every checked object's ranges are in
+`FitResult.intervals`.
+
+A cs that ended on its bound 0 has no standard error; `upper_limits` gives the largest
+cs within chi^2 + 1 and + 4 (at each cs the exact best ci, at the best es of the grid,
+from `fitting._varpro.pinned_cs`).
 
 It needs one sample per pixel (the fit's own compacted problem) and materials only
 (with free lights, objects share parameters and the profile over one object's es
