@@ -102,6 +102,8 @@ def compact_rows(gb: dt.GBuffer, target: Target, chunk: int = CHUNK):
     w = np.asarray(target.weight).reshape(-1, 3)
     keep = np.flatnonzero((ids < gb.n_objects) & (w.sum(-1) > 0))
     local, chunk_object = blocked_rows(ids[keep], gb.n_objects, chunk)
+    if not len(keep):  # no used pixel sees an object: one chunk of padding
+        return np.full(len(local), -1, np.int64), chunk_object
     return np.where(local >= 0, keep[np.maximum(local, 0)], -1), chunk_object
 
 

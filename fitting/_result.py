@@ -117,8 +117,9 @@ class FitResult:
             status += " to a MISFIT"
         if self.remaining > SHORT:
             status += f", {self.remaining:.2g} standard errors SHORT of the minimum"
+        rms = f"{self.rms:.3g}" if np.isfinite(self.rms) else "n/a (no fitted pixel)"
         lines.append(
-            f"solver {self.solver}: {status} ({self.result}), {self.steps} steps, rms residual {self.rms:.3g}, "
+            f"solver {self.solver}: {status} ({self.result}), {self.steps} steps, rms residual {rms}, "
             f"compile {self.compile_s:.2f} s, run {1e3 * self.run_s:.1f} ms"
         )
         if self.goodness is not None:

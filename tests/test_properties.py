@@ -180,3 +180,27 @@ def test_random_scenes_pruned_equals_forced_equals_jit(scene):
     jitted = np.asarray(_jit_render(scene))
     np.testing.assert_allclose(pruned, forced, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(jitted, forced, rtol=1e-9, atol=1e-9)
+
+
+@settings(
+    max_examples=min(settings().max_examples, 6)
+    if os.environ.get("HYPOTHESIS_PROFILE", "ci") == "ci"
+    else settings().max_examples
+)
+@given(scenes())
+def test_random_scenes_fit_to_a_report_in_words_and_ordered_ranges(scene):
+    # Any valid scene, a noisy target: the fit returns a report (no traceback, also where
+    # no object covers a pixel), its summary and warnings have no NaN or inf in words,
+    # and every profile range is ordered.
+    import re
+
+    import fitting
+
+    image = np.asarray(dt.render(scene))
+    target = image + 0.01 * np.random.default_rng(0).normal(size=image.shape)
+    r = fitting.fit(scene, target, noise=0.01, truth=scene)
+    for line in r.warnings + r.summary().splitlines():
+        assert not re.search(r"\b(nan|inf)\b", line, re.IGNORECASE), line
+    for ranges in r.intervals.values():
+        for lo, hi in ranges.values():
+            assert lo is None or hi is None or lo <= hi, ranges

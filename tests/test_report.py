@@ -450,3 +450,17 @@ def test_a_cs_that_ended_on_zero_gets_the_upper_limit_the_image_allows(seed):
         held = fitting.fit(truth.with_materials([dt.Material((0.8, 0.5, 0.3), limit, 20.0)]), target, noise=0.01, free=("ci",))
         rise = 2 * (held.cost - r.cost) / 0.01**2
         assert abs(rise - level) < 0.05 * level, (limit, rise)
+
+
+def test_a_scene_whose_objects_cover_no_pixel_is_fitted_to_a_report():
+    # A sphere too small to cover any of 8x8 pixels: nothing is fitted, the report says
+    # so (it raised an IndexError while compacting the rows).
+    scene = dt.Scene(
+        dt.Camera(eye=(0.0, 0.0, 4.0), look_at=(0.0, 0.0, 0.0), fov=20.0, width=8, height=8),
+        [dt.Sphere((0.0, 0.0, 0.0), 0.0625, dt.Material(0.5, 0.2, 10.0))],
+        [dt.PointLight((0.0, 2.0, 4.0), 1.0)],
+    ).astype(jnp.float64)
+    r = fitting.fit(scene, noisy(scene, 0.01, 0), noise=0.01)
+    assert "objects[0] covers no used pixel of the target: its parameters are not identifiable" in r.warnings
+    assert np.isnan(r.stderr).all() and "rms residual n/a (no fitted pixel)" in r.summary()
+    no_number_words(r)
