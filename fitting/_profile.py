@@ -196,7 +196,7 @@ def _fmt(x, end):
 def check(result: FitResult, which, evaluate, sigma, dtype) -> FitResult:
     """`result` with its profile intervals and warnings (in place; also returned).
 
-    `evaluate(es_grid)` runs `program` on a grid; `sigma` is the noise in the units of
+    `evaluate(es_grid)` runs `profile_program` on a grid; `sigma` is the noise in the units of
     its costs (the result's sigma over the target's scale); `dtype` the arithmetic's."""
     if not np.isfinite(sigma) or sigma <= 0 or not np.any(which):
         return result

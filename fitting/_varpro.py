@@ -158,13 +158,17 @@ def _es_free(layout: Layout, n: int) -> np.ndarray:
     return out
 
 
+def _exponents(layout: Layout, scene: dt.Scene):
+    """Every object's es in `scene`, and which of them the layout frees."""
+    return jnp.stack([o.material.es for o in scene.objects]), jnp.asarray(_es_free(layout, len(scene.objects)))
+
+
 def grid_start(feat: Features, layout: Layout, scene: dt.Scene, grid=None):
     """Best (ci, cs) for each es on a log grid, best es per object: ``(x (o, 4), es (o,))``."""
     dtype = feat.t.dtype
     grid = jnp.geomspace(1.0, 1e4, 25, dtype=dtype) if grid is None else jnp.asarray(grid, dtype)
     pinned, value = _pins(layout, scene)
-    es_now = jnp.stack([o.material.es for o in scene.objects])
-    free_es = jnp.asarray(_es_free(layout, len(scene.objects)))
+    es_now, free_es = _exponents(layout, scene)
 
     def at(g):
         es = jnp.where(free_es, g, es_now)
@@ -184,12 +188,12 @@ def profile(feat: Features, layout: Layout, scene: dt.Scene, grid):
     """Each object's exact best (ci, cs) at each row of per-object exponents ``grid (g,
     o)`` (the exponents of objects whose es is held are the scene's), the sum of its
     weighted squared residuals there, and the sum of its weighted squared target
-    values: ``(x (g, o, 4), cost (g, o), t.t (g, o))``, in the units of the features. The cost is summed from the residuals themselves, not from the
-    normal equations (whose expansion ``x.G.x - 2 b.x + t.t`` cancels to rounding
-    where the fit is close): the profile over es of each object's sum of squares."""
+    values: ``(x (g, o, 4), cost (g, o), t.t (g, o))``, in the units of the features.
+    The cost is summed from the residuals themselves, not from the normal equations
+    (whose expansion ``x.G.x - 2 b.x + t.t`` cancels to rounding where the fit is
+    close): the profile over es of each object's sum of squares."""
     pinned, value = _pins(layout, scene)
-    es_now = jnp.stack([o.material.es for o in scene.objects])
-    free_es = jnp.asarray(_es_free(layout, len(scene.objects)))
+    es_now, free_es = _exponents(layout, scene)
 
     def sums(f, es):
         spec = f.specular(es)
@@ -223,8 +227,7 @@ def pinned_cs(feat: Features, layout: Layout, scene: dt.Scene, grid, cs_values):
     pinned, value = _pins(layout, scene)
     held = pinned.at[:, 3].set(True)
     x_grid, cost, _ = profile(feat, layout, scene, grid)
-    es_now = jnp.stack([o.material.es for o in scene.objects])
-    free_es = jnp.asarray(_es_free(layout, len(scene.objects)))
+    es_now, free_es = _exponents(layout, scene)
 
     def at(row_x):
         row, x = row_x
