@@ -34,6 +34,13 @@ settings.register_profile(
 )
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
+
+def at_most(n: int) -> int:
+    """The profile's number of examples, at most `n` in CI (a test whose examples are
+    slow); the full number under another profile."""
+    ci = os.environ.get("HYPOTHESIS_PROFILE", "ci") == "ci"
+    return min(settings().max_examples, n) if ci else settings().max_examples
+
 SIZE = 8
 unit = st.floats(0.0, 1.0)
 coord = st.floats(-3.0, 3.0)
@@ -128,11 +135,7 @@ def test_random_scenes_match_numpy_and_stay_finite(scene):
         assert np.isfinite(np.asarray(leaf)).all()
 
 
-@settings(
-    max_examples=min(settings().max_examples, 10)
-    if os.environ.get("HYPOTHESIS_PROFILE", "ci") == "ci"
-    else settings().max_examples
-)
+@settings(max_examples=at_most(10))
 @given(scenes())
 def test_random_scenes_gradient_through_geometry_is_finite(scene):
     # Light positions and directions are differentiated through the whole render.
@@ -166,11 +169,7 @@ def scenes_with_eye_anywhere(draw):
 _jit_render = jax.jit(dt.render)
 
 
-@settings(
-    max_examples=min(settings().max_examples, 15)
-    if os.environ.get("HYPOTHESIS_PROFILE", "ci") == "ci"
-    else settings().max_examples
-)
+@settings(max_examples=at_most(15))
 @given(scenes_with_eye_anywhere())
 def test_random_scenes_pruned_equals_forced_equals_jit(scene):
     # Pruning is exact: the image the effects decision gives equals the image with every
@@ -182,11 +181,7 @@ def test_random_scenes_pruned_equals_forced_equals_jit(scene):
     np.testing.assert_allclose(jitted, forced, rtol=1e-9, atol=1e-9)
 
 
-@settings(
-    max_examples=min(settings().max_examples, 6)
-    if os.environ.get("HYPOTHESIS_PROFILE", "ci") == "ci"
-    else settings().max_examples
-)
+@settings(max_examples=at_most(6))
 @given(scenes())
 def test_random_scenes_fit_to_a_report_in_words_and_ordered_ranges(scene):
     # Any valid scene, a noisy target: the fit returns a report (no traceback, also where
