@@ -1,10 +1,9 @@
 """A hand-fused reference renderer: the bar `render_speed.py` measures difftrace against.
 
 One sample per pixel, spheres and planes, point lights, each pass one jitted program
-written out component by component on ``(height, width)`` arrays, as the throwaway
-prototype of issue 2 was (its 2.6 ms render / 0.4 ms shade were on another machine; this
-runs the same kind of code on this one, in the same run). No checks, no effects
-decisions, no G-buffer pytree: only the arithmetic. It is not part of the package.
+written out component by component on ``(height, width)`` arrays, run in the same
+process as the renderer it is compared with. No checks, no effects decisions, no
+G-buffer pytree: only the arithmetic. It is not part of the package.
 """
 
 import jax
