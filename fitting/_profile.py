@@ -111,11 +111,12 @@ class profile_program(eqx.Module):
 
 def resolved(cost, tt, sigma, dtype) -> bool:
     """Whether the arithmetic resolves a chi^2 difference of 1 in an object's profile:
-    its costs are sums of rounded residuals (about ``eps sqrt(cost t.t)``) at (ci, cs)
+    its costs are sums of rounded residuals (at most ``2 eps sqrt(cost t.t)``, by
+    Cauchy-Schwarz, taken twice over) at (ci, cs)
     solved from rounded normal equations (about ``(eps cond)^2 t.t``, taken as ``(100
     eps)^2 t.t``). A noise-free target's sigma is its rounding: nothing to resolve."""
     eps = float(np.finfo(dtype).eps)
-    floor = 100 * eps * np.sqrt(max(cost, 0.0) * tt) + (100 * eps) ** 2 * tt
+    floor = 4 * eps * np.sqrt(max(cost, 0.0) * tt) + (100 * eps) ** 2 * tt
     return bool(sigma**2 > 10 * floor)
 
 

@@ -464,3 +464,14 @@ def test_a_scene_whose_objects_cover_no_pixel_is_fitted_to_a_report():
     assert "objects[0] covers no used pixel of the target: its parameters are not identifiable" in r.warnings
     assert np.isnan(r.stderr).all() and "rms residual n/a (no fitted pixel)" in r.summary()
     no_number_words(r)
+
+
+def test_a_float32_fit_gets_its_profile_ranges_too():
+    # float32 sums of squares resolve chi^2 differences of 1 at noise 0.01: the ranges
+    # are computed (a rounding floor 25 times too cautious skipped them) and hold the truth.
+    truth = sphere().astype(jnp.float32)
+    target = noisy(truth, 0.01, 4).astype(np.float32)
+    r = fitting.fit(truth, target, noise=0.01, truth=truth)
+    lo, hi = r.intervals["objects[0].es"]["95%"]
+    se = r.stderr[r.names.index("objects[0].es")]
+    assert lo < 20.0 < hi and abs((hi - lo) / (4 * se) - 1) < 0.1, (lo, hi, se)
