@@ -618,16 +618,16 @@ def _member_results(
         if id(scenes[i]) not in geometry:
             geometry[id(scenes[i])] = dt.trace(scenes[i], effects=fx)
 
-        def rebuild(p, st, n, i=i, pb=pb, code=code, scene_i=scene_i, own=own):
+        def rebuild(p, st, n, i=i, pb=pb, code=code, scene_i=scene_i):
             fitted_i = layout.apply(jnp.asarray(p), scenes[i]) if n else scene_i
             good = goodness_of(geometry[id(scenes[i])], targets[i], fitted_i, noise[i], layout.size)
-            out = _report.build_result(
+            return _report.build_result(
                 st, pb, p, p0s[i], code, int(steps[i]) + n, solver, compile_s, run_s, noise[i], truth_vecs[i],
                 fitted=fitted_i, goodness=good,
             )
-            return profiled(out, own, lambda: _varpro.features(own.scene, own.compact, own.scale))
 
-        results.append(polish(own, p, st, rebuild(p, st, 0), rebuild))
+        out = polish(own, p, st, rebuild(p, st, 0), rebuild)
+        results.append(profiled(out, own, lambda own=own: _varpro.features(own.scene, own.compact, own.scale)))
     return results
 
 
@@ -661,7 +661,7 @@ class _joint_fit(eqx.Module):
         feats = (
             None
             if self.start == "scene"
-            else eqx.filter_vmap(lambda pb: _varpro.Features(pb.scene, pb.compact, pb.scale))(problems)
+            else _view_features(problems)
         )
         p0 = _varpro.start_vector(feats, layout, scene0, self.start)[0]
         theta0 = layout.from_physical(_interior(layout, p0))
@@ -743,7 +743,10 @@ def fit_joint(
     return profiled(result, problems, lambda: _stacked_features(problems), scale=problems.scale[0])
 
 
-@eqx.filter_jit
-def _stacked_features(problems: Problem) -> _varpro.Features:
-    """The views' variable-projection features, stacked (one program)."""
+def _view_features(problems: Problem) -> _varpro.Features:
+    """The stacked views' variable-projection features, stacked."""
     return eqx.filter_vmap(lambda pb: _varpro.Features(pb.scene, pb.compact, pb.scale))(problems)
+
+
+#: `_view_features` as a program of its own (the joint fit's report, outside its solve).
+_stacked_features = eqx.filter_jit(_view_features)

@@ -325,13 +325,13 @@ def _fit_problem(
     def result(p, st, steps):
         fitted = layout.apply(jnp.asarray(p), scene)
         good = goodness_of(problem.gbuffer, problem.target, fitted, noise, layout.size)
-        out = _report.build_result(
+        return _report.build_result(
             st, problem, p, p0, code, int(steps), solver, t_compile0 + t_compile, t_start + t_run, noise,
             truth, fitted=fitted, goodness=good,
         )
-        return profiled(out, problem, features)
 
-    return polish(problem, p, st, result(p, st, steps), lambda p, st, n: result(p, st, int(steps) + n))
+    out = polish(problem, p, st, result(p, st, steps), lambda p, st, n: result(p, st, int(steps) + n))
+    return profiled(out, problem, features)
 
 
 def profiled(out: FitResult, problem: Problem, features, scale=None) -> FitResult:
@@ -346,17 +346,13 @@ def profiled(out: FitResult, problem: Problem, features, scale=None) -> FitResul
     feat = features()
     layout = problem.layout
 
-    def evaluate(es_grid):
-        return _timed(("profile", layout), _profile.profile_program(layout), feat, out.scene, es_grid, quick=True)[0]
-
-    def evaluate_cs(es_grid, cs_values):
-        fn = _profile.cs_program(layout)
-        return _timed(("cs limits", layout), fn, feat, out.scene, es_grid, cs_values, quick=True)[0]
+    def runner(name, program):
+        return lambda *grids: _timed((name, layout), program(layout), feat, out.scene, *grids, quick=True)[0]
 
     if which.any():
-        out = _profile.check(out, which, evaluate, sigma, np.dtype(feat.t.dtype))
+        out = _profile.check(out, which, runner("profile", _profile.profile_program), sigma, np.dtype(feat.t.dtype))
     if zero.any():
-        out = _profile.upper_limits(out, zero, evaluate_cs, sigma)
+        out = _profile.upper_limits(out, zero, runner("cs limits", _profile.cs_program), sigma)
     return out
 
 

@@ -21,7 +21,7 @@ off that object's best exponent. Every checked object's ranges are in
 
 A cs that ended on its bound 0 has no standard error; `upper_limits` gives the largest
 cs within chi^2 + 1 and + 4 (at each cs the exact best ci, at the best es of the grid,
-from `fitting._varpro.pinned_cs`).
+from `fitting._varpro.profile` with cs held).
 
 It needs one sample per pixel (the fit's own compacted problem) and materials only
 (with free lights, objects share parameters and the profile over one object's es
@@ -57,19 +57,24 @@ BETTER = 1.0
 CS_VALUES = np.concatenate([[0.0], np.geomspace(1e-4, 1.0, 25)])
 
 
+def _applies(problem, sigma: float) -> bool:
+    """Whether the profile applies to a problem at all: one sample per pixel, materials
+    only, and a noise `sigma` (in the units of the costs) above what rounding alone
+    leaves in any profile (`resolved` at its smallest: one value of the target's size)."""
+    if problem.compact is None or problem.layout.has_lighting or not np.isfinite(sigma):
+        return False
+    return resolved(0.0, 1.0, sigma, np.dtype(problem.compact.image.dtype))
+
+
 def checked(problem, result: FitResult, sigma: float) -> np.ndarray:
-    """The objects whose es the profile checks: free, with a standard error that the
-    arithmetic resolves (a noise-free fit's is within rounding of its value), where
-    `sigma` (the noise in the units of the costs) is above what rounding alone leaves
-    in any profile (`resolved` at its smallest: one value of the target's size)."""
+    """The objects whose es the profile checks (where it `_applies`): free, with a
+    standard error that the arithmetic resolves (a noise-free fit's is within rounding
+    of its value)."""
     n = len(result.scene.objects)
     out = np.zeros(n, bool)
-    if problem.compact is None or problem.layout.has_lighting:
+    if not _applies(problem, sigma):
         return out
-    dtype = np.dtype(problem.compact.image.dtype)
-    if not (np.isfinite(sigma) and resolved(0.0, 1.0, sigma, dtype)):
-        return out
-    eps = np.finfo(dtype).eps
+    eps = np.finfo(np.dtype(problem.compact.image.dtype)).eps
     for o in range(n):
         name = f"objects[{o}].es"
         if name in result.names:
@@ -121,13 +126,11 @@ def resolved(cost, tt, sigma, dtype) -> bool:
 
 
 def on_zero(problem, result: FitResult, sigma: float) -> np.ndarray:
-    """The objects whose free cs ended on its bound 0, where the arithmetic resolves the
-    noise (as in `checked`): their upper limits are sought (`upper_limits`)."""
+    """The objects whose free cs ended on its bound 0 (where the profile `_applies`):
+    their upper limits are sought (`upper_limits`)."""
     n = len(result.scene.objects)
     out = np.zeros(n, bool)
-    if problem.compact is None or problem.layout.has_lighting:
-        return out
-    if not (np.isfinite(sigma) and resolved(0.0, 1.0, sigma, np.dtype(problem.compact.image.dtype))):
+    if not _applies(problem, sigma):
         return out
     for o in range(n):
         name = f"objects[{o}].cs"
@@ -136,12 +139,14 @@ def on_zero(problem, result: FitResult, sigma: float) -> np.ndarray:
 
 
 class cs_program(eqx.Module):
-    """`fitting._varpro.pinned_cs` of the fitted scene as a program."""
+    """`fitting._varpro.profile` of the fitted scene with cs held at each of
+    `cs_values` as a program: ``(cost (g, o), excess (g, k, o))``."""
 
     layout: Layout = eqx.field(static=True)
 
     def __call__(self, feat, scene: dt.Scene, es_grid, cs_values):
-        return _varpro.pinned_cs(feat, self.layout, scene, es_grid, cs_values)
+        _, cost, _, excess = _varpro.profile(feat, self.layout, scene, es_grid, cs_values)
+        return cost, excess
 
 
 def upper_limits(result: FitResult, which, evaluate, sigma) -> FitResult:

@@ -184,16 +184,22 @@ def grid_start(feat: Features, layout: Layout, scene: dt.Scene, grid=None):
     return x, es
 
 
-def profile(feat: Features, layout: Layout, scene: dt.Scene, grid):
+def profile(feat: Features, layout: Layout, scene: dt.Scene, grid, cs_values=None):
     """Each object's exact best (ci, cs) at each row of per-object exponents ``grid (g,
     o)`` (the exponents of objects whose es is held are the scene's), the sum of its
     weighted squared residuals there, and the sum of its weighted squared target
     values: ``(x (g, o, 4), cost (g, o), t.t (g, o))``, in the units of the features.
     The cost is summed from the residuals themselves, not from the normal equations
     (whose expansion ``x.G.x - 2 b.x + t.t`` cancels to rounding where the fit is
-    close): the profile over es of each object's sum of squares."""
+    close): the profile over es of each object's sum of squares.
+
+    With ``cs_values (k,)``, a fourth output ``excess (g, k, o)``: how much the sum of
+    squares with cs held at each value (ci the exact best for it) exceeds the best's,
+    from the same row's normal equations as ``d.G.d + 2 d.(G x - b)`` (``d`` the change
+    of (ci, cs) from the best ``x``): no cancellation against the target's sum of squares."""
     pinned, value = _pins(layout, scene)
     es_now, free_es = _exponents(layout, scene)
+    held = pinned.at[:, 3].set(True)
 
     def sums(f, es):
         spec = f.specular(es)
@@ -202,36 +208,7 @@ def profile(feat: Features, layout: Layout, scene: dt.Scene, grid):
     def cost(f, x, spec):
         return f.compact.object_sums(f.w * (f.model(x, spec) - f.t) ** 2).sum(0)
 
-    def at(row):
-        es = jnp.where(free_es, row, es_now)
-        if feat.t.ndim == 3:  # stacked views: the normal equations and the costs add up
-            spec, (G, b, tt) = jax.vmap(sums, (0, None))(feat, es)
-            x = box_lsq(G.sum(0), b.sum(0), pinned, value)
-            return x, jax.vmap(cost, (0, None, 0))(feat, x, spec).sum(0), tt.sum(0)
-        spec, (G, b, tt) = sums(feat, es)
-        x = box_lsq(G, b, pinned, value)
-        return x, cost(feat, x, spec), tt
-
-    return jax.lax.map(at, jnp.asarray(grid, feat.t.dtype))
-
-
-def pinned_cs(feat: Features, layout: Layout, scene: dt.Scene, grid, cs_values):
-    """For each row of per-object exponents ``grid (g, o)`` (as in `profile`) and each of
-    ``cs_values (k,)``: how much each object's sum of squares with cs held at that value
-    (its ci the exact best for it) exceeds that of its best (ci, cs) at the row's es,
-    and that best's own sum of squares: ``(cost (g, o), excess (g, k, o))``.
-
-    The excess comes from the normal equations as ``d.G.d + 2 d.(G x - b)`` with ``d``
-    the change of (ci, cs) from the best ``x``: no cancellation against the target's
-    sum of squares (`profile` sums that best's residuals themselves)."""
-    pinned, value = _pins(layout, scene)
-    held = pinned.at[:, 3].set(True)
-    x_grid, cost, _ = profile(feat, layout, scene, grid)
-    es_now, free_es = _exponents(layout, scene)
-
-    def at(row_x):
-        row, x = row_x
-        G, b, _ = _normal_equations(feat, jnp.where(free_es, row, es_now))
+    def excess(G, b, x):
         slope = jnp.einsum("oij,oj->oi", G, x) - b
 
         def one(v):
@@ -240,7 +217,20 @@ def pinned_cs(feat: Features, layout: Layout, scene: dt.Scene, grid, cs_values):
 
         return jax.vmap(one)(jnp.asarray(cs_values, x.dtype))
 
-    return cost, jax.lax.map(at, (jnp.asarray(grid, feat.t.dtype), x_grid))
+    def at(row):
+        es = jnp.where(free_es, row, es_now)
+        if feat.t.ndim == 3:  # stacked views: the normal equations and the costs add up
+            spec, (G, b, tt) = jax.vmap(sums, (0, None))(feat, es)
+            G, b, tt = G.sum(0), b.sum(0), tt.sum(0)
+            x = box_lsq(G, b, pinned, value)
+            c = jax.vmap(cost, (0, None, 0))(feat, x, spec).sum(0)
+        else:
+            spec, (G, b, tt) = sums(feat, es)
+            x = box_lsq(G, b, pinned, value)
+            c = cost(feat, x, spec)
+        return (x, c, tt) if cs_values is None else (x, c, tt, excess(G, b, x))
+
+    return jax.lax.map(at, jnp.asarray(grid, feat.t.dtype))
 
 
 def project_start(feat: Features, layout: Layout, scene: dt.Scene):
