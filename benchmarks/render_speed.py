@@ -14,6 +14,7 @@ time (first call) is reported apart.
 import argparse
 import os
 import platform
+import statistics
 import sys
 
 import jax
@@ -48,10 +49,18 @@ def main():
     import equinox as eqx
     import numpy as np
 
+    from difftrace._program import flatten
+    from difftrace._render import _shade_program
+    from difftrace._xla import shading_options
+
+    xla_width = jax.jit(_shade_program.__wrapped__)  # XLA's default options
+
+    print(f"shading_options: {shading_options()}")
+    print()
     cols = "render ms | new scene ms | shade ms | stream ms | shade / stream | ref render ms | ref shade ms"
-    print(f"| scene | dtype | samples | {cols} | render / ref | shade / ref | trace compile s |")
-    print("|---|---|---|" + "---:|" * 10)
-    diffs = []
+    print(f"| scene | dtype | samples | {cols} | render / ref | shade / ref | XLA width ms | width gain | trace compile s |")
+    print("|---|---|---|" + "---:|" * 12)
+    diffs, same = [], []
     for name in ("one_sphere", "three_spheres"):
         for dtype in (jnp.float32, jnp.float64):
             scene = dt.example_scene(name, size=args.size, dtype=dtype)
@@ -80,6 +89,11 @@ def main():
                 gb = dt.trace(scene, effects=fx, **kw)
                 _, t_shade = timeit(dt.shade, gb, scene)
                 _, t_stream = timeit(stream, gb)
+                flat = flatten(scene)
+                pair = (lambda g=gb: _shade_program(flat, g), lambda g=gb: xla_width(scene, g))
+                rounds = [[timeit(f, repeat=10, min_time=0.05)[1] for f in pair] for _ in range(5)]
+                t_program, t_xla = (statistics.median(r[i] for r in rounds) for i in (0, 1))
+                same.append(bool(np.array_equal(np.asarray(_shade_program(flat, gb)), np.asarray(xla_width(scene, gb)))))
                 if label == "1":
                     ref = f"{ms(t_ref_geo + t_ref_shade)} | {ms(t_ref_shade)}"
                     ratios = f"{t_render / (t_ref_geo + t_ref_shade):5.2f} | {t_shade / t_ref_shade:5.2f}"
@@ -87,13 +101,15 @@ def main():
                     ref, ratios = "  | ", "  | "
                 print(
                     f"| {name} | {jnp.dtype(dtype).name} | {label} | {ms(t_render)} | {ms(t_new)} | {ms(t_shade)} "
-                    f"| {ms(t_stream)} | {t_shade / t_stream:5.2f} | {ref} | {ratios} | {first:6.2f} |",
+                    f"| {ms(t_stream)} | {t_shade / t_stream:5.2f} | {ref} | {ratios} | {ms(t_xla)} "
+                    f"| {t_xla / t_program:5.2f} | {first:6.2f} |",
                     flush=True,
                 )
             ref_diff = np.abs(ref_img - np.asarray(dt.render(scene))).max()
             diffs.append(f"{name} {jnp.dtype(dtype).name} {ref_diff:.1e}")
     print()
     print("Reference image against `render`, largest difference:", "; ".join(diffs))
+    print(f"The shading program's images with its options and with XLA's: equal bit for bit in {sum(same)} of {len(same)} rows")
 
 
 if __name__ == "__main__":

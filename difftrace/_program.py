@@ -7,8 +7,8 @@ scene; flattening it once and passing the leaves (the tree's structure a static
 argument) saves that per program. Under an outer transformation the leaves are tracers
 and everything works as with `jax.jit`.
 
-Programs are compiled with `quick_options` (`_xla`), shading programs with XLA's
-defaults (``quick=False``).
+Programs are compiled with `quick_options` (`_xla`), shading programs with
+`shading_options` (``quick=False``).
 """
 
 import functools
@@ -16,7 +16,7 @@ import functools
 import jax
 
 from ._scene import Scene
-from ._xla import quick_jit
+from ._xla import quick_jit, shading_jit
 
 __all__ = ["Flat", "flatten", "scene_program"]
 
@@ -31,7 +31,8 @@ def flatten(scene: Scene) -> Flat:
 def scene_program(fn=None, *, static_argnames: tuple[str, ...] = (), quick: bool = True):
     """``program(flat, *args, **static)`` runs ``fn(scene, *args, **static)`` compiled,
     `flat` being `flatten(scene)`; arguments named in `static_argnames` must be passed
-    by keyword. `quick`: compiled with `quick_options` (False for shading)."""
+    by keyword. `quick`: compiled with `quick_options` (False for shading: with
+    `shading_options`)."""
     if fn is None:
         return functools.partial(scene_program, static_argnames=static_argnames, quick=quick)
 
@@ -40,7 +41,7 @@ def scene_program(fn=None, *, static_argnames: tuple[str, ...] = (), quick: bool
 
     compiled.__name__ = compiled.__qualname__ = fn.__name__  # the program's name in jaxprs
     static = ("treedef",) + tuple(static_argnames)
-    compiled = quick_jit(compiled, static_argnames=static) if quick else jax.jit(compiled, static_argnames=static)
+    compiled = (quick_jit if quick else shading_jit)(compiled, static_argnames=static)
 
     @functools.wraps(fn)
     def program(flat: Flat, *args, **kwargs):

@@ -6,9 +6,14 @@ about four times slower at 1024x1024 and a fit's steps (shading derivatives) abo
 1.3x slower (`benchmarks/startup.py` counts a fit's compile time,
 `benchmarks/profile_render.py` times each program, `benchmarks/fit_speed.py` the
 steps). The geometry pass, a fit report's statistics and small host-side helpers are
-compiled with `quick_options`; shading keeps XLA's defaults, and so do a fit's start and
-solve outside the command lines (`fitting._compile.quick_solves`). On a GPU the option
-does nothing.
+compiled with `quick_options`; a fit's start and solve keep XLA's defaults outside the
+command lines (`fitting._compile.quick_solves`).
+
+Shading programs are compiled with `shading_options`: on a CPU with AVX-512, 512-bit
+vectors where XLA prefers 256-bit ones by default. The images are the same bit for bit;
+the shading pass ran 1.1x to 1.6x faster (`benchmarks/render_speed.py`, `shade` and
+`shade, 256-bit` columns), the geometry pass's loops and a fit's steps no faster, so
+they keep XLA's width. On a GPU the options do nothing.
 """
 
 import functools
@@ -16,9 +21,10 @@ import functools
 import jax
 import numpy as np
 
-__all__ = ["quick_jit", "quick_options"]
+__all__ = ["quick_jit", "quick_options", "shading_jit", "shading_options"]
 
 _QUICK = {"xla_cpu_use_fusion_emitters": False}
+_WIDE = {"xla_cpu_prefer_vector_width": 512}
 
 try:
     from jax._src.config import eager_constant_folding as _folding
@@ -43,24 +49,47 @@ def _probe(x):
     return x
 
 
-@functools.cache
-def quick_options() -> dict:
-    """`_QUICK` where this XLA knows those options (a release that has dropped one
-    rejects the compile: then XLA's defaults, ``{}``). Asked once, on first use (not at
-    import: the backend is not started before a program is)."""
+def _known(options: dict) -> dict:
+    """`options` where this XLA knows them (a release that has dropped one rejects the
+    compile: then XLA's defaults, ``{}``)."""
     try:
-        jax.jit(_probe, compiler_options=_QUICK).lower(np.float32(0)).compile()
+        jax.jit(_probe, compiler_options=options).lower(np.float32(0)).compile()
     except jax.errors.JaxRuntimeError:
         return {}
-    return dict(_QUICK)
+    return dict(options)
 
 
-def quick_jit(fn=None, **jit_kwargs):
-    """`jax.jit`, with `quick_options` where the call compiles a program of its own
-    (`_compiled_alone`); inside another program's trace it is inlined there, compiled
-    with that one's options (JAX refuses options on a nested jit)."""
-    if fn is None:
-        return functools.partial(quick_jit, **jit_kwargs)
+def _cpu_flags() -> set[str]:
+    """The CPU's feature flags (Linux's ``/proc/cpuinfo``; empty elsewhere)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+@functools.cache
+def quick_options() -> dict:
+    """`_QUICK` where this XLA knows those options. Asked once, on first use (not at
+    import: the backend is not started before a program is)."""
+    return _known(_QUICK)
+
+
+@functools.cache
+def shading_options() -> dict:
+    """`_WIDE` on a CPU with AVX-512 (``avx512f``) where this XLA knows the option, else
+    ``{}`` (XLA's defaults: on a CPU without 512-bit registers wider vectors are split
+    in two). Asked once, on first use."""
+    return _known(_WIDE) if "avx512f" in _cpu_flags() else {}
+
+
+def _options_jit(options, fn, jit_kwargs):
+    """`jax.jit` of `fn`, with ``options()`` where the call compiles a program of its
+    own (`_compiled_alone`); inside another program's trace it is inlined there,
+    compiled with that one's options (JAX refuses options on a nested jit)."""
     plain, made = jax.jit(fn, **jit_kwargs), []
 
     @functools.wraps(fn)
@@ -68,7 +97,21 @@ def quick_jit(fn=None, **jit_kwargs):
         if not _compiled_alone((args, kwargs)):
             return plain(*args, **kwargs)
         if not made:
-            made.append(jax.jit(fn, compiler_options=quick_options(), **jit_kwargs))
+            made.append(jax.jit(fn, compiler_options=options(), **jit_kwargs))
         return made[0](*args, **kwargs)
 
     return program
+
+
+def quick_jit(fn=None, **jit_kwargs):
+    """`jax.jit`, with `quick_options` where the call compiles a program of its own."""
+    if fn is None:
+        return functools.partial(quick_jit, **jit_kwargs)
+    return _options_jit(quick_options, fn, jit_kwargs)
+
+
+def shading_jit(fn=None, **jit_kwargs):
+    """`jax.jit`, with `shading_options` where the call compiles a program of its own."""
+    if fn is None:
+        return functools.partial(shading_jit, **jit_kwargs)
+    return _options_jit(shading_options, fn, jit_kwargs)

@@ -168,6 +168,33 @@ def test_quick_programs_fall_back_where_xla_lacks_the_option_and_nest_under_jit(
     assert np.allclose(jax.vmap(held)(jnp.ones(2)), 3.0)
 
 
+def test_shading_is_compiled_wide_only_on_avx512_and_its_images_are_xlas_bit_for_bit(monkeypatch):
+    # 512-bit vectors are asked for only where the CPU has AVX-512; the option changes
+    # speed, never a value: the shading program's images equal those of the same
+    # program compiled with XLA's defaults, bit for bit.
+    import jax
+
+    from difftrace import _xla
+    from difftrace._program import flatten
+    from difftrace._render import _shade_program
+
+    for flags, wide in (({"sse2", "avx2", "fma"}, False), ({"avx2", "avx512f", "avx512bw"}, True)):
+        monkeypatch.setattr(_xla, "_cpu_flags", lambda flags=flags: flags)
+        _xla.shading_options.cache_clear()
+        assert _xla.shading_options() == (_xla._WIDE if wide else {})
+    monkeypatch.undo()
+    _xla.shading_options.cache_clear()
+    assert set(_xla.shading_options()) <= set(_xla._WIDE)
+    plain = jax.jit(_shade_program.__wrapped__)
+    for name, samples in (("three_spheres", 1), ("one_sphere", 2)):
+        for dtype in (jnp.float32, jnp.float64):
+            scene = dt.example_scene(name, size=24, dtype=dtype)
+            gb = dt.trace(scene, samples=samples)
+            ours = np.asarray(_shade_program(flatten(scene), gb))
+            assert np.array_equal(ours, np.asarray(plain(scene, gb))), (name, dtype)
+            assert np.array_equal(ours, np.asarray(dt.render(scene, samples=samples)))
+
+
 def test_the_command_lines_compile_solves_quickly_and_leave_the_library_as_it_was(tmp_path):
     # A command runs one fit a process: its start and solve are compiled quickly. A
     # library user's solves keep XLA's defaults (their steps run faster), also after a
