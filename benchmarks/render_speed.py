@@ -1,6 +1,6 @@
 """Render and shading times of the standard scenes (prints a markdown table).
 
-    python benchmarks/render_speed.py [--size 256]
+    python benchmarks/render_speed.py [--size 256] [--only render|shading]
 
 `render` is a call of `difftrace.render` (geometry pass, then shading and filter, each
 compiled); `shade` is the shading pass alone on a kept G-buffer (what a fitting step
@@ -17,53 +17,86 @@ import platform
 import statistics
 import sys
 
+import equinox as eqx
 import jax
+
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(__file__))
 from _reference import reference  # noqa: E402
 from _timing import ms, timeit  # noqa: E402
 
+import difftrace as dt  # noqa: E402
+from difftrace._program import flatten  # noqa: E402
+from difftrace._render import _shade_program  # noqa: E402
+from difftrace._xla import shading_options  # noqa: E402
+
+xla_width = jax.jit(_shade_program.__wrapped__)  # the shading program with XLA's default options
+
+
+@jax.jit
+def stream(gb):
+    total = jnp.sum(gb.object_id) + jnp.sum(gb.ndotl) + jnp.max(gb.log_rdote)
+    return jnp.broadcast_to(total.astype(gb.ndotl.dtype), (gb.height, gb.width, 3))
+
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--only", choices=("render", "shading"))
     args = ap.parse_args()
-    jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
-
-    import difftrace as dt
-
     kept = dt.keep_freed_memory()
-
     print(
-        f"# render_speed: {args.size}x{args.size}, jax {jax.__version__}, {jax.devices()[0].device_kind}, "
-        f"{os.cpu_count()} cores, {platform.processor() or platform.machine()}, keep_freed_memory={kept}"
+        f"# render_speed: {args.size}x{args.size} (shading by size: 128 to 1024), jax {jax.__version__}, "
+        f"{jax.devices()[0].device_kind}, {os.cpu_count()} cores, {platform.processor() or platform.machine()}, "
+        f"keep_freed_memory={kept}"
     )
     print()
-
-    @jax.jit
-    def stream(gb):
-        total = jnp.sum(gb.object_id) + jnp.sum(gb.ndotl) + jnp.max(gb.log_rdote)
-        return jnp.broadcast_to(total.astype(gb.ndotl.dtype), (gb.height, gb.width, 3))
-
-    import equinox as eqx
-    import numpy as np
-
-    from difftrace._program import flatten
-    from difftrace._render import _shade_program
-    from difftrace._xla import shading_options
-
-    xla_width = jax.jit(_shade_program.__wrapped__)  # XLA's default options
-
     print(f"shading_options: {shading_options()}")
     print()
+    if args.only != "shading":
+        render_table(args.size)
+    if args.only != "render":
+        shading_by_size()
+
+
+def alternating(pair, rounds=5):
+    """Medians over `rounds` rounds that time each of `pair` in turn."""
+    times = [[timeit(f, repeat=10, min_time=0.05)[1] for f in pair] for _ in range(rounds)]
+    return [statistics.median(r[i] for r in times) for i in range(len(pair))]
+
+
+def shading_by_size():
+    print()
+    print("| scene | size | shade ms | ns / pixel | XLA width ms | ns / pixel |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for name in ("one_sphere", "three_spheres"):
+        pixels, ours, theirs = [], [], []
+        for size in (128, 256, 512, 1024):
+            scene = dt.example_scene(name, size=size, dtype=jnp.float32)
+            gb = dt.trace(scene, effects=dt.effects(scene))
+            flat = flatten(scene)
+            a, b = alternating((lambda: _shade_program(flat, gb), lambda: xla_width(scene, gb)))
+            n = size * size
+            pixels.append(n)
+            ours.append(a)
+            theirs.append(b)
+            print(f"| {name} | {size} | {ms(a)} | {1e9 * a / n:6.2f} | {ms(b)} | {1e9 * b / n:6.2f} |", flush=True)
+        for label, t in (("shade", ours), ("XLA width", theirs)):
+            slope, fixed = np.polyfit(np.asarray(pixels, float), np.asarray(t), 1)
+            print(f"| {name} | {label}: fixed + slope | {1e3 * fixed:.3f} ms + {1e9 * slope:.2f} ns/pixel | | | |")
+
+
+def render_table(size):
     cols = "render ms | new scene ms | shade ms | stream ms | shade / stream | ref render ms | ref shade ms"
     print(f"| scene | dtype | samples | {cols} | render / ref | shade / ref | XLA width ms | width gain | trace compile s |")
     print("|---|---|---|" + "---:|" * 12)
     diffs, same = [], []
     for name in ("one_sphere", "three_spheres"):
         for dtype in (jnp.float32, jnp.float64):
-            scene = dt.example_scene(name, size=args.size, dtype=dtype)
+            scene = dt.example_scene(name, size=size, dtype=dtype)
             fx = dt.effects(scene)
             others = [
                 eqx.tree_at(lambda s: s.ambient, scene, scene.ambient * (1 + 1e-3 * (i + 1)))
@@ -90,9 +123,9 @@ def main():
                 _, t_shade = timeit(dt.shade, gb, scene)
                 _, t_stream = timeit(stream, gb)
                 flat = flatten(scene)
-                pair = (lambda g=gb: _shade_program(flat, g), lambda g=gb: xla_width(scene, g))
-                rounds = [[timeit(f, repeat=10, min_time=0.05)[1] for f in pair] for _ in range(5)]
-                t_program, t_xla = (statistics.median(r[i] for r in rounds) for i in (0, 1))
+                t_program, t_xla = alternating(
+                    (lambda g=gb: _shade_program(flat, g), lambda g=gb: xla_width(scene, g))
+                )
                 same.append(bool(np.array_equal(np.asarray(_shade_program(flat, gb)), np.asarray(xla_width(scene, gb)))))
                 if label == "1":
                     ref = f"{ms(t_ref_geo + t_ref_shade)} | {ms(t_ref_shade)}"
