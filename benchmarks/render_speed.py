@@ -1,4 +1,4 @@
-"""Render and shading times of the standard scenes (prints a markdown table).
+"""Render and shading times of the standard scenes (prints markdown tables).
 
     python benchmarks/render_speed.py [--size 256] [--only render|shading]
 
@@ -7,8 +7,16 @@ compiled); `shade` is the shading pass alone on a kept G-buffer (what a fitting 
 costs). `stream` is a jitted program that reads every G-buffer array shading reads
 (object id, N.L and R.E per light) once and writes an image of the output's size: the
 memory traffic of shading with no arithmetic; `shade / stream` says how far shading is
-from that bandwidth limit. Times are medians of repeated steady-state calls; compile
-time (first call) is reported apart.
+from that bandwidth limit. `XLA options ms` is the shading program compiled with XLA's
+default options instead of `difftrace._xla.shading_options`, and `options gain` that
+time over the program's own (both called on the flattened scene, without `shade`'s
+checks, in 5 rounds that alternate them). Times are medians of repeated steady-state
+calls; compile time (first call) is reported apart.
+
+The second table is the shading program alone at 128x128 to 1024x1024 (float32, one
+sample a pixel), per call and per pixel, with its options and with XLA's (alternating
+rounds); under each scene, a least-squares line through each column: time = fixed +
+slope x pixels.
 """
 
 import argparse
@@ -70,7 +78,7 @@ def alternating(pair, rounds=5):
 
 def shading_by_size():
     print()
-    print("| scene | size | shade ms | ns / pixel | XLA width ms | ns / pixel |")
+    print("| scene | size | shade ms | ns / pixel | XLA options ms | ns / pixel |")
     print("|---|---:|---:|---:|---:|---:|")
     for name in ("one_sphere", "three_spheres"):
         pixels, ours, theirs = [], [], []
@@ -84,14 +92,14 @@ def shading_by_size():
             ours.append(a)
             theirs.append(b)
             print(f"| {name} | {size} | {ms(a)} | {1e9 * a / n:6.2f} | {ms(b)} | {1e9 * b / n:6.2f} |", flush=True)
-        for label, t in (("shade", ours), ("XLA width", theirs)):
+        for label, t in (("shade", ours), ("XLA options", theirs)):
             slope, fixed = np.polyfit(np.asarray(pixels, float), np.asarray(t), 1)
             print(f"| {name} | {label}: fixed + slope | {1e3 * fixed:.3f} ms + {1e9 * slope:.2f} ns/pixel | | | |")
 
 
 def render_table(size):
     cols = "render ms | new scene ms | shade ms | stream ms | shade / stream | ref render ms | ref shade ms"
-    print(f"| scene | dtype | samples | {cols} | render / ref | shade / ref | XLA width ms | width gain | trace compile s |")
+    print(f"| scene | dtype | samples | {cols} | render / ref | shade / ref | XLA options ms | options gain | trace compile s |")
     print("|---|---|---|" + "---:|" * 12)
     diffs, same = [], []
     for name in ("one_sphere", "three_spheres"):
@@ -126,7 +134,8 @@ def render_table(size):
                 t_program, t_xla = alternating(
                     (lambda g=gb: _shade_program(flat, g), lambda g=gb: xla_width(scene, g))
                 )
-                same.append(bool(np.array_equal(np.asarray(_shade_program(flat, gb)), np.asarray(xla_width(scene, gb)))))
+                ours, theirs = np.asarray(_shade_program(flat, gb)), np.asarray(xla_width(scene, gb))
+                same.append(float(np.max(np.abs(ours - theirs) / np.maximum(np.abs(theirs), 1e-30))))
                 if label == "1":
                     ref = f"{ms(t_ref_geo + t_ref_shade)} | {ms(t_ref_shade)}"
                     ratios = f"{t_render / (t_ref_geo + t_ref_shade):5.2f} | {t_shade / t_ref_shade:5.2f}"
@@ -142,7 +151,10 @@ def render_table(size):
             diffs.append(f"{name} {jnp.dtype(dtype).name} {ref_diff:.1e}")
     print()
     print("Reference image against `render`, largest difference:", "; ".join(diffs))
-    print(f"The shading program's images with its options and with XLA's: equal bit for bit in {sum(same)} of {len(same)} rows")
+    print(
+        "The shading program's images with its options against XLA's: largest relative difference "
+        f"{max(same):.1e}"
+    )
 
 
 if __name__ == "__main__":

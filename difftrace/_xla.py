@@ -9,11 +9,14 @@ steps). The geometry pass, a fit report's statistics and small host-side helpers
 compiled with `quick_options`; a fit's start and solve keep XLA's defaults outside the
 command lines (`fitting._compile.quick_solves`).
 
-Shading programs are compiled with `shading_options`: on a CPU with AVX-512, 512-bit
-vectors where XLA prefers 256-bit ones by default. The images are the same bit for bit;
-the shading pass ran 1.1x to 1.6x faster (`benchmarks/render_speed.py`, `shade` and
-`shade, 256-bit` columns), the geometry pass's loops and a fit's steps no faster, so
-they keep XLA's width. On a GPU the options do nothing.
+Shading programs are compiled with `shading_options`: no library fusions (XLA hands an
+antialiased render's box filter to YNNPACK as a reduction of its own, over per-sample
+values it must first store; without, the filter is one loop with the equation), and
+on a CPU with AVX-512, 512-bit vectors where XLA prefers 256-bit ones by default. The
+images are the same to rounding (bit for bit with one sample a pixel); the shading
+pass ran faster (`benchmarks/render_speed.py`: `XLA options` against its own), while
+the geometry pass's loops and a fit's steps (whose products YNNPACK runs) measured no
+faster with them, so they keep XLA's choices. On a GPU the options do nothing.
 """
 
 import functools
@@ -24,6 +27,7 @@ import numpy as np
 __all__ = ["quick_jit", "quick_options", "shading_jit", "shading_options"]
 
 _QUICK = {"xla_cpu_use_fusion_emitters": False}
+_NO_LIBRARY_FUSIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 _WIDE = {"xla_cpu_prefer_vector_width": 512}
 
 try:
@@ -59,6 +63,11 @@ def _known(options: dict) -> dict:
     return dict(options)
 
 
+def _each_known(options: dict) -> dict:
+    """Those of `options` that this XLA knows, each asked on its own."""
+    return {k: v for k, v in options.items() if _known({k: v})}
+
+
 def _cpu_flags() -> set[str]:
     """The CPU's feature flags (Linux's ``/proc/cpuinfo``; empty elsewhere)."""
     try:
@@ -80,10 +89,11 @@ def quick_options() -> dict:
 
 @functools.cache
 def shading_options() -> dict:
-    """`_WIDE` on a CPU with AVX-512 (``avx512f``) where this XLA knows the option, else
-    ``{}`` (XLA's defaults: on a CPU without 512-bit registers wider vectors are split
-    in two). Asked once, on first use."""
-    return _known(_WIDE) if "avx512f" in _cpu_flags() else {}
+    """`_NO_LIBRARY_FUSIONS`, and `_WIDE` on a CPU with AVX-512 (``avx512f``; on one
+    without 512-bit registers wider vectors are split in two), each where this XLA
+    knows it. Asked once, on first use."""
+    wide = _WIDE if "avx512f" in _cpu_flags() else {}
+    return _each_known({**_NO_LIBRARY_FUSIONS, **wide})
 
 
 def _options_jit(options, fn, jit_kwargs):

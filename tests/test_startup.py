@@ -168,31 +168,41 @@ def test_quick_programs_fall_back_where_xla_lacks_the_option_and_nest_under_jit(
     assert np.allclose(jax.vmap(held)(jnp.ones(2)), 3.0)
 
 
-def test_shading_is_compiled_wide_only_on_avx512_and_its_images_are_xlas_bit_for_bit(monkeypatch):
-    # 512-bit vectors are asked for only where the CPU has AVX-512; the option changes
-    # speed, never a value: the shading program's images equal those of the same
-    # program compiled with XLA's defaults, bit for bit.
+def test_shading_options_depend_on_the_cpu_and_change_no_image_beyond_rounding(monkeypatch):
+    # 512-bit vectors are asked for only where the CPU has AVX-512, and an option this
+    # XLA does not know is left out (not a failed compile). The options change speed,
+    # not values: the shading program's images equal those of the same program
+    # compiled with XLA's defaults, bit for bit at one sample a pixel, to rounding where
+    # the box filter sums samples in another order.
     import jax
 
     from difftrace import _xla
     from difftrace._program import flatten
     from difftrace._render import _shade_program
 
+    no_library = _xla._NO_LIBRARY_FUSIONS
     for flags, wide in (({"sse2", "avx2", "fma"}, False), ({"avx2", "avx512f", "avx512bw"}, True)):
         monkeypatch.setattr(_xla, "_cpu_flags", lambda flags=flags: flags)
         _xla.shading_options.cache_clear()
-        assert _xla.shading_options() == (_xla._WIDE if wide else {})
+        assert _xla.shading_options() == ({**no_library, **_xla._WIDE} if wide else no_library)
+    monkeypatch.setattr(_xla, "_NO_LIBRARY_FUSIONS", {"xla_cpu_no_such_option_in_any_release": ""})
+    _xla.shading_options.cache_clear()
+    assert _xla.shading_options() == (_xla._WIDE if "avx512f" in _xla._cpu_flags() else {})
     monkeypatch.undo()
     _xla.shading_options.cache_clear()
-    assert set(_xla.shading_options()) <= set(_xla._WIDE)
+    assert set(_xla.shading_options()) >= set(no_library)
     plain = jax.jit(_shade_program.__wrapped__)
-    for name, samples in (("three_spheres", 1), ("one_sphere", 2)):
+    for name, samples, adaptive in (("three_spheres", 1, False), ("one_sphere", 3, False), ("three_spheres", 3, True)):
         for dtype in (jnp.float32, jnp.float64):
             scene = dt.example_scene(name, size=24, dtype=dtype)
-            gb = dt.trace(scene, samples=samples)
+            gb = dt.trace(scene, samples=samples, adaptive=adaptive)
             ours = np.asarray(_shade_program(flatten(scene), gb))
-            assert np.array_equal(ours, np.asarray(plain(scene, gb))), (name, dtype)
-            assert np.array_equal(ours, np.asarray(dt.render(scene, samples=samples)))
+            theirs = np.asarray(plain(scene, gb))
+            if samples == 1:
+                assert np.array_equal(ours, theirs), (name, dtype)
+            else:
+                np.testing.assert_allclose(ours, theirs, rtol=4 * np.finfo(dtype).eps, atol=0)
+            assert np.array_equal(ours, np.asarray(dt.render(scene, samples=samples, adaptive=adaptive)))
 
 
 def test_the_command_lines_compile_solves_quickly_and_leave_the_library_as_it_was(tmp_path):
