@@ -15,8 +15,9 @@ calls; compile time (first call) is reported apart.
 
 The second table is the shading program alone at 128x128 to 1024x1024 (float32, one
 sample a pixel), per call and per pixel, with its options and with XLA's (alternating
-rounds); under each scene, a least-squares line through each column: time = fixed +
-slope x pixels.
+rounds); `add 1` is a jitted program that adds 1 to as many float32 values (the least
+an XLA program touching them costs), `numpy add 1` the same in numpy; under each scene,
+a least-squares line through each shading column: time = fixed + slope x pixels.
 """
 
 import argparse
@@ -42,6 +43,11 @@ from difftrace._render import _shade_program  # noqa: E402
 from difftrace._xla import shading_options  # noqa: E402
 
 xla_width = jax.jit(_shade_program.__wrapped__)  # the shading program with XLA's default options
+
+
+@jax.jit
+def add_one(x):
+    return x + 1
 
 
 @jax.jit
@@ -78,23 +84,32 @@ def alternating(pair, rounds=5):
 
 def shading_by_size():
     print()
-    print("| scene | size | shade ms | ns / pixel | XLA options ms | ns / pixel |")
-    print("|---|---:|---:|---:|---:|---:|")
+    print("| scene | size | shade ms | ns / pixel | XLA options ms | ns / pixel | add 1 ms | numpy add 1 ms |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for name in ("one_sphere", "three_spheres"):
         pixels, ours, theirs = [], [], []
         for size in (128, 256, 512, 1024):
             scene = dt.example_scene(name, size=size, dtype=jnp.float32)
             gb = dt.trace(scene, effects=dt.effects(scene))
             flat = flatten(scene)
-            a, b = alternating((lambda: _shade_program(flat, gb), lambda: xla_width(scene, gb)))
             n = size * size
+            ones = jnp.ones(n, jnp.float32)
+            a, b, c = alternating(
+                (lambda: _shade_program(flat, gb), lambda: xla_width(scene, gb), lambda: add_one(ones))
+            )
+            ones_np = np.ones(n, np.float32)
+            _, d = timeit(lambda: ones_np + 1)
             pixels.append(n)
             ours.append(a)
             theirs.append(b)
-            print(f"| {name} | {size} | {ms(a)} | {1e9 * a / n:6.2f} | {ms(b)} | {1e9 * b / n:6.2f} |", flush=True)
+            print(
+                f"| {name} | {size} | {ms(a)} | {1e9 * a / n:6.2f} | {ms(b)} | {1e9 * b / n:6.2f} | {1e3 * c:8.3f} "
+                f"| {1e3 * d:8.3f} |",
+                flush=True,
+            )
         for label, t in (("shade", ours), ("XLA options", theirs)):
             slope, fixed = np.polyfit(np.asarray(pixels, float), np.asarray(t), 1)
-            print(f"| {name} | {label}: fixed + slope | {1e3 * fixed:.3f} ms + {1e9 * slope:.2f} ns/pixel | | | |")
+            print(f"| {name} | {label}: fixed + slope | {1e3 * fixed:.3f} ms + {1e9 * slope:.2f} ns/pixel | | | | | |")
 
 
 def render_table(size):
