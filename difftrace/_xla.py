@@ -64,7 +64,11 @@ def _known(options: dict) -> dict:
 
 
 def _each_known(options: dict) -> dict:
-    """Those of `options` that this XLA knows, each asked on its own."""
+    """Those of `options` that this XLA knows: all of them, asked at once, or else each
+    asked on its own."""
+    whole = _known(options)
+    if whole or len(options) < 2:
+        return whole
     return {k: v for k, v in options.items() if _known({k: v})}
 
 
