@@ -175,6 +175,12 @@ def main():
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "docs"))
     ap.add_argument("--sizes", default="64,128,256,512", help="fit resolutions (comma-separated)")
     args = ap.parse_args()
+    try:  # before the sweep, not after it: a folder that cannot be written fails in one line
+        os.makedirs(args.out, exist_ok=True)
+        with open(os.path.join(args.out, "accuracy_vs_time.md"), "a"):
+            pass
+    except OSError as e:
+        sys.exit(f"accuracy_vs_time: --out {args.out!r} cannot be written: {e.strerror}")
     dt.keep_freed_memory()
     rows = []
     render_study(rows)
