@@ -160,16 +160,16 @@ def mitsuba_scene(mi, direct, scene, shadowed, samples):
             shapes[f"object{i}"] = {"type": "rectangle", "to_world": to_world, "bsdf": bsdf}
         else:
             raise SystemExit(f"mitsuba_compare: no Mitsuba shape for {type(obj).__name__}")
+    if not all(isinstance(light, dt.PointLight) for light in scene.lights):
+        raise SystemExit("mitsuba_compare: only point lights are written here")
     direct.lights = [
         (tuple(float(v) for v in light.position), _rgb(light.intensity), bool(s))
         for light, s in zip(scene.lights, shadowed)
     ]
-    direct.ambient = float(np.asarray(scene.ambient).mean()) if np.ndim(scene.ambient) == 0 else 0.0
-    if np.ndim(scene.ambient):
-        a = _rgb(scene.ambient)
-        if len(set(a)) != 1:
-            raise SystemExit("mitsuba_compare: a coloured ambient light is not written here")
-        direct.ambient = a[0]
+    ambient = _rgb(scene.ambient)
+    if len(set(ambient)) != 1:
+        raise SystemExit("mitsuba_compare: a coloured ambient light is not written here")
+    direct.ambient = ambient[0]
     direct.background = _rgb(scene.background)
     return mi.load_dict(
         {
