@@ -1,6 +1,6 @@
 """Render and shading times of the standard scenes (prints markdown tables).
 
-    python benchmarks/render_speed.py [--size 256] [--only render|shading]
+    python benchmarks/render_speed.py [--size 256] [--only render|shading] [--sync-dispatch]
 
 `render` is a call of `difftrace.render` (geometry pass, then shading and filter, each
 compiled); `shade` is the shading pass alone on a kept G-buffer (what a fitting step
@@ -18,6 +18,11 @@ sample a pixel), per call and per pixel, with its options and with XLA's (altern
 rounds); `add 1` is a jitted program that adds 1 to as many float32 values (the least
 an XLA program touching them costs), `numpy add 1` the same in numpy; under each scene,
 a least-squares line through each shading column: time = fixed + slope x pixels.
+
+`--sync-dispatch` turns JAX's asynchronous CPU dispatch off for the whole run
+(``jax_cpu_enable_async_dispatch``, a process-wide JAX setting that difftrace leaves
+alone): each program then runs on the calling thread, without the hand-off to XLA's
+worker thread and back that most of a small program's fixed time is on this machine.
 """
 
 import argparse
@@ -60,12 +65,15 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--only", choices=("render", "shading"))
+    ap.add_argument("--sync-dispatch", action="store_true", help="jax_cpu_enable_async_dispatch = False")
     args = ap.parse_args()
+    if args.sync_dispatch:
+        jax.config.update("jax_cpu_enable_async_dispatch", False)
     kept = dt.keep_freed_memory()
     print(
         f"# render_speed: {args.size}x{args.size} (shading by size: 128 to 1024), jax {jax.__version__}, "
         f"{jax.devices()[0].device_kind}, {os.cpu_count()} cores, {platform.processor() or platform.machine()}, "
-        f"keep_freed_memory={kept}"
+        f"keep_freed_memory={kept}, async dispatch={jax.config.values['jax_cpu_enable_async_dispatch']}"
     )
     print()
     print(f"shading_options: {shading_options()}")
