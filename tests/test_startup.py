@@ -190,7 +190,9 @@ def test_shading_options_depend_on_the_cpu_and_change_no_image_beyond_rounding(m
     assert _xla.shading_options() == (_xla._WIDE if "avx512f" in _xla._cpu_flags() else {})
     monkeypatch.undo()
     _xla.shading_options.cache_clear()
-    assert set(_xla.shading_options()) >= set(no_library)
+    wide = _xla._WIDE if "avx512f" in _xla._cpu_flags() else {}
+    asked = {**no_library, **wide}
+    assert _xla.shading_options() == {k: v for k, v in asked.items() if _xla._known({k: v})}
     plain = jax.jit(_shade_program.__wrapped__)
     for name, samples, adaptive in (("three_spheres", 1, False), ("one_sphere", 3, False), ("three_spheres", 3, True)):
         for dtype in (jnp.float32, jnp.float64):
