@@ -27,14 +27,17 @@ and the largest difference of the others.
 import argparse
 import os
 import platform
-import statistics
 import sys
 
+import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _timing import ms, timeit  # noqa: E402
+from _timing import alternating, ms  # noqa: E402
+
+import difftrace as dt  # noqa: E402
 
 
 def _mitsuba():
@@ -136,8 +139,6 @@ def _rgb(x):
 
 def mitsuba_scene(mi, direct, scene, shadowed, samples):
     """`scene` (a difftrace `Scene` of spheres and planes) as a Mitsuba scene."""
-    import difftrace as dt
-
     cam = scene.camera
     shapes = {}
     for i, obj in enumerate(scene.objects):
@@ -205,11 +206,6 @@ def main():
     args = ap.parse_args()
     mi, dr = _mitsuba()
     direct = _register(mi, dr)
-    import equinox as eqx
-    import jax.numpy as jnp
-
-    import difftrace as dt
-
     kept = dt.keep_freed_memory()
     print(
         f"# mitsuba_compare: {args.size}x{args.size}, float32, jax {jax.__version__}, mitsuba {mi.__version__} "
@@ -250,23 +246,17 @@ def main():
             params.update()
             img = mi.render(ms_scenes[1], params, spp=1)
             dr.backward(dr.sum(w_mi * img))
-            grads = [dr.grad(params[k]) for k in keys]
-            dr.eval(*grads)
+            dr.eval(*[dr.grad(params[k]) for k in keys])
             dr.sync_thread()
             for k in keys:
                 dr.disable_grad(params[k])
-            return grads
 
-        rows = {
-            "render, 1 sample": (lambda: dt.render(scene), lambda: [mi_render(1)] and None),
-            "render, 4x4 samples": (lambda: dt.render(scene, samples=4), lambda: [mi_render(4)] and None),
-            "grad of a loss through render, eager": (lambda: jax.grad(loss)(mats), lambda: [mi_grad()] and None),
+        rows = {  # (difftrace, Mitsuba); the timed Mitsuba calls return nothing (they have synchronised)
+            "render, 1 sample": (lambda: dt.render(scene), lambda: mi_render(1) is None),
+            "render, 4x4 samples": (lambda: dt.render(scene, samples=4), lambda: mi_render(4) is None),
+            "grad of a loss through render, eager": (lambda: jax.grad(loss)(mats), mi_grad),
             "the same gradient, jit": (lambda: jit_grad(mats, scene), None),
         }
-        for ours, theirs in rows.values():  # compile first
-            jax.block_until_ready(ours())
-            if theirs is not None:
-                theirs()
         diff = np.abs(np.asarray(dt.render(scene)) - np.asarray(mi_render(1))).max(axis=-1)
         gb = dt.trace(scene)
         # beyond the square that stands for the plane: Mitsuba's ray misses, difftrace's hits
@@ -277,16 +267,12 @@ def main():
             f"{(off & ~far).sum()} of the other {(~far).sum()} by more than 1e-3 (a sample on a shadow's edge); "
             f"the rest by at most {diff[~off].max():.1e}"
         )
-        times = {k: ([], []) for k in rows}
-        for _ in range(args.rounds):
-            for k, (ours, theirs) in rows.items():
-                times[k][0].append(timeit(ours, repeat=10, min_time=0.05)[1])
-                if theirs is not None:
-                    times[k][1].append(timeit(theirs, repeat=10, min_time=0.05)[1])
-        for k, (a, b) in times.items():
-            t_ours = statistics.median(a)
-            if b:
-                t_theirs = statistics.median(b)
+        fns = [f for pair in rows.values() for f in pair if f is not None]
+        medians = iter(alternating(fns, rounds=args.rounds))
+        for k, (_, theirs) in rows.items():
+            t_ours = next(medians)
+            if theirs is not None:
+                t_theirs = next(medians)
                 print(f"| {name} | {k} | {ms(t_ours)} | {ms(t_theirs)} | {t_theirs / t_ours:5.2f} |", flush=True)
             else:
                 print(f"| {name} | {k} | {ms(t_ours)} | | |", flush=True)

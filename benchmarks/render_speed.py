@@ -28,7 +28,6 @@ worker thread and back that most of a small program's fixed time is on this mach
 import argparse
 import os
 import platform
-import statistics
 import sys
 
 import equinox as eqx
@@ -40,14 +39,14 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(__file__))
 from _reference import reference  # noqa: E402
-from _timing import ms, timeit  # noqa: E402
+from _timing import alternating, ms, timeit  # noqa: E402
 
 import difftrace as dt  # noqa: E402
 from difftrace._program import flatten  # noqa: E402
 from difftrace._render import _shade_program  # noqa: E402
 from difftrace._xla import shading_options  # noqa: E402
 
-xla_width = jax.jit(_shade_program.__wrapped__)  # the shading program with XLA's default options
+xla_defaults = jax.jit(_shade_program.__wrapped__)  # the shading program with XLA's default options
 
 
 @jax.jit
@@ -84,12 +83,6 @@ def main():
         shading_by_size()
 
 
-def alternating(pair, rounds=5):
-    """Medians over `rounds` rounds that time each of `pair` in turn."""
-    times = [[timeit(f, repeat=10, min_time=0.05)[1] for f in pair] for _ in range(rounds)]
-    return [statistics.median(r[i] for r in times) for i in range(len(pair))]
-
-
 def shading_by_size():
     print()
     print("| scene | size | shade ms | ns / pixel | XLA options ms | ns / pixel | add 1 ms | numpy add 1 ms |")
@@ -103,7 +96,7 @@ def shading_by_size():
             n = size * size
             ones = jnp.ones(n, jnp.float32)
             a, b, c = alternating(
-                (lambda: _shade_program(flat, gb), lambda: xla_width(scene, gb), lambda: add_one(ones))
+                (lambda: _shade_program(flat, gb), lambda: xla_defaults(scene, gb), lambda: add_one(ones))
             )
             ones_np = np.ones(n, np.float32)
             _, d = timeit(lambda: ones_np + 1)
@@ -124,7 +117,7 @@ def render_table(size):
     cols = "render ms | new scene ms | shade ms | stream ms | shade / stream | ref render ms | ref shade ms"
     print(f"| scene | dtype | samples | {cols} | render / ref | shade / ref | XLA options ms | options gain | trace compile s |")
     print("|---|---|---|" + "---:|" * 12)
-    diffs, same = [], []
+    diffs, relative = [], []
     for name in ("one_sphere", "three_spheres"):
         for dtype in (jnp.float32, jnp.float64):
             scene = dt.example_scene(name, size=size, dtype=dtype)
@@ -155,10 +148,10 @@ def render_table(size):
                 _, t_stream = timeit(stream, gb)
                 flat = flatten(scene)
                 t_program, t_xla = alternating(
-                    (lambda g=gb: _shade_program(flat, g), lambda g=gb: xla_width(scene, g))
+                    (lambda g=gb: _shade_program(flat, g), lambda g=gb: xla_defaults(scene, g))
                 )
-                ours, theirs = np.asarray(_shade_program(flat, gb)), np.asarray(xla_width(scene, gb))
-                same.append(float(np.max(np.abs(ours - theirs) / np.maximum(np.abs(theirs), 1e-30))))
+                ours, theirs = np.asarray(_shade_program(flat, gb)), np.asarray(xla_defaults(scene, gb))
+                relative.append(float(np.max(np.abs(ours - theirs) / np.maximum(np.abs(theirs), 1e-30))))
                 if label == "1":
                     ref = f"{ms(t_ref_geo + t_ref_shade)} | {ms(t_ref_shade)}"
                     ratios = f"{t_render / (t_ref_geo + t_ref_shade):5.2f} | {t_shade / t_ref_shade:5.2f}"
@@ -176,7 +169,7 @@ def render_table(size):
     print("Reference image against `render`, largest difference:", "; ".join(diffs))
     print(
         "The shading program's images with its options against XLA's: largest relative difference "
-        f"{max(same):.1e}"
+        f"{max(relative):.1e}"
     )
 
 

@@ -744,7 +744,7 @@ def fit_joint(
 
 
 def _view_features(problems: Problem) -> _varpro.Features:
-    """The stacked views' variable-projection features, stacked."""
+    """The variable-projection features of each of the stacked views, stacked."""
     return eqx.filter_vmap(lambda pb: _varpro.Features(pb.scene, pb.compact, pb.scale))(problems)
 
 
