@@ -103,8 +103,14 @@ def main():
     if args.count_child:
         _count_child(args.count_child)
         return
+    with tempfile.TemporaryDirectory(prefix="difftrace-startup-") as scratch:
+        _measure(args, scratch)
+
+
+def _measure(args, scratch):
+    """The tables; every cache folder and the rendered image live in `scratch`, removed afterwards."""
     py = sys.executable
-    render_out = os.path.join(tempfile.mkdtemp(), "x.png")
+    render_out = os.path.join(scratch, "x.png")
     commands = {
         "import difftrace, fitting": [py, "-c", "import difftrace, fitting"],
         "difftrace render (256x256)": [py, "-m", "difftrace", "render", os.path.join(ROOT, "difftrace", "scenes",
@@ -121,7 +127,7 @@ def main():
         for mode in modes:
             walls, solves = [], []
             for _ in range(args.repeat):
-                cache = tempfile.mkdtemp(prefix="difftrace-cache-")
+                cache = tempfile.mkdtemp(prefix="cache-", dir=scratch)
                 full = cmd + (["--no-cache"] if mode == "off" and not name.startswith("import") else [])
                 if mode == "warm":
                     timed(full, cache)  # fill it
