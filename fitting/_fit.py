@@ -151,9 +151,9 @@ def _timed(key, f, *args, quick: bool = False):
 
     Compiled programs are kept per (`key`, structure and shapes of the arguments), so a
     second fit of the same kind of problem (other numbers, same sizes) compiles nothing
-    and reports a compile time of 0. `quick`: compiled with `difftrace._xla.quick_options`
-    (the report's statistics: as fast with them); otherwise with `_compile.solve_options`
-    (`CompileCache.compiled`).
+    (its compile time is then the look-up's, milliseconds). `quick`: compiled with
+    `difftrace._xla.quick_options` (the report's statistics: as fast with them);
+    otherwise with `_compile.solve_options` (`CompileCache.compiled`).
     """
     dyn, static = eqx.partition(args, eqx.is_array)
     leaves, treedef = jax.tree.flatten(dyn)

@@ -45,6 +45,10 @@ FIRST = (1.5, 3.0)
 #: from 0.1 to 1e4, 4 points a decade.
 STEPS = (0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
 GLOBAL = np.geomspace(0.1, 1e4, 21)
+#: Exponents a `profile_program` call evaluates: both stages' grids (1 + 2 x 2 rows, and
+#: 1 + 2 x 7 + 21) are run in blocks of this many (the last row repeated), so one
+#: compiled program serves both.
+BLOCK = 6
 #: A side of a profile interval this many times wider than the error bar is flagged.
 WIDER = 1.5
 #: chi^2 levels of the intervals (one parameter: about 68% and 95%), and their names.
@@ -199,6 +203,15 @@ def _fmt(x, end):
     return f"{x:.3g}" if x is not None else end
 
 
+def _in_blocks(evaluate, es_grid: np.ndarray):
+    """``evaluate(es_grid)`` (cs, cost: ``(g, o)``; t.t: ``(o,)``), as calls on blocks of
+    `BLOCK` rows."""
+    g = es_grid.shape[0]
+    padded = np.concatenate([es_grid, np.repeat(es_grid[-1:], -g % BLOCK, axis=0)])
+    parts = [[np.asarray(a, np.float64) for a in evaluate(padded[i : i + BLOCK])] for i in range(0, len(padded), BLOCK)]
+    return np.concatenate([p[0] for p in parts])[:g], np.concatenate([p[1] for p in parts])[:g], parts[0][2]
+
+
 def check(result: FitResult, which, evaluate, sigma, dtype) -> FitResult:
     """`result` with its profile intervals and warnings (in place; also returned).
 
@@ -207,7 +220,7 @@ def check(result: FitResult, which, evaluate, sigma, dtype) -> FitResult:
     if not np.isfinite(sigma) or sigma <= 0 or not np.any(which):
         return result
     first = _grid(result, which, FIRST)
-    cs, cost, tt = (np.asarray(a, np.float64) for a in evaluate(first))
+    cs, cost, tt = _in_blocks(evaluate, first)
     which = np.array([w and resolved(cost[0, o], tt[o], sigma, dtype) for o, w in enumerate(which)])
     q = (cost - cost[0]) / sigma**2
     # Rows 1, 3 are +1.5 and +3 standard errors, rows 2, 4 the same below.
@@ -217,7 +230,7 @@ def check(result: FitResult, which, evaluate, sigma, dtype) -> FitResult:
     rest = which & ~fine
     if rest.any():
         second = _grid(result, rest, STEPS, GLOBAL)
-        cs, cost, _ = (np.asarray(a, np.float64) for a in evaluate(second))
+        cs, cost, _ = _in_blocks(evaluate, second)
         report(result, rest, second, cs, (cost - cost[0]) / sigma**2, warn=True)
     return result
 

@@ -3,7 +3,9 @@
 Only the shading pass runs here (deferred shading): the geometry was traced once.
 With one sample per pixel the problem is *compacted* once into a blocked layout: the
 pixels that hit an object and carry weight, sorted by object, each object's run padded
-with weight-0 rows to a whole number of chunks of `CHUNK` rows. Every chunk then
+with weight-0 rows to a whole number of chunks of `CHUNK` rows, and the chunks padded to
+one of a few counts (`padded_chunks`, so that similar problems share their compiled
+programs). Every chunk then
 belongs to one object (`Compact.chunk_object`, an array: the compiled program depends
 on the number of chunks, not on how they divide among the objects), so
 
@@ -95,14 +97,29 @@ def take_rows(x: np.ndarray, rows: np.ndarray, fill=0) -> np.ndarray:
     return np.where(valid, x[..., np.where(valid, rows, 0)], np.asarray(fill, x.dtype))
 
 
+def padded_chunks(n: int) -> int:
+    """The number of chunks a problem of `n` chunks is compiled for: at least 8, and `n`
+    rounded up to a multiple of ``2**(bits(n) - 4)`` (at most 1/8 more rows). Problems
+    of nearly the same size (another target, a mask, a moved object) then have the
+    same shapes and share their compiled programs."""
+    n = max(int(n), 8)
+    step = 1 << max(n.bit_length() - 4, 0)
+    return -(-n // step) * step
+
+
 def compact_rows(gb: dt.GBuffer, target: Target, chunk: int = CHUNK):
     """``(rows, chunk_object)`` of `blocked_rows` for the samples of a 1-sample-per-pixel
-    G-buffer that hit an object and carry weight; `rows` index the G-buffer's samples."""
+    G-buffer that hit an object and carry weight, padded with empty chunks (weight 0,
+    owned by the last object that has rows) to `padded_chunks`; `rows` index the
+    G-buffer's samples (-1: padding)."""
     ids = np.asarray(gb.object_id)
     w = np.asarray(target.weight).reshape(-1, 3)
     keep = np.flatnonzero((ids < gb.n_objects) & (w.sum(-1) > 0))
     local, chunk_object = blocked_rows(ids[keep], gb.n_objects, chunk)
-    if not len(keep):  # no used pixel sees an object: one chunk of padding
+    extra = padded_chunks(len(chunk_object)) - len(chunk_object)
+    chunk_object = np.concatenate([chunk_object, np.full(extra, chunk_object[-1], chunk_object.dtype)])
+    local = np.concatenate([local, np.full(extra * chunk, -1, local.dtype)])
+    if not len(keep):  # no used pixel sees an object: padding only
         return np.full(len(local), -1, np.int64), chunk_object
     return np.where(local >= 0, keep[np.maximum(local, 0)], -1), chunk_object
 

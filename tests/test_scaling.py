@@ -1,4 +1,10 @@
-"""Many objects: the blocked layout of a fit, and programs that do not grow with the objects."""
+"""Many objects: the blocked layout of a fit, and programs that do not grow with the objects
+or change with every problem's size."""
+
+import logging
+import os
+import re
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -10,6 +16,9 @@ import fitting
 from difftrace import _ops, _passes
 from fitting import _jacobian, _residual
 from helpers import _equations
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data_synthetic"))
+from random_scenes import spheres_on_a_plane  # noqa: E402
 
 
 def many_spheres(n, size=24, dtype=jnp.float64):
@@ -40,6 +49,54 @@ def test_blocked_rows_cover_every_sample_once_one_object_a_chunk():
     for o in range(5):
         mine = rows[(owner == o) & valid]
         assert (np.diff(mine) > 0).all()
+
+
+def test_chunk_counts_are_padded_to_few_sizes_by_at_most_an_eighth():
+    counts = np.arange(1, 5000)
+    padded = np.array([_residual.padded_chunks(int(n)) for n in counts])
+    assert (padded >= counts).all() and (np.diff(padded) >= 0).all()
+    assert (padded[counts >= 8] <= counts[counts >= 8] * 9 / 8).all() and (padded[counts < 8] == 8).all()
+    assert len(np.unique(padded)) <= 75  # 4999 sizes: 75 programs
+    assert [_residual.padded_chunks(n) for n in (23, 24, 25, 33, 512, 513)] == [24, 24, 26, 36, 512, 576]
+
+
+class _Compiles(logging.Handler):
+    """The names of the programs XLA compiles while installed (JAX's compile log)."""
+
+    def __init__(self):
+        super().__init__()
+        self.names = []
+
+    def emit(self, record):
+        m = re.search(r"Finished XLA compilation of (\S+)", record.getMessage())
+        if m:
+            self.names.append(m.group(1))
+
+    def __enter__(self):
+        self._was = jax.config.jax_log_compiles
+        jax.config.update("jax_log_compiles", True)
+        logging.getLogger("jax").addHandler(self)
+        return self
+
+    def __exit__(self, *exc):
+        logging.getLogger("jax").removeHandler(self)
+        jax.config.update("jax_log_compiles", self._was)
+
+
+def test_a_fit_of_a_similar_scene_compiles_nothing():
+    # Two random scenes of the same kind (other positions, other materials): their hit
+    # pixels fill 19 and 20 chunks, both fitted as 20, so the second fit (geometry pass,
+    # start, solve, report, profile check) runs the first one's programs. The profile
+    # check's two stages run in blocks of one program.
+    first, second = spheres_on_a_plane(0, size=56), spheres_on_a_plane(11, size=56)
+    with _Compiles() as one:
+        r1 = fitting.fit(*first, noise=0.01)
+    with _Compiles() as two:
+        r2 = fitting.fit(*second, noise=0.01)
+    assert r1.success and r2.success and r2.compile_s < 0.05 < r1.compile_s
+    assert two.names == [], two.names
+    assert one.names.count("jit(profile_program)") <= 1, one.names
+    assert any("profile" in w for w in r1.warnings + r2.warnings), (r1.warnings, r2.warnings)
 
 
 def test_object_sums_equal_bincount():
