@@ -652,10 +652,8 @@ class _joint_fit(eqx.Module):
     solver: str = eqx.field(static=True)
     start: str = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
-    rtol: float = eqx.field(static=True)
-    atol: float = eqx.field(static=True)
 
-    def __call__(self, problems: Problem):
+    def __call__(self, problems: Problem, tol):
         layout = problems.layout
         scene0 = _take(problems.scene, 0)
         feats = (
@@ -666,7 +664,7 @@ class _joint_fit(eqx.Module):
         p0 = _varpro.start_vector(feats, layout, scene0, self.start)[0]
         theta0 = layout.from_physical(_interior(layout, p0))
         s = StructuredGaussNewton(
-            _joint_derivatives(), kind=self.solver, rtol=self.rtol, atol=self.atol, judge=_joint_judge
+            _joint_derivatives(), kind=self.solver, rtol=tol[0], atol=tol[1], judge=_joint_judge
         )
         sol = optx.minimise(_joint_loss, s, theta0, args=problems, max_steps=self.max_steps, throw=False)
         p = layout.to_physical(sol.value)
@@ -725,10 +723,10 @@ def fit_joint(
     problems, layout = stack_problems(
         scenes, targets, free=free, common_scale=True, view_noise=levels, gbuffers=gbs
     )
-    fn = _joint_fit(solver, start, max_steps, rtol, atol)
-    from ._fit import _timed
+    fn = _joint_fit(solver, start, max_steps)
+    from ._fit import _timed, tolerances
 
-    (p, p0, code, steps, st), t_compile, t_run = _timed(("joint", fn), fn, problems)
+    (p, p0, code, steps, st), t_compile, t_run = _timed(("joint", fn), fn, problems, tolerances(rtol, atol))
     first = scenes[0]
     pb = Problem(first, None, None, None, problems.scale[0], layout)
     views = []

@@ -305,17 +305,18 @@ def _fit_problem(
     layout = problem.layout
     feat = None if start == "scene" else features()
     (p0, es), t_compile0, t_start = _timed(("start", layout, start), _start(layout, start), feat, scene)
+    tol = tolerances(rtol, atol)
     if solver == "varpro":
-        config = ("varpro", layout, max_steps, rtol, atol)
+        config = ("varpro", layout, max_steps)
         (p, code, steps, st), t_compile, t_run = _timed(
-            config, _run_varpro(layout, max_steps, rtol, atol), features(), scene, es
+            config, _run_varpro(layout, max_steps), features(), scene, es, tol
         )
     else:
         steps_shown = progress == "steps"
-        config = (solver, max_steps, rtol, atol, steps_shown, structured)
+        config = (solver, max_steps, steps_shown, structured)
         _progress.phase(f"solving ({solver})")
         (p, code, steps, (st, reported)), t_compile, t_run = _timed(
-            config, _run(solver, max_steps, rtol, atol, steps_shown, structured), p0, problem
+            config, _run(solver, max_steps, steps_shown, structured), p0, problem, tol
         )
         st = st if bool(reported) else None
     _progress.phase("reporting")
@@ -400,23 +401,27 @@ class _start(eqx.Module):
         return _varpro.start_vector(feat, self.layout, scene, self.start)
 
 
+def tolerances(rtol: float, atol: float):
+    """`rtol` and `atol` as arguments of a compiled solve (weakly typed 0-d arrays: the
+    arithmetic of Python numbers), so that other tolerances run the same program."""
+    return jnp.asarray(float(rtol)), jnp.asarray(float(atol))
+
+
 class _run(eqx.Module):
     solver: str = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
-    rtol: float = eqx.field(static=True)
-    atol: float = eqx.field(static=True)
     progress: bool = eqx.field(static=True)
     structured: bool = eqx.field(static=True)
 
-    def __call__(self, p0, problem):
+    def __call__(self, p0, problem, tol):
         theta0 = problem.layout.from_physical(_interior(problem.layout, p0))
         sol = _solve(
             problem,
             theta0,
             solver=self.solver,
             max_steps=self.max_steps,
-            rtol=self.rtol,
-            atol=self.atol,
+            rtol=tol[0],
+            atol=tol[1],
             adjoint=None,
             progress=self.progress,
             structured_solver=self.structured,
@@ -432,12 +437,10 @@ class _run(eqx.Module):
 class _run_varpro(eqx.Module):
     layout: Layout = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
-    rtol: float = eqx.field(static=True)
-    atol: float = eqx.field(static=True)
 
-    def __call__(self, feat, scene, es0):
+    def __call__(self, feat, scene, es0, tol):
         res_v, solve_x, idx = _varpro.projected(feat, self.layout, scene)
-        lm = make_solver("varpro", rtol=self.rtol, atol=self.atol)
+        lm = make_solver("varpro", rtol=tol[0], atol=tol[1])
         sol = optx.least_squares(
             res_v, lm, jnp.log(es0[idx]), options={"jac": "fwd"}, max_steps=self.max_steps, throw=False
         )

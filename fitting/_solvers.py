@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
+from jaxtyping import ScalarLike
 
 __all__ = ["SOLVERS", "make_solver", "StructuredGaussNewton", "marquardt_scale", "near_minimum", "newton_ratio"]
 
@@ -137,8 +138,8 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
     solution needs no second pass.
     """
 
-    rtol: float
-    atol: float
+    rtol: ScalarLike
+    atol: ScalarLike
     norm: Callable
     descent: optx.AbstractDescent
     search: optx.AbstractSearch
@@ -152,8 +153,8 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
         derivatives,
         *,
         kind: str,
-        rtol: float,
-        atol: float,
+        rtol: ScalarLike,
+        atol: ScalarLike,
         progress: bool = False,
         judge=None,
         report=None,
@@ -308,8 +309,8 @@ SOLVERS = ("varpro", "lm", "gn", "dogleg", "bfgs", "adam")
 def make_solver(
     name: str,
     *,
-    rtol: float,
-    atol: float,
+    rtol: ScalarLike,
+    atol: ScalarLike,
     learning_rate: float = 0.02,
     structured: bool = False,
     progress: bool = False,

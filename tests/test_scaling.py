@@ -99,6 +99,20 @@ def test_a_fit_of_a_similar_scene_compiles_nothing():
     assert any("profile" in w for w in r1.warnings + r2.warnings), (r1.warnings, r2.warnings)
 
 
+def test_other_tolerances_run_the_same_programs():
+    # rtol and atol are arguments of the compiled solve, not constants in it: a fit
+    # (and a joint fit) at other tolerances compiles nothing, and stops where they say.
+    scene, target = spheres_on_a_plane(3, size=40)
+    tight = fitting.fit(scene, target, noise=0.01)
+    joint = fitting.fit_joint([scene], [target], noise=0.01)
+    with _Compiles() as again:
+        loose = fitting.fit(scene, target, noise=0.01, rtol=1e-2, atol=1e-2, restart=False)
+        loose_joint = fitting.fit_joint([scene], [target], noise=0.01, rtol=1e-2, atol=1e-2)
+    assert again.names == [], again.names
+    assert loose_joint.steps < joint.steps and loose.steps <= tight.steps, (loose_joint.steps, joint.steps)
+    assert loose_joint.remaining > joint.remaining, (loose_joint.remaining, joint.remaining)
+
+
 def test_object_sums_equal_bincount():
     scene = many_spheres(12)
     pb = fitting.make_problem(scene, dt.render(scene))
