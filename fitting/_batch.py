@@ -33,7 +33,7 @@ import difftrace as dt
 
 from . import _jacobian, _report, _varpro
 from ._compile import CompileCache
-from ._fit import STARTS, _interior, goodness_of, polish, profiled
+from ._fit import STARTS, _interior, goodness_of, polish, profiled, tolerances
 from ._goodness import view_levels
 from ._options import check_options, per_member_noise
 from ._params import make_layout
@@ -235,14 +235,15 @@ def _as_stack(scenes, n):
 
 
 class _Config(eqx.Module):
+    """What the batch's programs are compiled for; the tolerances `tol` = (rtol, atol)
+    are their arguments (`fitting._fit.tolerances`)."""
+
     solver: str = eqx.field(static=True)
     start: str = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
-    rtol: float = eqx.field(static=True)
-    atol: float = eqx.field(static=True)
 
-    def make(self):
-        return make_solver(self.solver, rtol=self.rtol, atol=self.atol, structured=True)
+    def make(self, tol):
+        return make_solver(self.solver, rtol=tol[0], atol=tol[1], structured=True)
 
 
 class _Carry(eqx.Module):
@@ -259,7 +260,7 @@ class _begin(eqx.Module):
 
     config: _Config
 
-    def __call__(self, problem: Problem):
+    def __call__(self, problem: Problem, tol):
         layout = problem.layout
         feat = (
             None
@@ -269,7 +270,7 @@ class _begin(eqx.Module):
         p0 = _varpro.start_vector(feat, layout, problem.scene, self.config.start)[0]
         y0 = layout.from_physical(_interior(layout, p0))
         f_struct = jax.ShapeDtypeStruct((), y0.dtype)
-        state = self.config.make().init(_jacobian.loss, y0, problem, {}, f_struct, None, frozenset())
+        state = self.config.make(tol).init(_jacobian.loss, y0, problem, {}, f_struct, None, frozenset())
         return p0, _Carry(y0, state, jnp.array(0), jnp.array(False))
 
 
@@ -280,10 +281,10 @@ def _where(mask, a, b):
     return eqx.combine(out, sa)
 
 
-def _one_step(config: "_Config", problem: Problem, c: "_Carry") -> "_Carry":
+def _one_step(config: "_Config", problem: Problem, c: "_Carry", tol) -> "_Carry":
     """One solver step of one member; it stops exactly where optimistix's loop would:
     terminated, a non-successful result, or `max_steps`."""
-    solver = config.make()
+    solver = config.make(tol)
     y, state, _ = solver.step(_jacobian.loss, c.y, problem, {}, c.state, frozenset())
     terminate, result = solver.terminate(_jacobian.loss, y, problem, {}, state, frozenset())
     result = optx.RESULTS.where(jnp.all(jnp.isfinite(y)), result, optx.RESULTS.nonfinite)
@@ -299,10 +300,10 @@ class _whole(eqx.Module):
 
     config: _Config
 
-    def __call__(self, problem: Problem):
-        p0, carry = _begin(self.config)(problem)
-        carry = jax.lax.while_loop(lambda c: ~c.done, lambda c: _one_step(self.config, problem, c), carry)
-        return p0, carry, _finish(self.config)(problem, carry)
+    def __call__(self, problem: Problem, tol):
+        p0, carry = _begin(self.config)(problem, tol)
+        carry = jax.lax.while_loop(lambda c: ~c.done, lambda c: _one_step(self.config, problem, c, tol), carry)
+        return p0, carry, _finish(self.config)(problem, carry, tol)
 
 
 class _mapped(eqx.Module):
@@ -311,8 +312,9 @@ class _mapped(eqx.Module):
 
     config: _Config
 
-    def __call__(self, problems: Problem):
-        return jax.vmap(lambda pbs: jax.lax.map(_whole(self.config), pbs))(problems)  # (1, width, ...)
+    def __call__(self, problems: Problem, tol):
+        whole = _whole(self.config)
+        return jax.vmap(lambda pbs: jax.lax.map(lambda pb: whole(pb, tol), pbs))(problems)  # (1, width, ...)
 
 
 class _advance(eqx.Module):
@@ -320,9 +322,9 @@ class _advance(eqx.Module):
 
     config: _Config
 
-    def __call__(self, problems: Problem, carry: _Carry, budget):
+    def __call__(self, problems: Problem, carry: _Carry, budget, tol):
         def one(problem, c):
-            return _one_step(self.config, problem, c)
+            return _one_step(self.config, problem, c, tol)
 
         def cond(loop):
             i, c = loop
@@ -342,8 +344,8 @@ class _finish(eqx.Module):
 
     config: _Config
 
-    def __call__(self, problem: Problem, c: _Carry):
-        solver = self.config.make()
+    def __call__(self, problem: Problem, c: _Carry, tol):
+        solver = self.config.make(tol)
         terminate, result = solver.terminate(_jacobian.loss, c.y, problem, {}, c.state, frozenset())
         result = optx.RESULTS.where(jnp.all(jnp.isfinite(c.y)), result, optx.RESULTS.nonfinite)
         result = optx.RESULTS.where(
@@ -507,10 +509,11 @@ def fit_batch(
         mode = "map" if cpu and problem.compact.gbuffer.width > _MAP_ABOVE else "vmap"
     dyn, static = eqx.partition(problem, eqx.is_array)
     host = jax.tree.map(np.asarray, dyn)
-    config = _Config(solver, start, max_steps, rtol, atol)
-    begin = eqx.filter_vmap(_begin(config))
+    config = _Config(solver, start, max_steps)
+    tol = tolerances(rtol, atol)
+    begin = eqx.filter_vmap(_begin(config), in_axes=(eqx.if_array(0), None))
     advance = _advance(config)
-    finish = eqx.filter_vmap(_finish(config))
+    finish = eqx.filter_vmap(_finish(config), in_axes=(eqx.if_array(0), eqx.if_array(0), None))
     mapped = _mapped(config)
     t1 = time.perf_counter()
     timing = {"compile": 0.0, "run": 0.0}
@@ -520,7 +523,7 @@ def fit_batch(
         (asynchronously, so the devices work at once), then all fetched."""
         ta = time.perf_counter()
         ready = [
-            _compiled((name, solver, start, max_steps, rtol, atol), fn, devices[j % n_dev], *args)
+            _compiled((name, solver, start, max_steps), fn, devices[j % n_dev], *args, tol)
             for j, args in enumerate(jobs)
         ]
         tb = time.perf_counter()
@@ -724,7 +727,7 @@ def fit_joint(
         scenes, targets, free=free, common_scale=True, view_noise=levels, gbuffers=gbs
     )
     fn = _joint_fit(solver, start, max_steps)
-    from ._fit import _timed, tolerances
+    from ._fit import _timed
 
     (p, p0, code, steps, st), t_compile, t_run = _timed(("joint", fn), fn, problems, tolerances(rtol, atol))
     first = scenes[0]

@@ -100,17 +100,21 @@ def test_a_fit_of_a_similar_scene_compiles_nothing():
 
 
 def test_other_tolerances_run_the_same_programs():
-    # rtol and atol are arguments of the compiled solve, not constants in it: a fit
-    # (and a joint fit) at other tolerances compiles nothing, and stops where they say.
+    # rtol and atol are arguments of the compiled solve, not constants in it: a fit, a
+    # joint fit and a batch at other tolerances compile nothing, and stop where they say.
     scene, target = spheres_on_a_plane(3, size=40)
     tight = fitting.fit(scene, target, noise=0.01)
     joint = fitting.fit_joint([scene], [target], noise=0.01)
+    batch = fitting.fit_batch([scene, scene], [target, target[::-1]], noise=0.01)
     with _Compiles() as again:
         loose = fitting.fit(scene, target, noise=0.01, rtol=1e-2, atol=1e-2, restart=False)
         loose_joint = fitting.fit_joint([scene], [target], noise=0.01, rtol=1e-2, atol=1e-2)
+        loose_batch = fitting.fit_batch([scene, scene], [target, target[::-1]], noise=0.01, rtol=1e-2, atol=1e-2)
     assert again.names == [], again.names
     assert loose_joint.steps < joint.steps and loose.steps <= tight.steps, (loose_joint.steps, joint.steps)
     assert loose_joint.remaining > joint.remaining, (loose_joint.remaining, joint.remaining)
+    few, many = [r.steps for r in loose_batch.results], [r.steps for r in batch.results]
+    assert sum(few) < sum(many), (few, many)
 
 
 def test_object_sums_equal_bincount():
