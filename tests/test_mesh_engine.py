@@ -171,6 +171,29 @@ np.save(sys.argv[1], eager)
     np.testing.assert_allclose(images["auto"], images["jax"], rtol=0, atol=1e-9)
 
 
+def test_a_script_that_ends_while_its_last_trace_runs_exits_cleanly():
+    # A trace dispatches its programs asynchronously; the host engine's call back into
+    # Python. A script that kept one field of its last trace and dropped the rest ended
+    # while the shadow rays' program still ran: its callback met the finalising
+    # interpreter and the process aborted ("PyGILState_Release", status 134: 5 of 6 runs
+    # of a script like this one) unless the trace waits for its host engine's programs.
+    # Run 3 times.
+    code = f"""
+import sys, numpy as np, jax
+jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, {os.path.dirname(__file__)!r})
+from test_mesh_engine import _ball_scene
+import difftrace as dt
+scene = _ball_scene(size=96)
+dt.render(scene)
+print(int(np.sum(np.asarray(dt.trace(scene).object_id) == 0)))
+"""
+    env = {k: v for k, v in os.environ.items() if k != "DIFFTRACE_MESH_ENGINE"}
+    for _ in range(3):
+        r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0 and "Fatal Python error" not in r.stderr, (r.returncode, r.stderr[-1500:])
+
+
 def test_a_large_mesh_under_jit_vmap_and_grad():
     scene = _ball_scene(size=12)
     program = jax.make_jaxpr(dt.render)(scene)
