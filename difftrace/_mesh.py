@@ -410,6 +410,7 @@ class Mesh(AbstractObject):
     trace_order: ClassVar[int] = 2
     primitives: ClassVar[bool] = True
     culls_idle_rays: ClassVar[bool] = True  # the host engine skips them before tracing
+    calls_the_host: ClassVar[bool] = True  # from `MIN_FACES` triangles, where embreex is installed
     self_shadow_why: ClassVar[str] = (
         "may shadow itself (only a flat, closed, convex mesh seen from outside cannot)"
     )

@@ -356,14 +356,13 @@ def _trace_samples(scene: Scene, fx: Effects, where: str, samples: int = 1, edge
     )
     surface = (object_id, position, normal, texcoord)
     out = _run(_lighting_program, lighting, *surface, direction, blocked, fx=fx, n=n, store=True)
-    if any(type(o).culls_idle_rays for o in scene.objects):
+    if any(type(o).calls_the_host for o in scene.objects):
         _finished(nearest, blocked)
     return (object_id, position, normal) + out + (texcoord,) if object_id.shape[0] == n else out
 
 
 def _finished(*outputs) -> None:
-    """Wait for the programs that gave `outputs` (those computed here, not traced). A
-    host engine's programs call back into Python (`_embree`); one still running when
-    the interpreter finalises aborts the process, and a program whose outputs were all
-    dropped cannot be waited for at exit."""
+    """Wait for the programs that gave `outputs` (those computed here, not traced; see
+    `AbstractObject.calls_the_host`): a program whose outputs were all dropped cannot be
+    waited for at exit."""
     jax.block_until_ready([x for x in jax.tree.leaves(outputs) if not isinstance(x, jax.core.Tracer)])

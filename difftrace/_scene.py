@@ -226,6 +226,12 @@ class AbstractObject(eqx.Module):
     #: for every kind it tests them against; their answers are masked, whatever they are.
     culls_idle_rays: ClassVar[bool] = False
 
+    #: Whether the kind's geometry programs may call back into Python (a large mesh's
+    #: host engine, through `jax.pure_callback`): a trace computed with such a kind waits
+    #: for its programs before it returns, since a callback that starts while the
+    #: interpreter finalises aborts the process.
+    calls_the_host: ClassVar[bool] = False
+
     @classmethod
     def hit(cls, params, origin, direction):
         """``(distance, primitive)``: `distance` and, per ray, the index of the primitive

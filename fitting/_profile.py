@@ -208,8 +208,9 @@ def _in_blocks(evaluate, es_grid: np.ndarray):
     `BLOCK` rows."""
     g = es_grid.shape[0]
     padded = np.concatenate([es_grid, np.repeat(es_grid[-1:], -g % BLOCK, axis=0)])
-    parts = [[np.asarray(a, np.float64) for a in evaluate(padded[i : i + BLOCK])] for i in range(0, len(padded), BLOCK)]
-    return np.concatenate([p[0] for p in parts])[:g], np.concatenate([p[1] for p in parts])[:g], parts[0][2]
+    parts = [evaluate(padded[i : i + BLOCK]) for i in range(0, len(padded), BLOCK)]
+    cs, cost = (np.concatenate([np.asarray(p[k], np.float64) for p in parts])[:g] for k in (0, 1))
+    return cs, cost, np.asarray(parts[0][2], np.float64)
 
 
 def check(result: FitResult, which, evaluate, sigma, dtype) -> FitResult:
