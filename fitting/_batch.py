@@ -39,7 +39,7 @@ from ._options import check_options, per_member_noise
 from ._params import make_layout
 from ._residual import CHUNK, Compact, Problem, compact_rows, take_rows
 from ._result import FitResult
-from ._solvers import StructuredGaussNewton, judge, make_solver
+from ._solvers import StructuredGaussNewton, box, judge, make_solver
 from ._target import Target, load_target, make_target, rms_scale
 
 __all__ = ["fit_batch", "fit_joint", "BatchResult", "stack_problems"]
@@ -667,7 +667,7 @@ class _joint_fit(eqx.Module):
         p0 = _varpro.start_vector(feats, layout, scene0, self.start)[0]
         theta0 = layout.from_physical(_interior(layout, p0))
         s = StructuredGaussNewton(
-            _joint_derivatives(), kind=self.solver, rtol=tol[0], atol=tol[1], judge=_joint_judge
+            _joint_derivatives(), kind=self.solver, rtol=tol[0], atol=tol[1], judge=_joint_judge, box=box
         )
         sol = optx.minimise(_joint_loss, s, theta0, args=problems, max_steps=self.max_steps, throw=False)
         p = layout.to_physical(sol.value)

@@ -172,8 +172,9 @@ def _timed(key, f, *args, quick: bool = False):
 
 
 def _interior(layout: Layout, p):
-    """Start values nudged off the bounds (the reflection's slope is undefined there,
-    and |u|'s derivative at 0 is 0): ci, cs into (0, 1), es inside `ES_RANGE`, a zero
+    """Start values nudged off the bounds (corners of the reflection and of |u|, which
+    the solvers that step through them, BFGS, Adam and optimistix's own least squares,
+    see as kinks): ci, cs into (0, 1), es inside `ES_RANGE`, a zero
     light intensity or ambient channel to 1e-6 of the largest free one."""
     kinds = np.array(layout.kinds())
     is_unit = (kinds == "ci") | (kinds == "cs")
@@ -361,9 +362,9 @@ def polish(problem: Problem, p, st, out: FitResult, rebuild) -> FitResult:
     """`out` (the result at physical `p`, with its `Stats` `st`), or, where it stopped
     short of its minimum (`FitResult.remaining` above `SHORT`), the result after up to
     `_POLISH` Gauss-Newton steps in the parameters with a standard error, each kept
-    only if it lowers the cost: where the solver stalled on a bound (the reflection's
-    corner rejects every step that moves that parameter, or mixes in one the image
-    barely sees), that step in the others still gets there. ``rebuild(p, st, n)``
+    only if it lowers the cost: where the solver stopped short (its steps mixing in a
+    parameter the image barely sees, or one on its bound), that step in the others
+    still gets there. ``rebuild(p, st, n)``
     makes the result after `n` such steps."""
     n = 0
     while out.remaining > SHORT and n < _POLISH:

@@ -54,9 +54,43 @@ _LOG_ES = (float(np.log(ES_RANGE[0])), float(np.log(ES_RANGE[1])))
 _SIZE = {"ci": 3, "cs": 1, "es": 1}
 
 
+@jax.custom_jvp
 def reflect(u):
-    """The triangle wave onto [0, 1]: identity on [0, 1], mirrored outside."""
+    """The triangle wave onto [0, 1]: identity on [0, 1], mirrored outside. Its slope is
+    ±1 everywhere, at the corners too: +1 on all of [0, 1], ends included (JAX's own
+    derivative of ``|x|`` at 0 is 0, which would hold a parameter on 0 for good)."""
     return jnp.abs(jnp.mod(u + 1, 2) - 1)
+
+
+@reflect.defjvp
+def _reflect_jvp(primals, tangents):
+    (u,), (du,) = primals, tangents
+    return reflect(u), jnp.where(jnp.mod(u, 2) <= 1, du, -du)
+
+
+@jax.custom_jvp
+def _magnitude(u):
+    """``|u|`` with slope +1 at 0 (into the box ``u >= 0``)."""
+    return jnp.abs(u)
+
+
+@_magnitude.defjvp
+def _magnitude_jvp(primals, tangents):
+    (u,), (du,) = primals, tangents
+    return jnp.abs(u), jnp.where(u >= 0, du, -du)
+
+
+@jax.custom_jvp
+def _clip_log_es(v):
+    """`v` clipped to ``log ES_RANGE``, with slope 1 on the range, its ends included."""
+    return jnp.clip(v, *_LOG_ES)
+
+
+@_clip_log_es.defjvp
+def _clip_log_es_jvp(primals, tangents):
+    (v,), (dv,) = primals, tangents
+    inside = (v >= _LOG_ES[0]) & (v <= _LOG_ES[1])
+    return _clip_log_es(v), jnp.where(inside, dv, jnp.zeros_like(dv))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,9 +155,22 @@ class Layout:
         kinds = np.array(self.kinds())
         is_es = kinds == "es"
         is_light = (kinds == "intensity") | (kinds == "ambient")
-        log_es = jnp.clip(theta, *_LOG_ES)
-        unit = jnp.where(is_light, jnp.abs(theta), reflect(theta))
+        log_es = _clip_log_es(theta)
+        unit = jnp.where(is_light, _magnitude(theta), reflect(theta))
         return jnp.where(is_es, jnp.exp(jnp.where(is_es, log_es, 0.0)), unit)
+
+    def box(self):
+        """The bounds of θ, ``(lo, hi)`` (numpy, θ order), within which `to_physical` is
+        the identity map of each coefficient: [0, 1] for ci and cs, [0, inf) for a light
+        intensity and the ambient light, ``log ES_RANGE`` for log es. A solver that
+        keeps θ in this box (`fitting._solvers.StructuredGaussNewton`) lands a
+        parameter whose minimum lies outside exactly on its bound."""
+        kinds = np.array(self.kinds())
+        unit = (kinds == "ci") | (kinds == "cs")
+        es = kinds == "es"
+        lo = np.where(es, _LOG_ES[0], 0.0)
+        hi = np.where(unit, 1.0, np.where(es, _LOG_ES[1], np.inf))
+        return lo, hi
 
     def from_physical(self, p):
         is_es = np.array([k == "es" for k in self.kinds()])

@@ -201,9 +201,9 @@ def _bounds_word(names) -> str:
 def gauss_newton_step(st: Stats, p, kinds, free) -> np.ndarray:
     """The Gauss-Newton step ``-(J^T J)^+ J^T r`` at physical `p` over the `free`
     parameters (those with a standard error: off their bounds and determined), the
-    others held, cut at the bounds (numpy). A fit that stalls on a corner of the
-    bounds' reflection (a parameter on its bound, or one the image barely sees, whose
-    steps the solver's full step mixes in) can still take this step in the others."""
+    others held, cut at the bounds (numpy). A fit that stops short (a parameter on its
+    bound, or one the image barely sees, whose steps the solver's full step mixes in)
+    can still take this step in the others."""
     vals = np.asarray(p, np.float64)
     H = np.asarray(st.H, np.float64)
     g = np.asarray(st.g, np.float64)

@@ -35,6 +35,7 @@ class _State(eqx.Module):
     terminate: jnp.ndarray
     result: optx.RESULTS
     num_accepted_steps: jnp.ndarray
+    held: jnp.ndarray  # parameters held on their bound at the accepted point (see `box`)
     report: object  # `StructuredGaussNewton.report` at the accepted point that ended the solve
 
     @property
@@ -117,6 +118,16 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
     optimistix's criterion (a small change of y and f over `rtol`, `atol`), which at
     rounding level ends noisy fits at a step that depends on the order of the sums.
 
+    `box(args)`, where given, is ``(lo, hi)``, bounds of y (`Layout.box`) that the
+    solve keeps to: a trial point beyond them is clamped onto them (a projected step),
+    and a parameter on a bound whose gradient points out of the box is *held* there
+    (its gradient, and its row and column of the matrix, left out of the next descent)
+    until the gradient turns inward. Without it a parameter whose minimum lies beyond
+    its bound is folded back by the reflection of `Layout.to_physical` at every step
+    that crosses it: the trust region shrinks for every parameter, and the solve crawls
+    (30 to 40 steps where 5 to 10 do, or `max_steps`). With it, `near_minimum` counts
+    every parameter that is not held as free.
+
     The descent, the search and that criterion work in Marquardt's scaled variables
     ``y / scale`` (`marquardt_scale`), the scale taken from the first step's matrix:
     the same derivatives that start the solve, so a solve evaluates them once per step
@@ -147,6 +158,7 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
     derivatives: Callable
     judge: Callable | None
     report: Callable | None
+    box: Callable | None
 
     def __init__(
         self,
@@ -158,12 +170,14 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
         progress: bool = False,
         judge=None,
         report=None,
+        box=None,
     ):
         self.rtol, self.atol, self.norm = rtol, atol, optx.max_norm
         self.verbose = progress_verbose if progress else _quiet
         self.derivatives = derivatives
         self.judge = judge
         self.report = report
+        self.box = box
         if kind == "lm":
             self.descent, self.search = optx.DampedNewtonDescent(), optx.ClassicalTrustRegion()
         elif kind == "gn":
@@ -200,6 +214,7 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
             terminate=jnp.array(False),
             result=optx.RESULTS.successful,
             num_accepted_steps=jnp.array(0),
+            held=jnp.zeros(y.shape, bool),
             report=report,
         )
 
@@ -209,6 +224,11 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
         grad, H = grad.astype(y.dtype), H.astype(y.dtype)
         scale = jnp.where(state.first_step, marquardt_scale(H), state.scale)
         y_z, y_eval_z = y / scale, state.y_eval / scale  # Marquardt's variables
+        if self.box is None:
+            held = jnp.zeros(y.shape, bool)
+        else:
+            lo, hi = (jnp.asarray(b, y.dtype) for b in self.box(args))
+            held = ((state.y_eval <= lo) & (grad > 0)) | ((state.y_eval >= hi) & (grad < 0))
         step_size, accept, search_result, search_state = self.search.step(
             state.first_step,
             y_z,
@@ -217,35 +237,43 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
             optx.FunctionInfo.Eval(f_eval),
             state.search_state,
         )
+        # The descent at this point leaves the held parameters where they are: no
+        # gradient, and a unit row and column of the (scaled) matrix.
+        H_z = jnp.where(held[:, None] | held[None, :], 0, H * scale[:, None] * scale[None, :])
         info = optx.FunctionInfo.EvalGradHessian(
             f_eval,
-            grad * scale,
-            lx.MatrixLinearOperator(H * scale[:, None] * scale[None, :], lx.positive_semidefinite_tag),
+            jnp.where(held, 0, grad * scale),
+            lx.MatrixLinearOperator(H_z + jnp.diag(jnp.where(held, 1, 0).astype(H.dtype)), lx.positive_semidefinite_tag),
         )
         queried = self.descent.query(y_eval_z, info, state.descent_state)
         done = _converged(
             self.rtol, self.atol, y_eval_z, y_eval_z - y_z, f_eval, f_eval - state.f_info.f
         ) & ~state.first_step
         if self.judge is not None:
-            done = done | near_minimum(grad, H, f_eval, *self.judge(state.y_eval, args))
-        y, f_info, descent_state, terminate = _select(
+            count, free = self.judge(state.y_eval, args)
+            free = free if self.box is None else ~held
+            done = done | near_minimum(grad, H, f_eval, count, free)
+        y, f_info, descent_state, terminate, held = _select(
             accept,
-            (state.y_eval, info, queried, done),
-            (y, state.f_info, state.descent_state, jnp.array(False)),
+            (state.y_eval, info, queried, done, held),
+            (y, state.f_info, state.descent_state, jnp.array(False), state.held),
         )
         report = state.report
         if self.report is not None:  # `terminate` is `accept & done`: this point ends the solve
             report = jax.lax.cond(terminate, lambda: self.report(intermediates[0], args), lambda: state.report)
         self.verbose(loss_this_step=("Loss on this step", f_eval))
         y_descent, descent_result = self.descent.step(step_size, descent_state)
+        # The search's step size is a Python float (float64 under x64): keep y's dtype.
+        # Added in the scaled variables, then scaled back: ``y + step * scale`` is a
+        # multiply-add that XLA fuses into an FMA in one program and not in another,
+        # and a batch member would no longer take its own fit's steps.
+        y_next = ((y / scale + y_descent) * scale).astype(y.dtype)
+        if self.box is not None:
+            y_next = jnp.where(held, y, jnp.clip(y_next, lo, hi))
         result = optx.RESULTS.where(search_result == optx.RESULTS.successful, descent_result, search_result)
         state = _State(
             first_step=jnp.array(False),
-            # The search's step size is a Python float (float64 under x64): keep y's dtype.
-            # Added in the scaled variables, then scaled back: ``y + step * scale`` is a
-            # multiply-add that XLA fuses into an FMA in one program and not in another,
-            # and a batch member would no longer take its own fit's steps.
-            y_eval=((y / scale + y_descent) * scale).astype(y.dtype),
+            y_eval=y_next,
             scale=scale,
             search_state=search_state,
             f_info=f_info,
@@ -253,6 +281,7 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
             terminate=terminate,
             result=result,
             num_accepted_steps=state.num_accepted_steps + jnp.where(accept, 1, 0),
+            held=held,
             report=report,
         )
         return y, state, None
@@ -302,6 +331,11 @@ def judge(theta, problem):
     return jnp.sum(row_weights(problem) > 0), ~(lower | upper)
 
 
+def box(problem):
+    """The bounds of θ a structured solve keeps to (`Layout.box`)."""
+    return problem.layout.box()
+
+
 #: Least-squares solvers (use the residual vector) and minimisers (use its sum of squares).
 SOLVERS = ("varpro", "lm", "gn", "dogleg", "bfgs", "adam")
 
@@ -330,10 +364,10 @@ def make_solver(
         if report:
             return StructuredGaussNewton(
                 reporting_derivatives, kind=name, rtol=rtol, atol=atol, progress=progress, judge=judge,
-                report=_StatsAtEnd(),
+                report=_StatsAtEnd(), box=box,
             )
         return StructuredGaussNewton(
-            structured_derivatives, kind=name, rtol=rtol, atol=atol, progress=progress, judge=judge
+            structured_derivatives, kind=name, rtol=rtol, atol=atol, progress=progress, judge=judge, box=box
         )
     if name in ("lm", "varpro"):
         return optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=normal)

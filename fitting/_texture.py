@@ -413,7 +413,7 @@ def fit_texture(
 
     start = {k: getattr(scene.objects[k[0]].material, k[1]) for k in free}
     start = {k: v.values if k in maps else v for k, v in start.items()}
-    # A start on a bound of [0, 1] is moved just inside: the reflection has no slope there.
+    # A start on a bound of [0, 1] is moved just inside: the reflection has a corner there.
     theta0 = {
         k: _to_theta(
             k[1], jnp.asarray(v, dtype) if k[1] == "es" else jnp.clip(jnp.asarray(v, dtype), _EDGE, 1 - _EDGE)

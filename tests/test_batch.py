@@ -305,13 +305,14 @@ def test_two_host_devices_give_the_single_device_answers():
 
 def test_noisy_members_stop_by_their_own_criterion():
     # Three spheres on a plane at 96x96, sigma = 0.01, each member with its own lights
-    # and materials. Mapped: every member's result and values are its own fit's, and its
-    # steps where it ends crisply. Vmapped: its result and values (members whose plane cs
-    # runs to its bound of 1 converge towards that corner at a rate rounding decides).
+    # and materials. Mapped and vmapped: every member's result, values and steps are its
+    # own fit's. Members 0 and 3 end with the plane's cs on its bound of 1, and end as
+    # crisply as the others: the solve holds cs on the bound (it crawled into that corner,
+    # 34 and 37 steps, while the reflection folded every step that crossed it).
     rng = np.random.default_rng(5)
     base = dt.example_scene("three_spheres", size=96, dtype=jnp.float64)
     truths, targets = [], []
-    for _ in range(4):  # members 0 and 3 end with the plane's cs on its bound
+    for _ in range(4):
         lights = [
             dt.PointLight(light.position + jnp.asarray(rng.uniform(-0.3, 0.3, 3)), light.intensity)
             for light in base.lights
@@ -327,9 +328,10 @@ def test_noisy_members_stop_by_their_own_criterion():
     singles = [fitting.fit(s, t) for s, t in zip(starts, targets)]
     mapped = fitting.fit_batch(starts, targets, mode="map")
     vmapped = fitting.fit_batch(starts, targets, mode="vmap")
+    assert [c.at_bound for c in singles] == [["objects[0].cs"], [], [], ["objects[0].cs"]]
     for a, b, c in zip(mapped, vmapped, singles):
+        assert crisp(c), c.steps
         assert_same_fit(a, c)
-        assert b.result == c.result
+        assert b.result == c.result and b.steps == c.steps
         scale = np.maximum(np.nan_to_num(c.stderr), 1e-6 * np.abs(c.values))
         assert np.all(np.abs(b.values - c.values) <= 1e-4 * scale), (b.values - c.values) / scale
-    assert any(crisp(c) for c in singles) and not all(crisp(c) for c in singles)

@@ -212,6 +212,73 @@ def test_truth_on_bounds_is_reached_and_reported():
         assert any("objects[1].cs ended on its bound" in w for w in r.warnings)
 
 
+def _box_reference(M, b):
+    """The minimum of |M x - b|^2 over the box [0, 1]^n, by enumeration: each coordinate
+    on 0, on 1 or free (the free ones by least squares), the best feasible one."""
+    import itertools
+
+    best, arg = np.inf, None
+    for sides in itertools.product((0.0, 1.0, None), repeat=M.shape[1]):
+        free = np.array([side is None for side in sides])
+        x = np.array([0.0 if side is None else side for side in sides])
+        if free.any():
+            x[free] = np.linalg.lstsq(M[:, free], b - M[:, ~free] @ x[~free], rcond=None)[0]
+        cost = np.sum((M @ x - b) ** 2)
+        if np.all((x >= 0) & (x <= 1)) and cost < best:
+            best, arg = cost, x
+    return arg
+
+
+@pytest.mark.parametrize("kind", ["lm", "gn", "dogleg"])
+def test_a_bounded_solve_ends_on_the_box_minimum(kind):
+    # Linear least squares in four coefficients through the fit's reflection onto [0, 1],
+    # their minimum beyond the box in some coordinates, starts on the bounds and inside.
+    # The solve keeps to the box (a step beyond it is clamped, a coefficient pushed out
+    # is held on its bound and let go when the gradient turns inward) and ends on the
+    # minimum over the box, which enumeration finds. Folded back by the reflection
+    # instead, solves ran to max_steps or stopped up to 0.49 away from it.
+    import optimistix as optx
+
+    from fitting._params import reflect
+    from fitting._solvers import StructuredGaussNewton
+
+    rng = np.random.default_rng(0)
+    for _ in range(8):
+        M = rng.normal(size=(10, 4))
+        b = M @ rng.uniform(-0.6, 1.6, 4) + 0.05 * rng.normal(size=10)
+        y0 = jnp.asarray(rng.choice([0.0, 0.3, 0.5, 1.0], size=4))
+
+        def residual(y, M=jnp.asarray(M), b=jnp.asarray(b)):
+            return M @ reflect(y) - b
+
+        def derivatives(y, args, residual=residual):
+            r, J = residual(y), jax.jacfwd(residual)(y)
+            return 0.5 * r @ r, J.T @ r, J.T @ J
+
+        solver = StructuredGaussNewton(
+            derivatives, kind=kind, rtol=1e-12, atol=1e-12, box=lambda args: (np.zeros(4), np.ones(4))
+        )
+        sol = optx.minimise(
+            lambda y, args, residual=residual: 0.5 * jnp.sum(residual(y) ** 2), solver, y0, max_steps=100, throw=False
+        )
+        x = np.asarray(sol.value)
+        assert sol.result == optx.RESULTS.successful and np.all((x >= 0) & (x <= 1)), (sol.result, x)
+        np.testing.assert_allclose(x, _box_reference(M, b), rtol=0, atol=1e-8)
+
+
+def test_the_reflection_has_a_slope_at_its_corners():
+    # +1 on [0, 1], ends included, -1 on (1, 2): a coefficient on 0 or 1 has a gradient
+    # (JAX's own |x| has slope 0 at 0, where a solve could never move it again).
+    from fitting._params import _magnitude, reflect
+
+    u = jnp.array([0.0, 0.5, 1.0, 1.5, 2.0, -0.5])
+    p, slope = jax.jvp(reflect, (u,), (jnp.ones_like(u),))
+    np.testing.assert_array_equal(np.asarray(p), [0.0, 0.5, 1.0, 0.5, 0.0, 0.5])
+    np.testing.assert_array_equal(np.asarray(slope), [1.0, 1.0, 1.0, -1.0, 1.0, -1.0])
+    np.testing.assert_array_equal(np.asarray(jax.grad(_magnitude)(0.0)), 1.0)
+    np.testing.assert_array_equal(np.asarray(jax.vmap(jax.grad(reflect))(u)), [1.0, 1.0, 1.0, -1.0, 1.0, -1.0])
+
+
 def test_plain_lm_from_cs_zero_cannot_move_es_and_the_varpro_start_fixes_it(truth, target):
     # At cs = 0 the image does not depend on es: its gradient is exactly 0, so plain LM
     # never moves es off its start.

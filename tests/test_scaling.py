@@ -103,13 +103,16 @@ def test_other_tolerances_run_the_same_programs():
     # rtol and atol are arguments of the compiled solve, not constants in it: a fit, a
     # joint fit and a batch at other tolerances compile nothing, and stop where they say.
     scene, target = spheres_on_a_plane(3, size=40)
+    # A second member: the same scene, another noise draw (a member the model explains:
+    # a misfit's result may need programs, the polish's, that the other fits did not).
+    other = target + 0.01 * np.random.default_rng(1).normal(size=target.shape)
     tight = fitting.fit(scene, target, noise=0.01)
     joint = fitting.fit_joint([scene], [target], noise=0.01)
-    batch = fitting.fit_batch([scene, scene], [target, target[::-1]], noise=0.01)
+    batch = fitting.fit_batch([scene, scene], [target, other], noise=0.01)
     with _Compiles() as again:
         loose = fitting.fit(scene, target, noise=0.01, rtol=1e-2, atol=1e-2, restart=False)
         loose_joint = fitting.fit_joint([scene], [target], noise=0.01, rtol=1e-2, atol=1e-2)
-        loose_batch = fitting.fit_batch([scene, scene], [target, target[::-1]], noise=0.01, rtol=1e-2, atol=1e-2)
+        loose_batch = fitting.fit_batch([scene, scene], [target, other], noise=0.01, rtol=1e-2, atol=1e-2)
     assert again.names == [], again.names
     assert loose_joint.steps < joint.steps and loose.steps <= tight.steps, (loose_joint.steps, joint.steps)
     assert loose_joint.remaining > joint.remaining, (loose_joint.remaining, joint.remaining)
