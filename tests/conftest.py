@@ -1,8 +1,11 @@
+import faulthandler
 import os
+import re
 import shutil
 import tempfile
 
 import jax
+import pytest
 
 jax.config.update("jax_enable_x64", True)
 # The command lines, called in-process by tests, would turn on JAX's persistent
@@ -25,7 +28,54 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+# A worker killed by a fatal signal (a crash in native code) is reported by pytest-xdist
+# as "worker crashed" and nothing else in the report; its fatal-error dump (every thread's
+# Python stack) goes to a file of its own in this folder, and the report of the test it
+# was running shows it (`pytest_handlecrashitem`), the crashing thread's frames last.
+_faults = None
+if "DIFFTRACE_TEST_FAULTS" not in os.environ:
+    _faults = os.environ["DIFFTRACE_TEST_FAULTS"] = tempfile.mkdtemp(prefix="difftrace-tests-faults-")
+_dump = []  # the open dump file (faulthandler writes to its descriptor)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_configure(config):
+    worker = getattr(config, "workerinput", {}).get("workerid")
+    if worker:
+        _dump.append(open(os.path.join(os.environ["DIFFTRACE_TEST_FAULTS"], f"{worker}.txt"), "w"))
+        faulthandler.enable(file=_dump[-1], all_threads=True)
+
+
+_HARNESS = r"/(_pytest|pluggy|xdist|execnet)/"
+
+
+def fatal_summary(text: str) -> str:
+    """A fatal-error dump with the thread that crashed last, its frames in traceback
+    order (most recent call last, the test harness's left out), and each other thread's
+    innermost frame."""
+    head, *blocks = re.split(r"\n(?=(?:Current thread|Thread) 0x)", text.strip())
+    others, current = [], []
+    for block in blocks:
+        title, *frames = block.strip().splitlines()
+        frames = [f for f in frames if f.startswith("  File") and not re.search(_HARNESS, f)]
+        if title.startswith("Current thread"):
+            current = [title.replace("most recent call first", "most recent call last")] + frames[::-1]
+        elif not title.startswith("Extension modules"):
+            others.append(f"{title.split(' (')[0]}: {frames[0].strip() if frames else '<no Python frame>'}")
+    return "\n".join([head.splitlines()[0], *others, *(current or ["(no Python frame in the crashing thread)"])])
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_handlecrashitem(crashitem, report, sched):
+    path = os.path.join(os.environ["DIFFTRACE_TEST_FAULTS"], f"{report.node.gateway.id}.txt")
+    if os.path.exists(path) and os.path.getsize(path):
+        with open(path) as f:
+            report.longrepr = f"{report.longrepr}\n{fatal_summary(f.read())}"
+
+
 def pytest_unconfigure(config):
-    """The process that made the run's cache folder removes it at the end."""
-    if _made is not None and not hasattr(config, "workerinput"):
-        shutil.rmtree(_made, ignore_errors=True)
+    """The process that made the run's folders removes them at the end."""
+    if not hasattr(config, "workerinput"):
+        for folder in (_made, _faults):
+            if folder is not None:
+                shutil.rmtree(folder, ignore_errors=True)
