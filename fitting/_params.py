@@ -160,15 +160,23 @@ class Layout:
         return jnp.where(is_es, jnp.exp(jnp.where(is_es, log_es, 0.0)), unit)
 
     def box(self):
-        """The bounds of θ, ``(lo, hi)`` (numpy, θ order), within which `to_physical` is
-        the identity map of each coefficient: [0, 1] for ci and cs, [0, inf) for a light
-        intensity and the ambient light, ``log ES_RANGE`` for log es. A solver that
-        keeps θ in this box (`fitting._solvers.StructuredGaussNewton`) lands a
-        parameter whose minimum lies outside exactly on its bound."""
+        """The bounds of θ that a structured solve keeps to, ``(lo, hi)`` (numpy, θ
+        order; `fitting._solvers.StructuredGaussNewton`): [0, 1] for ci, 1 above cs (0
+        below it too where its object's es is not free), and ``log ES_RANGE`` around
+        log es. A parameter whose minimum lies beyond one of them ends exactly on it.
+        The other lower bounds of 0 (a cs whose es is free, a light intensity, the
+        ambient light) are left to the reflection and ``|u|``, which fold a step that
+        crosses 0 back: there other parameters lose their effect on the image (at
+        cs = 0, es), so a cs held on 0 while its es is far off (the highlight in the
+        wrong place makes every cs > 0 worse) would hold es too, for good;
+        Gauss-Newton from a guess ended there on three_spheres (cost 0.0121 at
+        256x256, against 1e-28)."""
         kinds = np.array(self.kinds())
         unit = (kinds == "ci") | (kinds == "cs")
         es = kinds == "es"
-        lo = np.where(es, _LOG_ES[0], 0.0)
+        with_es = np.isin(self.objects(), [o for o, k, _ in self.entries if k == "es"])
+        floor = (kinds == "ci") | ((kinds == "cs") & ~with_es)  # nothing else lost at 0
+        lo = np.where(es, _LOG_ES[0], np.where(floor, 0.0, -np.inf))
         hi = np.where(unit, 1.0, np.where(es, _LOG_ES[1], np.inf))
         return lo, hi
 

@@ -159,6 +159,7 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
     judge: Callable | None
     report: Callable | None
     box: Callable | None
+    ridge: bool = eqx.field(static=True)
 
     def __init__(
         self,
@@ -178,6 +179,7 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
         self.judge = judge
         self.report = report
         self.box = box
+        self.ridge = kind != "lm"
         if kind == "lm":
             self.descent, self.search = optx.DampedNewtonDescent(), optx.ClassicalTrustRegion()
         elif kind == "gn":
@@ -238,12 +240,18 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
             state.search_state,
         )
         # The descent at this point leaves the held parameters where they are: no
-        # gradient, and a unit row and column of the (scaled) matrix.
+        # gradient, a unit row and column of the scaled matrix.
         H_z = jnp.where(held[:, None] | held[None, :], 0, H * scale[:, None] * scale[None, :])
+        H_z = H_z + jnp.diag(jnp.where(held, 1, 0).astype(H.dtype))
+        if self.ridge:
+            # GN's and Dogleg's Cholesky, undamped, fails on a near-zero pivot (an es
+            # with no highlight in view, its cs held on 1): eps^(2/3) of the largest
+            # diagonal on the diagonal, far below any direction the image determines.
+            H_z = H_z + jnp.finfo(H.dtype).eps ** (2 / 3) * jnp.max(jnp.diagonal(H_z)) * jnp.eye(H_z.shape[0], dtype=H.dtype)
         info = optx.FunctionInfo.EvalGradHessian(
             f_eval,
             jnp.where(held, 0, grad * scale),
-            lx.MatrixLinearOperator(H_z + jnp.diag(jnp.where(held, 1, 0).astype(H.dtype)), lx.positive_semidefinite_tag),
+            lx.MatrixLinearOperator(H_z, lx.positive_semidefinite_tag),
         )
         queried = self.descent.query(y_eval_z, info, state.descent_state)
         done = _converged(

@@ -266,6 +266,46 @@ def test_a_bounded_solve_ends_on_the_box_minimum(kind):
         np.testing.assert_allclose(x, _box_reference(M, b), rtol=0, atol=1e-8)
 
 
+def test_noisy_fits_of_zero_coefficients_end_on_the_bound():
+    # Pure red and green objects (ci channels of 0, a cs of 0 with es held) under noise:
+    # their least-squares values lie below 0. The solve holds ci (and a cs whose es is
+    # not free) on 0 where the gradient points below: LM and Dogleg end in 8 steps and
+    # GN in 32 (folded back by the reflection instead: 26, 29, and GN out of steps at
+    # 257), those values exactly 0. (The plane's es, its highlight out of view, ends
+    # where each solver leaves it.)
+    s = scene3()
+    mats = [o.material for o in s.objects]
+    mats[1] = dt.Material((1.0, 0.0, 0.0), 0.0, 20.0)
+    mats[2] = dt.Material((0.0, 0.6, 0.0), 0.4, 20.0)
+    truth = s.with_materials(mats)
+    image = np.asarray(dt.render(truth))
+    noisy = image + 0.01 * np.random.default_rng(0).normal(size=image.shape)
+    free = {0: ("ci", "cs", "es"), 1: ("ci", "cs"), 2: ("ci", "cs", "es")}
+    fits = {
+        solver: fitting.fit(poor_start(truth), noisy, free=free, solver=solver, noise=0.01, restart=False)
+        for solver in ("lm", "gn", "dogleg")
+    }
+    assert all(r.success for r in fits.values()), {k: r.result for k, r in fits.items()}
+    assert fits["lm"].steps <= 16 and fits["dogleg"].steps <= 16 and fits["gn"].steps <= 40, {
+        k: r.steps for k, r in fits.items()
+    }
+    for name in ("objects[1].ci[1]", "objects[1].ci[2]", "objects[1].cs", "objects[2].ci[0]"):
+        assert all(name in r.at_bound and r.value(name) == 0.0 for r in fits.values()), name
+
+
+@pytest.mark.parametrize("solver", ["gn", "dogleg"])
+@pytest.mark.parametrize("start", ["project", "scene"])
+def test_a_guess_with_cs_near_zero_is_not_held_there(solver, start):
+    # From ci = 0.5, cs = 0.2, es = 10 the plane's cs heads for 0 while its es is far off
+    # (its highlight in the wrong place makes every cs > 0 worse). Held on 0, the image
+    # would not depend on es, and Gauss-Newton ended there (cost 4e-4 against 1e-29 at
+    # this size, max relative error 1): the solve leaves the lower bounds to the
+    # reflection, and reaches the truth without a restart.
+    truth = dt.example_scene("three_spheres", size=48, dtype=jnp.float64)
+    r = fitting.fit(poor_start(truth), dt.render(truth), solver=solver, start=start, truth=truth, restart=False)
+    assert r.max_relative_error() <= 1e-8, r.summary()
+
+
 def test_the_reflection_has_a_slope_at_its_corners():
     # +1 on [0, 1], ends included, -1 on (1, 2): a coefficient on 0 or 1 has a gradient
     # (JAX's own |x| has slope 0 at 0, where a solve could never move it again).
