@@ -14,7 +14,6 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 import difftrace as dt
@@ -34,20 +33,6 @@ settings.register_profile(
     suppress_health_check=[HealthCheck.too_slow],
 )
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _unshared_programs():
-    """The random scenes' programs are each example's own: none is written to the run's
-    shared compilation cache, where no other test process would read it back. A
-    worker died (a segmentation fault) in this module inside XLA's serialisation of a
-    program it had just compiled, for that cache (jax 0.10.2,
-    `compilation_cache.put_executable_and_time`); an earlier crash in this module left
-    no stack."""
-    was = jax.config.jax_persistent_cache_min_compile_time_secs
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1e9)
-    yield
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", was)
 
 
 def at_most(n: int) -> int:
