@@ -126,7 +126,7 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
     its bound is folded back by the reflection of `Layout.to_physical` at every step
     that crosses it: the trust region shrinks for every parameter, and the solve crawls
     (30 to 40 steps where 5 to 10 do, or `max_steps`). With it, `near_minimum` counts
-    every parameter that is not held as free.
+    a parameter on a bound of the box as free unless it is held.
 
     The descent, the search and that criterion work in Marquardt's scaled variables
     ``y / scale`` (`marquardt_scale`), the scale taken from the first step's matrix:
@@ -259,7 +259,8 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
         ) & ~state.first_step
         if self.judge is not None:
             count, free = self.judge(state.y_eval, args)
-            free = free if self.box is None else ~held
+            if self.box is not None:  # on a bound the box keeps: free unless held
+                free = (free | (state.y_eval <= lo) | (state.y_eval >= hi)) & ~held
             done = done | near_minimum(grad, H, f_eval, count, free)
         y, f_info, descent_state, terminate, held = _select(
             accept,
