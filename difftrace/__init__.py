@@ -15,6 +15,7 @@ from ._image import (
 )
 from ._mesh import Mesh as Mesh
 from ._plane import Plane as Plane
+from ._release import clear_caches as clear_caches
 from ._render import render as render, shade as shade, shade_samples as shade_samples
 from ._scene import (
     Camera as Camera,

@@ -15,6 +15,7 @@ import functools
 
 import jax
 
+from ._release import maybe_release
 from ._scene import Scene
 from ._xla import quick_jit, shading_jit
 
@@ -46,6 +47,7 @@ def scene_program(fn=None, *, static_argnames: tuple[str, ...] = (), quick: bool
     @functools.wraps(fn)
     def program(flat: Flat, *args, **kwargs):
         leaves, treedef = flat
+        maybe_release()
         return compiled(leaves, *args, treedef=treedef, **kwargs)
 
     return program

@@ -11,6 +11,7 @@ compiling is most of the time) they are compiled quickly too."""
 import collections
 import contextlib
 
+from difftrace._release import maybe_release, register
 from difftrace._xla import quick_options
 
 __all__ = ["CompileCache", "MAX_PROGRAMS", "quick_solves", "solve_options"]
@@ -24,11 +25,13 @@ class CompileCache:
     def __init__(self, size: int = MAX_PROGRAMS):
         self.size = size
         self._programs: collections.OrderedDict = collections.OrderedDict()
+        register(self)  # emptied by `difftrace.clear_caches`
 
     def get(self, key, build):
         """The program for `key`, built by ``build()`` where it is not kept."""
         program = self._programs.get(key)
         if program is None:
+            maybe_release()
             program = build()
             self._programs[key] = program
             if len(self._programs) > self.size:
@@ -43,6 +46,9 @@ class CompileCache:
         else with `solve_options()`; the options are part of the key."""
         options = quick_options() if quick else solve_options()
         return self.get(key + (bool(options),), lambda: lower().compile(compiler_options=options))
+
+    def clear(self) -> None:
+        self._programs.clear()
 
     def __len__(self) -> int:
         return len(self._programs)

@@ -13,12 +13,19 @@ jax.config.update("jax_enable_x64", True)
 # run the commands in subprocesses with their own folder.
 os.environ["DIFFTRACE_NO_CACHE"] = "1"
 
-# The test processes share no JAX compilation cache: with one shared by the two workers
-# and the scripts run as subprocesses, workers died in tests/test_properties.py, in
-# three of seven fresh-clone runs (jax 0.10.2): a segmentation fault inside XLA's
-# serialisation of a program just compiled, for that cache, and an abort in an XLA
-# thread while the main thread compiled (after many programs other processes had
-# compiled were loaded from it). Tests of the cache run their own.
+# Much of the suite's time is XLA compiling, and the two workers and the scripts run as
+# subprocesses compile many of the same programs. They share one JAX compilation cache,
+# made for this run (the first import of this file, in pytest's main process, names it;
+# the workers and the subprocesses inherit it). Tests of compiling and of the cache run
+# their subprocesses without any JAX_ variable.
+_made = None
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _made = os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="difftrace-tests-jax-")
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
 # A worker killed by a fatal signal (a crash in native code) is reported by pytest-xdist
@@ -67,6 +74,8 @@ def pytest_handlecrashitem(crashitem, report, sched):
 
 
 def pytest_unconfigure(config):
-    """The process that made the run's fault folder removes it at the end."""
-    if not hasattr(config, "workerinput") and _faults is not None:
-        shutil.rmtree(_faults, ignore_errors=True)
+    """The process that made the run's folders removes them at the end."""
+    if not hasattr(config, "workerinput"):
+        for folder in (_made, _faults):
+            if folder is not None:
+                shutil.rmtree(folder, ignore_errors=True)
