@@ -1,0 +1,70 @@
+"""How many memory mappings compiled programs hold (prints a markdown table).
+
+    python benchmarks/mappings.py [--size 128]
+
+Each program XLA compiles for the CPU lives in memory mappings of its own while a cache
+keeps it, and Linux allows a process ``vm.max_map_count`` of them; past it a compile
+crashes the process (`difftrace._release` releases the programs before that). In one
+fresh process, per step: the programs compiled (JAX's compile events) and the mappings
+the process gained, then what `difftrace.clear_caches()` gives back. Linux only.
+"""
+
+import argparse
+import platform
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+import difftrace as dt  # noqa: E402
+import fitting  # noqa: E402
+from difftrace._release import map_limit, mappings  # noqa: E402
+
+_compiles = [0]
+jax.monitoring.register_event_duration_secs_listener(
+    lambda event, duration, **kw: _compiles.__setitem__(
+        0, _compiles[0] + (event == "/jax/core/compile/backend_compile_duration")
+    )
+)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=128)
+    size = ap.parse_args().size
+    if mappings() is None:
+        raise SystemExit("mappings.py: no /proc/self/maps here (Linux only)")
+    print(f"# mappings: jax {jax.__version__}, {platform.machine()}, vm.max_map_count = {map_limit()}\n")
+    print("| step | programs compiled | mappings gained | mappings a program |")
+    print("|---|---:|---:|---:|")
+    start = mappings()
+
+    def row(name, work):
+        m, c = mappings(), _compiles[0]
+        work()
+        dm, dc = mappings() - m, _compiles[0] - c
+        print(f"| {name} | {dc} | {dm} | {dm / dc if dc else float('nan'):.0f} |")
+
+    one = dt.example_scene("one_sphere", size=size, dtype=jnp.float64)
+    three = dt.example_scene("three_spheres", size=size, dtype=jnp.float64)
+    row(f"first render, one_sphere {size}x{size}", lambda: dt.render(one).block_until_ready())
+    row(f"first render, three_spheres {size}x{size}", lambda: dt.render(three).block_until_ready())
+    target = np.asarray(dt.render(three))
+    guess = three.with_materials([dt.Material(0.5, 0.2, 10.0)] * len(three.objects))
+    row("first fit of three_spheres (20 parameters)", lambda: fitting.fit(guess, target))
+    row("the same fit again", lambda: fitting.fit(guess, target))
+    other = dt.example_scene("three_spheres", size=size + 1, dtype=jnp.float64)
+    other_target = np.asarray(dt.render(other))
+    other_guess = other.with_materials([dt.Material(0.5, 0.2, 10.0)] * len(other.objects))
+    row(f"a fit at {size + 1}x{size + 1} (its own programs)", lambda: fitting.fit(other_guess, other_target))
+    held = mappings() - start
+    dt.clear_caches()
+    print(
+        f"\nheld after these steps: {held} mappings; after `difftrace.clear_caches()`: {mappings() - start}"
+    )
+
+
+if __name__ == "__main__":
+    main()
