@@ -27,6 +27,7 @@ import weakref
 import jax
 
 try:
+    from jax._src.config import eager_constant_folding as _folding
     from jax._src.core import EvalTrace as _EvalTrace, trace_ctx as _trace_ctx
 except ImportError:  # a JAX without them: never released automatically
     _EvalTrace = None
@@ -91,7 +92,10 @@ def map_limit() -> int | None:
 
 
 def _outside_traces() -> bool:
-    return _EvalTrace is not None and isinstance(_trace_ctx.trace, _EvalTrace)
+    """No transformation is under way: not even the concrete work that
+    `jax.ensure_compile_time_eval` runs inside another's trace (the caches emptied then
+    would include the entry JAX is about to fill for the program being traced)."""
+    return _EvalTrace is not None and isinstance(_trace_ctx.trace, _EvalTrace) and not _folding.value
 
 
 def maybe_release() -> bool:

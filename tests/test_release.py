@@ -81,6 +81,14 @@ def test_nothing_is_released_while_a_program_is_traced(monkeypatch):
         return x + 1
 
     traced(1.0)
+
+    @jax.jit
+    def folded(x):
+        with jax.ensure_compile_time_eval():  # concrete work inside a trace: still a trace
+            assert not _release.maybe_release()
+        return x + 1
+
+    folded(1.0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         monkeypatch.setitem(_release._state, "checked", _release._state["compiles"] - 1)
