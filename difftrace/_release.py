@@ -1,14 +1,15 @@
 """Compiled programs released before the process runs out of memory mappings.
 
 Every program XLA compiles for the CPU (or loads from the persistent cache) lives in
-memory mappings of its own, some 3 for a small program and more for a large one, for as
-long as a cache holds it: JAX keeps the programs of every jitted function it has run,
-difftrace and fitting keep theirs (`fitting._compile.CompileCache`). Linux allows a
-process ``vm.max_map_count`` mappings (65530 by default); past it, the next compile
-cannot map its code and the process dies of a segmentation fault inside XLA. A process
-that compiles a few thousand distinct programs gets there: a sweep over scenes of many
-different structures, the property search's ``many`` profile, a long test run (a worker
-of this project's suite held 32,000 mappings after two of its modules).
+memory mappings of its own (16 to 96 a program in `benchmarks/mappings.py`; a fit of a
+new size, some 500) for as long as a cache holds it: JAX keeps the programs of every
+jitted function it has run, difftrace and fitting keep theirs
+(`fitting._compile.CompileCache`). Linux allows a process ``vm.max_map_count`` mappings
+(65530 by default); past it, the next compile cannot map its code and the process dies
+of a segmentation fault inside XLA. A sweep gets there: three_spheres fitted at 100
+sizes in one process (`benchmarks/mappings.py --sweep`), a long property search, a long
+test run (a worker of this project's suite held 32,000 mappings after two of its
+modules).
 
 `maybe_release` is called where difftrace runs a program outside any trace (and where
 fitting compiles one). After every `CHECK_EVERY` compiles it counts the process's
