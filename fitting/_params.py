@@ -54,7 +54,26 @@ _LOG_ES = (float(np.log(ES_RANGE[0])), float(np.log(ES_RANGE[1])))
 _SIZE = {"ci": 3, "cs": 1, "es": 1}
 
 
-@jax.custom_jvp
+def _with_slope(slope):
+    """Decorator: the function with derivative ``slope(u) * du`` (`slope` gives +1, -1
+    or 0 per element; 0 times any tangent is 0), chosen at its corners, where JAX's own
+    derivative is not what the solve needs."""
+
+    def wrap(fn):
+        fn = jax.custom_jvp(fn)
+
+        @fn.defjvp
+        def _jvp(primals, tangents):
+            (u,), (du,) = primals, tangents
+            s = slope(u).astype(du.dtype)
+            return fn(u), jnp.where(s == 0, jnp.zeros_like(du), s * du)
+
+        return fn
+
+    return wrap
+
+
+@_with_slope(lambda u: jnp.where(jnp.mod(u, 2) <= 1, 1, -1))
 def reflect(u):
     """The triangle wave onto [0, 1]: identity on [0, 1], mirrored outside. Its slope is
     ±1 everywhere, at the corners too: +1 on all of [0, 1], ends included (JAX's own
@@ -62,35 +81,16 @@ def reflect(u):
     return jnp.abs(jnp.mod(u + 1, 2) - 1)
 
 
-@reflect.defjvp
-def _reflect_jvp(primals, tangents):
-    (u,), (du,) = primals, tangents
-    return reflect(u), jnp.where(jnp.mod(u, 2) <= 1, du, -du)
-
-
-@jax.custom_jvp
+@_with_slope(lambda u: jnp.where(u >= 0, 1, -1))
 def _magnitude(u):
     """``|u|`` with slope +1 at 0 (into the box ``u >= 0``)."""
     return jnp.abs(u)
 
 
-@_magnitude.defjvp
-def _magnitude_jvp(primals, tangents):
-    (u,), (du,) = primals, tangents
-    return jnp.abs(u), jnp.where(u >= 0, du, -du)
-
-
-@jax.custom_jvp
+@_with_slope(lambda v: jnp.where((v >= _LOG_ES[0]) & (v <= _LOG_ES[1]), 1, 0))
 def _clip_log_es(v):
     """`v` clipped to ``log ES_RANGE``, with slope 1 on the range, its ends included."""
     return jnp.clip(v, *_LOG_ES)
-
-
-@_clip_log_es.defjvp
-def _clip_log_es_jvp(primals, tangents):
-    (v,), (dv,) = primals, tangents
-    inside = (v >= _LOG_ES[0]) & (v <= _LOG_ES[1])
-    return _clip_log_es(v), jnp.where(inside, dv, jnp.zeros_like(dv))
 
 
 @dataclasses.dataclass(frozen=True)

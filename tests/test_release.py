@@ -66,8 +66,10 @@ def test_a_process_past_the_threshold_releases_its_programs_with_a_warning(monke
     message = str(released[0].message)
     assert f"vm.max_map_count = {limit}" in message and "difftrace.clear_caches()" in message
     assert _release.mappings() < limit  # released, not grown past the limit
-    for size in (20, 23):  # compiled again after the release: the same images
-        np.testing.assert_array_equal(np.asarray(dt.render(_scene(size))), images[size])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # (they may release again)
+        for size in (20, 23):  # compiled again after the release: the same images
+            np.testing.assert_array_equal(np.asarray(dt.render(_scene(size))), images[size])
 
 
 def test_nothing_is_released_while_a_program_is_traced(monkeypatch):
