@@ -29,13 +29,6 @@ import fitting  # noqa: E402
 from difftrace import _release  # noqa: E402
 from difftrace._release import map_limit, mappings  # noqa: E402
 
-_compiles = [0]
-jax.monitoring.register_event_duration_secs_listener(
-    lambda event, duration, **kw: _compiles.__setitem__(
-        0, _compiles[0] + (event == "/jax/core/compile/backend_compile_duration")
-    )
-)
-
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -52,9 +45,9 @@ def main():
     start = mappings()
 
     def row(name, work):
-        m, c = mappings(), _compiles[0]
+        m, c = mappings(), _release._state["compiles"]
         work()
-        dm, dc = mappings() - m, _compiles[0] - c
+        dm, dc = mappings() - m, _release._state["compiles"] - c
         print(f"| {name} | {dc} | {dm} | {dm / dc if dc else float('nan'):.0f} |")
 
     one = dt.example_scene("one_sphere", size=size, dtype=jnp.float64)

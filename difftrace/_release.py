@@ -27,11 +27,7 @@ import weakref
 
 import jax
 
-try:
-    from jax._src.config import eager_constant_folding as _folding
-    from jax._src.core import EvalTrace as _EvalTrace, trace_ctx as _trace_ctx
-except ImportError:  # a JAX without them: never released automatically
-    _EvalTrace = None
+from ._xla import outside_transformations
 
 __all__ = ["clear_caches", "maybe_release", "register"]
 
@@ -70,14 +66,6 @@ def _count(event: str, duration: float, **kwargs) -> None:
         _state["compiles"] += 1
 
 
-def _read_int(path: str) -> int | None:
-    try:
-        with open(path, "rb") as f:
-            return int(f.read().split()[0])
-    except (OSError, ValueError, IndexError):
-        return None
-
-
 def mappings() -> int | None:
     """The process's memory mappings (None where ``/proc/self/maps`` cannot be read)."""
     try:
@@ -88,22 +76,21 @@ def mappings() -> int | None:
 
 
 def map_limit() -> int | None:
-    """The kernel's limit on a process's memory mappings, ``vm.max_map_count``."""
-    return _read_int("/proc/sys/vm/max_map_count")
-
-
-def _outside_traces() -> bool:
-    """No transformation is under way: not even the concrete work that
-    `jax.ensure_compile_time_eval` runs inside another's trace (the caches emptied then
-    would include the entry JAX is about to fill for the program being traced)."""
-    return _EvalTrace is not None and isinstance(_trace_ctx.trace, _EvalTrace) and not _folding.value
+    """The kernel's limit on a process's memory mappings, ``vm.max_map_count`` (None
+    where it cannot be read)."""
+    try:
+        with open("/proc/sys/vm/max_map_count", "rb") as f:
+            return int(f.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def maybe_release() -> bool:
     """`clear_caches`, with a warning, where the mappings counted now are past the
     limits above (counted once every `CHECK_EVERY` compiles, and only outside every
-    transformation: never while a program is being traced). Whether it released."""
-    if _state["compiles"] - _state["checked"] < CHECK_EVERY or not _outside_traces():
+    transformation (`difftrace._xla.outside_transformations`): the caches emptied inside
+    a trace would include the entry JAX is about to fill for it). Whether it released."""
+    if _state["compiles"] - _state["checked"] < CHECK_EVERY or not outside_transformations():
         return False
     with _lock:
         _state["checked"] = _state["compiles"]

@@ -37,6 +37,12 @@ except ImportError:  # a JAX without them: XLA's defaults everywhere
     _EvalTrace = None
 
 
+def outside_transformations() -> bool:
+    """No transformation is under way: not even the concrete work that
+    `jax.ensure_compile_time_eval` runs inside another program's trace."""
+    return _EvalTrace is not None and isinstance(_trace_ctx.trace, _EvalTrace) and not _folding.value
+
+
 def _compiled_alone(args) -> bool:
     """Whether a program called now on `args` is compiled as a program of its own:
     outside every transformation, or on concrete arguments inside
