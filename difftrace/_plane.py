@@ -8,6 +8,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from . import _vec
+from ._errors import named
 from ._safe import safe_divide, safe_normalise
 from ._scene import AbstractObject, ArrayLike, Material, PointLight, _vec3, register
 from ._validate import _finite, _nonzero_vec, is_concrete, is_placed
@@ -59,11 +60,11 @@ class Plane(AbstractObject):
     normal -z: ``u`` along +x, ``v`` along -y), computed from the normal given here.
     """
 
-    point: Float[Array, "3"] = eqx.field(converter=_vec3)
-    normal: Float[Array, "3"] = eqx.field(converter=_vec3)
+    point: Float[Array, "3"] = eqx.field(converter=named(_vec3, "Plane.point"))
+    normal: Float[Array, "3"] = eqx.field(converter=named(_vec3, "Plane.normal"))
     material: Material
-    u_axis: Float[Array, "3"] = eqx.field(converter=_vec3)
-    v_axis: Float[Array, "3"] = eqx.field(converter=_vec3)
+    u_axis: Float[Array, "3"] = eqx.field(converter=named(_vec3, "Plane.u_axis"))
+    v_axis: Float[Array, "3"] = eqx.field(converter=named(_vec3, "Plane.v_axis"))
     kind: ClassVar[str] = "plane"
     json_fields: ClassVar[dict[str, str]] = {
         "point": "vector",
@@ -86,7 +87,7 @@ class Plane(AbstractObject):
         self.normal = normal
         self.material = Material() if material is None else material
         if u_axis is None or v_axis is None:
-            du, dv = default_axes(_vec3(normal))
+            du, dv = default_axes(named(_vec3, "Plane.normal")(normal))
             u_axis = du if u_axis is None else u_axis
             v_axis = dv if v_axis is None else v_axis
         self.u_axis = u_axis

@@ -16,7 +16,7 @@ from ._scene import Scene
 from ._shading import brightness
 from ._texture import Texture, sample
 from ._tiles import MAX_SAMPLES, check_size, render_tiled
-from ._trace import trace_flat
+from ._trace import check_samples, trace_flat
 from ._validate import check_leaves, is_concrete
 
 __all__ = ["render", "shade", "shade_samples"]
@@ -165,7 +165,7 @@ def render(
     budget = MAX_SAMPLES if max_samples is None else max_samples
     if isinstance(budget, bool) or not isinstance(budget, (int, np.integer)) or budget < 1:
         raise ValueError(f"max_samples must be an integer >= 1, got {max_samples!r}")
-    samples = int(samples)
+    samples = check_samples(samples)
     h, w = scene.camera.height, scene.camera.width
     check_size(h, w, max(samples, 1), np.dtype(scene.dtype).itemsize, budget)
     if is_concrete(flat[0]) and scene.objects and h * w * samples * samples > min(budget, 2**31 - 1):

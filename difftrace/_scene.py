@@ -6,6 +6,7 @@ Directions and positions are world-space; colours and intensities are linear RGB
 """
 
 import abc
+import numbers
 from collections.abc import Sequence
 from typing import ClassVar
 
@@ -15,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike as _ArrayLike, Float
 
+from ._errors import SceneError, named, shown
 from ._ops import select_rows
 from ._texture import Texture
 
@@ -109,9 +111,9 @@ class Material(eqx.Module):
     `es`), which varies it over the object's surface.
     """
 
-    ci: Float[Array, "3"] | Texture = eqx.field(converter=_rgb_or_texture)
-    cs: Float[Array, ""] | Texture = eqx.field(converter=_scalar_or_texture)
-    es: Float[Array, ""] | Texture = eqx.field(converter=_scalar_or_texture)
+    ci: Float[Array, "3"] | Texture = eqx.field(converter=named(_rgb_or_texture, "Material.ci"))
+    cs: Float[Array, ""] | Texture = eqx.field(converter=named(_scalar_or_texture, "Material.cs"))
+    es: Float[Array, ""] | Texture = eqx.field(converter=named(_scalar_or_texture, "Material.es"))
 
     @property
     def textures(self) -> tuple[str, ...]:
@@ -313,8 +315,8 @@ class AbstractLight(eqx.Module):
 class PointLight(AbstractLight):
     """A point light at `position` with RGB `intensity` (no distance falloff: the 1987 equation has none)."""
 
-    position: Float[Array, "3"] = eqx.field(converter=_vec3)
-    intensity: Float[Array, "3"] = eqx.field(converter=_rgb)
+    position: Float[Array, "3"] = eqx.field(converter=named(_vec3, "PointLight.position"))
+    intensity: Float[Array, "3"] = eqx.field(converter=named(_rgb, "PointLight.intensity"))
 
     def __init__(self, position: ArrayLike, intensity: ArrayLike = 1.0):
         self.position = position
@@ -331,8 +333,8 @@ class DirectionalLight(AbstractLight):
     the unit vector towards the light is ``L = -direction / |direction|``.
     """
 
-    direction: Float[Array, "3"] = eqx.field(converter=_vec3)
-    intensity: Float[Array, "3"] = eqx.field(converter=_rgb)
+    direction: Float[Array, "3"] = eqx.field(converter=named(_vec3, "DirectionalLight.direction"))
+    intensity: Float[Array, "3"] = eqx.field(converter=named(_rgb, "DirectionalLight.intensity"))
 
     def __init__(self, direction: ArrayLike, intensity: ArrayLike = 1.0):
         self.direction = direction
@@ -375,6 +377,13 @@ def cast_floats(tree, dtype):
     return jax.tree.map(lambda x: x.astype(dtype) if eqx.is_inexact_array(x) else x, tree)
 
 
+def _pixels(x, where: str) -> int:
+    """An image size: an integer (a float with no fraction, 64.0, too); `SceneError` otherwise."""
+    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (numbers.Integral, numbers.Real)) or x != int(x):
+        raise SceneError(f"{where} must be a whole number of pixels, got {shown(x)}")
+    return int(x)
+
+
 class Camera(eqx.Module):
     """A pinhole camera at `eye` looking at `look_at`, `up` giving the image's up side.
 
@@ -383,10 +392,10 @@ class Camera(eqx.Module):
     top-left corner of the image.
     """
 
-    eye: Float[Array, "3"] = eqx.field(converter=_vec3)
-    look_at: Float[Array, "3"] = eqx.field(converter=_vec3)
-    up: Float[Array, "3"] = eqx.field(converter=_vec3)
-    fov: Float[Array, ""] = eqx.field(converter=_scalar)
+    eye: Float[Array, "3"] = eqx.field(converter=named(_vec3, "Camera.eye"))
+    look_at: Float[Array, "3"] = eqx.field(converter=named(_vec3, "Camera.look_at"))
+    up: Float[Array, "3"] = eqx.field(converter=named(_vec3, "Camera.up"))
+    fov: Float[Array, ""] = eqx.field(converter=named(_scalar, "Camera.fov"))
     width: int = eqx.field(static=True)
     height: int = eqx.field(static=True)
 
@@ -403,8 +412,8 @@ class Camera(eqx.Module):
         self.look_at = look_at
         self.up = up
         self.fov = fov
-        self.width = int(width)
-        self.height = int(height)
+        self.width = _pixels(width, "Camera.width")
+        self.height = _pixels(height, "Camera.height")
 
 
 class Scene(eqx.Module):
@@ -421,8 +430,8 @@ class Scene(eqx.Module):
     camera: Camera
     objects: tuple[AbstractObject, ...]
     lights: tuple[AbstractLight, ...]
-    ambient: Float[Array, "3"] = eqx.field(converter=_rgb)
-    background: Float[Array, "3"] = eqx.field(converter=_rgb)
+    ambient: Float[Array, "3"] = eqx.field(converter=named(_rgb, "Scene.ambient"))
+    background: Float[Array, "3"] = eqx.field(converter=named(_rgb, "Scene.background"))
 
     def __init__(
         self,

@@ -8,6 +8,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from . import _vec
+from ._errors import named
 from ._safe import safe_sqrt
 from ._scene import AbstractObject, ArrayLike, Material, _scalar, _vec3, register
 from ._validate import _finite, _positive, is_placed
@@ -63,8 +64,8 @@ def sphere_blocks(
 class Sphere(AbstractObject):
     """A sphere of `radius` around `center`."""
 
-    center: Float[Array, "3"] = eqx.field(converter=_vec3)
-    radius: Float[Array, ""] = eqx.field(converter=_scalar)
+    center: Float[Array, "3"] = eqx.field(converter=named(_vec3, "Sphere.center"))
+    radius: Float[Array, ""] = eqx.field(converter=named(_scalar, "Sphere.radius"))
     material: Material
     kind: ClassVar[str] = "sphere"
     json_fields: ClassVar[dict[str, str]] = {"center": "vector", "radius": "number"}

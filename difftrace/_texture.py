@@ -17,6 +17,8 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
+from ._errors import named
+
 __all__ = ["Texture", "bilinear_taps", "sample"]
 
 
@@ -47,7 +49,7 @@ class Texture(eqx.Module):
     across the tile's borders, except at a sphere's poles.
     """
 
-    values: Float[Array, "height width *channels"] = eqx.field(converter=_values)
+    values: Float[Array, "height width *channels"] = eqx.field(converter=named(_values, "Texture.values"))
 
     @property
     def shape(self) -> tuple[int, int]:

@@ -1,5 +1,7 @@
 """`trace`: the geometry pass of a scene, as a `GBuffer` (plain or edge-adaptive sampling)."""
 
+import numbers
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,7 +14,7 @@ from ._prepare import checked_effects
 from ._program import flatten
 from ._scene import Scene
 
-__all__ = ["trace", "trace_flat"]
+__all__ = ["trace", "trace_flat", "check_samples"]
 
 
 def trace(
@@ -50,12 +52,18 @@ def trace(
     return trace_flat(scene, flat, samples=samples, adaptive=adaptive, effects=effects, capacity=capacity)
 
 
+def check_samples(samples) -> int:
+    """`samples` as an int, or `ValueError` naming it: an integer >= 1 (a float such as
+    2.5, or True, is refused rather than rounded into another sampling)."""
+    if isinstance(samples, bool) or not isinstance(samples, numbers.Integral) or samples < 1:
+        raise ValueError(f"samples must be an integer >= 1 (n for n x n samples a pixel), got {samples!r}")
+    return int(samples)
+
+
 def trace_flat(scene: Scene, flat, *, samples=1, adaptive=False, effects: Effects, capacity=None) -> GBuffer:
     """`trace`, given also the scene flattened (`_program.flatten`), as `render` has it,
     and the effects decided (`_prepare.checked_effects`)."""
-    samples = int(samples)
-    if samples < 1:
-        raise ValueError(f"samples must be >= 1, got {samples}")
+    samples = check_samples(samples)
     if adaptive and samples < 2:
         raise ValueError(f"adaptive sampling needs samples >= 2, got {samples}")
     if capacity is not None and (

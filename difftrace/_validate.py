@@ -10,6 +10,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
+from ._errors import SceneError, _is_array, shape_of as _shape, shown as _shown
 from ._scene import (
     OBJECT_KINDS,
     SHADING_FIELDS,
@@ -26,10 +27,6 @@ from ._scene import (
 from ._texture import Texture, _values
 
 __all__ = ["SceneError", "check_leaves", "check_scene"]
-
-
-class SceneError(ValueError):
-    """A scene (file or object) with a bad value; the message names the field and value."""
 
 
 def _fmt(x) -> str:
@@ -120,7 +117,8 @@ def _check_module(module, path: str) -> None:
     for f in dataclasses.fields(module):
         if f.metadata.get("static"):
             continue
-        name, conv, value = f.name, f.metadata.get("converter"), getattr(module, f.name)
+        name, value = f.name, getattr(module, f.name)
+        conv = getattr(f.metadata.get("converter"), "base", f.metadata.get("converter"))  # see `named`
         if conv in _HOLDS:
             if _is_array(value) and value.shape in _HOLDS[conv][0]:
                 continue
@@ -151,32 +149,6 @@ def _refuse(where: str, value, conv) -> None:
         f"{where} must be {words}, got {_shown(value)} (eqx.tree_at puts values in as given, "
         f"without the constructor's conversion{hint})"
     )
-
-
-def _shape(x):
-    if _is_array(x):
-        return tuple(np.shape(x))
-    if isinstance(x, (int, float)):
-        return ()
-    if isinstance(x, (list, tuple)) and all(isinstance(v, (int, float)) for v in x):
-        return (len(x),)
-    return None
-
-
-def _is_array(x) -> bool:
-    return isinstance(x, (jax.Array, np.ndarray, np.generic))
-
-
-def _shown(x) -> str:
-    if _is_array(x):
-        return f"an array of shape {tuple(np.shape(x))}"
-    name = type(x).__name__
-    article = "an" if name[0] in "aeiou" else "a"
-    if _shape(x) is not None:
-        return f"{x!r} ({article} {name})"
-    if isinstance(x, (list, tuple)):
-        return f"{article} {name} of {len(x)} values"
-    return f"{article} {name}"
 
 
 def is_concrete(tree) -> bool:

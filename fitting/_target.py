@@ -48,11 +48,19 @@ def make_target(
     h, w = scene.camera.height, scene.camera.width
     if isinstance(image, jax.core.Tracer):
         return _traced_target(image, scene, mask=mask, weights=weights, clipped=clipped, name=name)
-    img = np.asarray(image, np.float64)
+    raw = np.asarray(image)
+    if raw.dtype.kind in "iub":
+        span = f" (values {raw.min()} to {raw.max()})" if raw.size else ""
+        raise TargetError(
+            f"{name} is an array of {raw.dtype} codes{span}, not linear "
+            "brightness: pass the image file's path, or difftrace.read_image(path)[0], which decode "
+            "a PNG's sRGB codes (and count their rounding as noise), or float linear brightness"
+        )
+    img = np.asarray(raw, np.float64)
     if img.ndim == 2:
         img = np.repeat(img[..., None], 3, axis=-1)
     if img.ndim != 3 or img.shape[-1] != 3:
-        raise TargetError(f"{name} must have shape (height, width, 3), got {img.shape}")
+        raise TargetError(f"{name} must have shape (height, width, 3) or (height, width), got {raw.shape}")
     if img.shape[:2] != (h, w):
         raise TargetError(
             f"{name} is {img.shape[1]}x{img.shape[0]} (width x height) but the scene's camera is {w}x{h}"

@@ -2,13 +2,17 @@
 from the command lines, and no output written or overwritten."""
 
 import os
+import re
 
 import numpy as np
 import pytest
+from jaxtyping import TypeCheckError
 
 import difftrace as dt
 import fitting
 from difftrace._cli import main as render_main
+from difftrace._scene import _pixels
+from difftrace._trace import check_samples
 from fitting._cli import main as fit_main
 
 HERE = os.path.join(os.path.dirname(__file__), "..", "data_synthetic")
@@ -54,6 +58,31 @@ def test_all_negative_target_and_truth_of_another_structure(scene):
     other = dt.example_scene("three_spheres")
     with pytest.raises(ValueError, match="truth has objects"):
         fitting.fit(scene, TARGET, truth=other)
+
+
+def test_an_array_of_integer_codes_is_refused_as_a_target(scene):
+    # what imageio.imread of a PNG gives: sRGB codes, which a fit must not take as brightness
+    codes = (np.clip(np.load(TARGET), 0, 1) * 255).astype(np.uint8)
+    with pytest.raises(fitting.TargetError, match=r"array of uint8 codes \(values 0 to \d+\).*read_image"):
+        fitting.fit(scene, codes)
+    with pytest.raises(fitting.TargetError, match="array of int64 codes"):
+        fitting.make_target(codes.astype(np.int64), scene)
+
+
+@pytest.mark.parametrize("samples", [2.5, True, "4", 0, -1])
+def test_samples_that_are_not_a_count_are_refused(scene, samples):
+    # a float was rounded down into another sampling, True taken as 1
+    message = r"samples must be an integer >= 1 .*got " + re.escape(repr(samples))
+    with pytest.raises(ValueError, match=message):
+        check_samples(samples)
+    # The tests' run-time type checker refuses what the annotation `int` excludes first.
+    refused = (ValueError, TypeCheckError)
+    with pytest.raises(refused, match=message + "|Type-check error"):
+        dt.render(scene, samples=samples)
+    with pytest.raises(refused, match=message + "|Type-check error"):
+        dt.trace(scene, samples=samples)
+    with pytest.raises(refused, match=message + "|Type-check error"):
+        fitting.fit(scene, TARGET, samples=samples)
 
 
 def test_cli_bad_steps_leave_an_existing_output_untouched(tmp_path, capsys):
@@ -189,3 +218,32 @@ def test_a_value_put_in_past_the_constructor_is_named_not_a_traceback(where, val
             call()
         assert field + " must be" in str(e.value) and (hint in str(e.value) or name == "jit(render)"), (name, e.value)
     assert dt.render(scene).shape == (16, 16, 3)  # the good scene still renders
+
+
+@pytest.mark.parametrize(
+    "make,message",
+    [
+        # the fov given where `up` goes: Camera(eye, look_at, up, fov, width, height)
+        (lambda: dt.Camera((0.0, 0, 5), (0.0, 0, 0), 40, 64, 64), r"Camera.up: expected 3 components.*given 40 \(an int\)"),
+        # (the tests' type checker refuses a non-int size before the constructor's check)
+        (lambda: _pixels(64.5, "Camera.width"), r"Camera.width must be a whole number of pixels, got 64.5"),
+        (lambda: _pixels("64", "Camera.height"), r"Camera.height must be a whole number of pixels, got '64'"),
+        (lambda: _pixels(True, "Camera.height"), r"Camera.height must be a whole number of pixels, got True"),
+        (lambda: dt.Sphere((0, 0), 1.0), r"Sphere.center: expected 3 components.*given \(0, 0\)"),
+        (lambda: dt.Sphere((0, 0, 0), (1, 2, 3)), r"Sphere.radius: expected a scalar.*given \(1, 2, 3\)"),
+        (lambda: dt.Plane((0, 0, 0), np.ones((3, 3))), r"Plane.normal: expected 3 components.*shape \(3, 3\)"),
+        (lambda: dt.Material(ci=(1, 2)), r"Material.ci: expected an RGB triple or a scalar.*given \(1, 2\)"),
+        (lambda: dt.Material(cs=(0.1, 0.2)), r"Material.cs: expected a scalar.*given \(0.1, 0.2\)"),
+        (lambda: dt.PointLight((1, 2, 3), intensity=[1, 2]), r"PointLight.intensity: .*given \[1, 2\]"),
+        (lambda: dt.DirectionalLight((0, -1)), r"DirectionalLight.direction: expected 3 components"),
+        (lambda: dt.Texture(np.ones(3)), r"Texture.values: .*given an array of shape \(3,\)"),
+        (lambda: dt.Scene(dt.Camera(), ambient=(1, 2)), r"Scene.ambient: expected an RGB triple"),
+    ],
+)
+def test_a_constructor_refusing_a_value_names_the_field_and_the_value(make, message):
+    with pytest.raises(dt.SceneError, match=message):
+        make()
+
+
+def test_a_whole_float_is_an_image_size():
+    assert _pixels(np.float64(64.0), "Camera.width") == 64 and type(_pixels(32.0, "Camera.height")) is int
