@@ -13,7 +13,9 @@
 4. Noise: over repeated draws (sigma = 0.01, 400 at 128x128 by default, fitted with
    `fitting.fit_batch`), the spread of each fitted parameter against the Cramer-Rao
    bound sqrt(diag(sigma^2 (J^T J)^-1)) at the truth, and the reported standard errors
-   against the observed spread (medians over parameters, and the worst three).
+   against the observed spread (medians over parameters, and the worst three); then
+   the same with noise correlated between neighbours (a 3x3 box blur), against the
+   report's estimate of how much too narrow its error bars are.
 """
 
 import argparse
@@ -137,6 +139,44 @@ def noise(draws, size):
     )
     print("|---|---|---:|---:|---:|---:|---:|")
     print("\n".join(worst))
+    correlated(draws, size, sigma)
+
+
+def box_blurred(rng, shape, k):
+    """White noise averaged over k x k pixels (wrapping around), scaled back to unit
+    standard deviation per pixel: noise correlated between neighbours, as in a
+    resampled or demosaiced image."""
+    n = rng.normal(size=shape)
+    out = sum(np.roll(n, (i, j), axis=(0, 1)) for i in range(k) for j in range(k))
+    return out / k
+
+
+def correlated(draws, size, sigma):
+    """The same fits where the noise is a 3 x 3 box blur of white noise (sd `sigma` a
+    pixel, given as `noise`): how far independent-pixel error bars are off, by kind of
+    parameter, against the report's own estimate (`Goodness.narrower`)."""
+    print(
+        f"\n## Noise correlated between neighbours: a 3x3 box blur of white noise, sd {sigma} a pixel "
+        f"(given), {draws} draws, {size}x{size}\n"
+    )
+    print("| scene | kind | spread / reported s.e.: median | min | max | report's `narrower`: median | draws warned |")
+    print("|---|---|---:|---:|---:|---:|---:|")
+    rng = np.random.default_rng(1)
+    for name in ("one_sphere", "three_spheres"):
+        truth = dt.example_scene(name, size=size)
+        clean = np.asarray(dt.render(truth))
+        noisy = np.stack([clean + sigma * box_blurred(rng, clean.shape, 3) for _ in range(draws)])
+        batch = fitting.fit_batch(truth, noisy, start="scene", noise=sigma)
+        off = np.std(batch.values, axis=0, ddof=1) / np.nanmedian(batch.stderr, axis=0)
+        kinds = np.array(fitting.make_layout(truth, ("ci", "cs", "es")).kinds())
+        narrower = np.median([r.goodness.narrower for r in batch])
+        warned = sum(any("correlated between neighbouring pixels" in w for w in r.warnings) for r in batch)
+        for kind in ("ci", "cs", "es"):
+            x = off[kinds == kind]
+            print(
+                f"| {name} | {kind} | {np.median(x):.2f} | {x.min():.2f} | {x.max():.2f} | {narrower:.2f} "
+                f"| {warned}/{draws} |"
+            )
 
 
 def main():

@@ -19,6 +19,14 @@ target's own noise is the noise given being too small, and a residual well below
 noise given (chi^2 improbably small) means the standard errors, which scale with it,
 are too wide.
 
+The standard errors assume independent pixels. A target whose noise is correlated
+between neighbours (a blurred, resampled, interpolated or compressed image, a denoised
+render) breaks that: the residual's correlation between pixels up to two apart, on the
+objects' smooth surfaces, is measured, and where it is well above what independent
+pixels give, a warning says how much too narrow the error bars are, about: the square
+root of the summed correlation (exact for parameters whose derivative image is smooth
+over those two pixels, an upper estimate for a sharp highlight's).
+
 Where the residual concentrates says why: on silhouettes and shadow borders (geometry
 or antialiasing of the model differs from the target's), on pixels the model sees as
 background, or spread over the objects (a local minimum, or light the equation cannot
@@ -47,6 +55,12 @@ _P_MISFIT = 1e-4
 _EDGE_FACTOR = 2.0
 # Pixels within this distance of a silhouette or shadow border count as "at the edges".
 _BAND = 2
+# The residual's correlation is measured at row and column offsets up to this.
+_LAG = 2
+# Neighbours' correlation this many times its spread under independence (1/sqrt(pairs)),
+# with error bars this many times too narrow, is a correlated residual.
+_Z_CORRELATED = 5.0
+_NARROWER = 1.2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,7 +80,8 @@ class Goodness:
     - `ratio`: ``rms / sqrt(noise^2 + rounding^2)``.
     - `chi2`, `dof`, `p_value`: with the noise given, ``sum(r^2) / noise^2``, its
       degrees of freedom (used channels minus free parameters) and the probability of
-      a chi^2 at least this large if the model were right (NaN without a given noise).
+      a chi^2 at least this large if the model were right (NaN without a given noise),
+      allowing for a residual correlated between pixels (`chi2_scale`).
     - `estimated_noise`: the noise level estimated from the target alone (the same as
       `noise` when none is given; NaN where too few smooth pixels allow it).
     - `floor`: the residual rms that the arithmetic's rounding alone can leave (a
@@ -77,6 +92,14 @@ class Goodness:
     - `background_share`: the share of the squared residual on pixels the model shows
       as background, away from the silhouettes.
     - `cause`: in words, where the residual concentrates and what that points at.
+    - `neighbour_correlation`: the correlation of the residual between 4-neighbour
+      pixels on the objects' smooth surfaces (0 up to rounding for independent noise;
+      NaN where fewer than 64 pairs), over `pairs` pairs; `narrower`: how many times
+      too narrow independent-pixel error bars are for it, about (the square root of the
+      residual's summed correlation over offsets up to two pixels; 1 where not above 1);
+      `chi2_scale`: the summed squared correlation over those offsets, c (1 for
+      independent pixels), by which correlated noise widens chi^2's spread: `p_value`
+      is that of ``chi2 / c`` on ``dof / c`` degrees of freedom (Satterthwaite's).
     """
 
     verdict: str
@@ -94,6 +117,10 @@ class Goodness:
     rounding: float = 0.0
     estimated_noise: float = float("nan")
     floor: float = 0.0
+    neighbour_correlation: float = float("nan")
+    pairs: int = 0
+    narrower: float = 1.0
+    chi2_scale: float = 1.0
 
     def to_dict(self) -> dict:
         """The fields as JSON values (None for a number that is not finite)."""
@@ -120,7 +147,7 @@ class Goodness:
         return (
             self.noise_source == "given"
             and math.isfinite(self.p_value)
-            and _chi2_sf(self.chi2, self.dof, lower=True) < _P_MISFIT
+            and _chi2_sf(self.chi2 / self.chi2_scale, self.dof / self.chi2_scale, lower=True) < _P_MISFIT
             and self.ratio < 1 / _RATIO
         )
 
@@ -133,6 +160,40 @@ class Goodness:
         given = math.hypot(self.noise, self.rounding)
         own = math.hypot(self.estimated_noise, self.rounding)
         return own >= _RATIO * given and self.rms <= _RATIO * own
+
+    def rounding_is_most(self) -> bool:
+        """Whether the target's rounding to its codes is most of its noise (an 8-bit
+        target's, on smooth shading: not independent from pixel to pixel)."""
+        return self.rounding > 0 and not self.rounding < self.noise
+
+    def correlated(self) -> bool:
+        """Whether the residual is correlated between neighbouring pixels well beyond
+        what independent pixels give (`_Z_CORRELATED` times 1/sqrt(pairs)), so much that
+        independent-pixel error bars are `_NARROWER` times too narrow or more."""
+        r = self.neighbour_correlation
+        return math.isfinite(r) and r * math.sqrt(self.pairs) > _Z_CORRELATED and self.narrower >= _NARROWER
+
+    def warnings(self) -> list[str]:
+        """Every warning of the goodness of fit: `warning`'s, and the correlated
+        residual's where the model explains the target (`correlation_warning`)."""
+        return [w for w in (self.warning(), self.correlation_warning()) if w is not None]
+
+    def correlation_warning(self) -> str | None:
+        """Where the verdict is "consistent" but the residual is `correlated`: the
+        error bars are too narrow, and by about how much (None otherwise)."""
+        # An exact fit's residual is rounding, and an 8-bit target's rounding has a
+        # warning of its own (`rounding_is_most`).
+        if self.verdict != "consistent" or not self.correlated() or self.rms <= self.floor or self.rounding_is_most():
+            return None
+        return (
+            f"the residual is correlated between neighbouring pixels (r = {self.neighbour_correlation:.2f} over "
+            f"{self.pairs} pairs on the objects' surfaces, where independent pixels give 0 +- "
+            f"{1 / math.sqrt(self.pairs):.2g}): the target's pixels are not independent measurements (a "
+            "blurred, resampled, interpolated or compressed image, or a denoised render), and the standard "
+            f"errors, which assume they are, are too narrow: by about {self.narrower:.2g}x where a parameter's "
+            "effect on the image is smooth over a few pixels (ci), by less for a sharp highlight's cs and es "
+            f"(the square root of the residual's summed correlation within {_LAG} pixels)"
+        )
 
     def warning(self) -> str | None:
         """The warning a misfit, or a noise given far from the residual, gives (None
@@ -154,6 +215,13 @@ class Goodness:
                 + (f", with the target's rounding {self.rounding:.3g}" if self.rounding > 0 else "")
                 + f"{how}); {self.cause}. "
                 "The values and standard errors describe the best fit of a model that is wrong here"
+                + (
+                    f" (the residual is correlated between neighbouring pixels, r = {self.neighbour_correlation:.2f}: "
+                    "a smooth misfit gives that, and so does a blurred or resampled target, whose noise the "
+                    "estimate from pixel differences misses; for such a target, give its noise as `noise`)"
+                    if self.noise_source != "given" and self.correlated()
+                    else ""
+                )
             )
         if not self.overstated():
             return None
@@ -173,7 +241,7 @@ class Goodness:
         )
 
 
-def _chi2_sf(x: float, k: int, lower: bool = False) -> float:
+def _chi2_sf(x: float, k: float | int, lower: bool = False) -> float:
     """P(chi^2_k >= x) (`lower`: P(chi^2_k <= x)), Wilson and Hilferty's normal
     approximation (relative error of the tail well under 1% for k >= 30, the sizes of an
     image's residual)."""
@@ -204,6 +272,38 @@ def estimate_noise(image, usable) -> float:
     if vals.size < 64:
         return float("nan")
     return float(np.median(vals) / _MASK_GAIN)
+
+
+def residual_correlation(e, usable) -> tuple[float, int, float, float]:
+    """``(neighbour correlation, pairs, narrower, chi2_scale)`` of the residual `e`
+    ``(h, w, c)`` over the channels `usable` (see `Goodness`): each offset's
+    correlation is ``sum(e_p e_q) / sqrt(sum(e_p^2) sum(e_q^2))`` over the pairs
+    ``(p, q)`` at that offset with both usable, in the same channel; `narrower` is the
+    square root of their sum over offsets up to `_LAG` (each offset and its opposite,
+    and 1 at 0), `chi2_scale` the sum of their squares (the variance of a sum of
+    squares of correlated Gaussian values is that many times an independent one's)."""
+    ok = np.asarray(usable, bool)
+    e = np.where(ok, e, 0.0).astype(np.float32)  # 0 off the usable channels: drops the pair
+    e2, okf = e * e, ok.astype(np.float32)
+    h, w = e.shape[:2]
+
+    def at(a, b):  # offset (a rows, b columns), a >= 0
+        here = (slice(0, h - a), slice(max(0, -b), w - max(0, b)))
+        there = (slice(a, h), slice(max(0, b), w + min(0, b)))
+        cross, sa, sb = (float(np.einsum("ijk,ijk->", x[here], y[there])) for x, y in ((e, e), (e2, okf), (okf, e2)))
+        return cross / math.sqrt(sa * sb) if sa * sb > 0 else 0.0
+
+    def count(a, b):
+        return int(np.count_nonzero(ok[: h - a, : w - b] & ok[a:, b:]))
+
+    pairs = count(0, 1) + count(1, 0)
+    if pairs < 64:
+        return float("nan"), pairs, 1.0, 1.0
+    offsets = [(0, b) for b in range(1, _LAG + 1)] + [(a, b) for a in range(1, _LAG + 1) for b in range(-_LAG, _LAG + 1)]
+    rho = dict(zip(offsets, (at(a, b) for a, b in offsets)))
+    near = (count(0, 1) * rho[0, 1] + count(1, 0) * rho[1, 0]) / pairs
+    total = 1.0 + 2.0 * sum(rho.values())
+    return near, pairs, math.sqrt(max(total, 1.0)), 1.0 + 2.0 * sum(r * r for r in rho.values())
 
 
 def _dilate(mask, r: int):
@@ -361,6 +461,8 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
         edge_share = background_share = 0.0
 
     estimated = _target_noise(img, used, clipped, hit, edges)
+    smooth = used & ~clipped & (hit & ~band)[..., None]  # one object's surface, within a pixel pair too
+    near, pairs, narrower, chi2_scale = residual_correlation(np.sqrt(weight) * diff, smooth)
     if noise is not None:
         sigma, source = float(noise), "given"
     else:
@@ -380,7 +482,7 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
     dof = m - int(n_free)
     if noise is not None and dof > 0:
         chi2 = float(np.sum(np.where(used, r2 / (sigma**2 + q2), 0.0)))
-        p = _chi2_sf(chi2, dof)
+        p = _chi2_sf(chi2 / chi2_scale, dof / chi2_scale)
         misfit = p < _P_MISFIT and rms > floor
     else:
         chi2, p = float("nan"), float("nan")
@@ -414,7 +516,7 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
         )
     g = Goodness(
         verdict, rms, sigma, source, ratio, chi2, dof, p, edge_fraction, edge_share, background_share, cause,
-        math.sqrt(q2_mean), estimated, floor,
+        math.sqrt(q2_mean), estimated, floor, near, pairs, narrower, chi2_scale,
     )
     if g.understated():
         cause = f"the residual is at the noise estimated from the target alone ({estimated:.3g}): the noise given is too small"

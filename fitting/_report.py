@@ -438,9 +438,9 @@ def build_result(
                 "minimum to that precision, though the solver's own tolerance was not met"
             )
         warnings.append(why)
-    if goodness is not None and goodness.warning() is not None:
-        warnings.append(goodness.warning())
-    if goodness is not None and goodness.rounding > 0 and not goodness.rounding < goodness.noise:
+    if goodness is not None:
+        warnings += goodness.warnings()
+    if goodness is not None and goodness.rounding_is_most():
         warnings.append(
             f"the target's rounding to its codes ({goodness.rounding:.3g} rms, an 8-bit image's) is most of "
             "its noise: on smooth shading that error is not independent from pixel to pixel, so the "

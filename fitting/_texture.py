@@ -549,8 +549,7 @@ def fit_texture(
     if not converged:
         warnings.append(f"the solver did not converge in {steps} steps (max_steps = {max_steps})")
     for v, g in enumerate(views):
-        if g.warning() is not None:
-            warnings.append(g.warning() if len(views) == 1 else f"view {v}: {g.warning()}")
+        warnings += [w if len(views) == 1 else f"view {v}: {w}" for w in g.warnings()]
     if weak:
         warnings.append(
             f"{weak} texel values are weakly determined: their standard errors are over "

@@ -73,7 +73,7 @@ def test_adaptive_under_jit_uses_full_capacity():
 
 def test_bad_sample_counts():
     s = sphere_on_plane(size=4)
-    with pytest.raises(ValueError, match="samples must be >= 1, got 0"):
+    with pytest.raises(ValueError, match="samples must be an integer >= 1 .*, got 0"):
         dt.render(s, samples=0)
     with pytest.raises(ValueError, match="adaptive sampling needs samples >= 2"):
         dt.render(s, samples=1, adaptive=True)

@@ -139,6 +139,41 @@ def test_a_noise_given_far_from_the_targets_own_says_which_way():
     assert off.goodness.verdict == "misfit" and not off.goodness.understated()
 
 
+def test_noise_correlated_between_neighbours_says_the_error_bars_are_too_narrow():
+    # A 3x3 box blur of white noise (a resampled or demosaiced image's), sd 0.01 a
+    # pixel: independent-pixel error bars are too narrow by 2.5 to 3.3x for ci, 1.8 to
+    # 2.9x for cs and es (100 draws at 128x128), the report's estimate 2.99
+    # (`python benchmarks/fit_speed.py --only noise --draws 100`). Theory: neighbours'
+    # correlation 2/3, the square root of the summed correlation 3.
+    truth = sphere()
+    rng = np.random.default_rng(4)
+    clean = np.asarray(dt.render(truth))
+    white = rng.normal(size=clean.shape)
+    blurred = sum(np.roll(white, (i, j), axis=(0, 1)) for i in range(3) for j in range(3)) / 3
+    r = fitting.fit(truth, clean + 0.01 * blurred, noise=0.01)
+    g = r.goodness
+    assert g.verdict == "consistent" and g.correlated(), r.summary()
+    assert 0.6 < g.neighbour_correlation < 0.73 and 2.5 < g.narrower < 3.4, str(g.to_dict())
+    # chi^2's spread widens by the summed squared correlation (theory 19^2 / 9^2 = 4.46):
+    # at 128x128 4 draws in 100 were misfits (p down to 5e-8) at chi^2/dof = 1.01.
+    assert 3.5 < g.chi2_scale < 5.5 and g.p_value > 1e-3, str(g.to_dict())
+    (w,) = [w for w in r.warnings if "correlated between neighbouring pixels" in w]
+    assert f"too narrow: by about {g.narrower:.2g}x" in w and "not independent" in w, w
+    assert r.to_dict()["goodness"]["narrower"] == g.narrower
+    # Without the noise given, its estimate from pixel differences misses correlated
+    # noise: a misfit, which says that this is one of its possible causes.
+    est = fitting.fit(truth, clean + 0.01 * blurred)
+    assert est.goodness.verdict == "misfit", est.summary()
+    assert any("does not explain" in w and "give its noise as `noise`" in w for w in est.warnings), est.warnings
+    # Independent noise, and an exact fit (its residual is rounding): no such warning.
+    for target, noise in ((clean + 0.01 * white, 0.01), (clean, None)):
+        r = fitting.fit(truth, target, noise=noise)
+        assert not any("correlated between" in w for w in r.warnings), r.summary()
+    assert not r.goodness.correlated() or r.goodness.rms <= r.goodness.floor
+    white_fit = fitting.fit(truth, clean + 0.01 * white, noise=0.01).goodness
+    assert abs(white_fit.neighbour_correlation) < 4 / np.sqrt(white_fit.pairs) and white_fit.narrower < 1.2
+
+
 def test_a_few_hot_pixels_are_named_and_masking_them_is_consistent():
     truth = sphere()
     target = noisy(truth, 0.01, 7)
