@@ -15,7 +15,8 @@
    bound sqrt(diag(sigma^2 (J^T J)^-1)) at the truth, and the reported standard errors
    against the observed spread (medians over parameters, and the worst three); then
    the same with noise correlated between neighbours (a 3x3 box blur), against the
-   report's estimate of how much too narrow its error bars are.
+   report's estimate of how much too narrow its error bars are, and with noise that
+   grows with the brightness (photon noise), against the robust standard errors.
 """
 
 import argparse
@@ -140,6 +141,7 @@ def noise(draws, size):
     print("|---|---|---:|---:|---:|---:|---:|")
     print("\n".join(worst))
     correlated(draws, size, sigma)
+    uneven(draws, size)
 
 
 def box_blurred(rng, shape, k):
@@ -176,6 +178,35 @@ def correlated(draws, size, sigma):
             print(
                 f"| {name} | {kind} | {np.median(x):.2f} | {x.min():.2f} | {x.max():.2f} | {narrower:.2f} "
                 f"| {warned}/{draws} |"
+            )
+
+
+def uneven(draws, size, gain=0.02):
+    """The same fits where the noise grows with the brightness B (sd ``gain *
+    sqrt(B)``, photon noise; no `noise` given): the spread over the reported standard
+    errors, and over the robust ones (`FitResult.robust_stderr`), by kind."""
+    print(
+        f"\n## Noise that grows with the brightness: sd {gain} sqrt(B), {draws} draws, {size}x{size} "
+        "(no noise given)\n"
+    )
+    print("| scene | kind | spread / s.e.: median | min | max | spread / robust s.e.: median | min | max | draws warned |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    rng = np.random.default_rng(2)
+    for name in ("one_sphere", "three_spheres"):
+        truth = dt.example_scene(name, size=size)
+        clean = np.asarray(dt.render(truth))
+        sd = gain * np.sqrt(np.maximum(clean, 0))
+        batch = fitting.fit_batch(truth, np.stack([clean + sd * rng.normal(size=clean.shape) for _ in range(draws)]), start="scene")
+        spread = np.std(batch.values, axis=0, ddof=1)
+        a = spread / np.nanmedian(batch.stderr, axis=0)
+        b = spread / np.nanmedian(np.stack([r.robust_stderr for r in batch]), axis=0)
+        kinds = np.array(fitting.make_layout(truth, ("ci", "cs", "es")).kinds())
+        warned = sum(any("grows with the image's brightness" in w for w in r.warnings) for r in batch)
+        for kind in ("ci", "cs", "es"):
+            x, y = a[kinds == kind], b[kinds == kind]
+            print(
+                f"| {name} | {kind} | {np.median(x):.2f} | {x.min():.2f} | {x.max():.2f} | {np.median(y):.2f} "
+                f"| {y.min():.2f} | {y.max():.2f} | {warned}/{draws} |"
             )
 
 

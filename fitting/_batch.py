@@ -680,6 +680,7 @@ class _joint_fit(eqx.Module):
             st.nonzero.sum(0),
             st.rows.sum(0),
             jnp.any(st.visible, axis=0),
+            st.M.sum(0),
         )
         return p, p0, sol.result, sol.stats["num_steps"], st
 

@@ -61,6 +61,9 @@ _LAG = 2
 # with error bars this many times too narrow, is a correlated residual.
 _Z_CORRELATED = 5.0
 _NARROWER = 1.2
+# The squared residual's correlation with brightness this many times its spread under one
+# noise level is noise that grows with the brightness.
+_Z_UNEVEN = 5.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,6 +103,10 @@ class Goodness:
       `chi2_scale`: the summed squared correlation over those offsets, c (1 for
       independent pixels), by which correlated noise widens chi^2's spread: `p_value`
       is that of ``chi2 / c`` on ``dof / c`` degrees of freedom (Satterthwaite's).
+    - `brightness_trend`: the correlation of the squared residual with the model's
+      brightness over the used channels, and `trend_z` it over its spread under one
+      noise level (1/sqrt(channels)): photon noise, whose variance grows with the
+      brightness, gives a clear positive one (`uneven`).
     """
 
     verdict: str
@@ -121,6 +128,8 @@ class Goodness:
     pairs: int = 0
     narrower: float = 1.0
     chi2_scale: float = 1.0
+    brightness_trend: float = float("nan")
+    trend_z: float = float("nan")
 
     def to_dict(self) -> dict:
         """The fields as JSON values (None for a number that is not finite)."""
@@ -160,6 +169,19 @@ class Goodness:
         given = math.hypot(self.noise, self.rounding)
         own = math.hypot(self.estimated_noise, self.rounding)
         return own >= _RATIO * given and self.rms <= _RATIO * own
+
+    def uneven(self) -> bool:
+        """Whether the model explains the target ("consistent", its residual the noise)
+        and its squared residual grows with the brightness beyond what one noise level gives (`trend_z` above
+        `_Z_UNEVEN`): the noise is not one level, so the fit's standard errors, which
+        assume it is, are off (`FitResult.robust_stderr` are not)."""
+        # The residual must be the noise: not an exact fit's rounding, nor well below a
+        # noise given (the target is less noisy than that).
+        # (An 8-bit target's rounding, which also grows with the brightness, has a
+        # warning of its own: `rounding_is_most`.)
+        noise_like = self.verdict == "consistent" and self.rms > self.floor and not self.overstated()
+        noise_like = noise_like and not self.rounding_is_most()
+        return noise_like and math.isfinite(self.trend_z) and self.trend_z > _Z_UNEVEN
 
     def rounding_is_most(self) -> bool:
         """Whether the target's rounding to its codes is most of its noise (an 8-bit
@@ -304,6 +326,29 @@ def residual_correlation(e, usable) -> tuple[float, int, float, float]:
     near = (count(0, 1) * rho[0, 1] + count(1, 0) * rho[1, 0]) / pairs
     total = 1.0 + 2.0 * sum(rho.values())
     return near, pairs, math.sqrt(max(total, 1.0)), 1.0 + 2.0 * sum(r * r for r in rho.values())
+
+
+def brightness_trend(model, r2, usable) -> tuple[float, float]:
+    """``(correlation, z)`` of the squared residual `r2` with the model's brightness
+    over the `usable` channels (Breusch and Pagan's test, on one regressor), z the
+    correlation over its spread under one noise level, ``1/sqrt(channels)``; NaN with
+    fewer than 64 channels or a constant brightness. (The dot products are numpy's own
+    loops, not BLAS: OpenBLAS's threads, woken by `np.dot`, keep spinning after it and
+    made the next fit's solve 1.7x slower on 2 cores.)"""
+    u = np.asarray(usable, bool).ravel()
+    n = int(np.count_nonzero(u))
+    if n < 64:
+        return float("nan"), float("nan")
+    x = np.where(u, np.asarray(model, np.float64).ravel(), 0.0)
+    y = np.where(u, np.asarray(r2, np.float64).ravel(), 0.0)
+    sx, sy = float(x.sum()), float(y.sum())
+    dot = lambda a, b: float(np.einsum("i,i->", a, b))  # noqa: E731  (not BLAS: see below)
+    cxy = dot(x, y) - sx * sy / n
+    cxx, cyy = dot(x, x) - sx * sx / n, dot(y, y) - sy * sy / n
+    if not (cxx > 0 and cyy > 0):
+        return float("nan"), float("nan")
+    r = cxy / math.sqrt(cxx * cyy)
+    return r, r * math.sqrt(n)
 
 
 def _dilate(mask, r: int):
@@ -463,6 +508,7 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
     estimated = _target_noise(img, used, clipped, hit, edges)
     smooth = used & ~clipped & (hit & ~band)[..., None]  # one object's surface, within a pixel pair too
     near, pairs, narrower, chi2_scale = residual_correlation(np.sqrt(weight) * diff, smooth)
+    trend, trend_z = brightness_trend(model, r2, used & ~clipped)
     if noise is not None:
         sigma, source = float(noise), "given"
     else:
@@ -516,7 +562,7 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
         )
     g = Goodness(
         verdict, rms, sigma, source, ratio, chi2, dof, p, edge_fraction, edge_share, background_share, cause,
-        math.sqrt(q2_mean), estimated, floor, near, pairs, narrower, chi2_scale,
+        math.sqrt(q2_mean), estimated, floor, near, pairs, narrower, chi2_scale, trend, trend_z,
     )
     if g.understated():
         cause = f"the residual is at the noise estimated from the target alone ({estimated:.3g}): the noise given is too small"

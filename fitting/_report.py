@@ -36,6 +36,7 @@ class Stats(eqx.Module):
     nonzero: jnp.ndarray  # (n,) rows where each column of J is nonzero
     rows: jnp.ndarray  # (objects,) rows where any of the object's columns is nonzero
     visible: jnp.ndarray  # (objects,) the object covers a used pixel
+    M: jnp.ndarray  # (n, n) J^T diag(r^2) J, the sandwich covariance's middle (`robust_covariance`)
 
 
 def stats(problem: Problem, p) -> Stats:
@@ -51,8 +52,18 @@ def empty_stats(problem: Problem, p) -> Stats:
     i = jnp.zeros((), jnp.int32)
     return Stats(
         jnp.zeros((), dtype), i, jnp.zeros((n, n), dtype), jnp.zeros((n,), dtype), jnp.zeros((n,), jnp.int32),
-        jnp.zeros((o,), jnp.int32), jnp.zeros((o,), bool),
+        jnp.zeros((o,), jnp.int32), jnp.zeros((o,), bool), jnp.zeros((n, n), dtype),
     )
+
+
+def _meat(physical_pass, problem: Problem):
+    """``J^T diag(r^2) J`` from `fitting._jacobian.physical`'s outputs (`Stats.M`)."""
+    r, _, _, J = physical_pass
+    if structured(problem):
+        Jr = J * r.reshape(3, -1)
+        return assemble(problem, problem.compact.object_sums(Jr[:, None] * Jr[None]), matrix=True)
+    Jr = J * r[:, None]
+    return Jr.T @ Jr
 
 
 def stats_from(physical_pass, problem: Problem) -> Stats:
@@ -87,7 +98,8 @@ def stats_from(physical_pass, problem: Problem) -> Stats:
         else:
             visible = c.object_sums(jnp.any(c.weight > 0, axis=0).astype(jnp.int32)) > 0
     i32 = jnp.int32
-    return Stats(jnp.sum(r * r), jnp.sum(used, dtype=i32), H, g, nonzero.astype(i32), rows.astype(i32), visible)
+    M = _meat(physical_pass, problem)
+    return Stats(jnp.sum(r * r), jnp.sum(used, dtype=i32), H, g, nonzero.astype(i32), rows.astype(i32), visible, M)
 
 
 def _scaled_eigh(H, idx):
@@ -152,6 +164,61 @@ def _covariance(H, keep, sigma, dtype):
     cov[weak, :] = np.nan
     cov[:, weak] = np.nan
     return cov, idx[weak]
+
+
+def robust_covariance(H, M, keep, dtype):
+    """White's heteroscedasticity-consistent ("sandwich") covariance over the `keep`
+    parameters: ``(J^T J)^-1 (J^T diag(r^2) J) (J^T J)^-1``, with the pseudo-inverse of
+    `_covariance` (directions below `_tolerance` left out). It needs no noise level and
+    holds where the noise varies from pixel to pixel (photon noise, a Monte Carlo
+    render), where ``sigma^2 (J^T J)^-1`` assumes one level; it is itself noisy for a
+    parameter that few pixels inform (a small highlight's es)."""
+    idx = np.flatnonzero(keep)
+    lam, vec, d = _scaled_eigh(H, idx)
+    ok = lam >= _tolerance(dtype) * lam[-1]
+    inv = (vec[:, ok] / lam[ok]) @ vec[:, ok].T / np.outer(d, d)
+    return inv @ np.asarray(M, np.float64)[np.ix_(idx, idx)] @ inv, inv
+
+
+#: A robust standard error this many times the one-noise-level one (or this many times
+#: smaller), where the residual's level grows with brightness, is named in a warning.
+_UNEVEN = 1.2
+
+
+def _uneven_noise(st, keep, names, ssq, dof, dtype, goodness):
+    """``(robust standard errors of the kept parameters, a warning or None)``: the
+    warning where the goodness of fit found the squared residual growing with the
+    model's brightness (`Goodness.uneven`) and the sandwich standard errors differ by
+    more than `_UNEVEN` from those of one noise level (the residual's own, so that a
+    noise given wrongly, which has its own warning, is not counted twice)."""
+    cov, inv = robust_covariance(np.asarray(st.H, np.float64), st.M, keep, dtype)
+    robust = np.sqrt(np.maximum(np.diag(cov), 0))
+    if goodness is None or not goodness.uneven() or dof <= 0:
+        return robust, None
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = robust / np.sqrt(ssq / dof * np.diag(inv))
+    ki = np.flatnonzero(keep)
+    narrow = [(names[ki[j]], ratio[j]) for j in np.argsort(-ratio) if ratio[j] > _UNEVEN]
+    wide = [(names[ki[j]], ratio[j]) for j in np.argsort(ratio) if ratio[j] < 1 / _UNEVEN]
+    if not narrow and not wide:
+        return robust, None
+
+    def listed(items):
+        shown = ", ".join(f"{n} ({r:.2g}x)" for n, r in items[:4])
+        return shown + (f" and {len(items) - 4} more" if len(items) > 4 else "")
+
+    parts = []
+    if narrow:
+        parts.append(f"too narrow for {listed(narrow)}")
+    if wide:
+        parts.append(f"too wide for {listed(wide)}")
+    return robust, (
+        f"the residual's level grows with the image's brightness (the squared residual's correlation with "
+        f"it is {goodness.brightness_trend:.2f}, {goodness.trend_z:.0f} times what one noise level gives): "
+        "the noise is not one level (photon noise, a Monte Carlo render), and the standard errors, which "
+        f"assume it is, are {' and '.join(parts)} (the robust, heteroscedasticity-consistent standard error "
+        "over this one; `robust_stderr` holds them all)"
+    )
 
 
 #: Standard errors that allowing for the parameters on their bounds widens by more than
@@ -374,6 +441,7 @@ def build_result(
         else (float(np.sqrt(ssq / dof)) if dof > 0 else float("nan"))
     )
     stderr = np.full(n, np.nan)
+    robust_stderr = np.full(n, np.nan)
     corr = np.full((n, n), np.nan)
     remaining = float("nan")
     if keep.any() and np.isfinite(sigma):
@@ -400,6 +468,10 @@ def build_result(
                 f"its derivatives point to ({', '.join(far)}): these values are not the fit their error "
                 f"bars describe; {why}"
             )
+        robust, uneven = _uneven_noise(st, keep, names, ssq, dof, dtype, goodness)
+        robust_stderr[keep] = robust
+        if uneven:
+            warnings.append(uneven)
         ki = np.flatnonzero(keep)
         cov_k, widened = _allowing_for_bounds(H, keep, unident, at_bound, names, sigma, dtype, cov)
         if widened:
@@ -472,4 +544,5 @@ def build_result(
         truth=truth_vec,
         goodness=goodness,
         remaining=remaining,
+        robust_stderr=robust_stderr,
     )

@@ -45,6 +45,12 @@ class FitResult:
       if it lowers the cost), and where it stays above, a warning says so (a float32
       solve limited by rounding, or loose `rtol`/`atol`). NaN where no standard error
       exists.
+    - `robust_stderr`: White's heteroscedasticity-consistent ("sandwich") standard
+      errors, ``(J^T J)^-1 J^T diag(r^2) J (J^T J)^-1``, for the parameters off their
+      bounds (NaN elsewhere): right where the noise level varies over the image (photon
+      noise), where `stderr` assumes one level; noisy themselves for a parameter few
+      pixels inform. Where the residual grows with brightness and they differ from
+      `stderr`'s by more than 1.2x, a warning names them. None where not computed.
     - `intervals`: for each object whose es has a standard error, ``name: {"68%": (low,
       high), "95%": (low, high)}``: the es the image allows within chi^2 + 1 and + 4 of
       the best fit, from the profile of the sum of squares over es (the best (ci, cs)
@@ -75,6 +81,7 @@ class FitResult:
     goodness: Goodness | None = None
     remaining: float = float("nan")
     intervals: dict = dataclasses.field(default_factory=dict)
+    robust_stderr: np.ndarray | None = None
 
     def value(self, name: str) -> float:
         return float(self.values[self.names.index(name)])
@@ -142,6 +149,8 @@ class FitResult:
                 "start": float(self.start[i]),
                 "at_bound": n in self.at_bound,
             }
+            if self.robust_stderr is not None:
+                params[n]["robust_stderr"] = num(self.robust_stderr[i])
             if self.truth is not None:
                 params[n]["true"] = float(self.truth[i])
         return {

@@ -174,6 +174,38 @@ def test_noise_correlated_between_neighbours_says_the_error_bars_are_too_narrow(
     assert abs(white_fit.neighbour_correlation) < 4 / np.sqrt(white_fit.pairs) and white_fit.narrower < 1.2
 
 
+def test_noise_that_grows_with_brightness_gets_robust_error_bars_and_a_warning():
+    # Photon noise (sd 0.02 sqrt(B)): error bars of one noise level were 0.65 to 1.9x
+    # off over 60 draws of three spheres at 96x96; the sandwich ones 0.85 to 1.13x (the
+    # plane's weak cs apart, 1.5x, as under white noise; `python benchmarks/fit_speed.py
+    # --only noise`). Here: both against 40 draws of one sphere (over 100 draws the
+    # robust errors' chi^2 was 0.92 to 1.30 a parameter, the plain ones' 0.98 to 2.35).
+    truth = sphere(cs=0.3, es=10.0)
+    clean = np.asarray(dt.render(truth))
+    rng = np.random.default_rng(5)
+    sd = 0.03 * np.sqrt(clean)
+    targets = np.stack([clean + sd * rng.normal(size=clean.shape) for _ in range(40)])
+    batch = fitting.fit_batch(truth, targets, start="scene", truths=truth)
+    g = batch[0].goodness
+    assert g.verdict == "consistent" and g.uneven() and g.trend_z > 10, str(g.to_dict())
+    (w,) = [w for w in batch[0].warnings if "grows with the image's brightness" in w]
+    assert "robust_stderr" in w and ("too narrow for" in w or "too wide for" in w), w
+    values = np.stack([r.values for r in batch])
+    robust = np.stack([r.robust_stderr for r in batch])
+    plain = np.stack([r.stderr for r in batch])
+    errors_robust = (values - np.asarray(batch[0].truth)) / robust
+    errors_plain = (values - np.asarray(batch[0].truth)) / plain
+    # The mean squared error in standard errors: near 1 for the right error bars.
+    robust_chi2, plain_chi2 = np.mean(errors_robust**2), np.mean(errors_plain**2)
+    assert 0.7 < robust_chi2 < 1.4 and plain_chi2 > 1.25 * robust_chi2, (robust_chi2, plain_chi2)
+    assert batch[0].to_dict()["parameters"]["objects[0].cs"]["robust_stderr"] == robust[0, 3]
+    # One noise level: no warning, and robust errors within the sandwich's own spread.
+    white = fitting.fit(truth, clean + 0.01 * rng.normal(size=clean.shape), noise=0.01)
+    assert not white.goodness.uneven() and abs(white.goodness.trend_z) < 4, str(white.goodness.to_dict())
+    assert not any("brightness" in w for w in white.warnings)
+    np.testing.assert_allclose(white.robust_stderr, white.stderr, rtol=0.25)
+
+
 def test_a_few_hot_pixels_are_named_and_masking_them_is_consistent():
     truth = sphere()
     target = noisy(truth, 0.01, 7)
