@@ -4,8 +4,14 @@ import re
 import shutil
 import tempfile
 
-import jax
-import pytest
+# numpy's BLAS (OpenBLAS) keeps its threads spinning after a product; on 2 cores they
+# take the CPU from the next XLA program (a fit's solve ran 1.7x slower after one np.dot
+# of 200,000 values). The workers, which import numpy after this runs in pytest's main
+# process, and the tests' subprocesses use one BLAS thread.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 # The command lines, called in-process by tests, would turn on JAX's persistent

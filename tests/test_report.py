@@ -166,12 +166,12 @@ def test_noise_correlated_between_neighbours_says_the_error_bars_are_too_narrow(
     assert est.goodness.verdict == "misfit", est.summary()
     assert any("does not explain" in w and "give its noise as `noise`" in w for w in est.warnings), est.warnings
     # Independent noise, and an exact fit (its residual is rounding): no such warning.
-    for target, noise in ((clean + 0.01 * white, 0.01), (clean, None)):
-        r = fitting.fit(truth, target, noise=noise)
+    independent = fitting.fit(truth, clean + 0.01 * white, noise=0.01)
+    exact = fitting.fit(truth, clean)
+    for r in (independent, exact):
         assert not any("correlated between" in w for w in r.warnings), r.summary()
-    assert not r.goodness.correlated() or r.goodness.rms <= r.goodness.floor
-    white_fit = fitting.fit(truth, clean + 0.01 * white, noise=0.01).goodness
-    assert abs(white_fit.neighbour_correlation) < 4 / np.sqrt(white_fit.pairs) and white_fit.narrower < 1.2
+    g = independent.goodness
+    assert abs(g.neighbour_correlation) < 4 / np.sqrt(g.pairs) and g.narrower < 1.2 and not g.correlated()
 
 
 def test_noise_that_grows_with_brightness_gets_robust_error_bars_and_a_warning():
