@@ -1,6 +1,6 @@
 """Fit speed and accuracy (prints markdown tables).
 
-    python benchmarks/fit_speed.py [--size 256] [--draws 400] [--noise-size 128] [--only speed|noise]
+    python benchmarks/fit_speed.py [--size 256] [--draws 400] [--noise-size 128] [--only speed|noise|blas]
 
 1. Speed: three spheres on a plane, two lights, 20 free parameters, float64, from
    ci = 0.5, cs = 0.2, es = 10 as it is ("scene"), or with its ci, cs solved exactly
@@ -210,6 +210,26 @@ def uneven(draws, size, gain=0.02):
             )
 
 
+def blas(size, repeat=7):
+    """A fit's solve time (`FitResult.run_s`) alone, and after a numpy dot product of
+    200,000 values before each fit (OpenBLAS's threads keep spinning after it; run
+    under OPENBLAS_NUM_THREADS=1 to compare)."""
+    threads = os.environ.get("OPENBLAS_NUM_THREADS", "unset")
+    print(f"\n## numpy's BLAS between fits: three_spheres {size}x{size}, OPENBLAS_NUM_THREADS={threads}\n")
+    print("| before each fit | solve ms (median) |")
+    print("|---|---:|")
+    truth = dt.example_scene("three_spheres", size=size, dtype=jnp.float64)
+    target, guess = dt.render(truth), poor(truth)
+    x = np.random.default_rng(0).normal(size=200_000)
+    fitting.fit(guess, target, start="project")
+    for what, before in (("nothing", lambda: None), ("np.dot of 200,000 values", lambda: np.dot(x, x))):
+        runs = []
+        for _ in range(repeat):
+            before()
+            runs.append(fitting.fit(guess, target, start="project").run_s)
+        print(f"| {what} | {1e3 * np.median(runs):.1f} |")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", type=int, default=256)
@@ -217,7 +237,8 @@ def main():
     ap.add_argument("--draws", type=int, default=400)
     ap.add_argument("--noise-size", type=int, default=128)
     ap.add_argument(
-        "--only", choices=("speed", "noise"), help="run only the speed and accuracy parts, or the noise study"
+        "--only", choices=("speed", "noise", "blas"),
+        help="run only the speed and accuracy parts, the noise study, or numpy's BLAS between fits",
     )
     args = ap.parse_args()
     kept = dt.keep_freed_memory()
@@ -225,6 +246,9 @@ def main():
         f"# fit_speed: jax {jax.__version__}, {jax.devices()[0].device_kind}, {os.cpu_count()} cores, "
         f"{platform.machine()}, keep_freed_memory={kept}\n"
     )
+    if args.only == "blas":
+        blas(args.size)
+        return
     if args.only != "noise":
         speed(args.size, args.repeat)
         accuracy(args.size)
