@@ -153,6 +153,32 @@ def box_blurred(rng, shape, k):
     return out / k
 
 
+def _by_kind(draws, size, seed, noise_of, fit_kw, ratios, warning):
+    """For each example scene: `draws` targets (the render plus ``noise_of(rng, clean)``)
+    fitted with `fitting.fit_batch` from the truth, and a row per kind of parameter
+    (ci, cs, es): the median, min and max over that kind of each per-parameter array of
+    ``ratios(batch)`` (a number there is printed as it is), and how many draws warned
+    with `warning`."""
+    rng = np.random.default_rng(seed)
+    for name in ("one_sphere", "three_spheres"):
+        truth = dt.example_scene(name, size=size)
+        clean = np.asarray(dt.render(truth))
+        noisy = np.stack([clean + noise_of(rng, clean) for _ in range(draws)])
+        batch = fitting.fit_batch(truth, noisy, start="scene", **fit_kw)
+        kinds = np.array(fitting.make_layout(truth, ("ci", "cs", "es")).kinds())
+        warned = sum(any(warning in w for w in r.warnings) for r in batch)
+        columns = ratios(batch)
+        for kind in ("ci", "cs", "es"):
+            cells = []
+            for x in columns:  # an array per parameter (median, min, max over the kind), or one number
+                if np.ndim(x):
+                    x = x[kinds == kind]
+                    cells += [f"{np.median(x):.2f}", f"{x.min():.2f}", f"{x.max():.2f}"]
+                else:
+                    cells.append(f"{x:.2f}")
+            print(f"| {name} | {kind} | " + " | ".join(cells) + f" | {warned}/{draws} |")
+
+
 def correlated(draws, size, sigma):
     """The same fits where the noise is a 3 x 3 box blur of white noise (sd `sigma` a
     pixel, given as `noise`): how far independent-pixel error bars are off, by kind of
@@ -163,22 +189,13 @@ def correlated(draws, size, sigma):
     )
     print("| scene | kind | spread / reported s.e.: median | min | max | report's `narrower`: median | draws warned |")
     print("|---|---|---:|---:|---:|---:|---:|")
-    rng = np.random.default_rng(1)
-    for name in ("one_sphere", "three_spheres"):
-        truth = dt.example_scene(name, size=size)
-        clean = np.asarray(dt.render(truth))
-        noisy = np.stack([clean + sigma * box_blurred(rng, clean.shape, 3) for _ in range(draws)])
-        batch = fitting.fit_batch(truth, noisy, start="scene", noise=sigma)
+
+    def ratios(batch):
         off = np.std(batch.values, axis=0, ddof=1) / np.nanmedian(batch.stderr, axis=0)
-        kinds = np.array(fitting.make_layout(truth, ("ci", "cs", "es")).kinds())
-        narrower = np.median([r.goodness.narrower for r in batch])
-        warned = sum(any("correlated between neighbouring pixels" in w for w in r.warnings) for r in batch)
-        for kind in ("ci", "cs", "es"):
-            x = off[kinds == kind]
-            print(
-                f"| {name} | {kind} | {np.median(x):.2f} | {x.min():.2f} | {x.max():.2f} | {narrower:.2f} "
-                f"| {warned}/{draws} |"
-            )
+        return [off, float(np.median([r.goodness.narrower for r in batch]))]
+
+    noise_of = lambda rng, clean: sigma * box_blurred(rng, clean.shape, 3)  # noqa: E731
+    _by_kind(draws, size, 1, noise_of, dict(noise=sigma), ratios, "correlated between neighbouring pixels")
 
 
 def uneven(draws, size, gain=0.02):
@@ -191,23 +208,14 @@ def uneven(draws, size, gain=0.02):
     )
     print("| scene | kind | spread / s.e.: median | min | max | spread / robust s.e.: median | min | max | draws warned |")
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
-    rng = np.random.default_rng(2)
-    for name in ("one_sphere", "three_spheres"):
-        truth = dt.example_scene(name, size=size)
-        clean = np.asarray(dt.render(truth))
-        sd = gain * np.sqrt(np.maximum(clean, 0))
-        batch = fitting.fit_batch(truth, np.stack([clean + sd * rng.normal(size=clean.shape) for _ in range(draws)]), start="scene")
+
+    def ratios(batch):
         spread = np.std(batch.values, axis=0, ddof=1)
-        a = spread / np.nanmedian(batch.stderr, axis=0)
-        b = spread / np.nanmedian(np.stack([r.robust_stderr for r in batch]), axis=0)
-        kinds = np.array(fitting.make_layout(truth, ("ci", "cs", "es")).kinds())
-        warned = sum(any("grows with the image's brightness" in w for w in r.warnings) for r in batch)
-        for kind in ("ci", "cs", "es"):
-            x, y = a[kinds == kind], b[kinds == kind]
-            print(
-                f"| {name} | {kind} | {np.median(x):.2f} | {x.min():.2f} | {x.max():.2f} | {np.median(y):.2f} "
-                f"| {y.min():.2f} | {y.max():.2f} | {warned}/{draws} |"
-            )
+        robust = np.stack([r.robust_stderr for r in batch])
+        return [spread / np.nanmedian(batch.stderr, axis=0), spread / np.nanmedian(robust, axis=0)]
+
+    noise_of = lambda rng, clean: gain * np.sqrt(np.maximum(clean, 0)) * rng.normal(size=clean.shape)  # noqa: E731
+    _by_kind(draws, size, 2, noise_of, {}, ratios, "grows with the image's brightness")
 
 
 def blas(size, repeat=7):
