@@ -151,6 +151,21 @@ def test_a_target_the_model_cannot_explain_says_so():
     assert any("does not explain the target" in w for w in r.warnings)
 
 
+def test_noise_correlated_between_neighbours_is_named_in_a_texture_fit_too():
+    # A 3x3 box blur of the noise (sd 0.01 a pixel, given): at 64x64 neighbours'
+    # correlation came out 0.63 and the error bars' factor 2.66; white noise: -0.01.
+    scene, _ = wall(size=48, texels=8)
+    clean = np.asarray(dt.render(scene))
+    white = np.random.default_rng(6).normal(size=clean.shape)
+    blurred = sum(np.roll(white, (i, j), axis=(0, 1)) for i in range(3) for j in range(3)) / 3
+    r = fitting.fit_texture(start_of(scene), clean + 0.01 * blurred, noise=0.01, errors=False)
+    assert r.goodness.verdict == "consistent" and r.goodness.correlated(), str(r.goodness.to_dict())
+    assert 2.0 < r.goodness.narrower < 3.4
+    assert any("correlated between neighbouring pixels" in w for w in r.warnings), r.warnings
+    r = fitting.fit_texture(start_of(scene), clean + 0.01 * white, noise=0.01, errors=False)
+    assert not r.goodness.correlated() and not any("correlated between" in w for w in r.warnings)
+
+
 @pytest.mark.parametrize(
     "kw, message",
     [
