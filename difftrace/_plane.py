@@ -45,6 +45,9 @@ def plane_blocks(
     return ((num > 0) & (denom > num)) | ((num < 0) & (denom < num))
 
 
+_normal = named(_vec3, "Plane.normal")  # the field's converter; the default axes need it first
+
+
 @register
 class Plane(AbstractObject):
     """The infinite plane through `point` with normal `normal` (any length but 0).
@@ -61,7 +64,7 @@ class Plane(AbstractObject):
     """
 
     point: Float[Array, "3"] = eqx.field(converter=named(_vec3, "Plane.point"))
-    normal: Float[Array, "3"] = eqx.field(converter=named(_vec3, "Plane.normal"))
+    normal: Float[Array, "3"] = eqx.field(converter=_normal)
     material: Material
     u_axis: Float[Array, "3"] = eqx.field(converter=named(_vec3, "Plane.u_axis"))
     v_axis: Float[Array, "3"] = eqx.field(converter=named(_vec3, "Plane.v_axis"))
@@ -87,7 +90,7 @@ class Plane(AbstractObject):
         self.normal = normal
         self.material = Material() if material is None else material
         if u_axis is None or v_axis is None:
-            du, dv = default_axes(named(_vec3, "Plane.normal")(normal))
+            du, dv = default_axes(_normal(normal))
             u_axis = du if u_axis is None else u_axis
             v_axis = dv if v_axis is None else v_axis
         self.u_axis = u_axis

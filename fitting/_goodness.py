@@ -175,13 +175,15 @@ class Goodness:
         and its squared residual grows with the brightness beyond what one noise level gives (`trend_z` above
         `_Z_UNEVEN`): the noise is not one level, so the fit's standard errors, which
         assume it is, are off (`FitResult.robust_stderr` are not)."""
-        # The residual must be the noise: not an exact fit's rounding, nor well below a
-        # noise given (the target is less noisy than that).
-        # (An 8-bit target's rounding, which also grows with the brightness, has a
-        # warning of its own: `rounding_is_most`.)
-        noise_like = self.verdict == "consistent" and self.rms > self.floor and not self.overstated()
-        noise_like = noise_like and not self.rounding_is_most()
+        # ... nor well below a noise given (the target is less noisy than that).
+        noise_like = self._residual_is_noise() and not self.overstated()
         return noise_like and math.isfinite(self.trend_z) and self.trend_z > _Z_UNEVEN
+
+    def _residual_is_noise(self) -> bool:
+        """The model explains the target, and its residual is not an exact fit's
+        rounding, nor an 8-bit target's (which grows with the brightness and is not
+        independent between pixels, and has a warning of its own: `rounding_is_most`)."""
+        return self.verdict == "consistent" and self.rms > self.floor and not self.rounding_is_most()
 
     def rounding_is_most(self) -> bool:
         """Whether the target's rounding to its codes is most of its noise (an 8-bit
@@ -203,9 +205,7 @@ class Goodness:
     def correlation_warning(self) -> str | None:
         """Where the verdict is "consistent" but the residual is `correlated`: the
         error bars are too narrow, and by about how much (None otherwise)."""
-        # An exact fit's residual is rounding, and an 8-bit target's rounding has a
-        # warning of its own (`rounding_is_most`).
-        if self.verdict != "consistent" or not self.correlated() or self.rms <= self.floor or self.rounding_is_most():
+        if not (self._residual_is_noise() and self.correlated()):
             return None
         return (
             f"the residual is correlated between neighbouring pixels (r = {self.neighbour_correlation:.2f} over "
@@ -315,15 +315,14 @@ def residual_correlation(e, usable) -> tuple[float, int, float, float]:
         cross, sa, sb = (float(np.einsum("ijk,ijk->", x[here], y[there])) for x, y in ((e, e), (e2, okf), (okf, e2)))
         return cross / math.sqrt(sa * sb) if sa * sb > 0 else 0.0
 
-    def count(a, b):
-        return int(np.count_nonzero(ok[: h - a, : w - b] & ok[a:, b:]))
-
-    pairs = count(0, 1) + count(1, 0)
+    along_rows = int(np.count_nonzero(ok[:, :-1] & ok[:, 1:]))  # pairs of 4-neighbours
+    along_columns = int(np.count_nonzero(ok[:-1] & ok[1:]))
+    pairs = along_rows + along_columns
     if pairs < 64:
         return float("nan"), pairs, 1.0, 1.0
     offsets = [(0, b) for b in range(1, _LAG + 1)] + [(a, b) for a in range(1, _LAG + 1) for b in range(-_LAG, _LAG + 1)]
     rho = dict(zip(offsets, (at(a, b) for a, b in offsets)))
-    near = (count(0, 1) * rho[0, 1] + count(1, 0) * rho[1, 0]) / pairs
+    near = (along_rows * rho[0, 1] + along_columns * rho[1, 0]) / pairs
     total = 1.0 + 2.0 * sum(rho.values())
     return near, pairs, math.sqrt(max(total, 1.0)), 1.0 + 2.0 * sum(r * r for r in rho.values())
 

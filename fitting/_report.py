@@ -150,8 +150,9 @@ def _ambiguities(H, cand, lower, upper, dtype):
 
 def _covariance(H, keep, sigma, dtype):
     """``sigma^2 (J^T J)^-1`` over the `keep` parameters, inverted in the column-scaled
-    form; and the kept parameters in a direction still below `_tolerance` (NaN variance
-    for them, not the 0 a pseudo-inverse would give)."""
+    form; the kept parameters in a direction still below `_tolerance` (NaN variance
+    for them, not the 0 a pseudo-inverse would give); and the pseudo-inverse itself
+    (unmasked, in the parameters' units: `robust_covariance` takes it)."""
     idx = np.flatnonzero(keep)
     lam, vec, d = _scaled_eigh(H, idx)
     ok = lam >= _tolerance(dtype) * lam[-1]
@@ -163,21 +164,18 @@ def _covariance(H, keep, sigma, dtype):
     cov = sigma**2 * inv / np.outer(d, d)
     cov[weak, :] = np.nan
     cov[:, weak] = np.nan
-    return cov, idx[weak]
+    return cov, idx[weak], inv / np.outer(d, d)
 
 
-def robust_covariance(H, M, keep, dtype):
+def robust_covariance(inv, M, keep):
     """White's heteroscedasticity-consistent ("sandwich") covariance over the `keep`
-    parameters: ``(J^T J)^-1 (J^T diag(r^2) J) (J^T J)^-1``, with the pseudo-inverse of
-    `_covariance` (directions below `_tolerance` left out). It needs no noise level and
-    holds where the noise varies from pixel to pixel (photon noise, a Monte Carlo
-    render), where ``sigma^2 (J^T J)^-1`` assumes one level; it is itself noisy for a
-    parameter that few pixels inform (a small highlight's es)."""
+    parameters, ``(J^T J)^-1 (J^T diag(r^2) J) (J^T J)^-1``, from `_covariance`'s
+    pseudo-inverse `inv` over them. It needs no noise level and holds where the noise
+    varies from pixel to pixel (photon noise, a Monte Carlo render), where
+    ``sigma^2 (J^T J)^-1`` assumes one level; it is itself noisy for a parameter that
+    few pixels inform (a small highlight's es)."""
     idx = np.flatnonzero(keep)
-    lam, vec, d = _scaled_eigh(H, idx)
-    ok = lam >= _tolerance(dtype) * lam[-1]
-    inv = (vec[:, ok] / lam[ok]) @ vec[:, ok].T / np.outer(d, d)
-    return inv @ np.asarray(M, np.float64)[np.ix_(idx, idx)] @ inv, inv
+    return inv @ np.asarray(M, np.float64)[np.ix_(idx, idx)] @ inv
 
 
 #: A robust standard error this many times the one-noise-level one (or this many times
@@ -185,14 +183,14 @@ def robust_covariance(H, M, keep, dtype):
 _UNEVEN = 1.2
 
 
-def _uneven_noise(st, keep, names, ssq, dof, dtype, goodness):
+def _uneven_noise(inv, M, keep, names, ssq, dof, goodness):
     """``(robust standard errors of the kept parameters, a warning or None)``: the
     warning where the goodness of fit found the squared residual growing with the
     model's brightness (`Goodness.uneven`) and the sandwich standard errors differ by
     more than `_UNEVEN` from those of one noise level (the residual's own, so that a
-    noise given wrongly, which has its own warning, is not counted twice)."""
-    cov, inv = robust_covariance(np.asarray(st.H, np.float64), st.M, keep, dtype)
-    robust = np.sqrt(np.maximum(np.diag(cov), 0))
+    noise given wrongly, which has its own warning, is not counted twice); `inv`:
+    `_covariance`'s pseudo-inverse over the kept parameters, `M`: `Stats.M`."""
+    robust = np.sqrt(np.maximum(np.diag(robust_covariance(inv, M, keep)), 0))
     if goodness is None or not goodness.uneven() or dof <= 0:
         return robust, None
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -242,7 +240,7 @@ def _allowing_for_bounds(H, keep, unident, at_bound, names, sigma, dtype, held):
         return held, None
     wide = keep.copy()
     wide[bounded] = True
-    cov_w, undetermined = _covariance(H, wide, sigma, dtype)
+    cov_w, undetermined, _ = _covariance(H, wide, sigma, dtype)
     if len(undetermined):
         return held, None
     inner = np.flatnonzero(keep[np.flatnonzero(wide)])  # the kept parameters' rows in cov_w
@@ -445,7 +443,7 @@ def build_result(
     corr = np.full((n, n), np.nan)
     remaining = float("nan")
     if keep.any() and np.isfinite(sigma):
-        cov, undetermined = _covariance(H, keep, sigma, dtype)
+        cov, undetermined, inv = _covariance(H, keep, sigma, dtype)
         for i in undetermined:
             warnings.append(
                 f"{names[i]} is not determined by this image to the precision of the arithmetic "
@@ -468,7 +466,7 @@ def build_result(
                 f"its derivatives point to ({', '.join(far)}): these values are not the fit their error "
                 f"bars describe; {why}"
             )
-        robust, uneven = _uneven_noise(st, keep, names, ssq, dof, dtype, goodness)
+        robust, uneven = _uneven_noise(inv, st.M, keep, names, ssq, dof, goodness)
         robust_stderr[keep] = robust
         if uneven:
             warnings.append(uneven)
