@@ -6,6 +6,7 @@ Directions and positions are world-space; colours and intensities are linear RGB
 """
 
 import abc
+import math
 import numbers
 from collections.abc import Sequence
 from typing import ClassVar
@@ -379,7 +380,7 @@ def cast_floats(tree, dtype):
 
 def _pixels(x, where: str) -> int:
     """An image size: an integer (a float with no fraction, 64.0, too); `SceneError` otherwise."""
-    if isinstance(x, (bool, np.bool_)) or not isinstance(x, numbers.Real) or x != int(x):
+    if isinstance(x, (bool, np.bool_)) or not isinstance(x, numbers.Real) or not math.isfinite(x) or x != int(x):
         raise SceneError(f"{where} must be a whole number of pixels, got {shown(x)}")
     return int(x)
 

@@ -229,6 +229,8 @@ def test_a_value_put_in_past_the_constructor_is_named_not_a_traceback(where, val
         (lambda: _pixels(64.5, "Camera.width"), r"Camera.width must be a whole number of pixels, got 64.5"),
         (lambda: _pixels("64", "Camera.height"), r"Camera.height must be a whole number of pixels, got '64'"),
         (lambda: _pixels(True, "Camera.height"), r"Camera.height must be a whole number of pixels, got True"),
+        (lambda: _pixels(float("inf"), "Camera.width"), r"Camera.width must be a whole number of pixels, got inf"),
+        (lambda: _pixels(float("nan"), "Camera.width"), r"Camera.width must be a whole number of pixels, got nan"),
         (lambda: dt.Sphere((0, 0), 1.0), r"Sphere.center: expected 3 components.*given \(0, 0\)"),
         (lambda: dt.Sphere((0, 0, 0), (1, 2, 3)), r"Sphere.radius: expected a scalar.*given \(1, 2, 3\)"),
         (lambda: dt.Plane((0, 0, 0), np.ones((3, 3))), r"Plane.normal: expected 3 components.*shape \(3, 3\)"),
