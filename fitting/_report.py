@@ -183,14 +183,18 @@ def robust_covariance(inv, M, keep):
 _UNEVEN = 1.2
 
 
-def _uneven_noise(inv, M, keep, names, ssq, dof, goodness):
+def _uneven_noise(cov, inv, M, keep, names, ssq, dof, goodness):
     """``(robust standard errors of the kept parameters, a warning or None)``: the
     warning where the goodness of fit found the squared residual growing with the
     model's brightness (`Goodness.uneven`) and the sandwich standard errors differ by
     more than `_UNEVEN` from those of one noise level (the residual's own, so that a
-    noise given wrongly, which has its own warning, is not counted twice); `inv`:
-    `_covariance`'s pseudo-inverse over the kept parameters, `M`: `Stats.M`."""
+    noise given wrongly, which has its own warning, is not counted twice); `cov`, `inv`:
+    `_covariance`'s covariance and pseudo-inverse over the kept parameters, `M`:
+    `Stats.M`. A parameter along a numerically singular direction (NaN in `cov`) gets
+    NaN here too: the pseudo-inverse leaves that direction out, and a finite robust
+    error there would claim a precision the image does not give."""
     robust = np.sqrt(np.maximum(np.diag(robust_covariance(inv, M, keep)), 0))
+    robust[np.isnan(np.diag(cov))] = np.nan
     if goodness is None or not goodness.uneven() or dof <= 0:
         return robust, None
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -466,7 +470,7 @@ def build_result(
                 f"its derivatives point to ({', '.join(far)}): these values are not the fit their error "
                 f"bars describe; {why}"
             )
-        robust, uneven = _uneven_noise(inv, st.M, keep, names, ssq, dof, goodness)
+        robust, uneven = _uneven_noise(cov, inv, st.M, keep, names, ssq, dof, goodness)
         robust_stderr[keep] = robust
         if uneven:
             warnings.append(uneven)

@@ -14,6 +14,7 @@ import pytest
 import difftrace as dt
 import fitting
 from fitting._goodness import _chi2_sf, estimate_noise
+from fitting._report import _covariance, _uneven_noise
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data_synthetic"))
 from random_scenes import spheres_on_a_plane  # noqa: E402
@@ -204,6 +205,23 @@ def test_noise_that_grows_with_brightness_gets_robust_error_bars_and_a_warning()
     assert not white.goodness.uneven() and abs(white.goodness.trend_z) < 4, str(white.goodness.to_dict())
     assert not any("brightness" in w for w in white.warnings)
     np.testing.assert_allclose(white.robust_stderr, white.stderr, rtol=0.25)
+
+
+def test_a_numerically_singular_direction_gets_no_robust_error_bar_either():
+    # Two parameters whose columns of J agree to 1e-12 (J^T J singular to float64
+    # precision along their difference) get NaN standard errors; the sandwich, built on
+    # the same pseudo-inverse, must not give them finite ones (the pseudo-inverse
+    # leaves that direction out, which says nothing about it), while the third keeps its own.
+    rng = np.random.default_rng(0)
+    J = rng.normal(size=(200, 3))
+    J[:, 1] = J[:, 0] * (1 + 1e-12)
+    r = 0.01 * rng.normal(size=200)
+    H, M, keep = J.T @ J, J.T @ (r[:, None] ** 2 * J), np.ones(3, bool)
+    cov, undetermined, inv = _covariance(H, keep, 0.01, np.float64)
+    assert sorted(undetermined) == [0, 1]
+    robust, warning = _uneven_noise(cov, inv, M, keep, ["a", "b", "c"], float(r @ r), 197, None)
+    assert np.isnan(robust[:2]).all() and warning is None
+    assert np.isfinite(robust[2]) and 0.5 < robust[2] / np.sqrt(cov[2, 2]) < 2
 
 
 def test_a_few_hot_pixels_are_named_and_masking_them_is_consistent():
