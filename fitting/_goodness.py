@@ -179,6 +179,14 @@ class Goodness:
         noise_like = self._residual_is_noise() and not self.overstated()
         return noise_like and math.isfinite(self.trend_z) and self.trend_z > _Z_UNEVEN
 
+    def uneven_finding(self) -> str:
+        """What `uneven` found, in words: the start of the warnings that name it."""
+        return (
+            f"the residual's level grows with the image's brightness (the squared residual's correlation with "
+            f"it is {self.brightness_trend:.2f}, {self.trend_z:.0f} times what one noise level gives): the noise "
+            "is not one level (photon noise, a Monte Carlo render)"
+        )
+
     def _residual_is_noise(self) -> bool:
         """The model explains the target, and its residual is not an exact fit's
         rounding, nor an 8-bit target's (which grows with the brightness and is not

@@ -215,9 +215,7 @@ def _uneven_noise(cov, inv, M, keep, names, ssq, dof, goodness):
     if wide:
         parts.append(f"too wide for {listed(wide)}")
     return robust, (
-        f"the residual's level grows with the image's brightness (the squared residual's correlation with "
-        f"it is {goodness.brightness_trend:.2f}, {goodness.trend_z:.0f} times what one noise level gives): "
-        "the noise is not one level (photon noise, a Monte Carlo render), and the standard errors, which "
+        f"{goodness.uneven_finding()}, and the standard errors, which "
         f"assume it is, are {' and '.join(parts)} (the robust, heteroscedasticity-consistent standard error "
         "over this one; `robust_stderr` holds them all)"
     )

@@ -549,7 +549,14 @@ def fit_texture(
     if not converged:
         warnings.append(f"the solver did not converge in {steps} steps (max_steps = {max_steps})")
     for v, g in enumerate(views):
-        warnings += [w if len(views) == 1 else f"view {v}: {w}" for w in g.warnings()]
+        found = g.warnings()
+        if g.uneven():
+            found.append(
+                f"{g.uneven_finding()}, and the standard errors, which assume it is, are too narrow where the "
+                "image is brighter than average and too wide where it is darker (a texel's error is the noise "
+                "level of the whole image over what its own pixels determine)"
+            )
+        warnings += [w if len(views) == 1 else f"view {v}: {w}" for w in found]
     if weak:
         warnings.append(
             f"{weak} texel values are weakly determined: their standard errors are over "

@@ -164,6 +164,19 @@ def test_noise_correlated_between_neighbours_is_named_in_a_texture_fit_too():
     assert any("correlated between neighbouring pixels" in w for w in r.warnings), r.warnings
     r = fitting.fit_texture(start_of(scene), clean + 0.01 * white, noise=0.01, errors=False)
     assert not r.goodness.correlated() and not any("correlated between" in w for w in r.warnings)
+    assert not r.goodness.uneven() and not any("brightness" in w for w in r.warnings), r.warnings
+
+
+def test_noise_that_grows_with_brightness_is_named_in_a_texture_fit_too():
+    # Photon noise, sd 0.02 sqrt(B) on a wall of brightness 0.09 to 1.13: the squared
+    # residual's trend with brightness came out 17.6 times what one noise level gives.
+    scene, _ = wall(size=48, texels=8)
+    clean = np.asarray(dt.render(scene))
+    photon = 0.02 * np.sqrt(clean) * np.random.default_rng(6).normal(size=clean.shape)
+    r = fitting.fit_texture(start_of(scene), clean + photon, errors=False)
+    assert r.goodness.verdict == "consistent" and r.goodness.uneven(), str(r.goodness.to_dict())
+    (w,) = [w for w in r.warnings if "grows with the image's brightness" in w]
+    assert "too narrow where the image is brighter" in w, w
 
 
 @pytest.mark.parametrize(
