@@ -34,6 +34,24 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+@pytest.fixture(autouse=True)
+def _quick_solves(request):
+    """The fits' start and solve programs compiled as the command lines compile them
+    (`fitting._compile.quick_solves`: XLA's older loop emitter, about half the compile
+    time; the same results to rounding). Most of the suite's time is compiling, and a
+    fit's solve is its largest program (a cold run of tests/test_report.py: 90 s with
+    XLA's defaults, 81 s so). The library's own defaults are what every subprocess of
+    the suite compiles (the README's and the docs' code, the examples, the fresh-process
+    tests) and what a test marked `library_options` compiles."""
+    if request.node.get_closest_marker("library_options"):
+        yield
+        return
+    from fitting._compile import quick_solves
+
+    with quick_solves():
+        yield
+
+
 # A worker killed by a fatal signal (a crash in native code) is reported by pytest-xdist
 # as "worker crashed" and nothing else in the report; its fatal-error dump (every thread's
 # Python stack) goes to a file of its own in this folder, and the report of the test it

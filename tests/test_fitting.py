@@ -52,6 +52,7 @@ def target(truth):
         ("dogleg", "project"),
     ],
 )
+@pytest.mark.library_options  # every solver, compiled as a library fit compiles it
 def test_noise_free_fit_recovers_truth(truth, target, solver, start):
     r = fitting.fit(poor_start(truth), target, solver=solver, start=start, truth=truth)
     assert r.success, r.summary()

@@ -207,6 +207,7 @@ def test_shading_options_depend_on_the_cpu_and_change_no_image_beyond_rounding(m
             assert np.array_equal(ours, np.asarray(dt.render(scene, samples=samples, adaptive=adaptive)))
 
 
+@pytest.mark.library_options
 def test_the_command_lines_compile_solves_quickly_and_leave_the_library_as_it_was(tmp_path):
     # A command runs one fit a process: its start and solve are compiled quickly. A
     # library user's solves keep XLA's defaults (their steps run faster), also after a
@@ -236,3 +237,11 @@ def test_the_command_lines_compile_solves_quickly_and_leave_the_library_as_it_wa
     finally:
         monkeypatch.undo()
     assert seen == [quick_options()] and _compile.solve_options() is None
+
+
+def test_the_suite_compiles_solves_as_the_command_lines_do():
+    # tests/conftest.py: every test not marked `library_options`.
+    from difftrace._xla import quick_options
+    from fitting import _compile
+
+    assert _compile.solve_options() == quick_options()
