@@ -259,20 +259,34 @@ def _fit(scene, target, free, solver, start, samples, adaptive, max_steps, rtol,
         raise ValueError(
             "solver 'varpro' fits materials only; free light intensities or ambient need lm, gn or dogleg"
         )
-    found = {}
-
-    def features():
-        """The variable-projection features, computed once (a start and a restart share them)."""
-        if "feat" not in found:
-            one = problem if problem.compact is not None else make_problem(scene, problem.target, free=free)
-            found["feat"] = _varpro.features(scene, one.compact, one.scale)
-        return found["feat"]
-
+    features = _features_of(problem, scene, free)
     options = dict(
         solver=solver, max_steps=max_steps, rtol=rtol, atol=atol, noise=noise, truth=truth,
         progress=progress, structured=structured,
     )
     result = _fit_problem(problem, scene, features, start=start, **options)
+    result = _unless_encoded(_restarted(result, problem, scene, features, start, restart, options),
+                             problem, scene, free, samples, adaptive, options)
+    return result
+
+
+def _features_of(problem: Problem, scene, free):
+    """``features()``: `problem`'s variable-projection features, computed on the first
+    call only (a start and a restart share them)."""
+    found = {}
+
+    def features():
+        if "feat" not in found:
+            one = problem if problem.compact is not None else make_problem(scene, problem.target, free=free)
+            found["feat"] = _varpro.features(scene, one.compact, one.scale)
+        return found["feat"]
+
+    return features
+
+
+def _restarted(result, problem, scene, features, start, restart, options) -> FitResult:
+    """`result`, or where it is a misfit from a start of the user's, the better of it
+    and a fit from the "varpro" start (see `fit`'s `restart`)."""
     # A misfit from a start of the user's may be a local minimum (not where the noise given is too small).
     stuck = result.goodness.verdict == "misfit" and not result.goodness.understated() and start != "varpro"
     if stuck and restart:
@@ -299,10 +313,57 @@ def _fit(scene, target, free, solver, start, samples, adaptive, max_steps, rtol,
     return result
 
 
+#: A misfit whose target, sRGB-decoded, fits to a residual at most this many times its
+#: noise (and this many times closer to it than the target as given) gets the warning.
+_DECODED = 4.0
+#: How far beyond [0, 1] a target's values may lie (its noise) for that check.
+_MARGIN = 0.1
+
+
+def _unless_encoded(result, problem, scene, free, samples, adaptive, options) -> FitResult:
+    """`result`, with a warning where it is a misfit and the target is a float image of
+    sRGB codes taken for linear brightness (a PNG read as codes / 255, an sRGB render
+    saved as an array): values within [0, 1] to `_MARGIN`, no rounding step of its own
+    (a PNG path is decoded already), and the same fit to the decoded values
+    (`difftrace.srgb_decode`, values of 1 censored, the noise estimated from them; no
+    profiles) explains them. The result itself is the target's as given."""
+    g, target = result.goodness, problem.target
+    if g.verdict != "misfit" or g.understated() or target.step is not None:
+        return result
+    used = np.asarray(target.weight) > 0
+    values = np.asarray(target.image)[used]
+    if not values.size or values.min() < -_MARGIN or values.max() > 1 + _MARGIN or values.max() <= 0:
+        return result
+    # Codes at the top are censored, as a PNG's are (the encoding clipped what was
+    # brighter; an encoded 1 may have come out a rounding below 1).
+    top = 1 - 8 * jnp.finfo(target.image.dtype).eps
+    decoded = eqx.tree_at(
+        lambda t: (t.image, t.clipped), target, (dt.srgb_decode(target.image), target.clipped | (target.image >= top))
+    )
+    again = make_problem(scene, decoded, free=free, samples=samples, adaptive=adaptive)
+    features = _features_of(again, scene, free)
+    other = _fit_problem(
+        again, scene, features, start="varpro", profiles=False, **dict(options, noise=None, truth=None)
+    )
+    h = other.goodness
+    if not (h.verdict == "consistent" or (h.ratio <= _DECODED and h.ratio * _DECODED <= g.ratio)):
+        return result
+    result.warnings.insert(
+        0,
+        f"the target looks sRGB-encoded: its values, decoded to linear brightness (difftrace.srgb_decode), "
+        f"fit to a residual {h.ratio:.3g}x their noise ({h.verdict}), against {g.ratio:.3g}x as given. A target "
+        "array is taken as linear brightness: decode it first (fitting.load_target and difftrace.read_image "
+        "decode a PNG file themselves)",
+    )
+    return result
+
+
 def _fit_problem(
-    problem: Problem, scene, features, *, start, solver, max_steps, rtol, atol, noise, truth, progress, structured
+    problem: Problem, scene, features, *, start, solver, max_steps, rtol, atol, noise, truth, progress, structured,
+    profiles: bool = True,
 ) -> FitResult:
-    """One fit of a made problem from one start: the start, the solve, the report."""
+    """One fit of a made problem from one start: the start, the solve, the report
+    (without the exponents' profiles where not `profiles`)."""
     layout = problem.layout
     feat = None if start == "scene" else features()
     (p0, es), t_compile0, t_start = _timed(("start", layout, start), _start(layout, start), feat, scene)
@@ -333,7 +394,7 @@ def _fit_problem(
         )
 
     out = polish(problem, p, st, result(p, st, steps), lambda p, st, n: result(p, st, int(steps) + n))
-    return profiled(out, problem, features)
+    return profiled(out, problem, features) if profiles else out
 
 
 def profiled(out: FitResult, problem: Problem, features, scale=None) -> FitResult:

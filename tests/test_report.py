@@ -224,6 +224,32 @@ def test_a_numerically_singular_direction_gets_no_robust_error_bar_either():
     assert np.isfinite(robust[2]) and 0.5 < robust[2] / np.sqrt(cov[2, 2]) < 2
 
 
+def test_a_target_of_srgb_codes_taken_for_linear_brightness_is_named():
+    # A PNG read as codes / 255, or an sRGB render saved as an array: the model cannot
+    # explain it (over 8x the noise), and the warning names the encoding, which a fit of
+    # the decoded values explains (here 1.04x their noise). With and without noise given;
+    # the highlight clipped at 1 (censored in the decoded values).
+    truth = sphere(cs=0.6)
+    linear = np.asarray(dt.render(truth))
+    assert linear.max() > 1
+    codes = np.asarray(dt.srgb_encode(np.clip(linear, 0, 1)))
+    noisy = np.clip(codes + 0.01 * np.random.default_rng(0).normal(size=codes.shape), 0, 1)
+    for target, noise in ((codes, None), (noisy, 0.01)):
+        r = fitting.fit(truth, target, noise=noise)
+        assert r.goodness.verdict == "misfit", r.goodness
+        (w,) = [w for w in r.warnings if "looks sRGB-encoded" in w]
+        assert "decode it first" in w and "(consistent)" in w, w
+        no_number_words(r)
+    decoded = fitting.fit(truth, fitting.make_target(dt.srgb_decode(noisy), truth, clipped=noisy >= 1))
+    assert decoded.goodness.verdict == "consistent", decoded.goodness
+    # Misfits of linear targets for other reasons get no such warning.
+    lit = dt.Scene(truth.camera, truth.objects, [*truth.lights, dt.PointLight((2.0, 2.0, 4.0), 0.3)], ambient=0.1)
+    for wrong in (lit, eqx.tree_at(lambda s: s.ambient, truth, truth.ambient * 3)):
+        target = np.asarray(dt.render(wrong)) + 0.01 * np.random.default_rng(1).normal(size=linear.shape)
+        r = fitting.fit(truth, np.clip(target, 0, 1), noise=0.01)
+        assert r.goodness.verdict == "misfit" and not any("sRGB" in w for w in r.warnings), r.warnings
+
+
 def test_a_few_hot_pixels_are_named_and_masking_them_is_consistent():
     truth = sphere()
     target = noisy(truth, 0.01, 7)
