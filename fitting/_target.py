@@ -36,6 +36,19 @@ class Target(eqx.Module):
     step: Float[Array, "height width 3"] | None = None
 
 
+def _codes_as_floats(img) -> bool:
+    """Whether a float image holds an 8- or 16-bit image's codes (an integer image
+    converted to float): whole numbers only, up to 65535, above 1, and more than 16
+    distinct values (no render of linear brightness is whole numbers throughout)."""
+    some = img.ravel()[:: max(1, img.size // 4096)]  # most images fail on a few values
+    if not np.array_equal(some, np.round(some)):
+        return False
+    top = float(img.max())
+    if not 1 < top <= 65535 or img.min() < 0 or not np.array_equal(img, np.round(img)):
+        return False
+    return len(np.unique(img)) > 16
+
+
 def make_target(
     image, scene: dt.Scene, *, mask=None, weights=None, clipped=None, step=None, name="target"
 ) -> Target:
@@ -72,6 +85,14 @@ def make_target(
         )
     if not np.any(img != 0):
         raise TargetError(f"{name} is all black (every value 0): there is nothing to fit")
+    if _codes_as_floats(img):
+        top = 255 if img.max() <= 255 else 65535
+        raise TargetError(
+            f"{name} holds whole numbers from {img.min():g} to {img.max():g} ({raw.dtype}): an image's "
+            f"{8 if top == 255 else 16}-bit codes, not linear brightness: pass the image file's path, or "
+            f"difftrace.read_image(path)[0], which decode a PNG's sRGB codes, or "
+            f"difftrace.srgb_decode(codes / {top}) for sRGB codes"
+        )
     if not np.any(img > 0):
         raise TargetError(
             f"{name} has no value > 0 (largest {img.max():.3g}): brightness is never negative, "

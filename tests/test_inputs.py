@@ -67,6 +67,14 @@ def test_an_array_of_integer_codes_is_refused_as_a_target(scene):
         fitting.fit(scene, codes)
     with pytest.raises(fitting.TargetError, match="array of int64 codes"):
         fitting.make_target(codes.astype(np.int64), scene)
+    # ... and converted to float (imageio.imread(path).astype(float)): whole numbers
+    for c, bits in ((codes, 8), (codes.astype(np.uint16) * 257, 16)):
+        with pytest.raises(fitting.TargetError, match=rf"holds whole numbers from 0 to \d+ \(float32\): an image's {bits}-bit codes"):
+            fitting.fit(scene, c.astype(np.float32))
+    # A linear target may hold whole numbers (an integer light on white, 0 elsewhere),
+    # but not only whole numbers over many values
+    fitting.make_target(np.where(codes > 100, 2.0, 0.0), scene)
+    fitting.make_target(codes.astype(np.float64) / 255, scene)
 
 
 @pytest.mark.parametrize("samples", [2.5, True, "4", 0, -1])
