@@ -483,6 +483,50 @@ def view_levels(noises, scenes, targets, gbuffers) -> list:
     return levels
 
 
+#: Image orientations a target may have been saved in: (how it is turned, where that
+#: comes from, how to undo it, the turn).
+_ORIENTATIONS = (
+    ("upside down", "its rows counted from the bottom (OpenGL, many file formats)", "np.flipud(target)",
+     lambda a: a[::-1]),
+    ("mirrored left to right", "its columns counted from the right", "np.fliplr(target)", lambda a: a[:, ::-1]),
+    ("turned by 180 degrees", "both counted from the other end", "np.rot90(target, 2)", lambda a: a[::-1, ::-1]),
+    ("transposed", "rows and columns swapped", "np.swapaxes(target, 0, 1)", lambda a: np.swapaxes(a, 0, 1)),
+)
+
+
+def _orientation(img, model, used_px, hit, sigma, target) -> str | None:
+    """Where the target's objects (its pixels unlike the model's background) match the
+    model's objects (`hit`) far better in another orientation than as given: the
+    sentence that says so, else None. Needs background in the model's view."""
+    if hit.all() or not hit.any() or not used_px.all():
+        return None
+    background = model[~hit].mean(0)
+    if np.ptp(model[~hit], axis=0).max() > 1e-6 * max(float(np.abs(background).max()), 1e-12):
+        return None  # a background that varies (none of difftrace's): no reference
+    level = 5 * sigma if math.isfinite(sigma) and sigma > 0 else 0.0
+    shown = (np.abs(img - background) > max(level, 1e-3 * rms_scale(target))).any(-1)
+
+    def agreement(a):
+        return float((a & hit).sum()) / max(float((a | hit).sum()), 1.0)
+
+    given = agreement(shown)
+    turned = [(agreement(turn(shown)), how, why, undo) for how, why, undo, turn in _ORIENTATIONS
+              if turn(shown).shape == hit.shape]
+    best = max(turned, default=None, key=lambda t: t[0])
+    if best is None or best[0] < _SAME_OBJECTS or best[0] - given < 0.1:
+        return None
+    share, how, why, undo = best
+    return (
+        f"The target's objects and the model's coincide {share:.0%} with the target {how} and {given:.0%} "
+        f"as given: if the target has {why}, fit {undo}"
+    )
+
+
+#: How much of the model's object pixels and the target's must coincide (intersection
+#: over union) in another orientation to say the target is in it.
+_SAME_OBJECTS = 0.85
+
+
 def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodness:
     """The `Goodness` of a fit whose model image is `model` ``(h, w, 3)`` (linear) for
     `target` (a `fitting.Target`), with the geometry of `gbuffer`; `noise`: the noise
@@ -567,6 +611,8 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
             "it is spread over the objects' surfaces: light the model does not produce (other lights, "
             "materials or effects in the target), or a local minimum"
         )
+    if misfit and (flip := _orientation(img, model, used_px, hit, sigma, target)) is not None:
+        cause = f"{cause}. {flip}"
     g = Goodness(
         verdict, rms, sigma, source, ratio, chi2, dof, p, edge_fraction, edge_share, background_share, cause,
         math.sqrt(q2_mean), estimated, floor, near, pairs, narrower, chi2_scale, trend, trend_z,

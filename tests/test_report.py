@@ -250,6 +250,25 @@ def test_a_target_of_srgb_codes_taken_for_linear_brightness_is_named():
         assert r.goodness.verdict == "misfit" and not any("sRGB" in w for w in r.warnings), r.warnings
 
 
+def test_a_target_saved_upside_down_or_transposed_is_named():
+    # Rows counted from the bottom (OpenGL, many file formats) or a transposed array: the
+    # target's objects coincide with the model's 96% turned back, 80% as given.
+    scene = dt.example_scene("three_spheres", size=48, dtype=jnp.float64)
+    image = np.asarray(dt.render(scene)) + 0.01 * np.random.default_rng(0).normal(size=(48, 48, 3))
+    for turned, undo in ((image[::-1], "np.flipud(target)"), (np.swapaxes(image, 0, 1), "np.swapaxes(target, 0, 1)")):
+        r = fitting.fit(scene, np.ascontiguousarray(turned), noise=0.01)
+        assert r.goodness.verdict == "misfit" and f"fit {undo}" in r.goodness.cause, r.goodness.cause
+        assert any(f"fit {undo}" in w for w in r.warnings)
+    r = fitting.fit(scene, image, noise=0.01)
+    assert r.goodness.verdict == "consistent" and "coincide" not in r.goodness.cause
+    # A misfit for another reason (a light the model lacks) names no orientation.
+    lit = dt.Scene(scene.camera, scene.objects, [*scene.lights, dt.PointLight((0.0, 5.0, 2.0), 0.6)],
+                   ambient=scene.ambient)
+    r = fitting.fit(scene, np.asarray(dt.render(lit)) + 0.01 * np.random.default_rng(1).normal(size=(48, 48, 3)),
+                    noise=0.01)
+    assert r.goodness.verdict == "misfit" and "coincide" not in r.goodness.cause, r.goodness.cause
+
+
 def test_a_few_hot_pixels_are_named_and_masking_them_is_consistent():
     truth = sphere()
     target = noisy(truth, 0.01, 7)
