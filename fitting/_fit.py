@@ -18,13 +18,13 @@ from difftrace._ops import device_array
 
 from . import _jacobian, _profile, _progress, _report, _varpro
 from ._compile import CompileCache
-from ._goodness import Goodness, assess
+from ._goodness import Goodness, assess, encoded_warning
 from ._options import check_options
 from ._params import ES_RANGE, Layout, make_layout
 from ._residual import Problem, compact, residual
 from ._result import SHORT, FitResult
 from ._solvers import SOLVERS, make_solver
-from ._target import Target, load_target, make_target, rms_scale
+from ._target import Target, load_target, make_target, rms_scale, srgb_decoded
 
 __all__ = ["fit", "make_problem", "solve", "Problem"]
 
@@ -313,48 +313,23 @@ def _restarted(result, problem, scene, features, start, restart, options) -> Fit
     return result
 
 
-#: A misfit whose target, sRGB-decoded, fits to a residual at most this many times its
-#: noise (and this many times closer to it than the target as given) gets the warning.
-_DECODED = 4.0
-#: How far beyond [0, 1] a target's values may lie (its noise) for that check.
-_MARGIN = 0.1
-
-
 def _unless_encoded(result, problem, scene, free, samples, adaptive, options) -> FitResult:
-    """`result`, with a warning where it is a misfit and the target is a float image of
-    sRGB codes taken for linear brightness (a PNG read as codes / 255, an sRGB render
-    saved as an array): values within [0, 1] to `_MARGIN`, no rounding step of its own
-    (a PNG path is decoded already), and the same fit to the decoded values
-    (`difftrace.srgb_decode`, values of 1 censored, the noise estimated from them; no
-    profiles) explains them. The result itself is the target's as given."""
-    g, target = result.goodness, problem.target
-    if g.verdict != "misfit" or g.understated() or target.step is not None:
+    """`result`, with a warning where it is a misfit and its target looks like sRGB
+    codes taken for linear brightness: the same fit to the decoded values
+    (`fitting._target.srgb_decoded`; the noise estimated, no profiles) explains them
+    (`fitting._goodness.encoded_warning`). The result itself is the target's as given."""
+    g = result.goodness
+    decoded = srgb_decoded(problem.target) if g.verdict == "misfit" and not g.understated() else None
+    if decoded is None:
         return result
-    used = np.asarray(target.weight) > 0
-    values = np.asarray(target.image)[used]
-    if not values.size or values.min() < -_MARGIN or values.max() > 1 + _MARGIN or values.max() <= 0:
-        return result
-    # Codes at the top are censored, as a PNG's are (the encoding clipped what was
-    # brighter; an encoded 1 may have come out a rounding below 1).
-    top = 1 - 8 * jnp.finfo(target.image.dtype).eps
-    decoded = eqx.tree_at(
-        lambda t: (t.image, t.clipped), target, (dt.srgb_decode(target.image), target.clipped | (target.image >= top))
-    )
     again = make_problem(scene, decoded, free=free, samples=samples, adaptive=adaptive)
     features = _features_of(again, scene, free)
     other = _fit_problem(
         again, scene, features, start="varpro", profiles=False, **dict(options, noise=None, truth=None)
     )
-    h = other.goodness
-    if not (h.verdict == "consistent" or (h.ratio <= _DECODED and h.ratio * _DECODED <= g.ratio)):
-        return result
-    result.warnings.insert(
-        0,
-        f"the target looks sRGB-encoded: its values, decoded to linear brightness (difftrace.srgb_decode), "
-        f"fit to a residual {h.ratio:.3g}x their noise ({h.verdict}), against {g.ratio:.3g}x as given. A target "
-        "array is taken as linear brightness: decode it first (fitting.load_target and difftrace.read_image "
-        "decode a PNG file themselves)",
-    )
+    warning = encoded_warning(g, other.goodness)
+    if warning is not None:
+        result.warnings.insert(0, warning)
     return result
 
 

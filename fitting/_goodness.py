@@ -483,6 +483,28 @@ def view_levels(noises, scenes, targets, gbuffers) -> list:
     return levels
 
 
+#: A misfit whose target, sRGB-decoded, fits to a residual at most this many times its
+#: noise (and this many times closer to it than the target as given) is named as
+#: encoded (`encoded_warning`).
+_DECODED = 4.0
+
+
+def encoded_warning(given: Goodness, decoded: Goodness) -> str | None:
+    """The warning that a misfit's target looks sRGB-encoded, where the same fit to its
+    decoded values (`fitting._target.srgb_decoded`) explains those: its goodness
+    `decoded` "consistent", or its residual within `_DECODED` times its noise and
+    `_DECODED` times closer to it than `given`'s. None otherwise."""
+    close = decoded.ratio <= _DECODED and decoded.ratio * _DECODED <= given.ratio
+    if not (decoded.verdict == "consistent" or close):
+        return None
+    return (
+        f"the target looks sRGB-encoded: its values, decoded to linear brightness (difftrace.srgb_decode), fit "
+        f"to a residual {decoded.ratio:.3g}x their noise ({decoded.verdict}), against {given.ratio:.3g}x as given. "
+        "A target array is taken as linear brightness: decode it first (fitting.load_target and "
+        "difftrace.read_image decode a PNG file themselves)"
+    )
+
+
 #: Image orientations a target may have been saved in: (how it is turned, where that
 #: comes from, how to undo it, the turn).
 _ORIENTATIONS = (

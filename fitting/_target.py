@@ -36,6 +36,28 @@ class Target(eqx.Module):
     step: Float[Array, "height width 3"] | None = None
 
 
+#: How far beyond [0, 1] a target's values may lie (its noise) for `srgb_decoded`.
+_MARGIN = 0.1
+
+
+def srgb_decoded(target: Target) -> Target | None:
+    """`target` with its values sRGB-decoded (`difftrace.srgb_decode`; values of 1
+    censored, as a PNG's top code is: the encoding clipped what was brighter, and an
+    encoded 1 may have come out a rounding below 1), where its values could be sRGB
+    codes taken for linear brightness (a PNG read as codes / 255, an sRGB render saved
+    as an array): within [0, 1] to `_MARGIN`, some above 0, and no rounding step of
+    their own (a PNG path is decoded already). None otherwise."""
+    if target.step is not None:
+        return None
+    values = np.asarray(target.image)[np.asarray(target.weight) > 0]
+    if not values.size or values.min() < -_MARGIN or values.max() > 1 + _MARGIN or values.max() <= 0:
+        return None
+    top = 1 - 8 * jnp.finfo(target.image.dtype).eps
+    return eqx.tree_at(
+        lambda t: (t.image, t.clipped), target, (dt.srgb_decode(target.image), target.clipped | (target.image >= top))
+    )
+
+
 def _codes_as_floats(img) -> bool:
     """Whether a float image holds an 8- or 16-bit image's codes (an integer image
     converted to float): whole numbers only, up to 65535, above 1, and more than 16

@@ -149,6 +149,17 @@ def test_a_target_the_model_cannot_explain_says_so():
     r = fitting.fit_texture(start_of(scene), target, noise=0.005, errors=False)
     assert r.goodness.verdict == "misfit"
     assert any("does not explain the target" in w for w in r.warnings)
+    assert not any("sRGB" in w for w in r.warnings), r.warnings
+
+
+def test_a_target_of_srgb_codes_is_named_in_a_texture_fit_too():
+    # The wall's sRGB codes (highlight clipped at 1, sd 0.01): a misfit at 3.3x the
+    # noise, whose decoded values the same fit explains.
+    scene, _ = wall(size=32, texels=8)
+    codes = np.asarray(dt.srgb_encode(np.clip(np.asarray(dt.render(scene)), 0, 1)))
+    codes = np.clip(codes + 0.01 * np.random.default_rng(6).normal(size=codes.shape), 0, 1)
+    r = fitting.fit_texture(start_of(scene), codes, noise=0.01, errors=False)
+    assert r.goodness.verdict == "misfit" and r.warnings[0].startswith("the target looks sRGB-encoded"), r.warnings
 
 
 def test_noise_correlated_between_neighbours_is_named_in_a_texture_fit_too():
