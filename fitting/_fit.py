@@ -24,7 +24,7 @@ from ._params import ES_RANGE, Layout, make_layout
 from ._residual import Problem, compact, residual
 from ._result import SHORT, FitResult
 from ._solvers import SOLVERS, make_solver
-from ._target import Target, load_target, make_target, rms_scale, srgb_decoded
+from ._target import Target, load_target, make_target, rms_scale
 
 __all__ = ["fit", "make_problem", "solve", "Problem"]
 
@@ -288,7 +288,7 @@ def _restarted(result, problem, scene, features, start, restart, options) -> Fit
     """`result`, or where it is a misfit from a start of the user's, the better of it
     and a fit from the "varpro" start (see `fit`'s `restart`)."""
     # A misfit from a start of the user's may be a local minimum (not where the noise given is too small).
-    stuck = result.goodness.verdict == "misfit" and not result.goodness.understated() and start != "varpro"
+    stuck = result.goodness.unexplained() and start != "varpro"
     if stuck and restart:
         # A start of the user's that ends in a misfit may be a local minimum: try the
         # start that needs no guess (same problem, same trace), and keep the better.
@@ -314,20 +314,18 @@ def _restarted(result, problem, scene, features, start, restart, options) -> Fit
 
 
 def _unless_encoded(result, problem, scene, free, samples, adaptive, options) -> FitResult:
-    """`result`, with a warning where it is a misfit and its target looks like sRGB
-    codes taken for linear brightness: the same fit to the decoded values
-    (`fitting._target.srgb_decoded`; the noise estimated, no profiles) explains them
-    (`fitting._goodness.encoded_warning`). The result itself is the target's as given."""
-    g = result.goodness
-    decoded = srgb_decoded(problem.target) if g.verdict == "misfit" and not g.understated() else None
-    if decoded is None:
-        return result
-    again = make_problem(scene, decoded, free=free, samples=samples, adaptive=adaptive)
-    features = _features_of(again, scene, free)
-    other = _fit_problem(
-        again, scene, features, start="varpro", profiles=False, **dict(options, noise=None, truth=None)
-    )
-    warning = encoded_warning(g, other.goodness)
+    """`result`, with `fitting._goodness.encoded_warning` first where it applies: the
+    same fit to the decoded target, the noise estimated, without profiles. The result
+    itself is the target's as given."""
+
+    def refit(decoded):
+        again = make_problem(scene, decoded, free=free, samples=samples, adaptive=adaptive)
+        return _fit_problem(
+            again, scene, _features_of(again, scene, free), start="varpro", profiles=False,
+            **dict(options, noise=None, truth=None),
+        ).goodness
+
+    warning = encoded_warning(result.goodness, problem.target, refit)
     if warning is not None:
         result.warnings.insert(0, warning)
     return result

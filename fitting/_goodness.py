@@ -38,7 +38,7 @@ import math
 
 import numpy as np
 
-from ._target import rms_scale
+from ._target import rms_scale, srgb_decoded
 
 __all__ = ["Goodness", "assess", "estimate_noise", "rounding", "target_noise", "view_levels"]
 
@@ -169,6 +169,11 @@ class Goodness:
         given = math.hypot(self.noise, self.rounding)
         own = math.hypot(self.estimated_noise, self.rounding)
         return own >= _RATIO * given and self.rms <= _RATIO * own
+
+    def unexplained(self) -> bool:
+        """A misfit that a noise given too small does not explain (`understated`): the
+        model, its start or the target is wrong."""
+        return self.verdict == "misfit" and not self.understated()
 
     def uneven(self) -> bool:
         """Whether the model explains the target ("consistent", its residual the noise)
@@ -489,17 +494,23 @@ def view_levels(noises, scenes, targets, gbuffers) -> list:
 _DECODED = 4.0
 
 
-def encoded_warning(given: Goodness, decoded: Goodness) -> str | None:
-    """The warning that a misfit's target looks sRGB-encoded, where the same fit to its
-    decoded values (`fitting._target.srgb_decoded`) explains those: its goodness
-    `decoded` "consistent", or its residual within `_DECODED` times its noise and
-    `_DECODED` times closer to it than `given`'s. None otherwise."""
-    close = decoded.ratio <= _DECODED and decoded.ratio * _DECODED <= given.ratio
-    if not (decoded.verdict == "consistent" or close):
+def encoded_warning(given: Goodness, target, refit) -> str | None:
+    """The warning that a fit's target looks sRGB-encoded (codes taken for linear
+    brightness), or None: where the fit is `unexplained`, its target could be codes
+    (`fitting._target.srgb_decoded`), and the same fit to the decoded values,
+    ``refit(decoded target)`` -> its `Goodness`, explains those: "consistent", or a
+    residual within `_DECODED` times its noise and `_DECODED` times closer to it than
+    `given`'s. `fit` and `fit_texture` (one view) ask it."""
+    decoded = srgb_decoded(target) if given.unexplained() else None
+    if decoded is None:
+        return None
+    other = refit(decoded)
+    close = other.ratio <= _DECODED and other.ratio * _DECODED <= given.ratio
+    if not (other.verdict == "consistent" or close):
         return None
     return (
         f"the target looks sRGB-encoded: its values, decoded to linear brightness (difftrace.srgb_decode), fit "
-        f"to a residual {decoded.ratio:.3g}x their noise ({decoded.verdict}), against {given.ratio:.3g}x as given. "
+        f"to a residual {other.ratio:.3g}x their noise ({other.verdict}), against {given.ratio:.3g}x as given. "
         "A target array is taken as linear brightness: decode it first (fitting.load_target and "
         "difftrace.read_image decode a PNG file themselves)"
     )
@@ -514,6 +525,11 @@ _ORIENTATIONS = (
     ("turned by 180 degrees", "both counted from the other end", "np.rot90(target, 2)", lambda a: a[::-1, ::-1]),
     ("transposed", "rows and columns swapped", "np.swapaxes(target, 0, 1)", lambda a: np.swapaxes(a, 0, 1)),
 )
+
+
+#: How much of the model's object pixels and the target's must coincide (intersection
+#: over union) in another orientation to say the target is in it.
+_SAME_OBJECTS = 0.85
 
 
 def _orientation(img, model, used_px, hit, sigma, target) -> str | None:
@@ -532,8 +548,8 @@ def _orientation(img, model, used_px, hit, sigma, target) -> str | None:
         return float((a & hit).sum()) / max(float((a | hit).sum()), 1.0)
 
     given = agreement(shown)
-    turned = [(agreement(turn(shown)), how, why, undo) for how, why, undo, turn in _ORIENTATIONS
-              if turn(shown).shape == hit.shape]
+    turns = [(turn(shown), how, why, undo) for how, why, undo, turn in _ORIENTATIONS]
+    turned = [(agreement(a), how, why, undo) for a, how, why, undo in turns if a.shape == hit.shape]
     best = max(turned, default=None, key=lambda t: t[0])
     if best is None or best[0] < _SAME_OBJECTS or best[0] - given < 0.1:
         return None
@@ -542,11 +558,6 @@ def _orientation(img, model, used_px, hit, sigma, target) -> str | None:
         f"The target's objects and the model's coincide {share:.0%} with the target {how} and {given:.0%} "
         f"as given: if the target has {why}, fit {undo}"
     )
-
-
-#: How much of the model's object pixels and the target's must coincide (intersection
-#: over union) in another orientation to say the target is in it.
-_SAME_OBJECTS = 0.85
 
 
 def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodness:

@@ -52,7 +52,7 @@ from ._goodness import Goodness, assess, encoded_warning, view_levels
 from ._options import check_options, per_member_noise
 from ._params import ES_RANGE, reflect
 from ._report import is_success
-from ._target import Target, load_target, make_target, srgb_decoded
+from ._target import Target, load_target, make_target
 
 __all__ = ["TextureFit", "fit_texture"]
 
@@ -573,22 +573,22 @@ def fit_texture(
     if n_clipped:
         warnings.append(f"{n_clipped} clipped (censored) channels of the target are left out of the fit")
     residuals = [np.where(w > 0, model - image, 0.0) for w, model, image in zip(weights, models, images)]
-    g = goodness
-    if len(scenes) == 1 and g.verdict == "misfit" and not g.understated() and not _decoding.get():
-        decoded = srgb_decoded(targets[0])  # a target of sRGB codes? (as `fit` checks)
-        if decoded is not None:
+    if len(scenes) == 1 and not _decoding.get():  # a target of sRGB codes? (as `fit` checks)
+
+        def refit(decoded):
             token = _decoding.set(True)
             try:
-                other = fit_texture(
-                    scene, decoded, free={i: kinds[i] for i in indices}, smoothness=lam,
-                    samples=samples, adaptive=adaptive, max_steps=max_steps, rtol=rtol, atol=atol, errors=False,
-                    spacing=spacing, mesh=mesh,
-                )
+                return fit_texture(
+                    scene, decoded, free={i: kinds[i] for i in indices}, smoothness=lam, samples=samples,
+                    adaptive=adaptive, max_steps=max_steps, rtol=rtol, atol=atol, errors=False, spacing=spacing,
+                    mesh=mesh,
+                ).goodness
             finally:
                 _decoding.reset(token)
-            warning = encoded_warning(g, other.goodness)
-            if warning is not None:
-                warnings.insert(0, warning)
+
+        warning = encoded_warning(goodness, targets[0], refit)
+        if warning is not None:
+            warnings.insert(0, warning)
     return TextureFit(
         scene=fitted_scenes[0] if len(scenes) == 1 else fitted_scenes,
         textures=textures,
