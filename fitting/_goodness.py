@@ -47,6 +47,13 @@ _MASK_GAIN = 6.0 * 0.6744897501960817
 # Without a given noise, a residual rms above this multiple of the estimated noise is a
 # misfit (the estimate is biased up by the shading's curvature, never down).
 _RATIO = 1.5
+# ... but where the estimate measures one noise level over every pixel, the limit is
+# this many spreads of a correct fit's ratio above 1 (the estimate's relative spread is
+# about this over the root of its responses: 1.66 to 1.79 over 400 draws of white noise
+# from 16x16 to 128x128), and at least this ratio (`_without_noise_limit`).
+_EVEN_SPREADS = 5.0
+_ESTIMATE_SPREAD = 1.8
+_RATIO_EVEN = 1.1
 # With a given noise, chi^2 this improbable (upper tail) is a misfit; this improbable in
 # the lower tail, with the residual under 1 / _RATIO of the noise, the noise is overstated.
 _P_MISFIT = 1e-4
@@ -91,9 +98,10 @@ class Goodness:
       residual below it is an exact fit, whatever the noise).
     - `edge_fraction`, `edge_share`: the share of used pixels within two pixels of a
       silhouette or shadow border of the model, and the share of the squared residual
-      there.
-    - `background_share`: the share of the squared residual on pixels the model shows
-      as background, away from the silhouettes.
+      there (in a misfit with a noise level, given or estimated, of the squared
+      residual beyond what that noise gives, which spreads evenly over the image).
+    - `background_share`: the share of the squared residual (in a misfit, as for
+      `edge_share`) on pixels the model shows as background, away from the silhouettes.
     - `cause`: in words, where the residual concentrates and what that points at.
     - `neighbour_correlation`: the correlation of the residual between 4-neighbour
       pixels on the objects' smooth surfaces (0 up to rounding for independent noise;
@@ -207,8 +215,7 @@ class Goodness:
         """Whether the residual is correlated between neighbouring pixels well beyond
         what independent pixels give (`_Z_CORRELATED` times 1/sqrt(pairs)), so much that
         independent-pixel error bars are `_NARROWER` times too narrow or more."""
-        r = self.neighbour_correlation
-        return math.isfinite(r) and r * math.sqrt(self.pairs) > _Z_CORRELATED and self.narrower >= _NARROWER
+        return _is_correlated(self.neighbour_correlation, self.pairs, self.narrower)
 
     def warnings(self) -> list[str]:
         """Every warning of the goodness of fit: `warning`'s, and the correlated
@@ -291,11 +298,16 @@ def estimate_noise(image, usable) -> float:
     pixel-to-pixel variation: the median absolute 3 x 3 second-difference response over
     the pixels whose whole neighbourhood is `usable` ``(h, w, 3)`` (inside one object's
     smooth shading), divided by the mask's gain. NaN with fewer than 64 such values."""
+    return _noise_estimate(image, usable)[0]
+
+
+def _noise_estimate(image, usable) -> tuple[float, int]:
+    """`estimate_noise` and how many responses it is the median of."""
     img = np.asarray(image, np.float64)
     ok = np.asarray(usable, bool)
     h, w = img.shape[:2]
     if h < 3 or w < 3:
-        return float("nan")
+        return float("nan"), 0
     mask = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float64)
     resp = np.zeros((h - 2, w - 2, img.shape[2]))
     good = np.ones((h - 2, w - 2, img.shape[2]), bool)
@@ -305,8 +317,8 @@ def estimate_noise(image, usable) -> float:
             good &= ok[dy : dy + h - 2, dx : dx + w - 2]
     vals = np.abs(resp[good])
     if vals.size < 64:
-        return float("nan")
-    return float(np.median(vals) / _MASK_GAIN)
+        return float("nan"), int(vals.size)
+    return float(np.median(vals) / _MASK_GAIN), int(vals.size)
 
 
 def residual_correlation(e, usable) -> tuple[float, int, float, float]:
@@ -422,17 +434,65 @@ def pixel_geometry(gbuffer):
 _FEW = 0.01
 
 
-def _few_pixels(per_px, used_px, total):
-    """``(m, (row, column) of the largest)`` where half of the squared residual lies in
-    ``m`` pixels, at most `_FEW` of the used ones; else None."""
+def _is_correlated(r: float, pairs: int, narrower: float) -> bool:
+    """`Goodness.correlated` of a neighbour correlation `r` over `pairs` pairs."""
+    return math.isfinite(r) and r * math.sqrt(pairs) > _Z_CORRELATED and narrower >= _NARROWER
+
+
+def _without_noise_limit(target, weight, used, trend_z, correlated: bool, responses: int, m: int) -> float:
+    """The residual rms over the noise estimated from the target above which a fit with
+    no noise given is a misfit.
+
+    Where that estimate measures the noise of every pixel (a float target of one noise
+    level: no rounding, weights 0 or 1, a squared residual neither growing with the
+    brightness nor `correlated` between neighbours, which second differences miss), the
+    ratio of a fit that explains the target lies within a few of its spreads of 1 (the
+    estimate's, `_ESTIMATE_SPREAD` over the root of its `responses`, and the rms's own
+    over `m` channels): the limit is `_EVEN_SPREADS` spreads above 1, and at least
+    `_RATIO_EVEN`. Elsewhere (rounding the estimate misses, photon noise whose median
+    level it measures, weighted pixels, correlated noise) it is `_RATIO`."""
+    w = weight[used]
+    even_noise = math.isfinite(trend_z) and trend_z <= _Z_UNEVEN and not correlated
+    if target.step is not None or not np.all(w == 1) or not even_noise or responses < 64 or m < 1:
+        return _RATIO
+    spread = math.sqrt(_ESTIMATE_SPREAD**2 / responses + 0.5 / m)
+    return min(_RATIO, max(_RATIO_EVEN, 1 + _EVEN_SPREADS * spread))
+
+
+def _noise_part(weight, used, clipped, variance):
+    """Per pixel, the squared weighted residual that the noise alone gives, expected: a
+    censored channel (only a residual below the target counts) half of it."""
+    per = np.where(used, weight * variance * np.where(clipped, 0.5, 1.0), 0.0)
+    return per.sum(-1)
+
+
+def _shares(excess, used_px, band, hit):
+    """``(edge share, background share, total)`` of `excess` (a squared residual per
+    pixel, or its part beyond the noise) over the used pixels: the shares on the
+    silhouettes' band and on the model's background away from it, each within [0, 1]
+    (a part beyond the noise can sum below 0 in a region where the misfit is not)."""
+    total = float(excess[used_px].sum())
+    if total <= 0:
+        return 0.0, 0.0, total
+
+    def share(region):
+        return min(max(float(excess[region & used_px].sum()) / total, 0.0), 1.0)
+
+    return share(band), share(~hit & ~band), total
+
+
+def _few_pixels(per_px, excess, used_px, total):
+    """``(m, (row, column) of the largest)`` where half of `total`, the summed `excess`
+    (the squared residual, or its part beyond the noise), lies in the ``m`` pixels of
+    the largest squared residual, at most `_FEW` of the used ones; else None."""
     n = int(used_px.sum())
     if total <= 0 or n == 0:
         return None
-    flat = np.where(used_px, per_px, 0.0).ravel()
+    flat = np.where(used_px, per_px, -np.inf).ravel()
     k = max(1, int(_FEW * n))
     top = np.argpartition(flat, -k)[-k:] if k < flat.size else np.arange(flat.size)
     top = top[np.argsort(flat[top])[::-1]]
-    m = int(np.searchsorted(np.cumsum(flat[top]), 0.5 * total) + 1)
+    m = int(np.searchsorted(np.cumsum(excess.ravel()[top]), 0.5 * total) + 1)
     if m > k:
         return None
     r, c = np.unravel_index(int(top[0]), per_px.shape)
@@ -440,8 +500,12 @@ def _few_pixels(per_px, used_px, total):
 
 
 def _target_noise(img, used, clipped, hit, edges) -> float:
+    return _target_noise_count(img, used, clipped, hit, edges)[0]
+
+
+def _target_noise_count(img, used, clipped, hit, edges) -> tuple[float, int]:
     # Inside objects only: `edges` marks every pixel next to another object or shadow state.
-    return estimate_noise(img, used & ~clipped & (hit & ~edges)[..., None])
+    return _noise_estimate(img, used & ~clipped & (hit & ~edges)[..., None])
 
 
 def rounding(target) -> float:
@@ -583,13 +647,8 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
     n_used = max(int(used_px.sum()), 1)
     band = _dilate(edges, _BAND)  # a silhouette off by a pixel or two, or blended by a filter
     edge_fraction = float((band & used_px).sum()) / n_used
-    if total > 0:
-        edge_share = float(per_px[band & used_px].sum()) / total
-        background_share = float(per_px[~hit & ~band & used_px].sum()) / total
-    else:
-        edge_share = background_share = 0.0
 
-    estimated = _target_noise(img, used, clipped, hit, edges)
+    estimated, responses = _target_noise_count(img, used, clipped, hit, edges)
     smooth = used & ~clipped & (hit & ~band)[..., None]  # one object's surface, within a pixel pair too
     near, pairs, narrower, chi2_scale = residual_correlation(np.sqrt(weight) * diff, smooth)
     trend, trend_z = brightness_trend(model, r2, used & ~clipped)
@@ -616,27 +675,36 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
         misfit = p < _P_MISFIT and rms > floor
     else:
         chi2, p = float("nan"), float("nan")
-        misfit = math.isfinite(ratio) and ratio > _RATIO
+        correlated = _is_correlated(near, pairs, narrower)
+        limit = _without_noise_limit(target, weight, used, trend_z, correlated, responses, m)
+        misfit = math.isfinite(ratio) and ratio > limit
     verdict = "misfit" if misfit else ("consistent" if math.isfinite(ratio) else "unknown")
 
+    # Where the residual lies: in a misfit with a noise level at hand, its part beyond
+    # the noise (which spreads evenly and would hide where the misfit is).
+    excess = per_px
+    if misfit and math.isfinite(sigma):
+        excess = per_px - _noise_part(weight, used, clipped, sigma**2 + q2)
+    edge_share, background_share, total_excess = _shares(excess, used_px, band, hit)
+    of_it = "of it" if excess is per_px else "of it beyond the noise"
     if edge_share >= 0.5 and edge_share >= min(0.9, _EDGE_FACTOR * edge_fraction):
         cause = (
-            f"{100 * edge_share:.0f}% of it lies within {_BAND} pixels of silhouettes and shadow borders "
+            f"{100 * edge_share:.0f}% {of_it} lies within {_BAND} pixels of silhouettes and shadow borders "
             f"({100 * edge_fraction:.0f}% of the pixels): the model's geometry or antialiasing differs from the "
             "target's (fit with the samples and adaptive setting the target was rendered with; check the "
             "camera, object and light positions)"
         )
-    elif (few := _few_pixels(per_px, used_px, total)) is not None:
+    elif (few := _few_pixels(per_px, excess, used_px, total_excess)) is not None:
         m, (r, c) = few
         cause = (
-            f"half of it lies in {m} pixel{'s' if m > 1 else ''} ({100 * m / n_used:.2g}% of the pixels; the "
+            f"half {of_it} lies in {m} pixel{'s' if m > 1 else ''} ({100 * m / n_used:.2g}% of the pixels; the "
             f"largest at row {r}, column {c}): outliers the model cannot produce (hot pixels, specks, a "
             "marker, or a small object missing from the scene); mask them (`mask=` of fitting.make_target) "
             "or add what is missing"
         )
     elif background_share >= 0.5:
         cause = (
-            f"{100 * background_share:.0f}% of it lies on pixels the model shows as background: the target "
+            f"{100 * background_share:.0f}% {of_it} lies on pixels the model shows as background: the target "
             "has objects where the model has none (check the camera and the objects' positions and sizes)"
         )
     else:

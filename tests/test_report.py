@@ -277,7 +277,7 @@ def test_a_few_hot_pixels_are_named_and_masking_them_is_consistent():
     r = fitting.fit(truth, target)
     g = r.goodness
     assert g.verdict == "misfit", r.summary()
-    assert "half of it lies in" in g.cause and "outliers" in g.cause, g.cause
+    assert "half of it beyond the noise lies in" in g.cause and "outliers" in g.cause, g.cause
     worst = re.search(r"largest at row (\d+), column (\d+)", g.cause).groups()
     assert (int(worst[0]), int(worst[1])) in set(zip(rows.tolist(), cols.tolist())), g.cause
     mask = np.ones((SIZE, SIZE), bool)
@@ -296,6 +296,47 @@ def test_an_antialiased_target_fitted_without_antialiasing_is_a_misfit():
     matched = fitting.fit(truth, target, samples=4, adaptive=True)
     assert matched.goodness.verdict == "consistent", matched.summary()
     assert abs(matched.value("objects[0].es") - 20.0) < 1e-8
+
+
+def test_a_noisy_antialiased_target_fitted_without_antialiasing_is_a_misfit_at_the_silhouettes():
+    # The most common slip: a target rendered with 4x4 samples, fitted with one. Its noise
+    # spreads evenly over the image, so where the misfit lies is read from the residual
+    # beyond the noise; and with no noise given, a residual 1.4x an estimate that is good
+    # to 1% here is a misfit, not "consistent" (the fit's values are far off).
+    scene = dt.example_scene("three_spheres", size=64).astype(jnp.float64)
+    rng = np.random.default_rng(0)
+    target = np.asarray(dt.render(scene, samples=4)) + 0.01 * rng.normal(size=(64, 64, 3))
+    r = fitting.fit(scene, target, noise=0.01, truth=scene)
+    g = r.goodness
+    assert g.verdict == "misfit" and g.edge_share > 0.9, str(g.to_dict())
+    assert "beyond the noise lies within 2 pixels of silhouettes" in g.cause, g.cause
+    scene = dt.example_scene("three_spheres", size=128).astype(jnp.float64)
+    target = np.asarray(dt.render(scene, samples=4)) + 0.01 * rng.normal(size=(128, 128, 3))
+    r = fitting.fit(scene, target, truth=scene)
+    g = r.goodness
+    assert abs(g.estimated_noise / 0.01 - 1) < 0.05 and 1.2 < g.ratio < 1.5, str(g.to_dict())
+    assert g.verdict == "misfit" and "silhouettes" in g.cause, r.summary()
+    assert r.max_relative_error() > 0.1
+    # Fitted with the target's samples, the same target is consistent.
+    matched = fitting.fit(scene, target, samples=4, start="scene")
+    assert matched.goodness.verdict == "consistent", matched.summary()
+
+
+def test_fits_that_explain_the_target_stay_consistent_without_a_noise_given():
+    # The tighter limit for one noise level (1.1x, or 5 spreads of the estimate) against
+    # random scenes fitted from the truth: 90 scenes at 32x32 to 128x128, sd 0.01 and
+    # 0.001, gave no misfit; under photon noise (the estimate measures its median level)
+    # the limit stays 1.5x, where correct fits reached 1.36x.
+    for seed in range(4):
+        scene, target = spheres_on_a_plane(seed, size=32, noise=0.01)
+        g = fitting.fit(scene, target, start="scene").goodness
+        assert g.verdict == "consistent", str(g.to_dict())
+    scene, _ = spheres_on_a_plane(7, size=128, noise=0.0)
+    clean = np.asarray(dt.render(scene))
+    rng = np.random.default_rng(7)
+    photon = clean + 0.02 * np.sqrt(np.maximum(clean, 0)) * rng.normal(size=clean.shape)
+    g = fitting.fit(scene, photon, start="scene").goodness
+    assert g.verdict == "consistent" and g.ratio > 1.1 and g.trend_z > 10, str(g.to_dict())
 
 
 def test_a_local_minimum_from_a_far_start_restarts_from_varpro():
