@@ -316,14 +316,17 @@ def _restarted(result, problem, scene, features, start, restart, options) -> Fit
 def _unless_encoded(result, problem, scene, free, samples, adaptive, options) -> FitResult:
     """`result`, with `fitting._goodness.encoded_warning` first where it applies: the
     same fit to the decoded target, the noise estimated, without profiles. The result
-    itself is the target's as given."""
+    itself is the target's as given; its `compile_s` and `run_s` include the refit's."""
 
     def refit(decoded):
         again = make_problem(scene, decoded, free=free, samples=samples, adaptive=adaptive)
-        return _fit_problem(
+        other = _fit_problem(
             again, scene, _features_of(again, scene, free), start="varpro", profiles=False,
             **dict(options, noise=None, truth=None),
-        ).goodness
+        )
+        result.compile_s += other.compile_s
+        result.run_s += other.run_s
+        return other.goodness
 
     warning = encoded_warning(result.goodness, problem.target, refit)
     if warning is not None:

@@ -32,7 +32,9 @@ class FitResult:
       and the number of solver steps (with the Gauss-Newton steps `fit` takes after a
       solve that stopped short of its minimum, see `remaining`).
     - `cost`: 0.5 * sum of squared weighted residuals; `rms`: their root mean square.
-    - `compile_s`, `run_s`: compile time of the solve, and its run time once compiled.
+    - `compile_s`, `run_s`: compile time of the solve, and its run time once compiled
+      (with those of a restart, and of the fit to the decoded values where the target
+      was checked for sRGB codes).
     - `start`, `truth`: the starting values, and the true ones where known.
     - `goodness`: whether the fitted model explains the target to its noise
       (`fitting.Goodness`: verdict "consistent", "misfit" or "unknown", with the chi^2

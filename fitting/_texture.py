@@ -91,7 +91,8 @@ class TextureFit:
       at `spacing` and at half of it (an estimate of the errors' own relative error,
       above the actual one in the tests).
     - `steps`, `converged`, `cg_steps` (the most iterations a conjugate-gradient solve
-      for the errors took), `timings` (seconds: trace, solve, errors), `warnings`.
+      for the errors took), `timings` (seconds: trace, solve, errors, and
+      `srgb_check` where a misfit's decoded values were fitted as well), `warnings`.
     - `residual`: ``model - target`` ``(height, width, 3)``, linear, on the pixels the
       fit used (0 elsewhere); a list of them, one a view, for several views.
     - `views`: each view's `fitting.Goodness` (`goodness` is the first misfit's, else the
@@ -573,10 +574,11 @@ def fit_texture(
     if n_clipped:
         warnings.append(f"{n_clipped} clipped (censored) channels of the target are left out of the fit")
     residuals = [np.where(w > 0, model - image, 0.0) for w, model, image in zip(weights, models, images)]
+    timings = {"trace": t_trace, "solve": t_solve, "errors": t_err}
     if len(scenes) == 1 and not _decoding.get():  # a target of sRGB codes? (as `fit` checks)
 
         def refit(decoded):
-            token = _decoding.set(True)
+            token, began = _decoding.set(True), time.perf_counter()
             try:
                 return fit_texture(
                     scene, decoded, free={i: kinds[i] for i in indices}, smoothness=lam, samples=samples,
@@ -585,6 +587,7 @@ def fit_texture(
                 ).goodness
             finally:
                 _decoding.reset(token)
+                timings["srgb_check"] = time.perf_counter() - began
 
         warning = encoded_warning(goodness, targets[0], refit)
         if warning is not None:
@@ -604,7 +607,7 @@ def fit_texture(
         steps=steps,
         converged=converged,
         cg_steps=cg_steps,
-        timings={"trace": t_trace, "solve": t_solve, "errors": t_err},
+        timings=timings,
         devices=1 if mesh is None else int(mesh.devices.size),
         warnings=warnings,
         residual=residuals[0] if len(scenes) == 1 else residuals,

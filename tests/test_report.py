@@ -224,7 +224,7 @@ def test_a_numerically_singular_direction_gets_no_robust_error_bar_either():
     assert np.isfinite(robust[2]) and 0.5 < robust[2] / np.sqrt(cov[2, 2]) < 2
 
 
-def test_a_target_of_srgb_codes_taken_for_linear_brightness_is_named():
+def test_a_target_of_srgb_codes_taken_for_linear_brightness_is_named(monkeypatch):
     # A PNG read as codes / 255, or an sRGB render saved as an array: the model cannot
     # explain it (over 8x the noise), and the warning names the encoding, which a fit of
     # the decoded values explains (here 1.04x their noise). With and without noise given;
@@ -234,12 +234,25 @@ def test_a_target_of_srgb_codes_taken_for_linear_brightness_is_named():
     assert linear.max() > 1
     codes = np.asarray(dt.srgb_encode(np.clip(linear, 0, 1)))
     noisy = np.clip(codes + 0.01 * np.random.default_rng(0).normal(size=codes.shape), 0, 1)
+    fits = []
+    one_fit = fitting._fit._fit_problem
+
+    def recorded(*args, **kw):  # each fit's own times, as it returned them
+        f = one_fit(*args, **kw)
+        fits.append((f.compile_s, f.run_s))
+        return f
+
+    monkeypatch.setattr(fitting._fit, "_fit_problem", recorded)
     for target, noise in ((codes, None), (noisy, 0.01)):
+        fits.clear()
         r = fitting.fit(truth, target, noise=noise)
         assert r.goodness.verdict == "misfit", r.goodness
         (w,) = [w for w in r.warnings if "looks sRGB-encoded" in w]
         assert "decode it first" in w and "(consistent)" in w, w
         no_number_words(r)
+        # The result's times include the fit of the decoded values.
+        (compile_a, run_a), (compile_b, run_b) = fits
+        assert r.run_s == run_a + run_b and r.compile_s == compile_a + compile_b
     decoded = fitting.fit(truth, fitting.make_target(dt.srgb_decode(noisy), truth, clipped=noisy >= 1))
     assert decoded.goodness.verdict == "consistent", decoded.goodness
     # Misfits of linear targets for other reasons get no such warning.

@@ -160,6 +160,7 @@ def test_a_target_of_srgb_codes_is_named_in_a_texture_fit_too():
     codes = np.clip(codes + 0.01 * np.random.default_rng(6).normal(size=codes.shape), 0, 1)
     r = fitting.fit_texture(start_of(scene), codes, noise=0.01, errors=False)
     assert r.goodness.verdict == "misfit" and r.warnings[0].startswith("the target looks sRGB-encoded"), r.warnings
+    assert r.timings["srgb_check"] > 0 and r.to_dict()["timings"]["srgb_check"] == r.timings["srgb_check"]
 
 
 def test_noise_correlated_between_neighbours_is_named_in_a_texture_fit_too():
