@@ -38,7 +38,9 @@ import math
 
 import numpy as np
 
-from ._target import rms_scale, srgb_decoded
+import difftrace as dt
+
+from ._target import GAMMA, gamma_decode, rms_scale, srgb_decoded
 
 __all__ = ["Goodness", "assess", "estimate_noise", "rounding", "target_noise", "view_levels"]
 
@@ -558,25 +560,48 @@ def view_levels(noises, scenes, targets, gbuffers) -> list:
 _DECODED = 4.0
 
 
+#: Encodings a target of codes may have: (what it looks, how its values were decoded
+#: for the refit, what decodes it).
+_ENCODINGS = (
+    ("sRGB-encoded", "difftrace.srgb_decode", dt.srgb_decode),
+    (f"gamma-encoded (values to the power 1/{GAMMA})", f"target ** {GAMMA}", gamma_decode),
+)
+
+
 def encoded_warning(given: Goodness, target, refit) -> str | None:
-    """The warning that a fit's target looks sRGB-encoded (codes taken for linear
-    brightness), or None: where the fit is `unexplained`, its target could be codes
-    (`fitting._target.srgb_decoded`), and the same fit to the decoded values,
-    ``refit(decoded target)`` -> its `Goodness`, explains those: "consistent", or a
-    residual within `_DECODED` times its noise and `_DECODED` times closer to it than
-    `given`'s. `fit` and `fit_texture` (one view) ask it."""
-    decoded = srgb_decoded(target) if given.unexplained() else None
-    if decoded is None:
+    """The warning that a fit's target looks sRGB- or gamma-encoded (codes taken for
+    linear brightness), or None: where the fit is `unexplained`, its target could be
+    codes (`fitting._target.srgb_decoded`), and the same fit to the values decoded
+    (`_ENCODINGS`, each), ``refit(decoded target)`` -> its `Goodness`, explains those:
+    "consistent", or a residual within `_DECODED` times its noise and `_DECODED` times
+    closer to it than `given`'s. Where both decodings are "consistent", the noise
+    cannot tell them apart and both are named; else the one consistent, or the
+    closest. `fit` and `fit_texture` (one view) ask it."""
+    if not given.unexplained() or srgb_decoded(target) is None:
         return None
-    other = refit(decoded)
-    close = other.ratio <= _DECODED and other.ratio * _DECODED <= given.ratio
-    if not (other.verdict == "consistent" or close):
+    found = []
+    for looks, how, decode in _ENCODINGS:
+        other = refit(srgb_decoded(target, decode))
+        close = other.ratio <= _DECODED and other.ratio * _DECODED <= given.ratio
+        if other.verdict == "consistent" or close:
+            found.append((other.verdict != "consistent", other.ratio, looks, how, other))
+    if not found:
         return None
+    explained = [f for f in found if not f[0]]
+    if len(explained) > 1:
+        looks = " or ".join(f[2] for f in explained) + ", which the noise does not tell apart"
+        fits = " and ".join(f"{f[1]:.3g}x with {f[3]}" for f in explained)
+        decoded = f"its values, decoded to linear brightness, fit to a residual of {fits} their noise (consistent)"
+    else:
+        _, ratio, looks, how, other = min(found, key=lambda f: f[:2])
+        decoded = (
+            f"its values, decoded to linear brightness ({how}), fit to a residual {ratio:.3g}x their noise "
+            f"({other.verdict})"
+        )
     return (
-        f"the target looks sRGB-encoded: its values, decoded to linear brightness (difftrace.srgb_decode), fit "
-        f"to a residual {other.ratio:.3g}x their noise ({other.verdict}), against {given.ratio:.3g}x as given. "
-        "A target array is taken as linear brightness: decode it first (fitting.load_target and "
-        "difftrace.read_image decode a PNG file themselves)"
+        f"the target looks {looks}: {decoded}, against {given.ratio:.3g}x as given. A target array is taken as "
+        "linear brightness: decode it first (fitting.load_target and difftrace.read_image decode a PNG file "
+        "themselves)"
     )
 
 

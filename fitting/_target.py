@@ -40,13 +40,14 @@ class Target(eqx.Module):
 _MARGIN = 0.1
 
 
-def srgb_decoded(target: Target) -> Target | None:
-    """`target` with its values sRGB-decoded (`difftrace.srgb_decode`; values of 1
-    censored, as a PNG's top code is: the encoding clipped what was brighter, and an
-    encoded 1 may have come out a rounding below 1), where its values could be sRGB
-    codes taken for linear brightness (a PNG read as codes / 255, an sRGB render saved
-    as an array): within [0, 1] to `_MARGIN`, some above 0, and no rounding step of
-    their own (a PNG path is decoded already). None otherwise."""
+def srgb_decoded(target: Target, decode=dt.srgb_decode) -> Target | None:
+    """`target` with its values sRGB-decoded (`difftrace.srgb_decode`, or `decode`, a
+    gamma's inverse: `gamma_decode`; values of 1 censored, as a PNG's top code is: the
+    encoding clipped what was brighter, and an encoded 1 may have come out a rounding
+    below 1), where its values could be codes taken for linear brightness (a PNG read as
+    codes / 255, an sRGB render saved as an array): within [0, 1] to `_MARGIN`, some
+    above 0, and no rounding step of their own (a PNG path is decoded already). None
+    otherwise."""
     if target.step is not None:
         return None
     values = np.asarray(target.image)[np.asarray(target.weight) > 0]
@@ -54,8 +55,18 @@ def srgb_decoded(target: Target) -> Target | None:
         return None
     top = 1 - 8 * jnp.finfo(target.image.dtype).eps
     return eqx.tree_at(
-        lambda t: (t.image, t.clipped), target, (dt.srgb_decode(target.image), target.clipped | (target.image >= top))
+        lambda t: (t.image, t.clipped), target, (decode(target.image), target.clipped | (target.image >= top))
     )
+
+
+#: The plain power law many programs encode with (``value ** (1 / GAMMA)``).
+GAMMA = 2.2
+
+
+def gamma_decode(codes):
+    """Values encoded as ``value ** (1 / GAMMA)`` back to linear (odd about 0, so that
+    noise below 0 stays below)."""
+    return jnp.sign(codes) * jnp.abs(codes) ** GAMMA
 
 
 def _codes_as_floats(img) -> bool:

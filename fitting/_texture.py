@@ -587,7 +587,7 @@ def fit_texture(
                 ).goodness
             finally:
                 _decoding.reset(token)
-                timings["srgb_check"] = time.perf_counter() - began
+                timings["srgb_check"] = timings.get("srgb_check", 0.0) + time.perf_counter() - began
 
         warning = encoded_warning(goodness, targets[0], refit)
         if warning is not None:

@@ -249,10 +249,19 @@ def test_a_target_of_srgb_codes_taken_for_linear_brightness_is_named(monkeypatch
         assert r.goodness.verdict == "misfit", r.goodness
         (w,) = [w for w in r.warnings if "looks sRGB-encoded" in w]
         assert "decode it first" in w and "(consistent)" in w, w
+        # Noise-free, only sRGB explains the values; with sd 0.01 a power of 2.2 may too.
+        assert noise is not None or "gamma" not in w, w
         no_number_words(r)
-        # The result's times include the fit of the decoded values.
-        (compile_a, run_a), (compile_b, run_b) = fits
-        assert r.run_s == run_a + run_b and r.compile_s == compile_a + compile_b
+        # The result's times include the fits of the decoded values (sRGB and gamma).
+        assert len(fits) == 3 and r.run_s == sum(run for _, run in fits), (r.run_s, fits)
+        assert r.compile_s == sum(c for c, _ in fits)
+    # A plain power law (value ** (1 / 2.2)) is named as such, not as sRGB.
+    gamma = np.clip(np.clip(linear, 0, 1) ** (1 / 2.2) + 0.01 * np.random.default_rng(2).normal(size=codes.shape), 0, 1)
+    for target, noise in ((np.clip(linear, 0, 1) ** (1 / 2.2), None), (gamma, 0.01)):
+        r = fitting.fit(truth, target, noise=noise)
+        (w,) = [w for w in r.warnings if "looks" in w and "encoded" in w]
+        assert "gamma-encoded" in w and "target ** 2.2" in w, w
+        assert noise is not None or w.startswith("the target looks gamma-encoded (values to the power 1/2.2): "), w
     decoded = fitting.fit(truth, fitting.make_target(dt.srgb_decode(noisy), truth, clipped=noisy >= 1))
     assert decoded.goodness.verdict == "consistent", decoded.goodness
     # Misfits of linear targets for other reasons get no such warning.
