@@ -33,8 +33,8 @@ import difftrace as dt
 
 from . import _jacobian, _report, _varpro
 from ._compile import CompileCache
-from ._fit import STARTS, _interior, goodness_of, polish, profiled, tolerances
-from ._goodness import view_levels
+from ._fit import STARTS, _interior, _unless_encoded, goodness_of, polish, profiled, tolerances
+from ._goodness import encoded_warning, view_levels
 from ._options import check_options, per_member_noise
 from ._params import make_layout
 from ._residual import CHUNK, Compact, Problem, compact_rows, take_rows
@@ -593,6 +593,15 @@ def fit_batch(
         problem.compact.gbuffer.effects, solver=solver, noise=noise, compile_s=timing["compile"] / B,
         run_s=timing["run"] / B,
     )
+    options = dict(
+        solver=solver, max_steps=max_steps, rtol=rtol, atol=atol, noise=None, truth=None, progress=False,
+        structured=True,
+    )
+    # A member's target of sRGB or gamma codes (as `fit` checks: only misfits pay).
+    results = [
+        _unless_encoded(r, targets[i], scenes[i], free, 1, False, options) if r.goodness.unexplained() else r
+        for i, r in enumerate(results)
+    ]
     t3 = time.perf_counter()
     prepare = (t1 - t0) + (t2 - t1 - timing["compile"] - timing["run"])
     return BatchResult(results, prepare, timing["compile"], timing["run"], t3 - t2, n_dev, width, mode)
@@ -716,6 +725,23 @@ def fit_joint(
     scenes, targets = _as_members(scenes, targets)
     noise = per_member_noise(noise, len(scenes), "fit_joint", "view")
     _check_options(solver, start, None, max_steps, rtol, atol)
+    options = dict(free=free, solver=solver, start=start, max_steps=max_steps, rtol=rtol, atol=atol)
+    result = _joint(scenes, targets, noise=noise, truth=truth, **options)
+
+    def refit(decoded):  # the views' values decoded (as `fit` checks: only misfits pay)
+        other = _joint(scenes, decoded, noise=[None] * len(scenes), truth=None, **options)
+        result.compile_s += other.compile_s
+        result.run_s += other.run_s
+        return other.goodness
+
+    warning = encoded_warning(result.goodness, targets, refit)
+    if warning is not None:
+        result.warnings.insert(0, warning)
+    return result
+
+
+def _joint(scenes, targets, *, free, solver, start, max_steps, rtol, atol, noise, truth) -> FitResult:
+    """`fit_joint` of checked views, without the check for encoded targets."""
     layout = make_layout(scenes[0], free)
     if layout.has_lighting:
         raise ValueError(

@@ -266,7 +266,7 @@ def _fit(scene, target, free, solver, start, samples, adaptive, max_steps, rtol,
     )
     result = _fit_problem(problem, scene, features, start=start, **options)
     result = _unless_encoded(_restarted(result, problem, scene, features, start, restart, options),
-                             problem, scene, free, samples, adaptive, options)
+                             problem.target, scene, free, samples, adaptive, options)
     return result
 
 
@@ -313,13 +313,14 @@ def _restarted(result, problem, scene, features, start, restart, options) -> Fit
     return result
 
 
-def _unless_encoded(result, problem, scene, free, samples, adaptive, options) -> FitResult:
-    """`result`, with `fitting._goodness.encoded_warning` first where it applies: the
-    same fit to the decoded target, the noise estimated, without profiles. The result
-    itself is the target's as given; its `compile_s` and `run_s` include the refit's."""
+def _unless_encoded(result, target, scene, free, samples, adaptive, options) -> FitResult:
+    """`result` (a fit of `scene` to `target`), with `fitting._goodness.encoded_warning`
+    first where it applies: the same fit to the decoded target, the noise estimated,
+    without profiles. The result itself is the target's as given; its `compile_s` and
+    `run_s` include the refits'. `options`: `_fit_problem`'s."""
 
     def refit(decoded):
-        again = make_problem(scene, decoded, free=free, samples=samples, adaptive=adaptive)
+        again = make_problem(scene, decoded[0], free=free, samples=samples, adaptive=adaptive)
         other = _fit_problem(
             again, scene, _features_of(again, scene, free), start="varpro", profiles=False,
             **dict(options, noise=None, truth=None),
@@ -328,7 +329,7 @@ def _unless_encoded(result, problem, scene, free, samples, adaptive, options) ->
         result.run_s += other.run_s
         return other.goodness
 
-    warning = encoded_warning(result.goodness, problem.target, refit)
+    warning = encoded_warning(result.goodness, [target], refit)
     if warning is not None:
         result.warnings.insert(0, warning)
     return result

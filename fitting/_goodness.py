@@ -568,20 +568,21 @@ _ENCODINGS = (
 )
 
 
-def encoded_warning(given: Goodness, target, refit) -> str | None:
-    """The warning that a fit's target looks sRGB- or gamma-encoded (codes taken for
-    linear brightness), or None: where the fit is `unexplained`, its target could be
-    codes (`fitting._target.srgb_decoded`), and the same fit to the values decoded
-    (`_ENCODINGS`, each), ``refit(decoded target)`` -> its `Goodness`, explains those:
+def encoded_warning(given: Goodness, targets, refit) -> str | None:
+    """The warning that a fit's targets (a sequence: the views of one fit) look sRGB- or
+    gamma-encoded (codes taken for linear brightness), or None: where the fit is
+    `unexplained`, every target could be codes (`fitting._target.srgb_decoded`), and
+    the same fit to the values decoded (`_ENCODINGS`, each), ``refit(decoded targets)``
+    -> its `Goodness`, explains those:
     "consistent", or a residual within `_DECODED` times its noise and `_DECODED` times
     closer to it than `given`'s. Where both decodings are "consistent", the noise
     cannot tell them apart and both are named; else the one consistent, or the
     closest. `fit` and `fit_texture` (one view) ask it."""
-    if not given.unexplained() or srgb_decoded(target) is None:
+    if not given.unexplained() or any(srgb_decoded(t) is None for t in targets):
         return None
     found = []
     for looks, how, decode in _ENCODINGS:
-        other = refit(srgb_decoded(target, decode))
+        other = refit([srgb_decoded(t, decode) for t in targets])
         close = other.ratio <= _DECODED and other.ratio * _DECODED <= given.ratio
         if other.verdict == "consistent" or close:
             found.append((other.verdict != "consistent", other.ratio, looks, how, other))

@@ -581,7 +581,7 @@ def fit_texture(
             token, began = _decoding.set(True), time.perf_counter()
             try:
                 return fit_texture(
-                    scene, decoded, free={i: kinds[i] for i in indices}, smoothness=lam, samples=samples,
+                    scene, decoded[0], free={i: kinds[i] for i in indices}, smoothness=lam, samples=samples,
                     adaptive=adaptive, max_steps=max_steps, rtol=rtol, atol=atol, errors=False, spacing=spacing,
                     mesh=mesh,
                 ).goodness
@@ -589,7 +589,7 @@ def fit_texture(
                 _decoding.reset(token)
                 timings["srgb_check"] = timings.get("srgb_check", 0.0) + time.perf_counter() - began
 
-        warning = encoded_warning(goodness, targets[0], refit)
+        warning = encoded_warning(goodness, targets[:1], refit)
         if warning is not None:
             warnings.insert(0, warning)
     return TextureFit(

@@ -335,3 +335,22 @@ def test_noisy_members_stop_by_their_own_criterion():
         assert b.result == c.result and b.steps == c.steps
         scale = np.maximum(np.nan_to_num(c.stderr), 1e-6 * np.abs(c.values))
         assert np.all(np.abs(b.values - c.values) <= 1e-4 * scale), (b.values - c.values) / scale
+
+
+def test_members_and_views_of_srgb_or_gamma_codes_are_named():
+    # As `fit` names them (tests/test_report.py): each unexplained member of a batch is
+    # fitted decoded; a joint fit decodes every view.
+    views = family(2, seed=6)
+    views = [v.with_materials([o.material for o in views[0].objects]) for v in views]  # one material
+    linear = [np.asarray(dt.render(v)) for v in views]
+    codes = [np.asarray(dt.srgb_encode(np.clip(x, 0, 1))) for x in linear]
+    gamma = np.clip(linear[0], 0, 1) ** (1 / 2.2)
+    batch = fitting.fit_batch(views[0], np.stack([linear[0], codes[0], gamma]))
+    named = [[w for w in r.warnings if "looks" in w and "encoded" in w] for r in batch]
+    assert named[0] == [] and batch[0].goodness.verdict == "consistent", batch[0].summary()
+    assert named[1][0].startswith("the target looks sRGB-encoded:"), named[1]
+    assert named[2][0].startswith("the target looks gamma-encoded"), named[2]
+    joint = fitting.fit_joint(views, codes)
+    assert joint.warnings[0].startswith("the target looks sRGB-encoded:"), joint.warnings
+    plain = fitting.fit_joint(views, linear)
+    assert plain.goodness.verdict == "consistent" and not any("encoded" in w for w in plain.warnings)

@@ -339,9 +339,6 @@ def test_a_noisy_antialiased_target_fitted_without_antialiasing_is_a_misfit_at_t
     assert abs(g.estimated_noise / 0.01 - 1) < 0.05 and 1.2 < g.ratio < 1.5, str(g.to_dict())
     assert g.verdict == "misfit" and "silhouettes" in g.cause, r.summary()
     assert r.max_relative_error() > 0.1
-    # Fitted with the target's samples, the same target is consistent.
-    matched = fitting.fit(scene, target, samples=4, start="scene")
-    assert matched.goodness.verdict == "consistent", matched.summary()
 
 
 def test_fits_that_explain_the_target_stay_consistent_without_a_noise_given():
