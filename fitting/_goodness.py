@@ -62,6 +62,9 @@ _P_MISFIT = 1e-4
 # Where the squared residual near edges is this many times their share of pixels (or
 # 90% of it), and at least half of it, the residual is "at the edges".
 _EDGE_FACTOR = 2.0
+# At least this many channels at exactly the target's largest value, where the model is
+# brighter, are a clipped target (`_flat_top`).
+_FLAT_TOP = 3
 # Pixels within this distance of a silhouette or shadow border count as "at the edges".
 _BAND = 2
 # The residual's correlation is measured at row and column offsets up to this.
@@ -113,6 +116,9 @@ class Goodness:
       `chi2_scale`: the summed squared correlation over those offsets, c (1 for
       independent pixels), by which correlated noise widens chi^2's spread: `p_value`
       is that of ``chi2 / c`` on ``dof / c`` degrees of freedom (Satterthwaite's).
+    - `flat_top`, `top`: how many used channels (not censored) hold exactly the
+      target's largest value, `top`, where the model is brighter by more than the
+      noise: a clipped (saturated) target, where there are `_FLAT_TOP` or more.
     - `brightness_trend`: the correlation of the squared residual with the model's
       brightness over the used channels, and `trend_z` it over its spread under one
       noise level (1/sqrt(channels)): photon noise, whose variance grows with the
@@ -140,6 +146,8 @@ class Goodness:
     chi2_scale: float = 1.0
     brightness_trend: float = float("nan")
     trend_z: float = float("nan")
+    flat_top: int = 0
+    top: float = float("nan")
 
     def to_dict(self) -> dict:
         """The fields as JSON values (None for a number that is not finite)."""
@@ -222,7 +230,22 @@ class Goodness:
     def warnings(self) -> list[str]:
         """Every warning of the goodness of fit: `warning`'s, and the correlated
         residual's where the model explains the target (`correlation_warning`)."""
-        return [w for w in (self.warning(), self.correlation_warning()) if w is not None]
+        found = (self.warning(), self.correlation_warning(), self.clipped_warning())
+        return [w for w in found if w is not None]
+
+    def clipped_warning(self) -> str | None:
+        """Where the target looks clipped (`flat_top`) and the verdict does not already
+        say so: the fit takes those channels as measured, which pulls the highlights'
+        parameters down, whatever the verdict (None otherwise)."""
+        if self.flat_top < _FLAT_TOP or (self.verdict == "misfit" and "is clipped" in self.cause):
+            return None
+        return (
+            f"{self.flat_top} channels of the target share its largest value, {self.top:.6g}, exactly, and the "
+            "model is brighter than that on them (by more than the noise): the target looks clipped (saturated) "
+            "there. The fit takes them as measured brightness, which pulls the parameters of the highlights "
+            "there (cs, es) away from the truth, by more than their error bars; mark them censored "
+            f"(`fitting.make_target(image, scene, clipped=image >= {self.top:.6g})`)"
+        )
 
     def correlation_warning(self) -> str | None:
         """Where the verdict is "consistent" but the residual is `correlated`: the
@@ -459,6 +482,27 @@ def _without_noise_limit(target, weight, used, trend_z, correlated: bool, respon
         return _RATIO
     spread = math.sqrt(_ESTIMATE_SPREAD**2 / responses + 0.5 / m)
     return min(_RATIO, max(_RATIO_EVEN, 1 + _EVEN_SPREADS * spread))
+
+
+def _at_top(img, model, used, clipped, above: float):
+    """``(channels, value)``: the used channels (not censored) that hold exactly the
+    target's largest value, where the model is brighter by more than `above`."""
+    free = used & ~clipped
+    if not free.any():
+        return np.zeros_like(free), float("nan")
+    top = float(img[free].max())
+    return free & (img == top) & (model > img + above), top
+
+
+def _flat_top(at_top, excess, total):
+    """``(share, channels)`` where the target looks clipped: at least `_FLAT_TOP`
+    channels `at_top` (`_at_top`), whose pixels hold half of `total`, the summed
+    `excess` (see `_few_pixels`); else None."""
+    n = int(at_top.sum())
+    if total <= 0 or n < _FLAT_TOP:
+        return None
+    share = float(excess[at_top.any(-1)].sum()) / total
+    return (min(share, 1.0), n) if share >= 0.5 else None
 
 
 def _noise_part(weight, used, clipped, variance):
@@ -713,7 +757,16 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
         excess = per_px - _noise_part(weight, used, clipped, sigma**2 + q2)
     edge_share, background_share, total_excess = _shares(excess, used_px, band, hit)
     of_it = "of it" if excess is per_px else "of it beyond the noise"
-    if edge_share >= 0.5 and edge_share >= min(0.9, _EDGE_FACTOR * edge_fraction):
+    at_top, top = _at_top(img, model, used, clipped, 2 * ref if math.isfinite(ref) else 0.0)
+    if (flat := _flat_top(at_top, excess, total_excess)) is not None:
+        share, n = flat
+        cause = (
+            f"{100 * share:.0f}% {of_it} lies on the {n} channels at the target's largest value, {top:.6g}, "
+            "where the model is brighter: the target is clipped (saturated) there, and a clipped channel says "
+            "only that the light reached its top; mark them censored (`fitting.make_target(image, scene, "
+            f"clipped=image >= {top:.6g})`)"
+        )
+    elif edge_share >= 0.5 and edge_share >= min(0.9, _EDGE_FACTOR * edge_fraction):
         cause = (
             f"{100 * edge_share:.0f}% {of_it} lies within {_BAND} pixels of silhouettes and shadow borders "
             f"({100 * edge_fraction:.0f}% of the pixels): the model's geometry or antialiasing differs from the "
@@ -743,6 +796,7 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
     g = Goodness(
         verdict, rms, sigma, source, ratio, chi2, dof, p, edge_fraction, edge_share, background_share, cause,
         math.sqrt(q2_mean), estimated, floor, near, pairs, narrower, chi2_scale, trend, trend_z,
+        int(at_top.sum()), top,
     )
     if g.understated():
         cause = f"the residual is at the noise estimated from the target alone ({estimated:.3g}): the noise given is too small"

@@ -341,6 +341,38 @@ def test_a_noisy_antialiased_target_fitted_without_antialiasing_is_a_misfit_at_t
     assert r.max_relative_error() > 0.1
 
 
+def test_a_target_clipped_at_its_top_is_named_whatever_the_verdict():
+    # Highlights clipped at 1 (a float image saved clipped, a saturated photo). Noise-free:
+    # a misfit whose cause is the clipping, not "outliers". With sd 0.01 the verdict may be
+    # consistent (one sphere, 128x128: cs 73 standard errors low) or a misfit (here): either
+    # way the clipping is named. Marked censored, both fit the truth.
+    truth = sphere(cs=0.6, size=64)
+    clean = np.asarray(dt.render(truth))
+    assert (clean > 1).sum() > 10
+    noisy = clean + 0.01 * np.random.default_rng(3).normal(size=clean.shape)
+    for target, noise in ((np.clip(clean, 0, 1), None), (np.clip(noisy, 0, 1), 0.01)):
+        r = fitting.fit(truth, target, noise=noise, truth=truth)
+        (w,) = [w for w in r.warnings if "clipped" in w]
+        assert "fitting.make_target(image, scene, clipped=image >= 1)" in w, w
+        assert r.goodness.flat_top >= 3 and r.goodness.top == 1.0
+        if r.goodness.verdict == "misfit":
+            assert "the target is clipped (saturated) there" in w, w
+        else:
+            assert "looks clipped" in w, w
+        assert noise is None or np.max(np.abs(r.values - r.truth) / r.stderr) > 5, r.summary()
+        censored = fitting.fit(truth, fitting.make_target(target, truth, clipped=target >= 1), noise=noise, truth=truth)
+        assert censored.goodness.verdict == "consistent" and censored.goodness.flat_top == 0, censored.summary()
+        assert not any("clipped" in w and "censored" in w and "mark" in w for w in censored.warnings)
+        assert np.max(np.abs(censored.values - censored.truth) / censored.stderr) < 5 or noise is None
+    # The false precision: a consistent verdict, cs 73 standard errors off, and a warning.
+    scene = dt.example_scene("one_sphere", size=128).astype(jnp.float64)
+    clean = np.asarray(dt.render(scene))
+    target = np.clip(clean + 0.01 * np.random.default_rng(0).normal(size=clean.shape), 0, 1)
+    r = fitting.fit(scene, target, noise=0.01, truth=scene)
+    assert r.goodness.verdict == "consistent" and np.max(np.abs(r.values - r.truth) / r.stderr) > 20
+    assert any("the target looks clipped (saturated) there" in w for w in r.warnings), r.warnings
+
+
 def test_fits_that_explain_the_target_stay_consistent_without_a_noise_given():
     # The tighter limit for one noise level (1.1x, or 5 spreads of the estimate) against
     # random scenes fitted from the truth: 90 scenes at 32x32 to 128x128, sd 0.01 and
@@ -349,7 +381,7 @@ def test_fits_that_explain_the_target_stay_consistent_without_a_noise_given():
     for seed in range(4):
         scene, target = spheres_on_a_plane(seed, size=32, noise=0.01)
         g = fitting.fit(scene, target, start="scene").goodness
-        assert g.verdict == "consistent", str(g.to_dict())
+        assert g.verdict == "consistent" and g.flat_top == 0, str(g.to_dict())
     scene, _ = spheres_on_a_plane(7, size=128, noise=0.0)
     clean = np.asarray(dt.render(scene))
     rng = np.random.default_rng(7)
