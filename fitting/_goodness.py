@@ -117,7 +117,7 @@ class Goodness:
       independent pixels), by which correlated noise widens chi^2's spread: `p_value`
       is that of ``chi2 / c`` on ``dof / c`` degrees of freedom (Satterthwaite's).
     - `flat_top`, `top`: how many used channels (not censored) hold exactly the
-      target's largest value, `top`, where the model is brighter by more than the
+      target's largest value, `top`, where the model is brighter by more than twice the
       noise: a clipped (saturated) target, where there are `_FLAT_TOP` or more.
     - `brightness_trend`: the correlation of the squared residual with the model's
       brightness over the used channels, and `trend_z` it over its spread under one
@@ -241,7 +241,7 @@ class Goodness:
             return None
         return (
             f"{self.flat_top} channels of the target share its largest value, {self.top:.6g}, exactly, and the "
-            "model is brighter than that on them (by more than the noise): the target looks clipped (saturated) "
+            "model is brighter than that on them (by more than twice the noise): the target looks clipped (saturated) "
             "there. The fit takes them as measured brightness, which pulls the parameters of the highlights "
             "there (cs, es) away from the truth, by more than their error bars; mark them censored "
             f"(`fitting.make_target(image, scene, clipped=image >= {self.top:.6g})`)"
@@ -621,7 +621,8 @@ def encoded_warning(given: Goodness, targets, refit) -> str | None:
     "consistent", or a residual within `_DECODED` times its noise and `_DECODED` times
     closer to it than `given`'s. Where both decodings are "consistent", the noise
     cannot tell them apart and both are named; else the one consistent, or the
-    closest. `fit` and `fit_texture` (one view) ask it."""
+    closest. `fit`, `fit_batch` (each member), `fit_joint` and `fit_texture` (one
+    view) ask it."""
     if not given.unexplained() or any(srgb_decoded(t) is None for t in targets):
         return None
     found = []
