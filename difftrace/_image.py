@@ -122,16 +122,17 @@ def _read_png(path: str) -> np.ndarray:
     return data
 
 
-def read_image(path: str, *, steps: bool = False) -> tuple[np.ndarray, ...]:
+def read_image(path: str, *, steps: bool = False, alpha: bool = False) -> tuple[np.ndarray, ...]:
     """Read `path` as a linear float64 ``(height, width, 3)`` image.
 
     Returns ``(linear, clipped)``: `clipped` is True where a PNG channel sat at its
     maximum code (255 or 65535), i.e. the true value may have been higher (censored).
     PNGs are sRGB-decoded; TIFF and .npy are taken as linear. Grey images are
-    broadcast to three channels; an alpha channel is dropped. With ``steps=True``,
-    ``(linear, clipped, step)``: `step` is the linear width of the code each value was
-    rounded to (a PNG's quantisation: its rounding error is uniform over one step), 0
-    for floating-point files.
+    broadcast to three channels; a PNG's alpha channel is not part of the image. With
+    ``steps=True``, `step` follows: the linear width of the code each value was rounded
+    to (a PNG's quantisation: its rounding error is uniform over one step), 0 for
+    floating-point files. With ``alpha=True``, `opacity` comes last: ``(height, width)``,
+    a PNG's alpha channel over its top code (1 where the file has none).
     """
     kind = _kind(path)
     if not os.path.exists(path):
@@ -164,12 +165,14 @@ def read_image(path: str, *, steps: bool = False) -> tuple[np.ndarray, ...]:
         data = data[..., None]
     if data.ndim != 3:
         raise ImageError(f"image {path!r} must be 2-D with channels, got shape {data.shape}")
-    if data.shape[-1] == 4 and kind == "png":  # RGBA: the alpha channel is dropped
-        data = data[..., :3]
+    opacity = np.ones(data.shape[:2])
+    if kind == "png" and data.shape[-1] in (2, 4):  # grey or RGB, and alpha
+        opacity = data[..., -1] / np.iinfo(data.dtype).max
+        data = data[..., :-1]
     if data.shape[-1] == 1:
         data = np.repeat(data, 3, axis=-1)
     if data.shape[-1] != 3:
-        allowed = "1, 3 or 4 (RGBA)" if kind == "png" else "1 or 3"
+        allowed = "1 to 4 (grey, grey and alpha, RGB, RGBA)" if kind == "png" else "1 or 3"
         raise ImageError(f"image {path!r} must have {allowed} channels, got {data.shape[-1]}")
     if kind == "png":
         if data.dtype == np.uint8:
@@ -182,9 +185,9 @@ def read_image(path: str, *, steps: bool = False) -> tuple[np.ndarray, ...]:
         codes = data.astype(np.float64)
         linear = srgb_decode(codes / top)
         if not steps:
-            return linear, clipped
+            return (linear, clipped, opacity)[: 2 + alpha]
         step = srgb_decode(np.minimum(codes + 0.5, top) / top) - srgb_decode(np.maximum(codes - 0.5, 0) / top)
-        return linear, clipped, step
+        return (linear, clipped, step, opacity)[: 3 + alpha]
     linear = data.astype(np.float64)
     if not np.all(np.isfinite(linear)):
         bad = np.argwhere(~np.isfinite(linear))[0]
@@ -192,6 +195,5 @@ def read_image(path: str, *, steps: bool = False) -> tuple[np.ndarray, ...]:
             f"image {path!r} has a non-finite value at pixel (row {bad[0]}, column {bad[1]}): "
             f"{linear[tuple(bad)]}"
         )
-    if steps:
-        return linear, np.zeros(linear.shape, bool), np.zeros(linear.shape)
-    return linear, np.zeros(linear.shape, bool)
+    out = (linear, np.zeros(linear.shape, bool)) + ((np.zeros(linear.shape),) if steps else ())
+    return out + ((opacity,) if alpha else ())

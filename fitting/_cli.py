@@ -2,6 +2,7 @@
 
 import argparse
 import sys
+import warnings
 
 DESCRIPTION = """\
 Recover the material coefficients (ci, cs, es per object) of a scene from a target image
@@ -176,6 +177,11 @@ def _parser():
     return p
 
 
+def _one_line(message, category, filename, lineno, file=None, line=None):
+    """A Python warning (a target's transparent pixels left out, say) as one line."""
+    print(f"fitting: warning: {message}", file=sys.stderr)
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     import jax
@@ -193,7 +199,9 @@ def main(argv=None) -> int:
     if not args.no_cache:
         dt.use_compilation_cache()
     progress = False if getattr(args, "quiet", True) else ("steps" if args.steps else True)
-    with quick_solves():  # one fit a process: compiling is most of its time
+    with quick_solves(), warnings.catch_warnings():  # one fit a process: compiling is most of its time
+        warnings.showwarning = _one_line
+        warnings.simplefilter("ignore", DeprecationWarning)  # a library's, not the user's
         try:
             if args.command == "demo":
                 truth = dt.example_scene("three_spheres", size=args.size)

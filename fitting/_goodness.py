@@ -67,6 +67,10 @@ _EDGE_FACTOR = 2.0
 _FLAT_TOP = 3
 # Pixels within this distance of a silhouette or shadow border count as "at the edges".
 _BAND = 2
+# At least this many used pixels of the model's background, away from silhouettes, for
+# `_background_differs` to compare the target's background with the scene's.
+_BACKGROUND_PIXELS = 16
+_BACKGROUND_SHARE = 0.8
 # The residual's correlation is measured at row and column offsets up to this.
 _LAG = 2
 # Neighbours' correlation this many times its spread under independence (1/sqrt(pairs)),
@@ -527,6 +531,35 @@ def _shares(excess, used_px, band, hit):
     return share(band), share(~hit & ~band), total
 
 
+def _rgb(values) -> str:
+    return "(" + ", ".join(f"{float(x):.3g}" for x in values) + ")"
+
+
+def _background_differs(img, model, used_px, hit, band, excess, total, ref):
+    """``(share, the target's background, the model's)`` where the target shows another
+    background than the scene's: on the used pixels the model shows as background away
+    from silhouettes (`_BACKGROUND_PIXELS` at least), the target's median differs from the
+    model's (constant) background by more than 3 times the noise `ref` and 3 times its
+    own spread there (a flat colour, not objects the model lacks), and a share of `excess`
+    (the squared residual, or its part beyond the noise) of `_BACKGROUND_SHARE` or more
+    lies on the pixels the model shows as background, silhouettes' bands included (a
+    target turned over, whose objects lie on the model's background, put 60-66% there
+    in random scenes; another background, 100%). Else None."""
+    pure = ~hit & ~band & used_px
+    if total <= 0 or int(pure.sum()) < _BACKGROUND_PIXELS:
+        return None
+    theirs, ours = img[pure], model[pure]
+    if np.ptp(ours, axis=0).max() > 1e-6 * max(float(np.abs(ours).max()), 1e-12):
+        return None  # a background that varies (none of difftrace's): no reference
+    seen, shown = np.median(theirs, axis=0), ours[0]
+    spread = 1.4826 * np.median(np.abs(theirs - seen), axis=0)
+    off = float(np.abs(seen - shown).max())
+    if not off > 3 * max(ref, float(spread.max())):
+        return None
+    share = min(max(float(excess[~hit & used_px].sum()) / total, 0.0), 1.0)
+    return (share, seen, shown) if share >= _BACKGROUND_SHARE else None
+
+
 def _few_pixels(per_px, excess, used_px, total):
     """``(m, (row, column) of the largest)`` where half of `total`, the summed `excess`
     (the squared residual, or its part beyond the noise), lies in the ``m`` pixels of
@@ -759,6 +792,9 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
     edge_share, background_share, total_excess = _shares(excess, used_px, band, hit)
     of_it = "of it" if excess is per_px else "of it beyond the noise"
     at_top, top = _at_top(img, model, used, clipped, 2 * ref if math.isfinite(ref) else 0.0)
+    flip = _orientation(img, model, used_px, hit, sigma, target) if misfit else None
+    # a target turned over shows objects on the model's background: not another background
+    other = None if flip is not None else _background_differs(img, model, used_px, hit, band, excess, total_excess, ref)
     if (flat := _flat_top(at_top, excess, total_excess)) is not None:
         share, n = flat
         cause = (
@@ -766,6 +802,14 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
             "where the model is brighter: the target is clipped (saturated) there, and a clipped channel says "
             "only that the light reached its top; mark them censored (`fitting.make_target(image, scene, "
             f"clipped=image >= {top:.6g})`)"
+        )
+    elif other is not None:
+        share, seen, shown = other
+        cause = (
+            f"{100 * share:.0f}% {of_it} lies on pixels the model shows as background, where the target reads "
+            f"{_rgb(seen)} and the scene's background is {_rgb(shown)}: the target's background is another "
+            "(a transparent PNG's reads 0); set the scene's `background` to the target's, or mask the "
+            "background out (`mask=` of fitting.make_target)"
         )
     elif edge_share >= 0.5 and edge_share >= min(0.9, _EDGE_FACTOR * edge_fraction):
         cause = (
@@ -792,7 +836,7 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
             "it is spread over the objects' surfaces: light the model does not produce (other lights, "
             "materials or effects in the target), or a local minimum"
         )
-    if misfit and (flip := _orientation(img, model, used_px, hit, sigma, target)) is not None:
+    if flip is not None:
         cause = f"{cause}. {flip}"
     g = Goodness(
         verdict, rms, sigma, source, ratio, chi2, dof, p, edge_fraction, edge_share, background_share, cause,

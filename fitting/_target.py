@@ -6,6 +6,8 @@ there is one-sided (``min(model - 1, 0)``): a model brighter than the clip is no
 penalised, a darker one is.
 """
 
+import warnings
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -185,11 +187,32 @@ def rms_scale(target: Target):
 
 
 def load_target(path, scene: dt.Scene, *, mask=None, weights=None) -> Target:
-    """Read a target image (.npy, .tif/.tiff: exact linear; .png: sRGB, clipped censored)."""
+    """Read a target image (.npy, .tif/.tiff: exact linear; .png: sRGB, clipped censored).
+
+    A PNG's transparent and partly transparent pixels (alpha below its top code) are left
+    out, with a warning: their colour is not the scene's light alone (a transparent
+    background's reads 0 or anything; an edge's mixes the object with what lay behind).
+    Composite the image over the scene's background first to fit them.
+    """
+    name = f"target {str(path)!r}"
     try:
-        img, clipped, step = dt.read_image(str(path), steps=True)
+        img, clipped, step, opacity = dt.read_image(str(path), steps=True, alpha=True)
     except dt.ImageError as e:
         raise TargetError(str(e)) from None
-    return make_target(
-        img, scene, mask=mask, weights=weights, clipped=clipped, step=step, name=f"target {str(path)!r}"
-    )
+    seen = opacity >= 1
+    if not seen.all():
+        if img.shape[:2] != (scene.camera.height, scene.camera.width):
+            return make_target(img, scene, name=name)  # refused: its size
+        if not seen.any():
+            raise TargetError(f"{name} is transparent everywhere (alpha below its top code): nothing to fit")
+        given = None if mask is None else np.asarray(mask)
+        if given is None or given.shape in (seen.shape, seen.shape + (3,)):
+            mask = seen if given is None else given.astype(bool) & (seen if given.ndim == 2 else seen[..., None])
+        n = int((~seen).sum())
+        warnings.warn(
+            f"{name}: {n} pixels ({100 * n / seen.size:.3g}%) are transparent or partly transparent (alpha "
+            "below its top code) and are left out of the fit: their colour is not the scene's light alone; "
+            "composite the image over the scene's background first to fit them",
+            stacklevel=2,
+        )
+    return make_target(img, scene, mask=mask, weights=weights, clipped=clipped, step=step, name=name)

@@ -23,6 +23,25 @@ def test_fit_prints_table_and_writes_json(tmp_path, capsys):
     assert abs(d["parameters"]["objects[0].es"]["value"] - 25.0) < 1e-8
 
 
+def test_a_transparent_png_target_warns_in_one_line(tmp_path, capsys):
+    import imageio.v3 as iio
+    import numpy as np
+
+    import difftrace as dt
+
+    scene = os.path.join(HERE, "one_sphere.json")
+    image = np.load(os.path.join(HERE, "one_sphere.npy"))
+    codes = np.round(dt.srgb_encode(np.clip(image, 0, 1)) * 255).astype(np.uint8)
+    alpha = np.full(image.shape[:2] + (1,), 255, np.uint8)
+    alpha[:4] = 0
+    iio.imwrite(tmp_path / "t.png", np.concatenate([codes, alpha], -1))
+    assert main(["fit", scene, str(tmp_path / "t.png"), "--quiet"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    n = 4 * image.shape[1]
+    assert err == [line for line in err if line.startswith("fitting: warning:")] and len(err) == 1, err
+    assert f"{n} pixels" in err[0] and "left out of the fit" in err[0], err
+
+
 def test_fit_errors_are_one_line_exit_2(tmp_path, capsys):
     scene = os.path.join(HERE, "one_sphere.json")
     assert main(["fit", scene, os.path.join(HERE, "sharp_highlight.npy")]) == 2

@@ -44,6 +44,33 @@ def test_png_marks_clipped_pixels(tmp_path):
     assert clipped[0, 0].all() and not clipped[1, 1].any()
 
 
+def test_a_png_alpha_channel_is_read_apart_grey_and_alpha_too(tmp_path):
+    # RGBA and grey-and-alpha PNGs (imageio writes both): the colour as an RGB or grey
+    # PNG's, the alpha as opacity over the top code, 1 where the file has none.
+    import imageio.v3 as iio
+
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 255, (4, 5, 3), dtype=np.uint8)
+    alpha = np.array([0, 128, 255, 255, 255], np.uint8)[None, :].repeat(4, 0)
+    iio.imwrite(tmp_path / "rgb.png", rgb)
+    iio.imwrite(tmp_path / "rgba.png", np.concatenate([rgb, alpha[..., None]], -1))
+    iio.imwrite(tmp_path / "la.png", np.stack([rgb[..., 0], alpha], -1))
+    iio.imwrite(tmp_path / "l.png", rgb[..., 0])
+    plain, plain_clipped, plain_opacity = dt.read_image(str(tmp_path / "rgb.png"), alpha=True)
+    assert np.all(plain_opacity == 1)
+    back, clipped, step, opacity = dt.read_image(str(tmp_path / "rgba.png"), steps=True, alpha=True)
+    np.testing.assert_array_equal(back, plain)
+    np.testing.assert_array_equal(clipped, plain_clipped)
+    np.testing.assert_allclose(opacity, alpha / 255, rtol=0, atol=0)
+    assert step.shape == back.shape and np.all(step > 0)
+    assert len(dt.read_image(str(tmp_path / "rgba.png"))) == 2
+    grey, _, grey_opacity = dt.read_image(str(tmp_path / "la.png"), alpha=True)
+    np.testing.assert_array_equal(grey, dt.read_image(str(tmp_path / "l.png"))[0])
+    np.testing.assert_array_equal(grey_opacity, opacity)
+    np.save(tmp_path / "f.npy", plain)
+    assert np.all(dt.read_image(str(tmp_path / "f.npy"), steps=True, alpha=True)[3] == 1)
+
+
 def test_image_errors(tmp_path):
     with pytest.raises(dt.ImageError, match="unknown extension '.bmp'"):
         dt.write_image(str(tmp_path / "x.bmp"), np.zeros((2, 2, 3)))

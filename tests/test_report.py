@@ -291,6 +291,51 @@ def test_a_target_saved_upside_down_or_transposed_is_named():
     assert r.goodness.verdict == "misfit" and "coincide" not in r.goodness.cause, r.goodness.cause
 
 
+def test_a_target_with_another_background_is_named_and_a_transparent_one_left_out(tmp_path):
+    # A render saved with a transparent background (alpha 0 and colour 0 where nothing is
+    # hit) and read as colour alone was a misfit "spread over the objects' surfaces":
+    # 93% of the residual lay on the model's background, half of it within 2 pixels of
+    # silhouettes (three spheres, background (0.02, 0.02, 0.05)). Another background is
+    # named with both colours; the transparent PNG's pixels are left out, with a warning.
+    import imageio.v3 as iio
+
+    scene = dt.example_scene("three_spheres", size=48, dtype=jnp.float64)
+    image = noisy(scene, 0.01, 3)
+    gb = dt.trace(scene)
+    seen = np.asarray(gb.hit).reshape(48, 48)
+    for other, reads in ((0.0, "(0, 0, 0)"), (0.3, "(0.3")):
+        r = fitting.fit(scene, np.where(seen[..., None], image, other), noise=0.01)
+        g = r.goodness
+        assert g.verdict == "misfit" and f"the target reads {reads}" in g.cause, g.cause
+        assert "the scene's background is (0.02, 0.02, 0.05)" in g.cause and "coincide" not in g.cause, g.cause
+    # the same scene turned upside down: its objects on the model's background, no other background
+    r = fitting.fit(scene, np.ascontiguousarray(image[::-1]), noise=0.01)
+    assert "target reads" not in r.goodness.cause and "coincide" in r.goodness.cause, r.goodness.cause
+
+    clean = np.asarray(dt.render(scene))
+    codes = np.round(dt.srgb_encode(np.clip(clean, 0, 1)) * 255).astype(np.uint8)
+    alpha = np.where(seen, 255, 0).astype(np.uint8)
+    alpha[seen & (np.arange(48)[:, None] == 30)] = 200  # a partly transparent row
+    path = tmp_path / "transparent.png"
+    iio.imwrite(path, np.concatenate([codes * seen[..., None], alpha[..., None]], -1))
+    with pytest.warns(UserWarning, match=rf"{int((alpha < 255).sum())} pixels .* transparent or partly"):
+        target = fitting.load_target(path, scene)
+    assert np.all(np.asarray(target.weight)[alpha < 255] == 0) and np.all(np.asarray(target.weight)[alpha == 255] == 1)
+    r = fitting.fit(scene, target)
+    assert r.goodness.verdict == "consistent", str(r.goodness)
+    mask = np.ones((48, 48, 3), bool)
+    mask[:, :5] = False
+    with pytest.warns(UserWarning):
+        both = np.asarray(fitting.load_target(path, scene, mask=mask).weight)
+    np.testing.assert_array_equal(both > 0, mask & (alpha == 255)[..., None])
+    iio.imwrite(path, np.concatenate([codes, alpha[..., None] * 0], -1))
+    with pytest.raises(fitting.TargetError, match="transparent everywhere"):
+        fitting.load_target(path, scene)
+    iio.imwrite(path, np.concatenate([codes, alpha[..., None] * 0 + 255], -1))  # opaque: as RGB
+    iio.imwrite(tmp_path / "rgb.png", codes)
+    np.testing.assert_array_equal(fitting.load_target(path, scene).image, fitting.load_target(tmp_path / "rgb.png", scene).image)
+
+
 def test_a_few_hot_pixels_are_named_and_masking_them_is_consistent():
     truth = sphere()
     target = noisy(truth, 0.01, 7)
