@@ -19,6 +19,9 @@ writes it. Rows, per scene:
 - `grad of the loss alone`: the same eager `jax.grad` on a fixed image, the material
   rebuilt with `eqx.tree_at` and entering as one factor: JAX's own cost for an eager
   gradient of this loss, which no renderer can go below.
+- `grad, materials, beyond the loss alone`: the median over rounds of `grad, materials`
+  less `grad of the loss alone` in the same round: what rendering adds to the eager
+  gradient (the geometry pass, and the shading pass's forward and reverse programs).
 
 Each entry is the median over `--rounds` rounds of the median of repeated calls; the
 rounds interleave the rows, so a change in the machine's load reaches all of them.
@@ -105,6 +108,8 @@ def main():
         for k, ts in times.items():
             t = statistics.median(ts)
             print(f"| {name} | {k} | {ms(t)} | {t / base:5.2f} |", flush=True)
+        beyond = statistics.median(a - b for a, b in zip(times["grad, materials"], times["grad of the loss alone"]))
+        print(f"| {name} | grad, materials, beyond the loss alone (per round) | {ms(beyond)} | {beyond / base:5.2f} |")
 
 
 if __name__ == "__main__":
