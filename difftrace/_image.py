@@ -31,9 +31,10 @@ def srgb_encode(linear):
 
 
 def srgb_decode(encoded):
-    """sRGB-encoded [0, 1] to linear [0, 1]; the exact inverse of `srgb_encode`."""
+    """sRGB-encoded [0, 1] to linear [0, 1]; the exact inverse of `srgb_encode` (values
+    below 0, noise around a black level, stay on its linear segment)."""
     y = np.asarray(encoded, np.float64)
-    return np.where(y <= 0.04045, y / 12.92, np.power((y + 0.055) / 1.055, 2.4))
+    return np.where(y <= 0.04045, y / 12.92, np.power((np.maximum(y, 0.04045) + 0.055) / 1.055, 2.4))
 
 
 def _kind(path: str) -> str:

@@ -71,6 +71,12 @@ _BAND = 2
 # `_background_differs` to compare the target's background with the scene's.
 _BACKGROUND_PIXELS = 16
 _BACKGROUND_SHARE = 0.8
+# Target values below zero by more than this many times the noise: brightness the model
+# cannot make (`_below_zero`).
+_Z_NEGATIVE = 4.0
+# At least this share of a misfit beyond the noise where the target is the brighter:
+# light the model cannot make (`_brighter`).
+_BRIGHTER = 0.9
 # The residual's correlation is measured at row and column offsets up to this.
 _LAG = 2
 # Neighbours' correlation this many times its spread under independence (1/sqrt(pairs)),
@@ -560,10 +566,46 @@ def _background_differs(img, model, used_px, hit, band, excess, total, ref):
     return (share, seen, shown) if share >= _BACKGROUND_SHARE else None
 
 
+def _below_zero(img, model, used, clipped, ref, excess, total):
+    """``(count, lowest, share)`` where the target holds brightness no model makes: on
+    the darkest tenth of the used values of the model, the target's median lies below
+    zero by more than `_Z_NEGATIVE` times the noise `ref` (an offset; noise, even noise
+    underestimated, leaves that median at the model's), and half of `excess` at least
+    lies on the pixels with a value that far below zero (`count` values, the lowest
+    `lowest`). Else None."""
+    if not (math.isfinite(ref) and ref > 0) or total <= 0:
+        return None
+    free = used & ~clipped
+    low = free & (img < -_Z_NEGATIVE * ref)
+    if not low.any():
+        return None
+    dark = free & (model <= np.quantile(model[free], 0.1))
+    if not np.median(img[dark]) < -_Z_NEGATIVE * ref:
+        return None
+    share = min(max(float(excess[low.any(-1)].sum()) / total, 0.0), 1.0)
+    return (int(low.sum()), float(img[low].min()), share) if share >= 0.5 else None
+
+
+def _brighter(img, model, used, clipped, weight, noise2) -> float:
+    """The share of the squared residual beyond the noise (`noise2`, each value's noise
+    variance, half of it counted on each side) that lies on values where the target is
+    brighter than the model: near 1 where the target holds more light than the model
+    can make (coefficients capped at 1), near 0.5 for a misfit of either sign (a
+    geometry off by a pixel). NaN where nothing lies beyond the noise."""
+    free = used & ~clipped
+    d = img - model
+    r2 = np.where(free, weight * d * d, 0.0)
+    half = float(np.sum(np.where(free, weight * noise2, 0.0))) / 2
+    up = max(float(r2[d > 0].sum()) - half, 0.0)
+    down = max(float(r2[d < 0].sum()) - half, 0.0)
+    return up / (up + down) if up + down > 0 else float("nan")
+
+
 def _few_pixels(per_px, excess, used_px, total):
-    """``(m, (row, column) of the largest)`` where half of `total`, the summed `excess`
-    (the squared residual, or its part beyond the noise), lies in the ``m`` pixels of
-    the largest squared residual, at most `_FEW` of the used ones; else None."""
+    """``(m, (row, column) of the largest, their flat indices)`` where half of `total`,
+    the summed `excess` (the squared residual, or its part beyond the noise), lies in
+    the ``m`` pixels of the largest squared residual, at most `_FEW` of the used ones;
+    else None."""
     n = int(used_px.sum())
     if total <= 0 or n == 0:
         return None
@@ -575,7 +617,17 @@ def _few_pixels(per_px, excess, used_px, total):
     if m > k:
         return None
     r, c = np.unravel_index(int(top[0]), per_px.shape)
-    return m, (int(r), int(c))
+    return m, (int(r), int(c)), top[:m]
+
+
+def _on_highlights(model, hit, pixels) -> bool:
+    """Whether most of `pixels` (flat indices) are among the model's brightest 5% of the
+    pixels that show an object: its highlights."""
+    shown = model.sum(-1)
+    if not hit.any():
+        return False
+    bright = shown >= np.quantile(shown[hit], 0.95)
+    return float(np.mean((bright & hit).ravel()[pixels])) > 0.5
 
 
 def _target_noise(img, used, clipped, hit, edges) -> float:
@@ -795,6 +847,7 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
     flip = _orientation(img, model, used_px, hit, sigma, target) if misfit else None
     # a target turned over shows objects on the model's background: not another background
     other = None if flip is not None else _background_differs(img, model, used_px, hit, band, excess, total_excess, ref)
+    on_light = False  # a cause that light the model cannot make may explain
     if (flat := _flat_top(at_top, excess, total_excess)) is not None:
         share, n = flat
         cause = (
@@ -802,6 +855,15 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
             "where the model is brighter: the target is clipped (saturated) there, and a clipped channel says "
             "only that the light reached its top; mark them censored (`fitting.make_target(image, scene, "
             f"clipped=image >= {top:.6g})`)"
+        )
+    elif (below := _below_zero(img, model, used, clipped, ref, excess, total_excess)) is not None:
+        n, lowest, share = below
+        cause = (
+            f"{100 * share:.0f}% {of_it} lies on pixels with values below zero by more than "
+            f"{_Z_NEGATIVE:g} times the noise ({n} values, the lowest {lowest:.3g}), and the target is below "
+            "zero where the model is dark: brightness is never negative; the target has an offset "
+            "subtracted (a black level, a background or a dark frame): add it back, or mask those pixels "
+            "out (`mask=` of fitting.make_target)"
         )
     elif other is not None:
         share, seen, shown = other
@@ -819,13 +881,21 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
             "camera, object and light positions)"
         )
     elif (few := _few_pixels(per_px, excess, used_px, total_excess)) is not None:
-        m, (r, c) = few
-        cause = (
-            f"half {of_it} lies in {m} pixel{'s' if m > 1 else ''} ({100 * m / n_used:.2g}% of the pixels; the "
-            f"largest at row {r}, column {c}): outliers the model cannot produce (hot pixels, specks, a "
-            "marker, or a small object missing from the scene); mask them (`mask=` of fitting.make_target) "
-            "or add what is missing"
-        )
+        m, (r, c), pixels = few
+        where = f"{m} pixel{'s' if m > 1 else ''} ({100 * m / n_used:.2g}% of the pixels; the largest at row {r}, column {c})"
+        if _on_highlights(model, hit, pixels):
+            cause = (
+                f"half {of_it} lies in {where}, most of them on the model's highlights: highlights the "
+                "model cannot make (brighter than a cs of at most 1 allows, of another shape, or from "
+                "another light)"
+            )
+            on_light = True
+        else:
+            cause = (
+                f"half {of_it} lies in {where}: outliers the model cannot produce (hot pixels, specks, a "
+                "marker, or a small object missing from the scene); mask them (`mask=` of "
+                "fitting.make_target) or add what is missing"
+            )
     elif background_share >= 0.5:
         cause = (
             f"{100 * background_share:.0f}% {of_it} lies on pixels the model shows as background: the target "
@@ -835,6 +905,15 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
         cause = (
             "it is spread over the objects' surfaces: light the model does not produce (other lights, "
             "materials or effects in the target), or a local minimum"
+        )
+        on_light = True
+    noise2 = sigma**2 + q2 if math.isfinite(sigma) else np.zeros_like(img)
+    if misfit and on_light and (up := _brighter(img, model, used, clipped, weight, noise2)) >= _BRIGHTER:
+        cause = (
+            f"{cause}. The target is brighter than the model where it misfits ({100 * up:.0f}% {of_it}): "
+            "light the scene cannot make with coefficients of at most 1 (brighter or more lights, more "
+            "ambient light, another exposure, or values of 0 to 255 in a float image); check the lights' "
+            'intensity and the ambient, scale the target, or fit the intensity (`free=(..., "intensity")`)'
         )
     if flip is not None:
         cause = f"{cause}. {flip}"

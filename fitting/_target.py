@@ -113,26 +113,6 @@ def make_target(
         raise TargetError(
             f"{name} is {img.shape[1]}x{img.shape[0]} (width x height) but the scene's camera is {w}x{h}"
         )
-    if not np.all(np.isfinite(img)):
-        r, c, _ = np.argwhere(~np.isfinite(img))[0]
-        raise TargetError(
-            f"{name} has a non-finite value at pixel (row {r}, column {c}): {img[r, c].tolist()}"
-        )
-    if not np.any(img != 0):
-        raise TargetError(f"{name} is all black (every value 0): there is nothing to fit")
-    if _codes_as_floats(img):
-        top = 255 if img.max() <= 255 else 65535
-        raise TargetError(
-            f"{name} holds whole numbers from {img.min():g} to {img.max():g} ({raw.dtype}): an image's "
-            f"{8 if top == 255 else 16}-bit codes, not linear brightness: pass the image file's path, or "
-            f"difftrace.read_image(path)[0], which decode a PNG's sRGB codes, or "
-            f"difftrace.srgb_decode(codes / {top}) for sRGB codes"
-        )
-    if not np.any(img > 0):
-        raise TargetError(
-            f"{name} has no value > 0 (largest {img.max():.3g}): brightness is never negative, "
-            "so there is nothing to fit (a target with an offset subtracted?)"
-        )
 
     def per_channel(x, what):
         x = np.asarray(x)
@@ -151,6 +131,28 @@ def make_target(
         wt = wt * per_channel(mask, "mask").astype(bool)
     if not np.any(wt > 0):
         raise TargetError("mask/weights leave no pixel to fit")
+    if not np.all(np.isfinite(img[wt > 0])):
+        r, c, _ = np.argwhere(~np.isfinite(img) & (wt > 0))[0]
+        raise TargetError(
+            f"{name} has a non-finite value at pixel (row {r}, column {c}): {img[r, c].tolist()} (where "
+            "values are missing, leave them out: `mask=` of fitting.make_target, False there)"
+        )
+    img = np.where(wt > 0, img, np.nan_to_num(img, nan=0.0, posinf=0.0, neginf=0.0))  # left out: any value
+    if not np.any(img != 0):
+        raise TargetError(f"{name} is all black (every value 0): there is nothing to fit")
+    if _codes_as_floats(img):
+        top = 255 if img.max() <= 255 else 65535
+        raise TargetError(
+            f"{name} holds whole numbers from {img.min():g} to {img.max():g} ({raw.dtype}): an image's "
+            f"{8 if top == 255 else 16}-bit codes, not linear brightness: pass the image file's path, or "
+            f"difftrace.read_image(path)[0], which decode a PNG's sRGB codes, or "
+            f"difftrace.srgb_decode(codes / {top}) for sRGB codes"
+        )
+    if not np.any(img > 0):
+        raise TargetError(
+            f"{name} has no value > 0 (largest {img.max():.3g}): brightness is never negative, "
+            "so there is nothing to fit (a target with an offset subtracted?)"
+        )
     cl = np.zeros(img.shape, bool) if clipped is None else per_channel(clipped, "clipped").astype(bool)
     dtype = scene.dtype
     q = None

@@ -464,6 +464,17 @@ def test_bad_inputs(truth, target):
     bad[3, 4, 1] = np.nan
     with pytest.raises(fitting.TargetError, match=r"non-finite value at pixel \(row 3, column 4\)"):
         fitting.fit(truth, bad)
+    # a missing value (NaN) that the mask leaves out is no error: the fit is the one
+    # without that pixel, whatever value it held
+    keep = np.ones((24, 24), bool)
+    keep[3, 4] = False
+    held = np.asarray(target).copy()
+    held[3, 4] = 7.0
+    a = fitting.fit(truth, fitting.make_target(bad, truth, mask=keep))
+    b = fitting.fit(truth, fitting.make_target(held, truth, mask=keep))
+    np.testing.assert_allclose(a.values, b.values, rtol=1e-12)
+    np.testing.assert_allclose(a.stderr, b.stderr, rtol=1e-9)
+    assert np.isfinite(a.values).all() and a.goodness.verdict == b.goodness.verdict
     with pytest.raises(fitting.TargetError, match="all black"):
         fitting.fit(truth, np.zeros((24, 24, 3)))
     with pytest.raises(fitting.TargetError, match="must have shape"):

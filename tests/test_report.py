@@ -5,6 +5,7 @@ import json
 import os
 import re
 import sys
+import warnings
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -334,6 +335,40 @@ def test_a_target_with_another_background_is_named_and_a_transparent_one_left_ou
     iio.imwrite(path, np.concatenate([codes, alpha[..., None] * 0 + 255], -1))  # opaque: as RGB
     iio.imwrite(tmp_path / "rgb.png", codes)
     np.testing.assert_array_equal(fitting.load_target(path, scene).image, fitting.load_target(tmp_path / "rgb.png", scene).image)
+
+
+def test_an_offset_target_a_brighter_one_and_brighter_highlights_are_named():
+    # A target with an offset subtracted (values below zero, which no model makes) was a
+    # misfit "spread over the objects' surfaces", and one brighter than coefficients up to
+    # 1 allow (a float image of 0..255 values, another exposure) the same; decoding the
+    # negative values for the sRGB check warned "invalid value encountered in power".
+    scene = dt.example_scene("three_spheres", size=48, dtype=jnp.float64)
+    image = noisy(scene, 0.01, 4)
+    g = fitting.fit(scene, image - 0.1, noise=0.01).goodness
+    assert g.verdict == "misfit" and "below zero by more than 4 times the noise" in g.cause, g.cause
+    assert "offset subtracted" in g.cause and "brighter" not in g.cause, g.cause
+    r = fitting.fit(scene, image * 255, noise=0.01)
+    assert r.goodness.verdict == "misfit" and "The target is brighter than the model where it misfits" in r.goodness.cause
+    assert "below zero" not in r.goodness.cause
+    # neither where the model explains the target, nor for a misfit of both signs (a
+    # sphere moved), where the target is the brighter in only part of it
+    assert "below zero" not in fitting.fit(scene, image, noise=0.01).goodness.cause
+    k = next(i for i, o in enumerate(scene.objects) if isinstance(o, dt.Sphere))
+    moved = eqx.tree_at(lambda s: s.objects[k].center, scene, np.asarray(scene.objects[k].center) + 0.05)
+    g = fitting.fit(moved, image, noise=0.01).goodness
+    assert g.verdict == "misfit" and "brighter" not in g.cause and "below zero" not in g.cause, g.cause
+    # a highlight 5x as bright as the scene's (cs would have to be about 3): its few
+    # pixels are named as highlights, not as hot pixels
+    one = dt.example_scene("one_sphere", size=64, dtype=jnp.float64)
+    mat = one.objects[0].material
+    spec = np.asarray(dt.render(one)) - np.asarray(dt.render(one.with_materials([dt.Material(mat.ci, 0.0, mat.es)])))
+    g = fitting.fit(one, noisy(one, 0.01, 1) + 4 * spec, noise=0.01).goodness
+    assert g.verdict == "misfit" and "most of them on the model's highlights" in g.cause, g.cause
+    assert "hot pixels" not in g.cause and "The target is brighter than the model" in g.cause, g.cause
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        low = dt.srgb_decode(np.array([-0.2, 0.0, 0.04045]))
+    np.testing.assert_allclose(low, [-0.2 / 12.92, 0.0, 0.04045 / 12.92])
 
 
 def test_a_few_hot_pixels_are_named_and_masking_them_is_consistent():
