@@ -62,6 +62,12 @@ _P_MISFIT = 1e-4
 # Where the squared residual near edges is this many times their share of pixels (or
 # 90% of it), and at least half of it, the residual is "at the edges".
 _EDGE_FACTOR = 2.0
+# ... and on the silhouette and shadow-border pixels themselves, this many times their
+# share of pixels (or 90% of it): a geometry or antialiasing that differs puts its
+# residual there (3.7 to 16 times, in random scenes of 40x40 to 96x96), light the model
+# lacks in narrow shadows only near them (at most 2.8 times), which the band of `_BAND`
+# pixels, most of a small image, does not tell apart.
+_EDGE_ITSELF = 3.0
 # At least this many channels at exactly the target's largest value, where the model is
 # brighter, are a clipped target (`_flat_top`).
 _FLAT_TOP = 3
@@ -522,19 +528,19 @@ def _noise_part(weight, used, clipped, variance):
     return per.sum(-1)
 
 
+def _share(excess, used_px, region, total) -> float:
+    """The share of `total`, the summed `excess` over the used pixels, on `region`,
+    within [0, 1] (a part beyond the noise can sum below 0 where the misfit is not)."""
+    return min(max(float(excess[region & used_px].sum()) / total, 0.0), 1.0) if total > 0 else 0.0
+
+
 def _shares(excess, used_px, band, hit):
     """``(edge share, background share, total)`` of `excess` (a squared residual per
     pixel, or its part beyond the noise) over the used pixels: the shares on the
     silhouettes' band and on the model's background away from it, each within [0, 1]
     (a part beyond the noise can sum below 0 in a region where the misfit is not)."""
     total = float(excess[used_px].sum())
-    if total <= 0:
-        return 0.0, 0.0, total
-
-    def share(region):
-        return min(max(float(excess[region & used_px].sum()) / total, 0.0), 1.0)
-
-    return share(band), share(~hit & ~band), total
+    return _share(excess, used_px, band, total), _share(excess, used_px, ~hit & ~band, total), total
 
 
 def _rgb(values) -> str:
@@ -873,7 +879,11 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
             "(a transparent PNG's reads 0); set the scene's `background` to the target's, or mask the "
             "background out (`mask=` of fitting.make_target)"
         )
-    elif edge_share >= 0.5 and edge_share >= min(0.9, _EDGE_FACTOR * edge_fraction):
+    elif (
+        edge_share >= 0.5
+        and edge_share >= min(0.9, _EDGE_FACTOR * edge_fraction)
+        and _share(excess, used_px, edges, total_excess) >= min(0.9, _EDGE_ITSELF * (edges & used_px).sum() / n_used)
+    ):
         cause = (
             f"{100 * edge_share:.0f}% {of_it} lies within {_BAND} pixels of silhouettes and shadow borders "
             f"({100 * edge_fraction:.0f}% of the pixels): the model's geometry or antialiasing differs from the "

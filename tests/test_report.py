@@ -421,6 +421,21 @@ def test_a_noisy_antialiased_target_fitted_without_antialiasing_is_a_misfit_at_t
     assert r.max_relative_error() > 0.1
 
 
+def test_on_a_small_image_light_in_narrow_shadows_is_not_called_an_edge_misfit():
+    # At 40x40 the 2-pixel bands around silhouettes and shadow borders cover 40-61% of the
+    # pixels, and more ambient light in the target (a misfit in the shadows, which are
+    # narrow) put 81-91% of the residual there: it was named "within 2 pixels of
+    # silhouettes ... check the camera". The silhouette pixels themselves tell them apart.
+    for seed in (0, 2, 5):
+        scene, _ = spheres_on_a_plane(seed, size=40, noise=0.0)
+        brighter = eqx.tree_at(lambda s: s.ambient, scene, scene.ambient + 0.03)
+        g = fitting.fit(scene, np.asarray(dt.render(brighter))).goodness
+        assert g.verdict == "misfit" and "silhouettes" not in g.cause and g.edge_share > 0.75, (seed, g.cause)
+        moved = eqx.tree_at(lambda s: s.camera.eye, scene, np.asarray(scene.camera.eye) * 1.01)
+        g = fitting.fit(scene, np.asarray(dt.render(moved))).goodness
+        assert g.verdict == "misfit" and "lies within 2 pixels of silhouettes" in g.cause, (seed, g.cause)
+
+
 def test_a_target_clipped_at_its_top_is_named_whatever_the_verdict():
     # Highlights clipped at 1 (a float image saved clipped, a saturated photo). Noise-free:
     # a misfit whose cause is the clipping, not "outliers". With sd 0.01 the verdict may be
