@@ -96,8 +96,22 @@ def make_target(
     h, w = scene.camera.height, scene.camera.width
     if isinstance(image, jax.core.Tracer):
         return _traced_target(image, scene, mask=mask, weights=weights, clipped=clipped, name=name)
-    raw = np.asarray(image)
-    if raw.dtype.kind in "iub":
+    if image is None:
+        raise TargetError(f"{name} is None: give an image (an array of linear brightness) or an image file's path")
+    try:
+        raw = np.asarray(image)
+        if raw.dtype.kind in "OSUV":
+            raw = np.asarray(raw, np.float64)
+    except (TypeError, ValueError) as e:
+        raise TargetError(f"{name} is not an array of numbers ({e})") from None
+    if raw.dtype.kind == "c":
+        raise TargetError(f"{name} is complex ({raw.dtype}): brightness is real; pass its real part, or its magnitude")
+    if raw.dtype.kind == "b":
+        raise TargetError(
+            f"{name} is an array of booleans (a mask?), not linear brightness: a mask goes in `mask=` of "
+            "fitting.make_target(image, scene, mask=...)"
+        )
+    if raw.dtype.kind in "iu":
         span = f" (values {raw.min()} to {raw.max()})" if raw.size else ""
         raise TargetError(
             f"{name} is an array of {raw.dtype} codes{span}, not linear "

@@ -477,6 +477,18 @@ def test_bad_inputs(truth, target):
     assert np.isfinite(a.values).all() and a.goodness.verdict == b.goodness.verdict
     with pytest.raises(fitting.TargetError, match="all black"):
         fitting.fit(truth, np.zeros((24, 24, 3)))
+    # arrays that are not brightness: a mask passed as the target, complex values (their
+    # imaginary part was dropped with only numpy's warning), ragged lists, None
+    with pytest.raises(fitting.TargetError, match=r"is an array of booleans \(a mask\?\).*`mask=`"):
+        fitting.fit(truth, np.asarray(target) > 0.3)
+    with pytest.raises(fitting.TargetError, match=r"is complex \(complex128\)"):
+        fitting.fit(truth, np.asarray(target) + 0j)
+    with pytest.raises(fitting.TargetError, match="is not an array of numbers"):
+        fitting.fit(truth, [[1.0, 2.0], [3.0]])
+    with pytest.raises(fitting.TargetError, match="is not an array of numbers"):
+        fitting.fit(truth, np.full((24, 24, 3), "x"))
+    with pytest.raises(fitting.TargetError, match="target is None"):
+        fitting.fit(truth, None)
     with pytest.raises(fitting.TargetError, match="must have shape"):
         fitting.fit(truth, np.zeros((24, 24, 2)))
     with pytest.raises(ValueError, match="solver must be one of"):
