@@ -55,6 +55,8 @@ def float_dtype(x) -> np.dtype:
 def _float(x: ArrayLike) -> Array:
     """An inexact array: keeps a float dtype given, else the default float dtype."""
     x = jnp.asarray(x)
+    if jnp.issubdtype(x.dtype, jnp.complexfloating):
+        raise ValueError(f"expected real numbers, got complex values ({x.dtype})")
     dtype = float_dtype(x)
     return x.astype(dtype) if x.dtype != dtype or getattr(x, "weak_type", False) else x
 

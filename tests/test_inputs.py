@@ -248,6 +248,9 @@ def test_a_value_put_in_past_the_constructor_is_named_not_a_traceback(where, val
         (lambda: dt.DirectionalLight((0, -1)), r"DirectionalLight.direction: expected 3 components"),
         (lambda: dt.Texture(np.ones(3)), r"Texture.values: .*given an array of shape \(3,\)"),
         (lambda: dt.Scene(dt.Camera(), ambient=(1, 2)), r"Scene.ambient: expected an RGB triple"),
+        # complex values were kept, then their imaginary part dropped with numpy's warning
+        (lambda: dt.Material(ci=np.array([0.5 + 1j, 0.5, 0.5])), r"Material.ci: expected real numbers, got complex values"),
+        (lambda: dt.Sphere((0, 0, 0), 1 + 0j), r"Sphere.radius: expected real numbers"),
     ],
 )
 def test_a_constructor_refusing_a_value_names_the_field_and_the_value(make, message):
