@@ -52,6 +52,23 @@ def test_fit_options_are_checked_before_any_work(scene, kw, match):
         fitting.fit_batch([scene], [TARGET], **kw)
 
 
+def test_a_noise_map_is_refused_in_one_line_with_what_to_do():
+    # (the tests' type checker refuses an array before `fit` reaches the check; a user's
+    # call gets there) the message printed the whole array over many lines
+    from fitting._options import check_options, per_member_noise
+
+    noise = np.full((16, 16, 3), 0.01)
+    match = r"got an array of shape \(16, 16, 3\): for noise that varies over the image, weight each value by 1 / sigma\^2"
+    with pytest.raises(ValueError, match=match) as e:
+        check_options(noise=noise)
+    assert "\n" not in str(e.value)
+    with pytest.raises(ValueError, match="fit_batch: noise must be one number > 0 .*" + match[4:]):
+        per_member_noise(noise, 1, "fit_batch", "target")
+    with pytest.raises(ValueError, match=r"fit_batch: noise\[1\] must be one number"):
+        per_member_noise([0.01, noise], 2, "fit_batch", "target")
+    assert per_member_noise(np.array([0.01, 0.02]), 2, "fit_batch", "target") == [0.01, 0.02]
+
+
 def test_all_negative_target_and_truth_of_another_structure(scene):
     with pytest.raises(fitting.TargetError, match="no value > 0"):
         fitting.fit(scene, -np.ones((64, 64, 3)))
