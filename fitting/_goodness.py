@@ -568,11 +568,11 @@ def _background_differs(img, model, used_px, hit, band, excess, total, ref):
     off = float(np.abs(seen - shown).max())
     if not off > 3 * max(ref, float(spread.max())):
         return None
-    share = min(max(float(excess[~hit & used_px].sum()) / total, 0.0), 1.0)
+    share = _share(excess, used_px, ~hit, total)
     return (share, seen, shown) if share >= _BACKGROUND_SHARE else None
 
 
-def _below_zero(img, model, used, clipped, ref, excess, total):
+def _below_zero(img, model, used, used_px, clipped, ref, excess, total):
     """``(count, lowest, share)`` where the target holds brightness no model makes: on
     the darkest tenth of the used values of the model, the target's median lies below
     zero by more than `_Z_NEGATIVE` times the noise `ref` (an offset; noise, even noise
@@ -588,7 +588,7 @@ def _below_zero(img, model, used, clipped, ref, excess, total):
     dark = free & (model <= np.quantile(model[free], 0.1))
     if not np.median(img[dark]) < -_Z_NEGATIVE * ref:
         return None
-    share = min(max(float(excess[low.any(-1)].sum()) / total, 0.0), 1.0)
+    share = _share(excess, used_px, low.any(-1), total)
     return (int(low.sum()), float(img[low].min()), share) if share >= 0.5 else None
 
 
@@ -851,8 +851,6 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
     of_it = "of it" if excess is per_px else "of it beyond the noise"
     at_top, top = _at_top(img, model, used, clipped, 2 * ref if math.isfinite(ref) else 0.0)
     flip = _orientation(img, model, used_px, hit, sigma, target) if misfit else None
-    # a target turned over shows objects on the model's background: not another background
-    other = None if flip is not None else _background_differs(img, model, used_px, hit, band, excess, total_excess, ref)
     on_light = False  # a cause that light the model cannot make may explain
     if (flat := _flat_top(at_top, excess, total_excess)) is not None:
         share, n = flat
@@ -862,7 +860,7 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
             "only that the light reached its top; mark them censored (`fitting.make_target(image, scene, "
             f"clipped=image >= {top:.6g})`)"
         )
-    elif (below := _below_zero(img, model, used, clipped, ref, excess, total_excess)) is not None:
+    elif (below := _below_zero(img, model, used, used_px, clipped, ref, excess, total_excess)) is not None:
         n, lowest, share = below
         cause = (
             f"{100 * share:.0f}% {of_it} lies on pixels with values below zero by more than "
@@ -871,7 +869,8 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
             "subtracted (a black level, a background or a dark frame): add it back, or mask those pixels "
             "out (`mask=` of fitting.make_target)"
         )
-    elif other is not None:
+    # a target turned over shows objects on the model's background: not another background
+    elif flip is None and (other := _background_differs(img, model, used_px, hit, band, excess, total_excess, ref)):
         share, seen, shown = other
         cause = (
             f"{100 * share:.0f}% {of_it} lies on pixels the model shows as background, where the target reads "
