@@ -16,7 +16,7 @@ import optimistix as optx
 import difftrace as dt
 from difftrace._ops import device_array
 
-from . import _jacobian, _profile, _progress, _report, _varpro
+from . import _detect, _jacobian, _profile, _progress, _report, _varpro
 from ._compile import CompileCache
 from ._goodness import Goodness, assess, encoded_warning
 from ._options import check_options
@@ -391,6 +391,11 @@ def profiled(out: FitResult, problem: Problem, features, scale=None) -> FitResul
 
     if which.any():
         out = _profile.check(out, which, runner("profile", _profile.profile_program), sigma, np.dtype(feat.t.dtype))
+        shown = _detect.applies(out, which)
+        if shown.any():
+            pinned, value = (np.asarray(a) for a in _varpro._pins(layout, out.scene))
+            gram = runner("highlight test", _detect.gram_program)
+            out = _detect.check(out, shown, gram, sigma, ~pinned[:, :3], value[:, :3])
     if zero.any():
         out = _profile.upper_limits(out, zero, runner("cs limits", _profile.cs_program), sigma)
     return out

@@ -674,7 +674,7 @@ def es_off(r, o):
 def test_batch_and_joint_fits_check_their_exponents_too():
     scene, target = spheres_on_a_plane(8)
     (member,) = fitting.fit_batch([scene], [target], noise=0.01).results
-    assert any(w.startswith("objects[1].es = ") and "too narrow" in w for w in member.warnings), member.summary()
+    assert any(w.startswith("objects[1].es = ") and "rests on a highlight" in w for w in member.warnings), member.summary()
     second = target + 0.01 * np.random.default_rng(1).normal(size=target.shape)
     joint = fitting.fit_joint([scene, scene], [target, second], noise=0.01, truth=scene)
     assert set(joint.intervals) == set(member.intervals), (joint.intervals, member.intervals)
@@ -701,14 +701,15 @@ def test_a_well_determined_exponent_gets_its_error_bar_as_its_profile_and_no_war
 def seed_8_says_its_exponent_is_not_bounded(r):
     # objects[1] shows only the faint tail of its highlight: the fit ends at es = 3.5
     # +- 3.6, cs 0.014, against a true 40.6 and 0.50, more than 10 standard errors off
-    # and no worse a fit. Its profile over es (the best ci, cs at each es) is what the
-    # image allows: the truth lies inside its 95% range, and a warning says the error
-    # bar is too narrow. The other objects' exponents are within their error bars.
+    # and no worse a fit. The highlight it fits lowers chi^2 by 3.1 from none, as noise
+    # alone does in 13% of images: no highlight at all, and with it any es, is within
+    # the 95% range, which holds the truth; a warning says so. The other objects'
+    # exponents are within their error bars.
     assert es_off(r, 1) > 10, r.summary()
-    lo, hi = r.intervals["objects[1].es"]["95%"]
-    assert (lo is None or lo < r.truth[r.names.index("objects[1].es")]) and hi is None, r.intervals
+    assert r.intervals["objects[1].es"]["95%"] == (None, None), r.intervals
     (w,) = [w for w in r.warnings if w.startswith("objects[1].es = ")]
-    assert "is too narrow an error bar (the image does not bound it" in w and "beyond 1e+04" in w, w
+    assert "rests on a highlight the image may not show: adding one lowers chi^2 by 3.07 from none" in w, w
+    assert "(p = 0.13)" in w and "within chi^2 + 4 (about 95%): es's range there is unbounded" in w, w
     cs_lo, cs_hi = r.intervals["objects[1].cs"]["95%"]
     assert cs_lo < r.value("objects[1].cs") < cs_hi and cs_lo < r.truth[r.names.index("objects[1].cs")] < cs_hi
     for o in (0, 2, 3):
@@ -723,16 +724,19 @@ def seed_8_says_its_exponent_is_not_bounded(r):
 
 def test_the_profile_ranges_hold_the_truth_as_often_as_they_say_in_scenes_nobody_designed():
     # 9 random scenes here (31 exponents: 68% and 94% in the profile's ranges;
-    # benchmarks/coverage.py runs 60: 224 exponents, 70% and 96% in
-    # the profile's 68% and 95% ranges). The exponents the report calls too narrow are
-    # the ones whose error bars miss the truth: their profile ranges hold it.
+    # benchmarks/coverage.py runs 60: 217 exponents, 70% and 96% in
+    # the profile's 68% and 95% ranges). The exponents the report calls too narrow, or
+    # resting on a highlight the image may not show, are the ones whose error bars miss
+    # the truth: their ranges hold it.
     every, flagged = [], []
     for seed in range(9):
         scene, target = spheres_on_a_plane(seed)
         r = fitting.fit(scene, target, noise=0.01, truth=scene)
         if seed == 8:
             seed_8_says_its_exponent_is_not_bounded(r)
-        narrow = {w.split(" = ")[0] for w in r.warnings if "too narrow an error bar" in w}
+        narrow = {
+            w.split(" = ")[0] for w in r.warnings if "too narrow an error bar" in w or "rests on a highlight" in w
+        }
         for name, iv in r.intervals.items():
             if not name.endswith(".es"):
                 continue

@@ -1,0 +1,179 @@
+"""Whether the image shows an object's highlight at all, or only noise a highlight fits.
+
+A fit with es free picks, among highlights of every sharpness, the one that fits the
+target best. On an object whose image holds no highlight (or one fainter than the noise),
+that is the highlight that best fits the noise: its chi^2 below none (cs = 0) is the
+largest of many correlated chances, not one parameter's, and it exceeds 1 and 4 (the
+profile's 68% and 95% levels, `fitting._profile`) far more often than 32% and 5% of the
+time. The profile then gives es a bounded range although the image allows no highlight.
+
+The test here: with es held, brightness is linear in (ci, cs), so the chi^2 that adding
+the highlight of exponent es to the best fit without one (ci alone) gains is exactly
+``max(0, z(es))^2``, z the target's component along that highlight's image with the ci
+columns projected out, in standard deviations. Over the grid of es of
+`fitting._profile.GLOBAL`, ``T = max z^2`` (z > 0) is the statistic; under "no highlight"
+the z are Gaussian, with the correlations of the projected columns, so T's distribution
+for this very image is drawn from them (`DRAWS` draws, a fixed seed). Its p-value: the
+share of draws at or above the observed T. Where it exceeds 5%, no highlight is one of
+the fits the image allows at about 95%, and with it every es: the es range at that
+level is unbounded; above 32%, at 68% too, and es gets no standard error.
+
+Weights are taken as inverse variances (as chi^2 takes them); censored channels have
+none. Objects whose ci is held have the held ci's image subtracted instead of
+projected out; ci on its bounds is not taken into account.
+"""
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import difftrace as dt
+
+from ._params import Layout
+from ._profile import GLOBAL, LABELS, LEVELS, _fmt
+from ._result import FitResult
+
+#: Draws of the no-highlight distribution of T (its p-values to about +-0.004 at 5%).
+DRAWS = 4000
+#: p-values above these leave the 95% and the 68% ranges of es unbounded.
+P95, P68 = 0.05, 0.32
+#: A cs this many standard errors above 0 is a highlight the image shows (`applies`).
+SURE = 6.0
+
+
+class gram_program(eqx.Module):
+    """Per object, the sums that T and its distribution need, on `GLOBAL`: the specular
+    images' Gram matrix ``hh (g, g, o)``, their products with the ci columns ``hd (g, 3,
+    o)`` and with the target ``ht (g, o)``; the ci columns' ``dd (3, o)`` and ``dt (3,
+    o)``. Every sum weighted; stacked views add up."""
+
+    layout: Layout = eqx.field(static=True)
+
+    def __call__(self, feat, scene: dt.Scene):
+        from ._varpro import _exponents
+
+        es_now, free = _exponents(self.layout, scene)
+
+        def sums(f):
+            c = f.compact
+            grid = jnp.asarray(GLOBAL, f.t.dtype)
+            h = jax.vmap(lambda g: f.specular(jnp.where(free, g, es_now)))(grid)  # (g, 3, m)
+            sw = jnp.sqrt(f.w)
+            hb, db, tb = c.blocked(h * sw), c.blocked(f.diffuse * sw), c.blocked(f.t * sw)
+            mine = (c.chunk_object[:, None] == jnp.arange(c.n_objects)).astype(h.dtype)
+            hh = jnp.einsum("gcjk,hcjk->ghj", hb, hb) @ mine
+            hd = jnp.einsum("gcjk,cjk->gcj", hb, db) @ mine
+            ht = jnp.einsum("gcjk,cjk->gj", hb, tb) @ mine
+            dd = jnp.einsum("cjk,cjk->cj", db, db) @ mine
+            dt_ = jnp.einsum("cjk,cjk->cj", db, tb) @ mine
+            return hh, hd, ht, dd, dt_
+
+        if feat.t.ndim == 3:  # stacked views
+            return jax.tree.map(lambda x: x.sum(0), jax.vmap(sums)(feat))
+        return sums(feat)
+
+
+def statistic(hh, hd, ht, dd, dt_, free_ci, ci, sigma):
+    """For one object: ``(T, C)``, the observed statistic and the correlation matrix of
+    the z's of the grid points whose projected highlight is not empty. `free_ci` (3,)
+    which channels of ci are free (projected out), `ci` (3,) the held values of the
+    others; `sigma` the noise in the units of the sums."""
+    hh, hd, ht, dd, dt_ = (np.asarray(a, np.float64) for a in (hh, hd, ht, dd, dt_))
+    safe = np.where(dd > 0, dd, 1.0)
+    proj = np.where(free_ci & (dd > 0), 1.0, 0.0)  # channels projected out
+    held = np.where(free_ci, 0.0, ci)
+    P = hh - np.einsum("gc,hc->gh", hd * proj, hd / safe)
+    b = ht - hd @ held - (hd * proj) @ (dt_ / safe)
+    d = np.diagonal(P).copy()
+    keep = d > 1e-12 * max(float(np.max(np.diagonal(hh), initial=0.0)), np.finfo(float).tiny)
+    if not keep.any():
+        return 0.0, np.zeros((0, 0))
+    d, P, b = d[keep], P[np.ix_(keep, keep)], b[keep]
+    z = b / np.sqrt(d) / sigma
+    return float(np.max(np.maximum(z, 0.0)) ** 2), P / np.sqrt(np.outer(d, d))
+
+
+def p_value(T: float, C: np.ndarray, draws: int = DRAWS, seed: int = 0) -> float:
+    """P(max over the grid of max(0, z)^2 >= T) for z ~ N(0, C) (`draws` draws)."""
+    if C.shape[0] == 0 or T <= 0:
+        return 1.0
+    tail = 0.5 * math.erfc(math.sqrt(T / 2))  # P(z >= sqrt(T)) for one grid point
+    if C.shape[0] * tail < 1e-3 * P95:  # below its union bound: no draw reaches it
+        return C.shape[0] * tail
+    w, V = np.linalg.eigh(C)
+    L = V * np.sqrt(np.clip(w, 0.0, None))
+    z = np.random.default_rng(seed).standard_normal((draws, C.shape[0])) @ L.T
+    top = np.max(np.maximum(z, 0.0), axis=1) ** 2
+    return float(np.mean(top >= T))
+
+
+def applies(result: FitResult, which) -> np.ndarray:
+    """The objects of `which` (es checked by the profile) whose cs is free, not on 0,
+    and less than `SURE` of its standard errors with es held from 0 (``se sqrt(1 - r^2)``,
+    r its correlation with es): a highlight that far from none is found on any grid of
+    es (its neighbours' images correlate with its own above 0.9), where noise alone
+    rarely reaches `SURE`^2 / 4."""
+    out = np.array(which, bool)
+    for o in np.flatnonzero(out):
+        name = f"objects[{o}].cs"
+        if name not in result.names or (name in result.at_bound and result.value(name) <= 0.5):
+            out[o] = False
+            continue
+        i, j = result.names.index(name), result.names.index(f"objects[{o}].es")
+        held = result.stderr[i] * np.sqrt(max(1.0 - result.correlation[i, j] ** 2, 0.0))
+        out[o] = not result.values[i] > SURE * held  # (NaN, on the bound 1: tested)
+    return out
+
+
+def check(result: FitResult, which, evaluate, sigma, free_ci, ci) -> FitResult:
+    """`result` (in place; also returned) with, for each object of `which` whose
+    highlight the test does not find at 95% (or 68%), that range of es unbounded, cs's
+    reaching 0, and a warning; not found at 68%, es's standard error NaN.
+    `evaluate()` runs `gram_program`; `free_ci (o, 3)`, `ci (o, 3)`: which of each
+    object's ci are free, and the others' values."""
+    if not np.any(which):
+        return result
+    hh, hd, ht, dd, dt_ = (np.asarray(a, np.float64) for a in evaluate())
+    for o in np.flatnonzero(which):
+        T, C = statistic(hh[:, :, o], hd[:, :, o], ht[:, o], dd[:, o], dt_[:, o], free_ci[o], ci[o], sigma)
+        p = p_value(T, C)
+        if p <= P95:
+            continue
+        name, cs_name = f"objects[{o}].es", f"objects[{o}].cs"
+        open_at = [label for label, limit in zip(LABELS, (P68, P95), strict=True) if p > limit]
+        ranges = result.intervals.setdefault(name, {label: (None, None) for label in LABELS})
+        cs_ranges = result.intervals.setdefault(cs_name, {})
+        for label in open_at:
+            ranges[label] = (None, None)
+            hi = cs_ranges.get(label, (None, result.value(cs_name)))[1]
+            cs_ranges[label] = (0.0, hi)
+        i = result.names.index(name)
+        es, se = result.values[i], result.stderr[i]
+        if p > P68:
+            result.stderr[i] = np.nan
+            result.correlation[i, :] = result.correlation[:, i] = np.nan
+        result.warnings[:] = [
+            w for w in result.warnings if not w.startswith((f"{name} is weakly determined", f"{name} = "))
+        ]
+        levels = " and ".join(
+            f"chi^2 + {level:g} (about {label})"
+            for label, level in zip(LABELS, LEVELS, strict=True)
+            if label in open_at
+        )
+        lo, hi = ranges[LABELS[0]]
+        kept = (
+            f"; within chi^2 + 1 (about 68%) its profile allows es from {_fmt(lo, f'below {GLOBAL[0]:.3g}')} to {_fmt(hi, f'beyond {GLOBAL[-1]:.3g}')}"
+            if LABELS[0] not in open_at
+            else "; es gets no standard error"
+        )
+        result.warnings.append(
+            f"{name} = {es:.3g} ± {se:.2g} rests on a highlight the image may not show: adding one lowers "
+            f"chi^2 by {T:.3g} from none (cs = 0; at the best es of a grid from {GLOBAL[0]:g} to "
+            f"{GLOBAL[-1]:g}), as much as noise alone does in {100 * p:.0f}% of images (p = {p:.2g}). No "
+            f"highlight, and with it any es, is within {levels}: es's range there is unbounded and cs's "
+            f"reaches 0{kept} (more pixels near the highlight, or less noise, can show it)"
+        )
+    return result
