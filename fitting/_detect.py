@@ -76,11 +76,14 @@ class gram_program(eqx.Module):
         return sums(feat)
 
 
-def statistic(hh, hd, ht, dd, dt_, free_ci, ci, sigma):
+def statistic(hh, hd, ht, dd, dt_, free_ci, ci, sigma, eps=float(np.finfo(np.float64).eps)):
     """For one object: ``(T, C)``, the observed statistic and the correlation matrix of
     the z's of the grid points whose projected highlight is not empty. `free_ci` (3,)
     which channels of ci are free (projected out), `ci` (3,) the held values of the
-    others; `sigma` the noise in the units of the sums."""
+    others; `sigma` the noise in the units of the sums; `eps` the sums' rounding: a
+    grid point whose highlight image is ci's images to within ``1e4 eps`` of its
+    squared norm is left out (what is left of it is rounding: in float32, such
+    images within 0.1%)."""
     hh, hd, ht, dd, dt_ = (np.asarray(a, np.float64) for a in (hh, hd, ht, dd, dt_))
     safe = np.where(dd > 0, dd, 1.0)
     proj = np.where(free_ci & (dd > 0), 1.0, 0.0)  # channels projected out
@@ -88,7 +91,8 @@ def statistic(hh, hd, ht, dd, dt_, free_ci, ci, sigma):
     P = hh - np.einsum("gc,hc->gh", hd * proj, hd / safe)
     b = ht - hd @ held - (hd * proj) @ (dt_ / safe)
     d = np.diagonal(P).copy()
-    keep = d > 1e-12 * max(float(np.max(np.diagonal(hh), initial=0.0)), np.finfo(float).tiny)
+    keep = d > 1e4 * eps * np.diagonal(hh)
+    keep &= d > 1e-12 * max(float(np.max(np.diagonal(hh), initial=0.0)), np.finfo(float).tiny)
     if not keep.any():
         return 0.0, np.zeros((0, 0))
     d, P, b = d[keep], P[np.ix_(keep, keep)], b[keep]
@@ -128,17 +132,26 @@ def applies(result: FitResult, which) -> np.ndarray:
     return out
 
 
-def check(result: FitResult, which, evaluate, sigma, free_ci, ci) -> FitResult:
+def _correlated(warning: str, name: str) -> bool:
+    """Whether `warning` says that `name` is strongly correlated with another parameter."""
+    head, said, _ = warning.partition(" are strongly correlated")
+    return bool(said) and name in head.split(" and ")
+
+
+def check(result: FitResult, which, evaluate, sigma, free_ci, ci, dtype=np.float64) -> FitResult:
     """`result` (in place; also returned) with, for each object of `which` whose
     highlight the test does not find at 95% (or 68%), that range of es unbounded, cs's
     reaching 0, and a warning; not found at 68%, es's standard error NaN.
     `evaluate()` runs `gram_program`; `free_ci (o, 3)`, `ci (o, 3)`: which of each
-    object's ci are free, and the others' values."""
+    object's ci are free, and the others' values; `dtype` the sums' arithmetic."""
     if not np.any(which):
         return result
     hh, hd, ht, dd, dt_ = (np.asarray(a, np.float64) for a in evaluate())
     for o in np.flatnonzero(which):
-        T, C = statistic(hh[:, :, o], hd[:, :, o], ht[:, o], dd[:, o], dt_[:, o], free_ci[o], ci[o], sigma)
+        eps = float(np.finfo(dtype).eps)
+        T, C = statistic(
+            hh[:, :, o], hd[:, :, o], ht[:, o], dd[:, o], dt_[:, o], free_ci[o], ci[o], sigma, eps
+        )
         p = p_value(T, C)
         if p <= P95:
             continue
@@ -152,11 +165,16 @@ def check(result: FitResult, which, evaluate, sigma, free_ci, ci) -> FitResult:
             cs_ranges[label] = (0.0, hi)
         i = result.names.index(name)
         es, se = result.values[i], result.stderr[i]
-        if p > P68:
+        if p > P68:  # (its correlations go with its standard error)
             result.stderr[i] = np.nan
             result.correlation[i, :] = result.correlation[:, i] = np.nan
         result.warnings[:] = [
-            w for w in result.warnings if not w.startswith((f"{name} is weakly determined", f"{name} = "))
+            w
+            for w in result.warnings
+            if not (
+                w.startswith((f"{name} is weakly determined", f"{name} = "))
+                or (p > P68 and _correlated(w, name))
+            )
         ]
         levels = " and ".join(
             f"chi^2 + {level:g} (about {label})"

@@ -395,7 +395,7 @@ def profiled(out: FitResult, problem: Problem, features, scale=None) -> FitResul
         if shown.any():
             pinned, value = (np.asarray(a) for a in _varpro._pins(layout, out.scene))
             gram = runner("highlight test", _detect.gram_program)
-            out = _detect.check(out, shown, gram, sigma, ~pinned[:, :3], value[:, :3])
+            out = _detect.check(out, shown, gram, sigma, ~pinned[:, :3], value[:, :3], np.dtype(feat.t.dtype))
     if zero.any():
         out = _profile.upper_limits(out, zero, runner("cs limits", _profile.cs_program), sigma)
     return out

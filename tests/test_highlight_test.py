@@ -112,7 +112,12 @@ def test_a_fit_to_a_target_without_a_highlight_says_its_exponent_is_not_determin
     assert (
         "within chi^2 + 1 (about 68%) and chi^2 + 4 (about 95%)" in w and "es gets no standard error" in w
     ), w
-    assert not any("weakly determined" in w and "es" in w.split(" ")[0] for w in r.warnings), r.warnings
+    assert not any(
+        w.startswith("objects[0].es is weakly") or "strongly correlated" in w for w in r.warnings
+    ), r.warnings
+    # The same in float32 arithmetic.
+    r32 = fitting.fit(truth.astype(jnp.float32), noisy(truth, 2).astype(np.float32), noise=0.01)
+    assert any("(p = 0.74)" in w for w in r32.warnings), r32.summary()
     assert not any(re.search(r"\b(nan|inf)\b", w, re.IGNORECASE) for w in r.warnings), r.warnings
     assert "objects[0].es" in r.summary()
     # In 6% of images: the 68% range stands, the 95% one is open.
