@@ -58,8 +58,11 @@ class FitResult:
       the best fit, from the profile of the sum of squares over es (the best (ci, cs)
       at each es; None for a side not reached within es in [0.1, 1e4]), and the range
       of its cs along them. A warning names each es whose error bar is too narrow
-      (`fitting._profile`). Empty where the fit is antialiased or frees the lights,
-      and for a noise-free target (nothing to check).
+      (`fitting._profile`). Where the image may not show the object's highlight at all
+      (noise alone fits one as well in more than 5% of images, `fitting._detect`), the
+      95% range is ``(None, None)`` and cs's starts at 0; in more than 32%, the 68%
+      one too, and es's standard error is NaN. Empty where the fit is antialiased or
+      frees the lights, and for a noise-free target (nothing to check).
     """
 
     scene: dt.Scene
