@@ -132,6 +132,16 @@ def applies(result: FitResult, which) -> np.ndarray:
     return out
 
 
+def ci_of(layout: Layout, scene: dt.Scene):
+    """``(free (o, 3), ci (o, 3))``: which channels of each object's ci `layout` frees,
+    and the scene's ci (numpy, computed on the host: no program)."""
+    free = np.zeros((len(scene.objects), 3), bool)
+    for o, kind, _ in layout.entries:
+        free[o] |= kind == "ci"
+    ci = np.stack([np.broadcast_to(np.asarray(o.material.ci, np.float64), (3,)) for o in scene.objects])
+    return free, ci
+
+
 def _correlated(warning: str, name: str) -> bool:
     """Whether `warning` says that `name` is strongly correlated with another parameter."""
     head, said, _ = warning.partition(" are strongly correlated")

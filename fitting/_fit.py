@@ -146,8 +146,9 @@ def _solve(problem, theta0, *, solver, max_steps, rtol, atol, adjoint, structure
 _COMPILED = CompileCache()
 
 
-def _timed(key, f, *args, quick: bool = False):
-    """Run `f(*args)` compiled: ``(output, compile seconds, run seconds)``.
+def _timed(key, f, *args, quick: bool = False, run: bool = True):
+    """Run `f(*args)` compiled: ``(output, compile seconds, run seconds)``; where not
+    `run`, only compiled (output None).
 
     Compiled programs are kept per (`key`, structure and shapes of the arguments), so a
     second fit of the same kind of problem (other numbers, same sizes) compiles nothing
@@ -167,6 +168,8 @@ def _timed(key, f, *args, quick: bool = False):
 
     compiled = _COMPILED.compiled(cache_key, lower, quick=quick)
     t1 = time.perf_counter()
+    if not run:
+        return None, t1 - t0, 0.0
     out = jax.block_until_ready(compiled(*args))
     return out, t1 - t0, time.perf_counter() - t1
 
@@ -386,16 +389,17 @@ def profiled(out: FitResult, problem: Problem, features, scale=None) -> FitResul
     feat = features()
     layout = problem.layout
 
-    def runner(name, program):
-        return lambda *grids: _timed((name, layout), program(layout), feat, out.scene, *grids, quick=True)[0]
+    def runner(name, program, run=True):
+        return lambda *grids: _timed((name, layout), program(layout), feat, out.scene, *grids, quick=True, run=run)[0]
 
     if which.any():
         out = _profile.check(out, which, runner("profile", _profile.profile_program), sigma, np.dtype(feat.t.dtype))
         shown = _detect.applies(out, which)
         if shown.any():
-            pinned, value = (np.asarray(a) for a in _varpro._pins(layout, out.scene))
             gram = runner("highlight test", _detect.gram_program)
-            out = _detect.check(out, shown, gram, sigma, ~pinned[:, :3], value[:, :3], np.dtype(feat.t.dtype))
+            out = _detect.check(out, shown, gram, sigma, *_detect.ci_of(layout, out.scene), np.dtype(feat.t.dtype))
+        else:  # compiled all the same, so that a similar fit that needs it compiles nothing
+            runner("highlight test", _detect.gram_program, run=False)()
     if zero.any():
         out = _profile.upper_limits(out, zero, runner("cs limits", _profile.cs_program), sigma)
     return out

@@ -87,7 +87,8 @@ def test_a_fit_of_a_similar_scene_compiles_nothing():
     # Two random scenes of the same kind (other positions, other materials): their hit
     # pixels fill 19 and 20 chunks, both fitted as 20, so the second fit (geometry pass,
     # start, solve, report, profile check) runs the first one's programs. The profile
-    # check's two stages run in blocks of one program.
+    # check's two stages run in blocks of one program; the highlight test, which only the
+    # second fit runs, was compiled by the first.
     first, second = spheres_on_a_plane(0, size=56), spheres_on_a_plane(11, size=56)
     with _Compiles() as one:
         r1 = fitting.fit(*first, noise=0.01)
@@ -96,7 +97,9 @@ def test_a_fit_of_a_similar_scene_compiles_nothing():
     assert r1.success and r2.success and r2.compile_s < 0.05 < r1.compile_s
     assert two.names == [], two.names
     assert one.names.count("jit(profile_program)") <= 1, one.names
-    assert any("profile" in w for w in r1.warnings + r2.warnings), (r1.warnings, r2.warnings)
+    assert "jit(gram_program)" in one.names, one.names
+    checked = ("profile", "rests on a highlight")
+    assert any(c in w for c in checked for w in r1.warnings + r2.warnings), (r1.warnings, r2.warnings)
 
 
 def test_other_tolerances_run_the_same_programs():
