@@ -2,7 +2,9 @@
 alone, in the same run (prints a markdown table): the goodness of fit, and the profile
 check of the exponents' error bars (`fitting._profile`: its first stage, 5 shadings,
 which every checked fit runs; and the grid of 36 it adds for an es whose error bar
-it finds too narrow).
+it finds too narrow), and the highlight test (`fitting._detect`: the 21 exponents'
+highlight images and 4,000 draws per object), which runs where a cs is within 6 of
+its standard errors of 0.
 
     python benchmarks/report_cost.py [--size 256] [--repeats 7]
 
@@ -23,7 +25,7 @@ import numpy as np  # noqa: E402
 
 import difftrace as dt  # noqa: E402
 import fitting  # noqa: E402
-from fitting import _profile, _varpro  # noqa: E402
+from fitting import _detect, _profile, _varpro  # noqa: E402
 from fitting._fit import _timed, goodness_of, make_problem, profiled  # noqa: E402
 
 
@@ -61,13 +63,26 @@ def main():
     fn = _profile.profile_program(pb.layout)
     profile = median_ms(first, a.repeats)
     second = median_ms(lambda: _timed(("profile", pb.layout), fn, feat, result.scene, grid, quick=True), a.repeats)
+    gram = _detect.gram_program(pb.layout)
+    free, ci = _detect.ci_of(pb.layout, result.scene)
+
+    def highlight_test():
+        out = _timed(("highlight test", pb.layout), gram, feat, result.scene, quick=True)[0]
+        hh, hd, ht, dd, dt_ = (np.asarray(x) for x in out)
+        sigma = result.sigma / float(pb.scale)
+        for o in range(len(result.scene.objects)):
+            T, C = _detect.statistic(hh[..., o], hd[..., o], ht[:, o], dd[:, o], dt_[:, o], free[o], ci[o], sigma)
+            _detect.p_value(min(T, 4.0), C)  # (a gain of 4: the draws are made)
+
+    detect = median_ms(highlight_test, a.repeats)
     print(
         "| size | fit() ms | goodness check ms | share | es profile check ms | share | its grid, where it "
-        "flags an es, ms |\n|---|---:|---:|---:|---:|---:|---:|"
+        "flags an es, ms | highlight test, where a cs is within 6 s.e. of 0, ms |\n"
+        "|---|---:|---:|---:|---:|---:|---:|---:|"
     )
     print(
         f"| {a.size}x{a.size} | {whole:.1f} | {check:.1f} | {100 * check / whole:.0f}% | {profile:.1f} | "
-        f"{100 * profile / whole:.0f}% | {second:.1f} |"
+        f"{100 * profile / whole:.0f}% | {second:.1f} | {detect:.1f} |"
     )
     print(f"\nes checked: {int(which.sum())} of {len(which)} objects; grid rows {grid.shape[0]}")
 
