@@ -195,13 +195,14 @@ def check(result: FitResult, which, evaluate, sigma, free_ci, ci, dtype=np.float
         kept = (
             f"; within chi^2 + 1 (about 68%) its profile allows es from {_fmt(lo, f'below {GLOBAL[0]:.3g}')} to {_fmt(hi, f'beyond {GLOBAL[-1]:.3g}')}"
             if LABELS[0] not in open_at
-            else "; es gets no standard error"
+            else f"; es gets no standard error (the curvature's ± {se:.2g} describes the noise it fitted)"
         )
         result.warnings.append(
-            f"{name} = {es:.3g} ± {se:.2g} rests on a highlight the image may not show: adding one lowers "
+            f"{name} = {es:.3g}{'' if p > P68 else f' ± {se:.2g}'} rests on a highlight the image may not show: "
+            "adding one lowers "
             f"chi^2 by {T:.3g} from none (cs = 0; at the best es of a grid from {GLOBAL[0]:g} to "
             f"{GLOBAL[-1]:g}), as much as noise alone does in {100 * p:.0f}% of images (p = {p:.2g}). No "
             f"highlight, and with it any es, is within {levels}: es's range there is unbounded and cs's "
-            f"reaches 0{kept} (more pixels near the highlight, or less noise, can show it)"
+            f"reaches 0{kept}. More pixels near the highlight, or less noise, can show it"
         )
     return result

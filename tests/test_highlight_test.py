@@ -109,6 +109,7 @@ def test_a_fit_to_a_target_without_a_highlight_says_its_exponent_is_not_determin
     assert all(lo == 0.0 for lo, _ in r.intervals["objects[0].cs"].values()), r.intervals
     (w,) = [w for w in r.warnings if w.startswith("objects[0].es = ")]
     assert "rests on a highlight the image may not show" in w and "(p = 0.74)" in w, w
+    assert not re.match(r"objects\[0\]\.es = \S+ ±", w) and "the curvature's ± " in w, w  # no error bar claimed
     assert (
         "within chi^2 + 1 (about 68%) and chi^2 + 4 (about 95%)" in w and "es gets no standard error" in w
     ), w
