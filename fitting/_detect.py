@@ -35,6 +35,7 @@ import difftrace as dt
 from ._params import Layout
 from ._profile import GLOBAL, LABELS, LEVELS, _fmt
 from ._result import FitResult
+from ._varpro import _exponents
 
 #: Draws of the no-highlight distribution of T (its p-values to about +-0.004 at 5%).
 DRAWS = 4000
@@ -53,8 +54,6 @@ class gram_program(eqx.Module):
     layout: Layout = eqx.field(static=True)
 
     def __call__(self, feat, scene: dt.Scene):
-        from ._varpro import _exponents
-
         es_now, free = _exponents(self.layout, scene)
 
         def sums(f):
