@@ -161,12 +161,16 @@ def check(result: FitResult, which, evaluate, sigma, free_ci, ci, dtype=np.float
         T, C = statistic(
             hh[:, :, o], hd[:, :, o], ht[:, o], dd[:, o], dt_[:, o], free_ci[o], ci[o], sigma, eps
         )
+        name, cs_name = f"objects[{o}].es", f"objects[{o}].cs"
+        if (
+            name not in result.intervals
+        ):  # no ranges to open (the profile found a better es, or resolves none)
+            continue
         p = p_value(T, C)
         if p <= P95:
             continue
-        name, cs_name = f"objects[{o}].es", f"objects[{o}].cs"
         open_at = [label for label, limit in zip(LABELS, (P68, P95), strict=True) if p > limit]
-        ranges = result.intervals.setdefault(name, {label: (None, None) for label in LABELS})
+        ranges = result.intervals[name]
         cs_ranges = result.intervals.setdefault(cs_name, {})
         for label in open_at:
             ranges[label] = (None, None)
