@@ -63,15 +63,20 @@ def main():
     fn = _profile.profile_program(pb.layout)
     profile = median_ms(first, a.repeats)
     second = median_ms(lambda: _timed(("profile", pb.layout), fn, feat, result.scene, grid, quick=True), a.repeats)
-    gram = _detect.gram_program(pb.layout)
+    chunks = pb.compact.chunk_object.shape[0]
+    block = min(_detect.BLOCK, chunks)
+    rows = _detect.rows_program(pb.layout, block)
     free, ci = _detect.ci_of(pb.layout, result.scene)
+    objects = list(range(len(result.scene.objects)))
 
     def highlight_test():
-        out = _timed(("highlight test", pb.layout), gram, feat, result.scene, quick=True)[0]
-        hh, hd, ht, dd, dt_ = (np.asarray(x) for x in out)
+        def run(start):
+            return _timed(("highlight test", pb.layout, block), rows, feat, result.scene, start, quick=True)[0]
+
+        sums = _detect.sums(run, chunks, pb.compact.chunk, block, objects)
         sigma = result.sigma / float(pb.scale)
-        for o in range(len(result.scene.objects)):
-            T, C = _detect.statistic(hh[..., o], hd[..., o], ht[:, o], dd[:, o], dt_[:, o], free[o], ci[o], sigma)
+        for o in objects:
+            T, C = _detect.statistic(*sums[o], free[o], ci[o], sigma)
             _detect.p_value(min(T, 4.0), C)  # (a gain of 4: the draws are made)
 
     detect = median_ms(highlight_test, a.repeats)

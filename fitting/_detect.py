@@ -45,34 +45,80 @@ P95, P68 = 0.05, 0.32
 SURE = 6.0
 
 
-class gram_program(eqx.Module):
-    """Per object, the sums that T and its distribution need, on `GLOBAL`: the specular
-    images' Gram matrix ``hh (g, g, o)``, their products with the ci columns ``hd (g, 3,
-    o)`` and with the target ``ht (g, o)``; the ci columns' ``dd (3, o)`` and ``dt (3,
-    o)``. Every sum weighted; stacked views add up."""
+#: Chunks of rows whose highlight images one `rows_program` call returns (32,768 rows:
+#: 21 x 3 x 32,768 float64 values, 17 MB); the products are BLAS's, on the host.
+BLOCK = 256
+
+
+class rows_program(eqx.Module):
+    """The weighted images, on `block` chunks of rows from chunk `start` (clamped to the
+    last `block`): the highlight's at each es of `GLOBAL` ``h (g, 3, n)``, ci's ``d (3,
+    n)`` and the target ``t (3, n)``, and the chunks' owners ``(block,)``; stacked
+    views: each with a leading view axis."""
 
     layout: Layout = eqx.field(static=True)
+    block: int = eqx.field(static=True)
 
-    def __call__(self, feat, scene: dt.Scene):
+    def __call__(self, feat, scene: dt.Scene, start):
         es_now, free = _exponents(self.layout, scene)
 
-        def sums(f):
+        def rows(f):
             c = f.compact
-            grid = jnp.asarray(GLOBAL, f.t.dtype)
-            h = jax.vmap(lambda g: f.specular(jnp.where(free, g, es_now)))(grid)  # (g, 3, m)
-            sw = jnp.sqrt(f.w)
-            hb, db, tb = c.blocked(h * sw), c.blocked(f.diffuse * sw), c.blocked(f.t * sw)
-            mine = (c.chunk_object[:, None] == jnp.arange(c.n_objects)).astype(h.dtype)
-            hh = jnp.einsum("gcjk,hcjk->ghj", hb, hb) @ mine
-            hd = jnp.einsum("gcjk,cjk->gcj", hb, db) @ mine
-            ht = jnp.einsum("gcjk,cjk->gj", hb, tb) @ mine
-            dd = jnp.einsum("cjk,cjk->cj", db, db) @ mine
-            dt_ = jnp.einsum("cjk,cjk->cj", db, tb) @ mine
-            return hh, hd, ht, dd, dt_
+            j = jnp.minimum(start, c.chunk_object.shape[0] - self.block)
 
-        if feat.t.ndim == 3:  # stacked views
-            return jax.tree.map(lambda x: x.sum(0), jax.vmap(sums)(feat))
-        return sums(feat)
+            def cut(x):  # (..., m) -> (..., block * chunk)
+                part = jax.lax.dynamic_slice_in_dim(c.blocked(x), j, self.block, axis=-2)
+                return c.unblocked(part)
+
+            owner = jax.lax.dynamic_slice_in_dim(c.chunk_object, j, self.block)
+            log_rdote = jax.lax.dynamic_slice_in_dim(c.blocked(c.gbuffer.log_rdote), j, self.block, axis=-2)
+            sw = jnp.sqrt(cut(f.w))
+
+            def image(g):
+                es = jnp.where(free, g, es_now)[owner][:, None]
+                return c.unblocked(dt.specular_light(f.intensity, log_rdote, es)) * sw
+
+            h = jax.vmap(image)(jnp.asarray(GLOBAL, f.t.dtype))
+            return h, cut(f.diffuse) * sw, cut(f.t) * sw, owner
+
+        return jax.vmap(rows)(feat) if feat.t.ndim == 3 else rows(feat)
+
+
+def sums(evaluate, chunks: int, chunk: int, block: int, which):
+    """The sums that T and its distribution need, per object of `which`, from
+    ``evaluate(start)`` (`rows_program` on the blocks of `chunks` chunks of `chunk`
+    rows, `block` at a time): ``{o: (hh (g, g), hd (g, 3), ht (g,), dd (3,), dt (3,))}``:
+    the highlight images' Gram matrix, their products with ci's images and with the
+    target, and ci's images' with themselves and the target; stacked views add up."""
+    g = len(GLOBAL)
+    out = {o: [np.zeros((g, g)), np.zeros((g, 3)), np.zeros(g), np.zeros(3), np.zeros(3)] for o in which}
+    done = 0
+    while done < chunks:
+        h, d, t, owner = evaluate(np.array(done, np.int32))
+        (h, d, t), owner = (np.asarray(a, np.float64) for a in (h, d, t)), np.asarray(owner)
+        if h.ndim == 3:  # one view: a view axis of one
+            h, d, t, owner = h[None], d[None], t[None], owner[None]
+        first = min(done, chunks - block)  # where the program's clamped block starts
+        fresh = np.arange(first, first + block) >= done  # chunks not summed before
+        for v in range(h.shape[0]):
+            for o in which:
+                mine = np.flatnonzero(fresh & (owner[v] == o))
+                if not len(mine):
+                    continue
+                # An object's chunks are consecutive (`fitting._residual.blocked_rows`): a slice.
+                rows = slice(mine[0] * chunk, (mine[-1] + 1) * chunk)
+                if mine[-1] - mine[0] + 1 != len(mine):
+                    rows = np.repeat(fresh & (owner[v] == o), chunk)
+                X, D, T = h[v][:, :, rows], d[v][:, rows], t[v][:, rows]
+                acc = out[o]
+                for c in range(3):  # (each channel's rows are strided views: no copies)
+                    acc[0] += X[:, c] @ X[:, c].T
+                    acc[1][:, c] += X[:, c] @ D[c]
+                    acc[2] += X[:, c] @ T[c]
+                acc[3] += np.einsum("cn,cn->c", D, D)
+                acc[4] += np.einsum("cn,cn->c", D, T)
+        done = first + block
+    return {o: tuple(acc) for o, acc in out.items()}
 
 
 def statistic(hh, hd, ht, dd, dt_, free_ci, ci, sigma, eps=float(np.finfo(np.float64).eps)):
@@ -151,16 +197,14 @@ def check(result: FitResult, which, evaluate, sigma, free_ci, ci, dtype=np.float
     """`result` (in place; also returned) with, for each object of `which` whose
     highlight the test does not find at 95% (or 68%), that range of es unbounded, cs's
     reaching 0, and a warning; not found at 68%, es's standard error NaN.
-    `evaluate()` runs `gram_program`; `free_ci (o, 3)`, `ci (o, 3)`: which of each
+    ``evaluate(objects)`` gives `sums` for those objects; `free_ci (o, 3)`, `ci (o, 3)`: which of each
     object's ci are free, and the others' values; `dtype` the sums' arithmetic."""
     if not np.any(which):
         return result
-    hh, hd, ht, dd, dt_ = (np.asarray(a, np.float64) for a in evaluate())
+    per_object = evaluate(list(np.flatnonzero(which)))
     for o in np.flatnonzero(which):
         eps = float(np.finfo(dtype).eps)
-        T, C = statistic(
-            hh[:, :, o], hd[:, :, o], ht[:, o], dd[:, o], dt_[:, o], free_ci[o], ci[o], sigma, eps
-        )
+        T, C = statistic(*per_object[o], free_ci[o], ci[o], sigma, eps)
         name, cs_name = f"objects[{o}].es", f"objects[{o}].cs"
         if (
             name not in result.intervals

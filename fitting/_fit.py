@@ -395,11 +395,20 @@ def profiled(out: FitResult, problem: Problem, features, scale=None) -> FitResul
     if which.any():
         out = _profile.check(out, which, runner("profile", _profile.profile_program), sigma, np.dtype(feat.t.dtype))
         shown = _detect.applies(out, which)
+        chunks = feat.compact.chunk_object.shape[-1]
+        block = min(_detect.BLOCK, chunks)
+        program = _detect.rows_program(layout, block)
+
+        def rows(start, run=True):
+            key = ("highlight test", layout, block)
+            return _timed(key, program, feat, out.scene, start, quick=True, run=run)[0]
+
         if shown.any():
-            gram = runner("highlight test", _detect.gram_program)
-            out = _detect.check(out, shown, gram, sigma, *_detect.ci_of(layout, out.scene), np.dtype(feat.t.dtype))
+            sums = lambda objects: _detect.sums(rows, chunks, feat.compact.chunk, block, objects)  # noqa: E731
+            free, ci = _detect.ci_of(layout, out.scene)
+            out = _detect.check(out, shown, sums, sigma, free, ci, np.dtype(feat.t.dtype))
         else:  # compiled all the same, so that a similar fit that needs it compiles nothing
-            runner("highlight test", _detect.gram_program, run=False)()
+            rows(np.array(0, np.int32), run=False)
     if zero.any():
         out = _profile.upper_limits(out, zero, runner("cs limits", _profile.cs_program), sigma)
     return out

@@ -4,6 +4,7 @@ all, against closed forms, independent fits, and targets with no highlight."""
 import math
 import re
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -51,11 +52,43 @@ def test_a_strong_highlight_gets_its_union_bound_without_draws():
     assert 0 < p == pytest.approx(21 * one_sided(200.0)) and p < 1e-40
 
 
-def grams(scene, target):
+def object_sums(scene, target, block=None):
+    """`_detect.sums` for every object of a fit of `target`, `block` chunks at a time
+    (default: all); and the problem."""
     pb = make_problem(scene, target)
     feat = _varpro.features(scene, pb.compact, pb.scale)
-    hh, hd, ht, dd, dt_ = (np.asarray(a)[..., 0] for a in _detect.gram_program(pb.layout)(feat, scene))
-    return (hh, hd, ht, dd, dt_, np.ones(3, bool), np.zeros(3), 0.01 / float(pb.scale)), pb
+    chunks = pb.compact.chunk_object.shape[0]
+    block = chunks if block is None else block
+    program = eqx.filter_jit(_detect.rows_program(pb.layout, block))
+    objects = list(range(len(scene.objects)))
+    return _detect.sums(lambda start: program(feat, scene, start), chunks, pb.compact.chunk, block, objects), pb
+
+
+def grams(scene, target):
+    per_object, pb = object_sums(scene, target)
+    return (*per_object[0], np.ones(3, bool), np.zeros(3), 0.01 / float(pb.scale)), pb
+
+
+def test_the_sums_in_blocks_of_rows_are_the_sums_in_one():
+    # Two objects over 11 chunks of rows, in blocks of 3 (the last one clamped back over
+    # chunks already summed) and in one: the same sums.
+    scene = dt.Scene(
+        dt.Camera(eye=(0.0, 0.0, 5.0), look_at=(0.0, 0.0, 0.0), fov=40.0, width=48, height=48),
+        [
+            dt.Sphere((-0.8, 0.0, 0.0), 0.7, dt.Material((0.8, 0.5, 0.3), 0.3, 20.0)),
+            dt.Sphere((0.9, 0.0, 0.0), 0.8, dt.Material((0.2, 0.6, 0.4), 0.0, 20.0)),
+        ],
+        [dt.PointLight((-2.0, 3.0, 5.0), 1.0), dt.PointLight((3.0, 1.0, 4.0), (0.5, 0.4, 0.3))],
+        ambient=0.1,
+    ).astype(jnp.float64)
+    target = noisy(scene, 0)
+    one, pb = object_sums(scene, target)
+    blocks, _ = object_sums(scene, target, block=3)
+    assert pb.compact.chunk_object.shape[0] % 3 != 0 and len(set(np.asarray(pb.compact.chunk_object))) == 2
+    for o in (0, 1):
+        for a, b in zip(one[o], blocks[o], strict=True):
+            np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12 * np.abs(a).max())
+        assert one[o][0].shape == (len(_profile.GLOBAL),) * 2 and one[o][0][10, 10] > 0
 
 
 def test_the_statistic_is_the_chi2_a_highlight_gains_at_the_grid_es_fitted_independently():

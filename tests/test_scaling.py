@@ -97,7 +97,7 @@ def test_a_fit_of_a_similar_scene_compiles_nothing():
     assert r1.success and r2.success and r2.compile_s < 0.05 < r1.compile_s
     assert two.names == [], two.names
     assert one.names.count("jit(profile_program)") <= 1, one.names
-    assert "jit(gram_program)" in one.names, one.names
+    assert "jit(rows_program)" in one.names, one.names
     checked = ("profile", "rests on a highlight")
     assert any(c in w for c in checked for w in r1.warnings + r2.warnings), (r1.warnings, r2.warnings)
 
