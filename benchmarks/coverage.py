@@ -69,7 +69,7 @@ def main():
     print(f"### Coverage: {a.seeds} random scenes, {a.size}x{a.size}, noise 0.01 given ({took:.0f} s)\n")
     print("| exponents | count | within 1 s.e. | within 2 s.e. | in profile 68% | in profile 95% |")
     print("|---|---:|---:|---:|---:|---:|")
-    for label, key in (("every es checked", "all"), ("es called too narrow", "flagged")):
+    for label, key in (("every es checked", "all"), ("es called too narrow, or resting on a highlight", "flagged")):
         x = np.array(rows[key], float).reshape(-1, 4)
         cells = " | ".join(f"{100 * m:.0f}%" for m in x.mean(0)) if len(x) else " | | | "
         print(f"| {label} | {len(x)} | {cells} |")

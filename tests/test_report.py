@@ -724,7 +724,7 @@ def seed_8_says_its_exponent_is_not_bounded(r):
 
 def test_the_profile_ranges_hold_the_truth_as_often_as_they_say_in_scenes_nobody_designed():
     # 9 random scenes here (31 exponents: 68% and 94% in the profile's ranges;
-    # benchmarks/coverage.py runs 60: 217 exponents, 70% and 96% in
+    # benchmarks/coverage.py runs 60: 216 exponents, 69% and 96% in
     # the profile's 68% and 95% ranges). The exponents the report calls too narrow, or
     # resting on a highlight the image may not show, are the ones whose error bars miss
     # the truth: their ranges hold it.
