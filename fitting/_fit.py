@@ -389,29 +389,37 @@ def profiled(out: FitResult, problem: Problem, features, scale=None) -> FitResul
     feat = features()
     layout = problem.layout
 
-    def runner(name, program, run=True):
-        return lambda *grids: _timed((name, layout), program(layout), feat, out.scene, *grids, quick=True, run=run)[0]
+    def runner(name, program):
+        return lambda *grids: _timed((name, layout), program(layout), feat, out.scene, *grids, quick=True)[0]
 
     if which.any():
         out = _profile.check(out, which, runner("profile", _profile.profile_program), sigma, np.dtype(feat.t.dtype))
-        shown = _detect.applies(out, which)
-        chunks = feat.compact.chunk_object.shape[-1]
-        block = min(_detect.BLOCK, chunks)
-        program = _detect.rows_program(layout, block)
-
-        def rows(start, run=True):
-            key = ("highlight test", layout, block)
-            return _timed(key, program, feat, out.scene, start, quick=True, run=run)[0]
-
-        if shown.any():
-            sums = lambda objects: _detect.sums(rows, chunks, feat.compact.chunk, block, objects)  # noqa: E731
-            free, ci = _detect.ci_of(layout, out.scene)
-            out = _detect.check(out, shown, sums, sigma, free, ci, np.dtype(feat.t.dtype))
-        else:  # compiled all the same, so that a similar fit that needs it compiles nothing
-            rows(np.array(0, np.int32), run=False)
+        out = _highlights_tested(out, _detect.applies(out, which), feat, layout, sigma)
     if zero.any():
         out = _profile.upper_limits(out, zero, runner("cs limits", _profile.cs_program), sigma)
     return out
+
+
+def _highlights_tested(out: FitResult, which, feat, layout: Layout, sigma: float) -> FitResult:
+    """`out` with the highlight test (`fitting._detect`) of the objects of `which`; where
+    there are none, its program is compiled all the same (not run), so that a similar
+    fit that needs it compiles nothing."""
+    chunks = feat.compact.chunk_object.shape[-1]
+    block = min(_detect.BLOCK, chunks)
+    program, scene = _detect.rows_program(layout, block), out.scene
+
+    def rows(start, run=True):
+        return _timed(("highlight test", layout, block), program, feat, scene, start, quick=True, run=run)[0]
+
+    if not which.any():
+        rows(np.array(0, np.int32), run=False)
+        return out
+
+    def sums(objects):
+        return _detect.sums(rows, chunks, feat.compact.chunk, block, objects)
+
+    free, ci = _detect.ci_of(layout, scene)
+    return _detect.check(out, which, sums, sigma, free, ci, np.dtype(feat.t.dtype))
 
 
 def polish(problem: Problem, p, st, out: FitResult, rebuild) -> FitResult:
