@@ -26,7 +26,7 @@ import numpy as np  # noqa: E402
 import difftrace as dt  # noqa: E402
 import fitting  # noqa: E402
 from fitting import _detect, _profile, _varpro  # noqa: E402
-from fitting._fit import _timed, goodness_of, make_problem, profiled  # noqa: E402
+from fitting._fit import _timed, goodness_of, highlight_sums, make_problem, profiled  # noqa: E402
 
 
 def median_ms(f, repeats):
@@ -63,17 +63,11 @@ def main():
     fn = _profile.profile_program(pb.layout)
     profile = median_ms(first, a.repeats)
     second = median_ms(lambda: _timed(("profile", pb.layout), fn, feat, result.scene, grid, quick=True), a.repeats)
-    chunks = pb.compact.chunk_object.shape[0]
-    block = min(_detect.BLOCK, chunks)
-    rows = _detect.rows_program(pb.layout, block)
     free, ci = _detect.ci_of(pb.layout, result.scene)
     objects = list(range(len(result.scene.objects)))
 
     def highlight_test():
-        def run(start):
-            return _timed(("highlight test", pb.layout, block), rows, feat, result.scene, start, quick=True)[0]
-
-        sums = _detect.sums(run, chunks, pb.compact.chunk, block, objects)
+        sums = highlight_sums(feat, pb.layout, result.scene)[0](objects)
         sigma = result.sigma / float(pb.scale)
         for o in objects:
             T, C = _detect.statistic(*sums[o], free[o], ci[o], sigma)

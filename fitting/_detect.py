@@ -35,7 +35,7 @@ import difftrace as dt
 from ._params import Layout
 from ._profile import GLOBAL, LABELS, LEVELS, _fmt
 from ._result import FitResult
-from ._varpro import _exponents
+from ._varpro import _exponents, held
 
 #: Draws of the no-highlight distribution of T (its p-values to about +-0.004 at 5%).
 DRAWS = 4000
@@ -105,7 +105,9 @@ def sums(evaluate, chunks: int, chunk: int, block: int, which):
                 mine = np.flatnonzero(fresh & (owner[v] == o))
                 if not len(mine):
                     continue
-                # An object's chunks are consecutive (`fitting._residual.blocked_rows`): a slice.
+                # An object's chunks are consecutive (`fitting._residual.blocked_rows`): a
+                # slice, no copy; a stacked problem's padding chunks (object 0's, weight 0)
+                # follow the others, and are picked out.
                 rows = slice(mine[0] * chunk, (mine[-1] + 1) * chunk)
                 if mine[-1] - mine[0] + 1 != len(mine):
                     rows = np.repeat(fresh & (owner[v] == o), chunk)
@@ -180,9 +182,7 @@ def applies(result: FitResult, which) -> np.ndarray:
 def ci_of(layout: Layout, scene: dt.Scene):
     """``(free (o, 3), ci (o, 3))``: which channels of each object's ci `layout` frees,
     and the scene's ci (numpy, computed on the host: no program)."""
-    free = np.zeros((len(scene.objects), 3), bool)
-    for o, kind, _ in layout.entries:
-        free[o] |= kind == "ci"
+    free = ~held(layout, len(scene.objects))[:, :3]
     ci = np.stack([np.broadcast_to(np.asarray(o.material.ci, np.float64), (3,)) for o in scene.objects])
     return free, ci
 
@@ -202,8 +202,8 @@ def check(result: FitResult, which, evaluate, sigma, free_ci, ci, dtype=np.float
     if not np.any(which):
         return result
     per_object = evaluate(list(np.flatnonzero(which)))
+    eps = float(np.finfo(dtype).eps)
     for o in np.flatnonzero(which):
-        eps = float(np.finfo(dtype).eps)
         T, C = statistic(*per_object[o], free_ci[o], ci[o], sigma, eps)
         name, cs_name = f"objects[{o}].es", f"objects[{o}].cs"
         if (

@@ -400,25 +400,33 @@ def profiled(out: FitResult, problem: Problem, features, scale=None) -> FitResul
     return out
 
 
-def _highlights_tested(out: FitResult, which, feat, layout: Layout, sigma: float) -> FitResult:
-    """`out` with the highlight test (`fitting._detect`) of the objects of `which`; where
-    there are none, its program is compiled all the same (not run), so that a similar
-    fit that needs it compiles nothing."""
+def highlight_sums(feat, layout: Layout, scene: dt.Scene, block: int | None = None):
+    """``(sums, compile)``: ``sums(objects)``, `fitting._detect.sums` of those objects of
+    the variable-projection features `feat` (`_detect.rows_program` on `block` chunks a
+    call, default `_detect.BLOCK` or all), and ``compile()``, which compiles that program
+    without running it."""
     chunks = feat.compact.chunk_object.shape[-1]
-    block = min(_detect.BLOCK, chunks)
-    program, scene = _detect.rows_program(layout, block), out.scene
+    block = min(_detect.BLOCK if block is None else block, chunks)
+    program = _detect.rows_program(layout, block)
 
     def rows(start, run=True):
         return _timed(("highlight test", layout, block), program, feat, scene, start, quick=True, run=run)[0]
 
-    if not which.any():
-        rows(np.array(0, np.int32), run=False)
-        return out
-
     def sums(objects):
         return _detect.sums(rows, chunks, feat.compact.chunk, block, objects)
 
-    free, ci = _detect.ci_of(layout, scene)
+    return sums, lambda: rows(np.array(0, np.int32), run=False)
+
+
+def _highlights_tested(out: FitResult, which, feat, layout: Layout, sigma: float) -> FitResult:
+    """`out` with the highlight test (`fitting._detect`) of the objects of `which`; where
+    there are none, its program is compiled all the same (not run), so that a similar
+    fit that needs it compiles nothing."""
+    sums, compile_only = highlight_sums(feat, layout, out.scene)
+    if not which.any():
+        compile_only()
+        return out
+    free, ci = _detect.ci_of(layout, out.scene)
     return _detect.check(out, which, sums, sigma, free, ci, np.dtype(feat.t.dtype))
 
 

@@ -137,17 +137,22 @@ def _normal_equations(feat: Features, es):
     return feat.normal_equations(feat.specular(es))
 
 
-def _pins(layout: Layout, scene: dt.Scene):
-    """Which of each object's (ci_r, ci_g, ci_b, cs) are held fixed, and at what."""
-    n = len(scene.objects)
+def held(layout: Layout, n: int) -> np.ndarray:
+    """Which of each of `n` objects' (ci_r, ci_g, ci_b, cs) `layout` holds fixed: ``(n,
+    4)`` booleans (numpy)."""
     pinned = np.ones((n, 4), bool)
     for o, k, _ in layout.entries:
         if k == "ci":
             pinned[o, :3] = False
         elif k == "cs":
             pinned[o, 3] = False
+    return pinned
+
+
+def _pins(layout: Layout, scene: dt.Scene):
+    """Which of each object's (ci_r, ci_g, ci_b, cs) are held fixed, and at what."""
     ci, cs, _ = scene_tables(scene)
-    return jnp.asarray(pinned), jnp.concatenate([ci.T, cs[:, None]], axis=1)
+    return jnp.asarray(held(layout, len(scene.objects))), jnp.concatenate([ci.T, cs[:, None]], axis=1)
 
 
 def _es_free(layout: Layout, n: int) -> np.ndarray:

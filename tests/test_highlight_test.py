@@ -4,7 +4,6 @@ all, against closed forms, independent fits, and targets with no highlight."""
 import math
 import re
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,7 +12,7 @@ import pytest
 import difftrace as dt
 import fitting
 from fitting import _detect, _profile, _varpro
-from fitting._fit import make_problem
+from fitting._fit import highlight_sums, make_problem
 
 jax.config.update("jax_enable_x64", True)
 
@@ -57,11 +56,9 @@ def object_sums(scene, target, block=None):
     (default: all); and the problem."""
     pb = make_problem(scene, target)
     feat = _varpro.features(scene, pb.compact, pb.scale)
-    chunks = pb.compact.chunk_object.shape[0]
-    block = chunks if block is None else block
-    program = eqx.filter_jit(_detect.rows_program(pb.layout, block))
-    objects = list(range(len(scene.objects)))
-    return _detect.sums(lambda start: program(feat, scene, start), chunks, pb.compact.chunk, block, objects), pb
+    block = pb.compact.chunk_object.shape[0] if block is None else block
+    sums, _ = highlight_sums(feat, pb.layout, scene, block)
+    return sums(list(range(len(scene.objects)))), pb
 
 
 def grams(scene, target):
