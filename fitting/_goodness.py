@@ -73,6 +73,12 @@ _EDGE_ITSELF = 3.0
 _FLAT_TOP = 3
 # Pixels within this distance of a silhouette or shadow border count as "at the edges".
 _BAND = 2
+# Residual near silhouettes with under this share on the edge pixels themselves may
+# come from shading (`_inside_silhouettes`): in random scenes of 64x64, 0.37 to 0.67 of
+# it with Blinn-Phong highlights in the target (6 of 8; 0.84 and 0.97 in the others),
+# 0.87 to 1 with the target rendered with 4x4 samples, its spheres moved by a third of a
+# pixel or smaller by as much (8 scenes each), 0.48 to 0.74 with them moved by a pixel.
+_ON_EDGES = 0.8
 # At least this many used pixels of the model's background, away from silhouettes, for
 # `_background_differs` to compare the target's background with the scene's.
 _BACKGROUND_PIXELS = 16
@@ -468,6 +474,25 @@ def pixel_geometry(gbuffer):
     oid = centre_ids.reshape(h, w)
     edges = _edges(oid, centre_vis.reshape(-1, h, w), within)
     return oid, edges
+
+
+def _inside_silhouettes(oid, edges, band, excess, used_px) -> bool:
+    """Whether the residual near the edges lies at silhouettes, but inside them rather
+    than on them: of the summed `excess` within the `band`, under half near shadow
+    borders alone (away from silhouettes) and under `_ON_EDGES` on the edge pixels
+    themselves. A model rendered without the target's antialiasing, or with a
+    silhouette a fraction of a pixel off, puts its residual on those pixels; a target
+    shaded otherwise at grazing angles (another highlight model) spreads it inwards, as
+    does a silhouette off by a pixel or more."""
+    in_band = band & used_px
+    total = float(excess[in_band].sum())
+    if total <= 0:
+        return False
+    outlines = _edges(oid, np.zeros((0, *oid.shape), bool))  # silhouettes alone
+    shadows = _dilate(edges & ~outlines, _BAND) & ~_dilate(outlines, _BAND)
+    return bool(
+        float(excess[shadows & in_band].sum()) < 0.5 * total and float(excess[edges & in_band].sum()) < _ON_EDGES * total
+    )
 
 
 # Half of the squared residual in at most this share of the pixels is "in a few pixels"
@@ -883,11 +908,18 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
         and edge_share >= min(0.9, _EDGE_FACTOR * edge_fraction)
         and _share(excess, used_px, edges, total_excess) >= min(0.9, _EDGE_ITSELF * (edges & used_px).sum() / n_used)
     ):
+        shading = (
+            "; or, where the silhouettes match, the target's shading differs from the equation's at grazing "
+            "angles (another highlight or reflectance model, a Fresnel or rim effect: most of the residual lies "
+            "inside the silhouettes rather than on them)"
+            if _inside_silhouettes(oid, edges, band, excess, used_px)
+            else ""
+        )
         cause = (
             f"{100 * edge_share:.0f}% {of_it} lies within {_BAND} pixels of silhouettes and shadow borders "
             f"({100 * edge_fraction:.0f}% of the pixels): the model's geometry or antialiasing differs from the "
             "target's (fit with the samples and adaptive setting the target was rendered with; check the "
-            "camera, object and light positions)"
+            f"camera, object and light positions){shading}"
         )
     elif (few := _few_pixels(per_px, excess, used_px, total_excess)) is not None:
         m, (r, c), pixels = few

@@ -412,6 +412,7 @@ def test_a_noisy_antialiased_target_fitted_without_antialiasing_is_a_misfit_at_t
     g = r.goodness
     assert g.verdict == "misfit" and g.edge_share > 0.9, str(g.to_dict())
     assert "beyond the noise lies within 2 pixels of silhouettes" in g.cause, g.cause
+    assert "grazing angles" not in g.cause, g.cause  # (on the edge pixels: the filter)
     scene = dt.example_scene("three_spheres", size=128).astype(jnp.float64)
     target = np.asarray(dt.render(scene, samples=4)) + 0.01 * rng.normal(size=(128, 128, 3))
     r = fitting.fit(scene, target, truth=scene)
@@ -434,6 +435,50 @@ def test_on_a_small_image_light_in_narrow_shadows_is_not_called_an_edge_misfit()
         moved = eqx.tree_at(lambda s: s.camera.eye, scene, np.asarray(scene.camera.eye) * 1.01)
         g = fitting.fit(scene, np.asarray(dt.render(moved))).goodness
         assert g.verdict == "misfit" and "lies within 2 pixels of silhouettes" in g.cause, (seed, g.cause)
+
+
+def blinn_phong(scene):
+    """`scene` shaded in numpy with Blinn-Phong highlights, (N.H)^(4 es) (H the unit
+    half vector of L and E), on difftrace's geometry (hits, normals, N.L, shadows): a
+    target whose shading the equation cannot make, at grazing angles most."""
+    gb = dt.trace(scene)
+    P, N, ids = np.asarray(gb.position), np.asarray(gb.normal), np.asarray(gb.object_id)
+    E = np.asarray(scene.camera.eye)[:, None] - P
+    E /= np.maximum(np.linalg.norm(E, axis=0), 1e-300)
+    mats = [o.material for o in scene.objects]
+    ci = np.stack([np.broadcast_to(np.asarray(m.ci), (3,)) for m in mats] + [np.zeros(3)])[ids].T
+    cs = np.array([float(m.cs) for m in mats] + [0.0])[ids]
+    es = np.array([float(m.es) for m in mats] + [1.0])[ids]
+    out = np.broadcast_to(np.asarray(scene.ambient), (3,))[:, None] * ci
+    for light, nl in zip(scene.lights, np.asarray(gb.ndotl)):
+        L = np.asarray(light.position)[:, None] - P
+        H = L / np.linalg.norm(L, axis=0) + E
+        nh = np.maximum((N * H).sum(0) / np.linalg.norm(H, axis=0), 0.0)
+        out = out + np.asarray(light.intensity)[:, None] * (ci * nl + np.where(nl > 0, cs * nh ** (4 * es), 0.0))
+    out = np.where(ids < len(mats), out, np.asarray(scene.background)[:, None])
+    return out.T.reshape(scene.camera.height, scene.camera.width, 3)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_misfit_inside_the_silhouettes_names_the_shading_at_grazing_angles_too(seed):
+    # Targets with Blinn-Phong highlights (random scenes, 64x64, noise 0.01): most of the
+    # misfit lies within 2 pixels of silhouettes, where (N.H)^n and (R.E)^n differ most,
+    # and about half of it inside them rather than on the edge pixels: the shading at
+    # grazing angles is named beside the geometry. A target antialiased, or its spheres
+    # moved by a third of a pixel, puts over 90% on the edge pixels: geometry alone.
+    scene, _ = spheres_on_a_plane(seed, size=64, noise=0.0)
+    rng = np.random.default_rng(seed)
+
+    def cause(image):
+        g = fitting.fit(scene, image + 0.01 * rng.normal(size=image.shape), noise=0.01).goodness
+        assert g.verdict == "misfit" and "lies within 2 pixels of silhouettes" in g.cause, g.cause
+        assert "the model's geometry or antialiasing differs" in g.cause, g.cause
+        return g.cause
+
+    assert "the target's shading differs from the equation's at grazing angles" in cause(blinn_phong(scene))
+    assert "grazing" not in cause(np.asarray(dt.render(scene, samples=4)))
+    moved = [dt.Sphere(o.center + 0.03, o.radius, o.material) if isinstance(o, dt.Sphere) else o for o in scene.objects]
+    assert "grazing" not in cause(np.asarray(dt.render(dt.Scene(scene.camera, moved, scene.lights, ambient=scene.ambient))))
 
 
 def test_a_target_clipped_at_its_top_is_named_whatever_the_verdict():
