@@ -661,6 +661,18 @@ def _on_highlights(model, hit, pixels) -> bool:
     return float(np.mean((bright & hit).ravel()[pixels])) > 0.5
 
 
+def _tinted(diff, sd, pixels, excess) -> bool:
+    """Whether half of the `excess` on `pixels` (flat indices) lies on pixels whose
+    weighted residual `diff` ``(h, w, 3)`` has one channel above and another below twice
+    the noise `sd`: a colour that the equation's highlight (cs times the lights' colour,
+    in every channel) cannot change to."""
+    d = diff.reshape(-1, 3)[pixels]
+    s = np.broadcast_to(sd, diff.shape).reshape(-1, 3)[pixels]
+    mixed = np.any(d > 2 * s, axis=-1) & np.any(d < -2 * s, axis=-1)
+    e = np.maximum(excess.ravel()[pixels], 0.0)
+    return bool(e.sum() > 0 and e[mixed].sum() >= 0.5 * e.sum())
+
+
 def _target_noise(img, used, clipped, hit, edges) -> float:
     return _target_noise_count(img, used, clipped, hit, edges)[0]
 
@@ -925,10 +937,17 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
         m, (r, c), pixels = few
         where = f"{m} pixel{'s' if m > 1 else ''} ({100 * m / n_used:.2g}% of the pixels; the largest at row {r}, column {c})"
         if _on_highlights(model, hit, pixels):
+            tinted = math.isfinite(sigma) and _tinted(np.sqrt(weight) * diff, np.sqrt(sigma**2 + q2), pixels, excess)
             cause = (
                 f"half {of_it} lies in {where}, most of them on the model's highlights: highlights the "
-                "model cannot make (brighter than a cs of at most 1 allows, of another shape, or from "
-                "another light)"
+                + (
+                    "model cannot make, of another colour than the lights' (in most of it, some channels "
+                    "brighter and others darker than the model's by over twice the noise: a tinted, metallic "
+                    "highlight; cs is one number for the three channels)"
+                    if tinted
+                    else "model cannot make (brighter than a cs of at most 1 allows, of another shape, or "
+                    "from another light)"
+                )
             )
             on_light = True
         else:

@@ -365,6 +365,13 @@ def test_an_offset_target_a_brighter_one_and_brighter_highlights_are_named():
     g = fitting.fit(one, noisy(one, 0.01, 1) + 4 * spec, noise=0.01).goodness
     assert g.verdict == "misfit" and "most of them on the model's highlights" in g.cause, g.cause
     assert "hot pixels" not in g.cause and "The target is brighter than the model" in g.cause, g.cause
+    assert "another colour" not in g.cause, g.cause
+    # highlights tinted (a metal's), red up and blue down, or the other way: a colour no
+    # cs makes (the equation's highlight is cs times the light's colour in every channel)
+    for tint in ([1.0, 0.6, 0.3], [0.5, 0.8, 1.0]):
+        g = fitting.fit(one, noisy(one, 0.01, 1) + spec * (np.array(tint) - 1), noise=0.01).goodness
+        assert g.verdict == "misfit" and "most of them on the model's highlights" in g.cause, g.cause
+        assert "of another colour than the lights'" in g.cause and "hot pixels" not in g.cause, g.cause
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)
         low = dt.srgb_decode(np.array([-0.2, 0.0, 0.04045]))
