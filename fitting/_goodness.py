@@ -28,9 +28,11 @@ root of the summed correlation (exact for parameters whose derivative image is s
 over those two pixels, an upper estimate for a sharp highlight's).
 
 Where the residual concentrates says why: on silhouettes and shadow borders (geometry
-or antialiasing of the model differs from the target's), on pixels the model sees as
-background, or spread over the objects (a local minimum, or light the equation cannot
-produce).
+or antialiasing of the model differs from the target's; inside the silhouettes rather
+than on them, the shading at grazing angles may), in a few pixels (outliers, or
+highlights the equation cannot make: brighter, of another shape or colour), on pixels
+the model sees as background, or spread over the objects (a local minimum, or light the
+equation cannot produce).
 """
 
 import dataclasses
