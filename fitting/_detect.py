@@ -193,12 +193,13 @@ def _correlated(warning: str, name: str) -> bool:
     return bool(said) and name in head.split(" and ")
 
 
-def check(result: FitResult, which, evaluate, sigma, free_ci, ci, dtype=np.float64) -> FitResult:
+def check(result: FitResult, which, evaluate, sigma, free_ci, ci, dtype=np.float64, images="the image") -> FitResult:
     """`result` (in place; also returned) with, for each object of `which` whose
     highlight the test does not find at 95% (or 68%), that range of es unbounded, cs's
     reaching 0, and a warning; not found at 68%, es's standard error NaN.
     ``evaluate(objects)`` gives `sums` for those objects; `free_ci (o, 3)`, `ci (o, 3)`: which of each
-    object's ci are free, and the others' values; `dtype` the sums' arithmetic."""
+    object's ci are free, and the others' values; `dtype` the sums' arithmetic; `images`
+    what the warning calls the target ("the images" of a joint fit)."""
     if not np.any(which):
         return result
     per_object = evaluate(list(np.flatnonzero(which)))
@@ -245,7 +246,7 @@ def check(result: FitResult, which, evaluate, sigma, free_ci, ci, dtype=np.float
             else f"; es gets no standard error (the curvature's ± {se:.2g} describes the noise it fitted)"
         )
         result.warnings.append(
-            f"{name} = {es:.3g}{'' if p > P68 else f' ± {se:.2g}'} rests on a highlight the image may not show: "
+            f"{name} = {es:.3g}{'' if p > P68 else f' ± {se:.2g}'} rests on a highlight {images} may not show: "
             "adding one lowers "
             f"chi^2 by {T:.3g} from none (cs = 0; at the best es of a grid from {GLOBAL[0]:g} to "
             f"{GLOBAL[-1]:g}), as much as noise alone does in {100 * p:.0f}% of images (p = {p:.2g}). No "

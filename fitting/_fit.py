@@ -427,7 +427,8 @@ def _highlights_tested(out: FitResult, which, feat, layout: Layout, sigma: float
         compile_only()
         return out
     free, ci = _detect.ci_of(layout, out.scene)
-    return _detect.check(out, which, sums, sigma, free, ci, np.dtype(feat.t.dtype))
+    images = "the images" if feat.t.ndim == 3 else "the image"  # (stacked views: `_detect.rows_program`)
+    return _detect.check(out, which, sums, sigma, free, ci, np.dtype(feat.t.dtype), images)
 
 
 def polish(problem: Problem, p, st, out: FitResult, rebuild) -> FitResult:

@@ -160,6 +160,16 @@ def test_a_fit_to_a_target_without_a_highlight_says_its_exponent_is_not_determin
     assert "(p = 0.062)" in w and f"its profile allows es from {lo:.3g} to {hi:.3g}" in w, w
 
 
+def test_a_joint_fit_of_matte_views_tests_them_together():
+    # Two views of the matte sphere (the two noise draws above): the statistics add up,
+    # and the warning speaks of the images.
+    truth = sphere()
+    r = fitting.fit_joint([truth, truth], [noisy(truth, 2), noisy(truth, 6)], noise=0.01)
+    (w,) = [w for w in r.warnings if w.startswith("objects[0].es = ")]
+    assert "rests on a highlight the images may not show" in w, w
+    assert r.intervals["objects[0].es"]["95%"] == (None, None), r.intervals
+
+
 def test_a_highlight_the_image_shows_is_left_as_the_profile_has_it():
     truth = sphere(cs=0.5)
     r = fitting.fit(truth, noisy(truth, 1), noise=0.01)
