@@ -162,14 +162,18 @@ def p_value(T: float, C: np.ndarray, draws: int = DRAWS, seed: int = 0) -> float
 
 
 def applies(result: FitResult, which) -> np.ndarray:
-    """The objects of `which` (es checked by the profile) whose cs is free, not on 0,
-    and less than `SURE` of its standard errors with es held from 0 (``se sqrt(1 - r^2)``,
-    r its correlation with es): a highlight that far from none is found on any grid of
-    es (its neighbours' images correlate with its own above 0.9), where noise alone
-    rarely reaches `SURE`^2 / 4."""
+    """The objects of `which` (es checked by the profile) whose es got ranges from the
+    profile (not where it found a better es, or resolves none: nothing to open) and
+    whose cs is free, not on 0, and less than `SURE` of its standard errors with es
+    held from 0 (``se sqrt(1 - r^2)``, r its correlation with es): a highlight that far
+    from none is found on any grid of es (its neighbours' images correlate with its own
+    above 0.9), where noise alone rarely reaches `SURE`^2 / 4."""
     out = np.array(which, bool)
     for o in np.flatnonzero(out):
         name = f"objects[{o}].cs"
+        if f"objects[{o}].es" not in result.intervals:
+            out[o] = False
+            continue
         if name not in result.names or (name in result.at_bound and result.value(name) <= 0.5):
             out[o] = False
             continue
@@ -194,8 +198,8 @@ def _correlated(warning: str, name: str) -> bool:
 
 
 def check(result: FitResult, which, evaluate, sigma, free_ci, ci, dtype=np.float64, images="the image") -> FitResult:
-    """`result` (in place; also returned) with, for each object of `which` whose
-    highlight the test does not find at 95% (or 68%), that range of es unbounded, cs's
+    """`result` (in place; also returned) with, for each object of `which` (`applies`:
+    its es has the profile's ranges) whose highlight the test does not find at 95% (or 68%), that range of es unbounded, cs's
     reaching 0, and a warning; not found at 68%, es's standard error NaN.
     ``evaluate(objects)`` gives `sums` for those objects; `free_ci (o, 3)`, `ci (o, 3)`: which of each
     object's ci are free, and the others' values; `dtype` the sums' arithmetic; `images`
@@ -207,15 +211,11 @@ def check(result: FitResult, which, evaluate, sigma, free_ci, ci, dtype=np.float
     for o in np.flatnonzero(which):
         T, C = statistic(*per_object[o], free_ci[o], ci[o], sigma, eps)
         name, cs_name = f"objects[{o}].es", f"objects[{o}].cs"
-        if (
-            name not in result.intervals
-        ):  # no ranges to open (the profile found a better es, or resolves none)
-            continue
         p = p_value(T, C)
         if p <= P95:
             continue
         open_at = [label for label, limit in zip(LABELS, (P68, P95), strict=True) if p > limit]
-        ranges = result.intervals[name]
+        ranges = result.intervals[name]  # (`applies`)
         cs_ranges = result.intervals.setdefault(cs_name, {})
         for label in open_at:
             ranges[label] = (None, None)

@@ -890,6 +890,7 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
     of_it = "of it" if excess is per_px else "of it beyond the noise"
     at_top, top = _at_top(img, model, used, clipped, 2 * ref if math.isfinite(ref) else 0.0)
     flip = _orientation(img, model, used_px, hit, sigma, target) if misfit else None
+    noise2 = sigma**2 + q2 if math.isfinite(sigma) else np.zeros_like(img)  # each value's noise variance
     on_light = False  # a cause that light the model cannot make may explain
     if (flat := _flat_top(at_top, excess, total_excess)) is not None:
         share, n = flat
@@ -939,7 +940,7 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
         m, (r, c), pixels = few
         where = f"{m} pixel{'s' if m > 1 else ''} ({100 * m / n_used:.2g}% of the pixels; the largest at row {r}, column {c})"
         if _on_highlights(model, hit, pixels):
-            tinted = math.isfinite(sigma) and _tinted(np.sqrt(weight) * diff, np.sqrt(sigma**2 + q2), pixels, excess)
+            tinted = math.isfinite(sigma) and _tinted(np.sqrt(weight) * diff, np.sqrt(noise2), pixels, excess)
             cause = (
                 f"half {of_it} lies in {where}, most of them on the model's highlights: highlights the "
                 + (
@@ -969,7 +970,6 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
             "materials or effects in the target), or a local minimum"
         )
         on_light = True
-    noise2 = sigma**2 + q2 if math.isfinite(sigma) else np.zeros_like(img)
     if misfit and on_light and (up := _brighter(img, model, used, clipped, weight, noise2)) >= _BRIGHTER:
         cause = (
             f"{cause}. The target is brighter than the model where it misfits ({100 * up:.0f}% {of_it}): "
