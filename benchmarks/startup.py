@@ -17,6 +17,7 @@ them, the seconds spent tracing and lowering them, and the largest programs by n
 
 import argparse
 import collections
+import importlib.metadata
 import json
 import logging
 import os
@@ -117,8 +118,9 @@ def _measure(args, scratch):
                                                                               "three_spheres.json"), "-o", render_out],
         "fitting fit (three_spheres)": [py, "-m", "fitting", "fit", SCENE, TARGET, "--quiet"],
     }
-    print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores; wall seconds, median of "
-          f"{args.repeat} fresh processes\n")
+    versions = ", ".join(f"{m} {importlib.metadata.version(m)}" for m in ("jax", "jaxlib", "ml_dtypes", "numpy"))
+    print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores; {versions}; wall seconds, "
+          f"median of {args.repeat} fresh processes\n")
     print("| command | cache | wall s | solve s |")
     print("|---|---|---:|---:|")
     out = {}
