@@ -131,20 +131,46 @@ def statistic(hh, hd, ht, dd, dt_, free_ci, ci, sigma, eps=float(np.finfo(np.flo
     grid point whose highlight image is ci's images to within ``1e4 eps`` of its
     squared norm is left out (what is left of it is rounding: in float32, such
     images within 0.1%)."""
+    P, b, keep = _projected(hh, hd, ht, dd, dt_, free_ci, ci, eps)
+    if not keep.any():
+        return 0.0, np.zeros((0, 0))
+    P, b = P[np.ix_(keep, keep)], b[keep]
+    d = np.diagonal(P)
+    z = b / np.sqrt(d) / sigma
+    return float(np.max(np.maximum(z, 0.0)) ** 2), P / np.sqrt(np.outer(d, d))
+
+
+def _projected(hh, hd, ht, dd, dt_, free_ci, ci, eps):
+    """``(P (g, g), b (g,), keep (g,))``: the highlight images' Gram matrix and their
+    products with the target, ci's images projected out (the held ci's image
+    subtracted), and the grid points whose projected image is more than rounding."""
     hh, hd, ht, dd, dt_ = (np.asarray(a, np.float64) for a in (hh, hd, ht, dd, dt_))
     safe = np.where(dd > 0, dd, 1.0)
     proj = np.where(free_ci & (dd > 0), 1.0, 0.0)  # channels projected out
     held = np.where(free_ci, 0.0, ci)
     P = hh - np.einsum("gc,hc->gh", hd * proj, hd / safe)
     b = ht - hd @ held - (hd * proj) @ (dt_ / safe)
-    d = np.diagonal(P).copy()
+    d = np.diagonal(P)
     keep = d > 1e4 * eps * np.diagonal(hh)
     keep &= d > 1e-12 * max(float(np.max(np.diagonal(hh), initial=0.0)), np.finfo(float).tiny)
-    if not keep.any():
-        return 0.0, np.zeros((0, 0))
-    d, P, b = d[keep], P[np.ix_(keep, keep)], b[keep]
-    z = b / np.sqrt(d) / sigma
-    return float(np.max(np.maximum(z, 0.0)) ** 2), P / np.sqrt(np.outer(d, d))
+    return P, b, keep
+
+
+def cs_limit(hh, hd, ht, dd, dt_, free_ci, ci, sigma, T, level, eps=float(np.finfo(np.float64).eps)):
+    """For one object, the largest cs within chi^2 + `level` of the best fit at any es
+    of the grid, or None (no cs up to 1 is ruled out), where the test found no
+    highlight (`T` its statistic; no highlight counts as within the level even where
+    T exceeds it, as the test's p-value says). With es held, chi^2 at cs is ``(d cs^2 -
+    2 b cs) / sigma^2`` above no highlight (d, b the projected image's squared norm and
+    product with the target: ci's bounds not taken into account, as in the test); at
+    a grid point whose projected image is rounding alone, every cs fits as well."""
+    P, b, keep = _projected(hh, hd, ht, dd, dt_, free_ci, ci, eps)
+    if not keep.all():
+        return None
+    d = np.diagonal(P)
+    room = sigma**2 * (max(level, T) - T)  # chi^2 above no highlight allowed, in the sums' units
+    top = float(np.max((b + np.sqrt(b**2 + d * room)) / d))
+    return None if top >= 1.0 else top
 
 
 def p_value(T: float, C: np.ndarray, draws: int = DRAWS, seed: int = 0) -> float:
@@ -200,7 +226,7 @@ def _correlated(warning: str, name: str) -> bool:
 def check(result: FitResult, which, evaluate, sigma, free_ci, ci, dtype=np.float64, images="the image") -> FitResult:
     """`result` (in place; also returned) with, for each object of `which` (`applies`:
     its es has the profile's ranges) whose highlight the test does not find at 95% (or 68%), that range of es unbounded, cs's
-    reaching 0, and a warning; not found at 68%, es's standard error NaN.
+    from 0 to the largest cs the image allows at any es (`cs_limit`), and a warning; not found at 68%, es's standard error NaN.
     ``evaluate(objects)`` gives `sums` for those objects; `free_ci (o, 3)`, `ci (o, 3)`: which of each
     object's ci are free, and the others' values; `dtype` the sums' arithmetic; `images`
     what the warning calls the target ("the images" of a joint fit)."""
@@ -217,23 +243,45 @@ def check(result: FitResult, which, evaluate, sigma, free_ci, ci, dtype=np.float
         open_at = [label for label, limit in zip(LABELS, (P68, P95), strict=True) if p > limit]
         ranges = result.intervals[name]  # (`applies`)
         cs_ranges = result.intervals.setdefault(cs_name, {})
-        for label in open_at:
-            ranges[label] = (None, None)
-            hi = cs_ranges.get(label, (None, result.value(cs_name)))[1]
-            cs_ranges[label] = (0.0, hi)
+        limits = {}
+        for label, level in zip(LABELS, LEVELS, strict=True):
+            if label in open_at:
+                ranges[label] = (None, None)
+                # Every es allowed: cs's range is not the one along the profile's stretch.
+                limits[label] = cs_limit(*per_object[o], free_ci[o], ci[o], sigma, T, level, eps)
+                cs_ranges[label] = (0.0, 1.0 if limits[label] is None else limits[label])
         i = result.names.index(name)
         es, se = result.values[i], result.stderr[i]
         if p > P68:  # (its correlations go with its standard error)
             result.stderr[i] = np.nan
             result.correlation[i, :] = result.correlation[:, i] = np.nan
+        k = result.names.index(cs_name)
+        cs_se = result.stderr[k]
+        # cs's error bar holds es near its value: not cs's where its 68% range is open and wider.
+        drop_cs = p > P68 and np.isfinite(cs_se) and cs_ranges[LABELS[0]][1] > result.values[k] + 2 * cs_se
+        if drop_cs:
+            result.stderr[k] = np.nan
+            result.correlation[k, :] = result.correlation[:, k] = np.nan
         result.warnings[:] = [
             w
             for w in result.warnings
             if not (
                 w.startswith((f"{name} is weakly determined", f"{name} = "))
                 or (p > P68 and _correlated(w, name))
+                or (drop_cs and (w.startswith(f"{cs_name} is weakly determined") or _correlated(w, cs_name)))
             )
         ]
+        if all(u is None for u in limits.values()):
+            allowed = "no cs up to 1 is ruled out"
+        else:
+            allowed = "the image allows " + " and ".join(
+                f"{'any cs' if limits[label] is None else f'cs up to {limits[label]:.3g}'} within chi^2 + {level:g}"
+                for label, level in zip(LABELS, LEVELS, strict=True)
+                if label in limits
+            )
+        allowed = f" (over every es, {allowed})"
+        if drop_cs:
+            allowed += f"; cs gets no standard error (its ± {cs_se:.2g} holds es near {es:.3g})"
         levels = " and ".join(
             f"chi^2 + {level:g} (about {label})"
             for label, level in zip(LABELS, LEVELS, strict=True)
@@ -251,6 +299,6 @@ def check(result: FitResult, which, evaluate, sigma, free_ci, ci, dtype=np.float
             f"chi^2 by {T:.3g} from none (cs = 0; at the best es of a grid from {GLOBAL[0]:g} to "
             f"{GLOBAL[-1]:g}), as much as noise alone does in {100 * p:.0f}% of images (p = {p:.2g}). No "
             f"highlight, and with it any es, is within {levels}: es's range there is unbounded and cs's "
-            f"reaches 0{kept}. More pixels near the highlight, or less noise, can show it"
+            f"reaches 0{allowed}{kept}. More pixels near the highlight, or less noise, can show it"
         )
     return result

@@ -377,6 +377,15 @@ def _fit_problem(
     return profiled(out, problem, features) if profiles else out
 
 
+def _values_per_object(feat, n_objects: int) -> np.ndarray:
+    """Each object's number of weighted values in the features `feat` (stacked views'
+    added up; numpy, no program)."""
+    owner = np.asarray(feat.compact.chunk_object)  # (chunks,), stacked (views, chunks)
+    w = np.asarray(feat.w) > 0  # (3, m), stacked (views, 3, m); m = chunks x chunk
+    per_chunk = w.reshape(w.shape[:-1] + (owner.shape[-1], -1)).sum(axis=(-1, -3))
+    return np.bincount(owner.reshape(-1), per_chunk.reshape(-1), minlength=n_objects)[:n_objects]
+
+
 def profiled(out: FitResult, problem: Problem, features, scale=None) -> FitResult:
     """`out` with the profile check of its exponents (`fitting._profile`), where it
     applies; `features()` gives the problem's variable-projection features, `scale` the
@@ -393,7 +402,10 @@ def profiled(out: FitResult, problem: Problem, features, scale=None) -> FitResul
         return lambda *grids: _timed((name, layout), program(layout), feat, out.scene, *grids, quick=True)[0]
 
     if which.any():
-        out = _profile.check(out, which, runner("profile", _profile.profile_program), sigma, np.dtype(feat.t.dtype))
+        counts = _values_per_object(feat, len(out.scene.objects))
+        out = _profile.check(
+            out, which, runner("profile", _profile.profile_program), sigma, np.dtype(feat.t.dtype), counts
+        )
         out = _highlights_tested(out, _detect.applies(out, which), feat, layout, sigma)
     if zero.any():
         out = _profile.upper_limits(out, zero, runner("cs limits", _profile.cs_program), sigma)

@@ -37,18 +37,27 @@ ES_RANGE = (1e-30, 1e30)
 BOUND_TOL = 1e-7
 
 
-def bound_sides(p, kinds):
+def bound_tol(dtype) -> float:
+    """`BOUND_TOL`, or 4 rounding steps of 1 in `dtype` where those are coarser: `reflect`
+    maps θ to [0, 1] through ``u + 1``, so that near 0 a value moves in steps of half a
+    step of 1 (a float32 solve ended a cs meant for 0 at 1.19e-7, two such steps)."""
+    return max(BOUND_TOL, 4 * float(np.finfo(dtype).eps))
+
+
+def bound_sides(p, kinds, dtype=None):
     """Which parameters sit on their lower and which on their upper bound: ``(lower,
-    upper)`` boolean arrays (jit-able; `kinds` as `Layout.kinds()`)."""
+    upper)`` boolean arrays (jit-able; `kinds` as `Layout.kinds()`; `dtype`: the solve's,
+    where `p` is a copy in another, see `bound_tol`)."""
     lo, hi = ES_RANGE
+    tol = bound_tol(p.dtype if dtype is None else dtype)
     kinds = np.asarray(kinds)
     unit = (kinds == "ci") | (kinds == "cs")
     light = (kinds == "intensity") | (kinds == "ambient")
     es = kinds == "es"
     xp = np if isinstance(p, np.ndarray) else jnp  # numpy values: no device programs
     top = xp.maximum(1.0, xp.max(p, initial=-np.inf))
-    lower = (unit & (p <= BOUND_TOL)) | (es & (p <= lo * (1 + 1e-5))) | (light & (p <= BOUND_TOL * top))
-    upper = (unit & (p >= 1 - BOUND_TOL)) | (es & (p >= hi * (1 - 1e-5)))
+    lower = (unit & (p <= tol)) | (es & (p <= lo * (1 + 1e-5))) | (light & (p <= tol * top))
+    upper = (unit & (p >= 1 - tol)) | (es & (p >= hi * (1 - 1e-5)))
     return lower, upper
 _LOG_ES = (float(np.log(ES_RANGE[0])), float(np.log(ES_RANGE[1])))
 _SIZE = {"ci": 3, "cs": 1, "es": 1}

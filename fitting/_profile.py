@@ -118,15 +118,35 @@ class profile_program(eqx.Module):
         return x[..., 3], cost, tt[0]
 
 
-def resolved(cost, tt, sigma, dtype) -> bool:
-    """Whether the arithmetic resolves a chi^2 difference of 1 in an object's profile:
-    its costs are sums of rounded residuals (at most ``2 eps sqrt(cost t.t)``, by
-    Cauchy-Schwarz, taken twice over) at (ci, cs)
-    solved from rounded normal equations (about ``(eps cond)^2 t.t``, taken as ``(100
-    eps)^2 t.t``). A noise-free target's sigma is its rounding: nothing to resolve."""
+def resolved(cost, tt, sigma, dtype, n: float = 1.0) -> bool:
+    """Whether the arithmetic resolves a chi^2 difference of 1 in an object's profile
+    over its `n` values: its costs are sums of rounded residuals, each rounded by at most
+    eps of its model value, whose products with the residuals add up as the residuals'
+    signs do, the noise's (about ``2 eps sqrt(cost t.t / n)``, taken twice over; a
+    float32 profile of a plane's 7,155 values measured within 0.001 of float64's in
+    chi^2, where this says 0.003), at (ci, cs) solved from rounded normal equations
+    (about ``(eps cond)^2 t.t``, taken as ``(100 eps)^2 t.t``). A noise-free target's
+    sigma is its rounding: nothing to resolve."""
     eps = float(np.finfo(dtype).eps)
-    floor = 4 * eps * np.sqrt(max(cost, 0.0) * tt) + (100 * eps) ** 2 * tt
+    floor = 4 * eps * np.sqrt(max(cost, 0.0) * tt / max(n, 1.0)) + (100 * eps) ** 2 * tt
     return bool(sigma**2 > 10 * floor)
+
+
+def unresolved_warning(result: FitResult, o: int, n: float, dtype) -> str:
+    """The warning for an object whose profile the arithmetic does not resolve
+    (`resolved`): its es keeps the curvature's error bar, unchecked."""
+    name = f"objects[{o}].es"
+    remedy = (
+        "fit in float64 (jax.config.update('jax_enable_x64', True) and scene.astype(jnp.float64)) "
+        "to have them"
+        if np.dtype(dtype).itemsize < 8
+        else "the noise given is that far below the image's brightness"
+    )
+    return (
+        f"{name}'s error bar is the curvature's alone, unchecked: in {np.dtype(dtype).name} the sum of "
+        f"squares of objects[{o}]'s {n:.0f} values does not resolve a change of chi^2 by 1, which its "
+        f"profile and the test of whether the image shows its highlight need; {remedy}"
+    )
 
 
 def on_zero(problem, result: FitResult, sigma: float) -> np.ndarray:
@@ -213,16 +233,22 @@ def _in_blocks(evaluate, es_grid: np.ndarray):
     return cs, cost, np.asarray(parts[0][2], np.float64)
 
 
-def check(result: FitResult, which, evaluate, sigma, dtype) -> FitResult:
+def check(result: FitResult, which, evaluate, sigma, dtype, counts=None) -> FitResult:
     """`result` with its profile intervals and warnings (in place; also returned).
 
     `evaluate(es_grid)` runs `profile_program` on a grid; `sigma` is the noise in the units of
-    its costs (the result's sigma over the target's scale); `dtype` the arithmetic's."""
+    its costs (the result's sigma over the target's scale); `dtype` the arithmetic's;
+    `counts`: each object's number of weighted values (`resolved`; default 1). An object
+    whose profile the arithmetic does not resolve gets a warning instead."""
     if not np.isfinite(sigma) or sigma <= 0 or not np.any(which):
         return result
     first = _grid(result, which, FIRST)
     cs, cost, tt = _in_blocks(evaluate, first)
-    which = np.array([w and resolved(cost[0, o], tt[o], sigma, dtype) for o, w in enumerate(which)])
+    counts = np.ones(len(which)) if counts is None else np.asarray(counts, np.float64)
+    kept = np.array([w and resolved(cost[0, o], tt[o], sigma, dtype, counts[o]) for o, w in enumerate(which)])
+    for o in np.flatnonzero(np.asarray(which, bool) & ~kept):
+        result.warnings.append(unresolved_warning(result, int(o), counts[o], dtype))
+    which = kept
     q = (cost - cost[0]) / sigma**2
     # Rows 1, 3 are +1.5 and +3 standard errors, rows 2, 4 the same below.
     fine = which & (q[1] >= LEVELS[0]) & (q[2] >= LEVELS[0]) & (q[3] >= LEVELS[1]) & (q[4] >= LEVELS[1])

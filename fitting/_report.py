@@ -15,7 +15,7 @@ import numpy as np
 import optimistix as optx
 
 from ._jacobian import assemble, physical, structured
-from ._params import BOUND_TOL as _BOUND_TOL, ES_RANGE, bound_sides
+from ._params import ES_RANGE, bound_sides, bound_tol
 from ._residual import Problem, residual_physical, row_weights
 from ._result import SHORT, FitResult
 
@@ -298,9 +298,10 @@ def _short_of_minimum(st: Stats, vals, kinds, stderr, dtype) -> np.ndarray:
         return np.where(has & resolved, np.abs(step) / np.where(has, stderr, 1), 0.0)
 
 
-def _bound_sides(vals, kinds):
-    """Which parameters sit on their lower and on their upper bound (numpy)."""
-    lower, upper = bound_sides(vals, kinds)
+def _bound_sides(vals, kinds, dtype):
+    """Which parameters sit on their lower and on their upper bound (numpy; `dtype`:
+    the solve's)."""
+    lower, upper = bound_sides(vals, kinds, dtype)
     return np.asarray(lower), np.asarray(upper)
 
 
@@ -362,7 +363,8 @@ def build_result(
     n = len(vals)
     warnings = []
 
-    lower, upper = _bound_sides(vals, kinds)
+    dtype = np.asarray(st.H).dtype
+    lower, upper = _bound_sides(vals, kinds, dtype)
     at_bound = [names[i] for i in np.flatnonzero(lower | upper)]
     unident = set()
     for i in np.flatnonzero(objs < 0):
@@ -387,7 +389,7 @@ def build_result(
         cs_name = f"objects[{o}].cs"
         cs_val = vals[names.index(cs_name)] if cs_name in names else float(scene.objects[o].material.cs)
         for i in cols:
-            if kinds[i] == "es" and cs_val <= _BOUND_TOL:
+            if kinds[i] == "es" and cs_val <= bound_tol(dtype):
                 unident.add(int(i))
                 warnings.append(
                     f"objects[{o}].es is not identifiable from this image: cs = 0, so the exponent has no effect"
@@ -409,7 +411,6 @@ def build_result(
     for nme in at_bound:
         warnings.append(f"{nme} ended on its bound ({vals[names.index(nme)]:.3g})")
 
-    dtype = np.asarray(st.H).dtype
     diag = np.diag(H)
     for i in range(n):
         if i not in unident and not (np.isfinite(diag[i]) and diag[i] > 0):

@@ -60,8 +60,9 @@ class FitResult:
       of its cs along them. A warning names each es whose error bar is too narrow
       (`fitting._profile`). Where the image may not show the object's highlight at all
       (noise alone fits one as well in more than 5% of images, `fitting._detect`), the
-      95% range is ``(None, None)`` and cs's starts at 0; in more than 32%, the 68%
-      one too, and es's standard error is NaN. Empty where the fit is antialiased or
+      95% range is ``(None, None)`` and cs's runs from 0 to the largest cs the image
+      allows at any es; in more than 32%, the 68% one too, and es's standard error is
+      NaN (cs's too, where its 68% range reaches beyond two of them). Empty where the fit is antialiased or
       frees the lights, and for a noise-free target (nothing to check).
     """
 

@@ -1,0 +1,75 @@
+"""A float32 fit's report (JAX's default precision) checks what a float64 one checks,
+and says where its arithmetic cannot: bounds at float32's rounding, the exponents'
+profile of objects of thousands of pixels, cs's range where the image may not show a
+highlight."""
+
+import os
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fitting
+from fitting._params import bound_sides
+
+jax.config.update("jax_enable_x64", True)
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "data_synthetic"))
+from random_scenes import spheres_on_a_plane  # noqa: E402
+
+
+def fit32(seed, noise):
+    scene, target = spheres_on_a_plane(seed, size=64, noise=noise)
+    scene = scene.astype(jnp.float32)
+    return fitting.fit(scene, target.astype(np.float32), noise=noise, truth=scene)
+
+
+def test_a_value_within_float32s_rounding_of_a_bound_is_on_it():
+    # `reflect` reaches values near 0 through 1 + u: in float32 in steps of 6e-8, and a
+    # float32 solve ended a cs meant for 0 at 1.19e-7.
+    kinds = ["cs", "cs", "ci", "ci"]
+    p = np.array([1.1920929e-07, 5e-7, 1 - 2**-24, 1 - 1e-6])
+    lower, upper = bound_sides(jnp.asarray(p, jnp.float32), kinds)
+    assert lower.tolist() == [True, False, False, False] and upper.tolist() == [False, False, True, False]
+    lower, upper = bound_sides(p, kinds)  # float64: only what is within 1e-7
+    assert lower.tolist() == [False, False, False, False] and upper.tolist() == [False, False, True, False]
+    lower, _ = bound_sides(p, kinds, np.float32)  # a float64 copy of a float32 solve's values
+    assert lower.tolist() == [True, False, False, False]
+
+
+@pytest.mark.parametrize("seed, o, open68", [(14, 1, True), (16, 3, False)])
+def test_where_the_image_may_not_show_a_highlight_cs_gets_its_range_over_every_es(seed, o, open68):
+    # The fits end on a faint broad highlight (es 0.79, 2.6) of a true es 21, 13 and cs
+    # 0.78, 0.65: the image allows any cs at some es. The profile of the plane (seed 16,
+    # 7,155 values) is resolved in float32.
+    r = fit32(seed, 0.01)
+    es, cs = f"objects[{o}].es", f"objects[{o}].cs"
+    assert r.intervals[es]["95%"] == (None, None)
+    assert r.intervals[cs]["95%"] == (0.0, 1.0)
+    true_cs = r.truth[r.names.index(cs)]
+    assert r.intervals[cs]["95%"][0] <= true_cs <= r.intervals[cs]["95%"][1]
+    (said,) = [w for w in r.warnings if w.startswith(f"{es} = ")]
+    assert "over every es, no cs up to 1 is ruled out" in said
+    i = r.names.index(cs)
+    if open68:  # its 68% range too: cs's error bar, at the fitted es, is dropped
+        assert r.intervals[cs]["68%"] == (0.0, 1.0)
+        assert np.isnan(r.stderr[i]) and "cs gets no standard error" in said
+        assert not any(w.startswith(f"{cs} is weakly determined") for w in r.warnings)
+    else:
+        assert np.isfinite(r.stderr[i]) and r.intervals[cs]["68%"][1] < 0.5
+
+
+def test_a_profile_float32_cannot_resolve_is_named_and_float64_checks_it():
+    # Seed 3's plane (10,632 values) at noise 2e-4: float32 rounds its sum of squares
+    # by more than a tenth of chi^2's unit.
+    r = fit32(3, 2e-4)
+    es = "objects[3].es"
+    assert es not in r.intervals
+    (said,) = [w for w in r.warnings if w.startswith(f"{es}'s error bar")]
+    assert said.startswith(f"{es}'s error bar is the curvature's alone, unchecked") and "float32" in said
+    assert "10632 values" in said and "jax_enable_x64" in said
+    scene, target = spheres_on_a_plane(3, size=64, noise=2e-4)
+    r64 = fitting.fit(scene, target, noise=2e-4, truth=scene)
+    assert es in r64.intervals and not any("unchecked" in w for w in r64.warnings)
