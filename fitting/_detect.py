@@ -187,24 +187,28 @@ def p_value(T: float, C: np.ndarray, draws: int = DRAWS, seed: int = 0) -> float
     return float(np.mean(top >= T))
 
 
-def applies(result: FitResult, which) -> np.ndarray:
+def applies(result: FitResult, which, on_bound=()) -> np.ndarray:
     """The objects of `which` (es checked by the profile) whose es got ranges from the
-    profile (not where it found a better es, or resolves none: nothing to open) and
-    whose cs is free, not on 0, and less than `SURE` of its standard errors with es
-    held from 0 (``se sqrt(1 - r^2)``, r its correlation with es): a highlight that far
-    from none is found on any grid of es (its neighbours' images correlate with its own
-    above 0.9), where noise alone rarely reaches `SURE`^2 / 4."""
+    profile (not where it found a better es, or resolves none: nothing to open), and
+    those of `on_bound` (es ended on a bound, `fitting._profile.es_on_bound`), whose cs
+    is free, not on 0, and less than `SURE` of its standard errors with es held from 0
+    (``se sqrt(1 - r^2)``, r its correlation with es): a highlight that far from none is
+    found on any grid of es (its neighbours' images correlate with its own above 0.9),
+    where noise alone rarely reaches `SURE`^2 / 4."""
     out = np.array(which, bool)
+    bound = np.zeros(len(out), bool) if len(on_bound) == 0 else np.array(on_bound, bool)
+    out |= bound
     for o in np.flatnonzero(out):
         name = f"objects[{o}].cs"
-        if f"objects[{o}].es" not in result.intervals:
+        if f"objects[{o}].es" not in result.intervals and not bound[o]:
             out[o] = False
             continue
         if name not in result.names or (name in result.at_bound and result.value(name) <= 0.5):
             out[o] = False
             continue
         i, j = result.names.index(name), result.names.index(f"objects[{o}].es")
-        held = result.stderr[i] * np.sqrt(max(1.0 - result.correlation[i, j] ** 2, 0.0))
+        r = result.correlation[i, j]
+        held = result.stderr[i] * np.sqrt(max(1.0 - r**2, 0.0) if np.isfinite(r) else 1.0)
         out[o] = not result.values[i] > SURE * held  # (NaN, on the bound 1: tested)
     return out
 
@@ -241,7 +245,8 @@ def check(result: FitResult, which, evaluate, sigma, free_ci, ci, dtype=np.float
         if p <= P95:
             continue
         open_at = [label for label, limit in zip(LABELS, (P68, P95), strict=True) if p > limit]
-        ranges = result.intervals[name]  # (`applies`)
+        on_bound = name in result.at_bound  # (no profile: no ranges, no standard error)
+        ranges = result.intervals.setdefault(name, {})
         cs_ranges = result.intervals.setdefault(cs_name, {})
         limits = {}
         for label, level in zip(LABELS, LEVELS, strict=True):
@@ -268,7 +273,13 @@ def check(result: FitResult, which, evaluate, sigma, free_ci, ci, dtype=np.float
             if not (
                 w.startswith((f"{name} is weakly determined", f"{name} = "))
                 or (p > P68 and _correlated(w, name))
-                or (drop_cs and (w.startswith(f"{cs_name} is weakly determined") or _correlated(w, cs_name)))
+                or (
+                    drop_cs
+                    and (
+                        w.startswith((f"{cs_name} is weakly determined", f"the standard errors of {cs_name} allow"))
+                        or _correlated(w, cs_name)
+                    )
+                )
             )
         ]
         if all(u is None for u in limits.values()):
@@ -287,14 +298,18 @@ def check(result: FitResult, which, evaluate, sigma, free_ci, ci, dtype=np.float
             for label, level in zip(LABELS, LEVELS, strict=True)
             if label in open_at
         )
-        lo, hi = ranges[LABELS[0]]
-        kept = (
-            f"; within chi^2 + 1 (about 68%) its profile allows es from {_fmt(lo, f'below {GLOBAL[0]:.3g}')} to {_fmt(hi, f'beyond {GLOBAL[-1]:.3g}')}"
-            if LABELS[0] not in open_at
-            else f"; es gets no standard error (the curvature's ± {se:.2g} describes the noise it fitted)"
-        )
+        if on_bound:
+            kept = ""
+        elif LABELS[0] not in open_at:
+            lo, hi = ranges[LABELS[0]]
+            kept = (
+                f"; within chi^2 + 1 (about 68%) its profile allows es from {_fmt(lo, f'below {GLOBAL[0]:.3g}')} "
+                f"to {_fmt(hi, f'beyond {GLOBAL[-1]:.3g}')}"
+            )
+        else:
+            kept = f"; es gets no standard error (the curvature's ± {se:.2g} describes the noise it fitted)"
         result.warnings.append(
-            f"{name} = {es:.3g}{'' if p > P68 else f' ± {se:.2g}'} rests on a highlight {images} may not show: "
+            f"{name} = {es:.3g}{'' if p > P68 or on_bound else f' ± {se:.2g}'} rests on a highlight {images} may not show: "
             "adding one lowers "
             f"chi^2 by {T:.3g} from none (cs = 0; at the best es of a grid from {GLOBAL[0]:g} to "
             f"{GLOBAL[-1]:g}), as much as noise alone does in {100 * p:.0f}% of images (p = {p:.2g}). No "

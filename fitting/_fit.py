@@ -393,7 +393,8 @@ def profiled(out: FitResult, problem: Problem, features, scale=None) -> FitResul
     sigma = out.sigma / float(problem.scale if scale is None else scale)
     which = _profile.checked(problem, out, sigma)
     zero = _profile.on_zero(problem, out, sigma)
-    if not (which.any() or zero.any()):
+    es_bound = _profile.es_on_bound(problem, out, sigma)
+    if not (which.any() or zero.any() or es_bound.any()):
         return out
     feat = features()
     layout = problem.layout
@@ -406,7 +407,8 @@ def profiled(out: FitResult, problem: Problem, features, scale=None) -> FitResul
         out = _profile.check(
             out, which, runner("profile", _profile.profile_program), sigma, np.dtype(feat.t.dtype), counts
         )
-        out = _highlights_tested(out, _detect.applies(out, which), feat, layout, sigma)
+    if which.any() or es_bound.any():
+        out = _highlights_tested(out, _detect.applies(out, which, es_bound), feat, layout, sigma)
     if zero.any():
         out = _profile.upper_limits(out, zero, runner("cs limits", _profile.cs_program), sigma)
     return out

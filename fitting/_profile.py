@@ -162,6 +162,21 @@ def on_zero(problem, result: FitResult, sigma: float) -> np.ndarray:
     return out
 
 
+def es_on_bound(problem, result: FitResult, sigma: float) -> np.ndarray:
+    """The objects whose free es ended on a bound of `ES_RANGE` while their free cs did
+    not (where the profile `_applies`): no profile bounds their es, and cs's error bar
+    holds es there; the highlight test says whether the image needs the highlight
+    (`fitting._detect.check`)."""
+    n = len(result.scene.objects)
+    out = np.zeros(n, bool)
+    if not _applies(problem, sigma):
+        return out
+    for o in range(n):
+        es, cs = f"objects[{o}].es", f"objects[{o}].cs"
+        out[o] = es in result.at_bound and cs in result.names and cs not in result.at_bound
+    return out
+
+
 class cs_program(eqx.Module):
     """`fitting._varpro.profile` of the fitted scene with cs held at each of
     `cs_values` as a program: ``(cost (g, o), excess (g, k, o))``."""

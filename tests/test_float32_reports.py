@@ -73,3 +73,18 @@ def test_a_profile_float32_cannot_resolve_is_named_and_float64_checks_it():
     scene, target = spheres_on_a_plane(3, size=64, noise=2e-4)
     r64 = fitting.fit(scene, target, noise=2e-4, truth=scene)
     assert es in r64.intervals and not any("unchecked" in w for w in r64.warnings)
+
+
+def test_an_es_on_its_bound_is_tested_for_a_highlight_and_cs_gets_its_range():
+    # Seed 12's plane (true es 12.4, cs 0.20): the solve took es to its lower bound 1e-30,
+    # where the highlight is a step, and cs to 1.5e-4, whose ± 4.5e-4 held es there. No
+    # profile bounds an es on its bound; the highlight test still says whether the image
+    # needs a highlight, and cs's range is then over every es.
+    r = fit32(12, 0.01)
+    es, cs = "objects[3].es", "objects[3].cs"
+    assert es in r.at_bound and cs not in r.at_bound
+    assert r.intervals[cs]["95%"] == (0.0, 1.0) and r.intervals[es]["95%"] == (None, None)
+    assert np.isnan(r.stderr[r.names.index(cs)])
+    (said,) = [w for w in r.warnings if w.startswith(f"{es} = ")]
+    assert "rests on a highlight the image may not show" in said and "holds es near 1e-30" in said
+    assert not any(w.startswith((f"{cs} is weakly determined", f"the standard errors of {cs}")) for w in r.warnings)
