@@ -187,7 +187,7 @@ def p_value(T: float, C: np.ndarray, draws: int = DRAWS, seed: int = 0) -> float
     return float(np.mean(top >= T))
 
 
-def applies(result: FitResult, which, on_bound=()) -> np.ndarray:
+def applies(result: FitResult, which, on_bound) -> np.ndarray:
     """The objects of `which` (es checked by the profile) whose es got ranges from the
     profile (not where it found a better es, or resolves none: nothing to open), and
     those of `on_bound` (es ended on a bound, `fitting._profile.es_on_bound`), whose cs
@@ -195,9 +195,8 @@ def applies(result: FitResult, which, on_bound=()) -> np.ndarray:
     (``se sqrt(1 - r^2)``, r its correlation with es): a highlight that far from none is
     found on any grid of es (its neighbours' images correlate with its own above 0.9),
     where noise alone rarely reaches `SURE`^2 / 4."""
-    out = np.array(which, bool)
-    bound = np.zeros(len(out), bool) if len(on_bound) == 0 else np.array(on_bound, bool)
-    out |= bound
+    bound = np.array(on_bound, bool)
+    out = np.array(which, bool) | bound
     for o in np.flatnonzero(out):
         name = f"objects[{o}].cs"
         if f"objects[{o}].es" not in result.intervals and not bound[o]:

@@ -122,9 +122,9 @@ def resolved(cost, tt, sigma, dtype, n: float = 1.0) -> bool:
     """Whether the arithmetic resolves a chi^2 difference of 1 in an object's profile
     over its `n` values: its costs are sums of rounded residuals, each rounded by at most
     eps of its model value, whose products with the residuals add up as the residuals'
-    signs do, the noise's (about ``2 eps sqrt(cost t.t / n)``, taken twice over; a
-    float32 profile of a plane's 7,155 values measured within 0.001 of float64's in
-    chi^2, where this says 0.003), at (ci, cs) solved from rounded normal equations
+    signs do, the noise's (about ``2 eps sqrt(cost t.t / n)``, taken twice over, where
+    Cauchy-Schwarz's worst case, every rounding aligned with the residual, has no
+    ``/ n``), at (ci, cs) solved from rounded normal equations
     (about ``(eps cond)^2 t.t``, taken as ``(100 eps)^2 t.t``). A noise-free target's
     sigma is its rounding: nothing to resolve."""
     eps = float(np.finfo(dtype).eps)
@@ -132,7 +132,7 @@ def resolved(cost, tt, sigma, dtype, n: float = 1.0) -> bool:
     return bool(sigma**2 > 10 * floor)
 
 
-def unresolved_warning(result: FitResult, o: int, n: float, dtype) -> str:
+def unresolved_warning(o: int, n: float, dtype) -> str:
     """The warning for an object whose profile the arithmetic does not resolve
     (`resolved`): its es keeps the curvature's error bar, unchecked."""
     name = f"objects[{o}].es"
@@ -248,21 +248,20 @@ def _in_blocks(evaluate, es_grid: np.ndarray):
     return cs, cost, np.asarray(parts[0][2], np.float64)
 
 
-def check(result: FitResult, which, evaluate, sigma, dtype, counts=None) -> FitResult:
+def check(result: FitResult, which, evaluate, sigma, dtype, counts) -> FitResult:
     """`result` with its profile intervals and warnings (in place; also returned).
 
     `evaluate(es_grid)` runs `profile_program` on a grid; `sigma` is the noise in the units of
     its costs (the result's sigma over the target's scale); `dtype` the arithmetic's;
-    `counts`: each object's number of weighted values (`resolved`; default 1). An object
-    whose profile the arithmetic does not resolve gets a warning instead."""
+    `counts`: each object's number of weighted values (`resolved`). An object whose
+    profile the arithmetic does not resolve gets a warning instead."""
     if not np.isfinite(sigma) or sigma <= 0 or not np.any(which):
         return result
     first = _grid(result, which, FIRST)
     cs, cost, tt = _in_blocks(evaluate, first)
-    counts = np.ones(len(which)) if counts is None else np.asarray(counts, np.float64)
     kept = np.array([w and resolved(cost[0, o], tt[o], sigma, dtype, counts[o]) for o, w in enumerate(which)])
     for o in np.flatnonzero(np.asarray(which, bool) & ~kept):
-        result.warnings.append(unresolved_warning(result, int(o), counts[o], dtype))
+        result.warnings.append(unresolved_warning(int(o), counts[o], dtype))
     which = kept
     q = (cost - cost[0]) / sigma**2
     # Rows 1, 3 are +1.5 and +3 standard errors, rows 2, 4 the same below.
