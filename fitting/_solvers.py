@@ -105,6 +105,23 @@ def near_minimum(g, H, f, count, free):
     return jnp.max(ratio, initial=0.0) <= tol
 
 
+class BoxTrustRegion(optx.ClassicalTrustRegion):
+    """optimistix's classical trust region for steps clamped onto a box: a trial point
+    where the loss rose is rejected, and the region shrinks. Its acceptance test (the
+    loss falls by at least a fraction of the predicted reduction) presumes that
+    reduction negative, which holds for the descent's own step but not for one clamped
+    onto the box: a predicted increase then accepts a smaller actual one (a fit's es
+    went from 31.6 to 183, cs onto 1, and its loss up by chi^2 1.5). A trial the clamp
+    leaves where the solve is (no change of the loss) is accepted, so that a solve on
+    the box's minimum can stop there."""
+
+    def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
+        step_size, accept, result, new_state = super().step(first_step, y, y_eval, f_info, f_eval_info, state)
+        rising = ~first_step & (f_eval_info.as_min() > f_info.as_min())
+        step_size = jnp.where(rising, self.low_constant * state.step_size, step_size)
+        return step_size, accept & ~rising, result, eqx.tree_at(lambda s: s.step_size, new_state, step_size)
+
+
 class StructuredGaussNewton(optx.AbstractMinimiser):
     """Optimistix's Gauss-Newton-type solvers on ``0.5 * |r|^2``, fed the exact
     Gauss-Newton matrix from one structured pass per step.
@@ -181,14 +198,14 @@ class StructuredGaussNewton(optx.AbstractMinimiser):
         self.box = box
         self.ridge = kind != "lm"
         if kind == "lm":
-            self.descent, self.search = optx.DampedNewtonDescent(), optx.ClassicalTrustRegion()
+            self.descent, self.search = optx.DampedNewtonDescent(), BoxTrustRegion()
         elif kind == "gn":
             self.descent = optx.NewtonDescent(linear_solver=lx.Cholesky())
             self.search = optx.BacktrackingArmijo()
         elif kind == "dogleg":
             self.descent, self.search = (
                 optx.DoglegDescent(linear_solver=lx.Cholesky()),
-                optx.ClassicalTrustRegion(),
+                BoxTrustRegion(),
             )
         else:
             raise ValueError(f"unknown Gauss-Newton kind {kind!r}")

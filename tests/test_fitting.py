@@ -1,5 +1,8 @@
 """Fitting: recovery of the truth, bounds, starts, warnings, errors, derivatives."""
 
+import os
+import sys
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -265,6 +268,52 @@ def test_a_bounded_solve_ends_on_the_box_minimum(kind):
         x = np.asarray(sol.value)
         assert sol.result == optx.RESULTS.successful and np.all((x >= 0) & (x <= 1)), (sol.result, x)
         np.testing.assert_allclose(x, _box_reference(M, b), rtol=0, atol=1e-8)
+
+
+def test_a_trial_whose_model_predicts_no_decrease_is_rejected():
+    # A step clamped onto the box can leave the quadratic model predicting an increase;
+    # optimistix's trust region, whose test presumes a predicted decrease, accepts a loss
+    # that rose by less than 1% of it. Here: predicted +1.5, actual +0.01. A trial where
+    # the loss stays as it was (the clamp left the solve where it is) is accepted.
+    import lineax as lx
+    import optimistix as optx
+
+    from fitting._solvers import BoxTrustRegion
+
+    search = BoxTrustRegion()
+    y, trial = jnp.zeros(2), jnp.array([1.0, 0.0])
+    info = optx.FunctionInfo.EvalGradHessian(
+        jnp.array(0.0), jnp.array([1.0, 0.0]), lx.MatrixLinearOperator(jnp.eye(2), lx.positive_semidefinite_tag)
+    )
+    state = search.init(y, info)
+    size, accept, _, after = search.step(jnp.array(False), y, trial, info, optx.FunctionInfo.Eval(jnp.array(0.01)), state)
+    assert not accept and float(size) == float(after.step_size) == 0.25 * float(state.step_size)
+    for point, f in ((y, 0.0), (-trial, -0.4)):
+        _, accept, _, _ = search.step(jnp.array(False), y, point, info, optx.FunctionInfo.Eval(jnp.array(f)), state)
+        assert accept
+
+
+def test_a_solve_from_a_good_start_never_ends_above_it():
+    # Random scene 23's plane: from es 31.6 with (ci, cs) solved exactly for it, LM's next
+    # step takes es to 183 and cs beyond 1, clamped onto 1, where the model predicted an
+    # increase and the loss rose by chi^2 1.5; the solve then stayed there. Rejected,
+    # the solve goes on to es 33.8 (true 32.4) at a lower loss than its start.
+    from fitting._residual import residual_physical
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "data_synthetic"))
+    from random_scenes import spheres_on_a_plane
+
+    scene, target = spheres_on_a_plane(23, size=64, noise=0.01)
+    start = eqx.tree_at(lambda s: (s.objects[3].material.cs, s.objects[3].material.es), scene,
+                        (jnp.asarray(0.7), jnp.asarray(31.6)))
+    r = fitting.fit(start, target, noise=0.01, start="project", restart=False)
+    problem = fitting.make_problem(scene, target)
+
+    def loss(p):
+        return 0.5 * float(jnp.sum(residual_physical(jnp.asarray(p), problem) ** 2))
+
+    assert loss(r.values) <= loss(r.start), r.summary()
+    assert abs(r.value("objects[3].es") - 33.8) < 0.5, r.summary()
 
 
 def test_noisy_fits_of_zero_coefficients_end_on_the_bound():
