@@ -233,8 +233,9 @@ def fit(
     - `structured=False`: optimistix's stock least-squares solvers instead of the
       structured Jacobian (for comparison; see `solve`).
     - `restart`: where a fit from the scene's or a projected start ends in a misfit
-      (`FitResult.goodness`), fit again from the "varpro" start and keep the lower cost
-      (the result's warnings say so).
+      (`FitResult.goodness`), fit again from the "varpro" start and keep the lower cost;
+      where the exponents' profile finds an es that fits better than the solution
+      (`FitResult.better`), fit again from there (the result's warnings say so).
 
     The result's `goodness` says whether the fitted model explains the target down to
     its noise; a misfit adds a warning naming where the residual lies.
@@ -268,9 +269,9 @@ def _fit(scene, target, free, solver, start, samples, adaptive, max_steps, rtol,
         progress=progress, structured=structured,
     )
     result = _fit_problem(problem, scene, features, start=start, **options)
-    result = _unless_encoded(_restarted(result, problem, scene, features, start, restart, options),
-                             problem.target, scene, free, samples, adaptive, options)
-    return result
+    result = _restarted(result, problem, scene, features, start, restart, options)
+    result = _from_better(result, problem, features, restart, options)
+    return _unless_encoded(result, problem.target, scene, free, samples, adaptive, options)
 
 
 def _features_of(problem: Problem, scene, free):
@@ -313,6 +314,37 @@ def _restarted(result, problem, scene, features, start, restart, options) -> Fit
             f"start={start!r} ended in a misfit: it may be a local minimum; start='varpro' needs no guess "
             "(restart=True tries it)"
         )
+    return result
+
+
+def _from_better(result, problem, features, restart, options) -> FitResult:
+    """`result`, or where its exponents' profile found values that fit better than the
+    solve's (`FitResult.better`) and `restart`, the fit from the solution with those
+    objects' (es, cs) set to them, where it reaches a lower cost."""
+    if not (restart and result.better):
+        return result
+    scene = result.scene
+    for o, (es, cs) in result.better.items():
+        m = scene.objects[o].material
+        scene = eqx.tree_at(
+            lambda s, o=o: (s.objects[o].material.cs, s.objects[o].material.es),
+            scene, (jnp.asarray(cs, m.cs.dtype), jnp.asarray(es, m.es.dtype)),
+        )
+    again = _fit_problem(problem, scene, features, start="project", **options)
+    where = ", ".join(f"objects[{o}].es = {es:.3g}" for o, (es, _) in result.better.items())
+    if again.cost < result.cost:
+        again.warnings.insert(
+            0,
+            f"the solve ended in a local minimum (cost {result.cost:.3g}); the exponents' profile found "
+            f"{where} fitting better, and the fit from there reached cost {again.cost:.3g}",
+        )
+        again.compile_s += result.compile_s
+        again.run_s += result.run_s
+        return again
+    result.warnings.append(
+        f"a fit from {where} (the profile's better values) reached no lower cost "
+        f"({again.cost:.3g} against {result.cost:.3g})"
+    )
     return result
 
 

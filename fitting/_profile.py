@@ -290,6 +290,7 @@ def report(result: FitResult, which, es_grid, cs, q, *, warn: bool) -> None:
         at = int(np.flatnonzero(order == 0)[0])
         best = int(np.argmin(qo))
         if qo[best] < -BETTER:
+            result.better[int(o)] = (float(es[best]), float(c[best]))
             result.warnings.append(
                 f"the fit did not end at {name}'s best value: es = {es[best]:.3g} (cs {c[best]:.3g}) fits this "
                 f"image better than the fitted {es0:.3g} (chi^2 lower by {-qo[best]:.2g}); its error bars "

@@ -64,6 +64,10 @@ class FitResult:
       allows at any es; in more than 32%, the 68% one too, and es's standard error is
       NaN (cs's too, where its 68% range reaches beyond two of them). Empty where the fit is antialiased or
       frees the lights, and for a noise-free target (nothing to check).
+    - `better`: for each object whose exponent's profile found a value fitting the image
+      better than the solution (chi^2 lower by more than 1: the solve ended in a local
+      minimum of that es), its index: ``(es, cs)`` there. `fit` (with `restart`) fits
+      again from there and keeps the lower cost; a warning names each.
     """
 
     scene: dt.Scene
@@ -88,6 +92,7 @@ class FitResult:
     remaining: float = float("nan")
     intervals: dict = dataclasses.field(default_factory=dict)
     robust_stderr: np.ndarray | None = None
+    better: dict = dataclasses.field(default_factory=dict)
 
     def value(self, name: str) -> float:
         return float(self.values[self.names.index(name)])
@@ -174,6 +179,7 @@ class FitResult:
             "goodness": None if self.goodness is None else self.goodness.to_dict(),
             "remaining": num(self.remaining),
             "intervals": {k: {lv: list(b) for lv, b in v.items()} for k, v in self.intervals.items()},
+            "better": {f"objects[{o}]": {"es": es, "cs": cs} for o, (es, cs) in self.better.items()},
             "warnings": list(self.warnings),
             "scene": dt.scene_to_dict(self.scene),
         }

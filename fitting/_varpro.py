@@ -191,7 +191,8 @@ def grid_start(feat: Features, layout: Layout, scene: dt.Scene, grid=None):
 
 def profile(feat: Features, layout: Layout, scene: dt.Scene, grid, cs_values=None):
     """Each object's exact best (ci, cs) at each row of per-object exponents ``grid (g,
-    o)`` (the exponents of objects whose es is held are the scene's), the sum of its
+    o)`` (or the scene's own, where they fit better: see below; the exponents of objects
+    whose es is held are the scene's), the sum of its
     weighted squared residuals there, and the sum of its weighted squared target
     values: ``(x (g, o, 4), cost (g, o), t.t (g, o))``, in the units of the features.
     The cost is summed from the residuals themselves, not from the normal equations
@@ -228,11 +229,16 @@ def profile(feat: Features, layout: Layout, scene: dt.Scene, grid, cs_values=Non
             spec, (G, b, tt) = jax.vmap(sums, (0, None))(feat, es)
             G, b, tt = G.sum(0), b.sum(0), tt.sum(0)
             x = box_lsq(G, b, pinned, value)
-            c = jax.vmap(cost, (0, None, 0))(feat, x, spec).sum(0)
+            c, c_scene = (jax.vmap(cost, (0, None, 0))(feat, y, spec).sum(0) for y in (x, value))
         else:
             spec, (G, b, tt) = sums(feat, es)
             x = box_lsq(G, b, pinned, value)
-            c = cost(feat, x, spec)
+            c, c_scene = cost(feat, x, spec), cost(feat, value, spec)
+        # The scene's own (ci, cs) where they fit better: rounding of the normal
+        # equations (float32, an object of thousands of values) can leave the solve far
+        # from its optimum, and at the fitted es the profile's baseline above the fit's.
+        scene_better = c_scene < c
+        x, c = jnp.where(scene_better[:, None], value, x), jnp.where(scene_better, c_scene, c)
         return (x, c, tt) if cs_values is None else (x, c, tt, excess(G, b, x))
 
     return jax.lax.map(at, jnp.asarray(grid, feat.t.dtype))

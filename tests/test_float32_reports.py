@@ -88,3 +88,17 @@ def test_an_es_on_its_bound_is_tested_for_a_highlight_and_cs_gets_its_range():
     (said,) = [w for w in r.warnings if w.startswith(f"{es} = ")]
     assert "rests on a highlight the image may not show" in said and "holds es near 1e-30" in said
     assert not any(w.startswith((f"{cs} is weakly determined", f"the standard errors of {cs}")) for w in r.warnings)
+
+
+def test_the_profiles_baseline_is_the_fit_where_float32s_normal_equations_miss_it():
+    # Seed 23's plane (true es 32.4, cs 0.69; 10,000 values): the float32 fit ends at es
+    # 0.34, cs 2.8e-4, chi^2 0.38 above the float64 fit's minimum (es 33.8, cs 1; both
+    # costs summed in float64). The profile's exact (ci, cs) at the fitted es, from
+    # normal equations in float32, had fitted worse than the solution itself, and every
+    # es of the grid was said to fit better (es 31.6 by chi^2 1.5): the profile takes
+    # the fit's own (ci, cs) where they fit better.
+    r = fit32(23, 0.01)
+    es, cs = "objects[3].es", "objects[3].cs"
+    assert not r.better and not any("best value" in w for w in r.warnings), r.summary()
+    assert r.intervals[es]["95%"] == (None, None) and r.intervals[cs]["95%"] == (0.0, 1.0), r.intervals
+    assert any(w.startswith(f"{es} = ") and "may not show" in w for w in r.warnings)

@@ -553,6 +553,22 @@ def test_a_local_minimum_from_a_far_start_restarts_from_varpro():
     assert any("restarted from start='varpro'" in w for w in fixed.warnings)
 
 
+def test_a_solve_that_ends_where_the_profile_finds_a_better_es_is_fitted_again_from_there():
+    # Random scene 23's plane (true es 32.4, cs 0.69): the solve from the grid start ends
+    # in a local minimum, and the global profile of its es finds es = 31.6 fitting
+    # better by chi^2 1.5. `fit` fits again from there and keeps the lower cost.
+    scene, target = spheres_on_a_plane(23, size=64, noise=0.01)
+    stuck = fitting.fit(scene, target, noise=0.01, truth=scene, restart=False)
+    assert set(stuck.better) == {3} and abs(stuck.better[3][0] - 31.6) < 0.1, stuck.summary()
+    assert any("did not end at objects[3].es's best value" in w for w in stuck.warnings)
+    assert stuck.to_dict()["better"]["objects[3]"]["es"] == stuck.better[3][0]
+    r = fitting.fit(scene, target, noise=0.01, truth=scene)
+    assert r.cost < stuck.cost and not r.better, r.summary()
+    assert r.warnings[0].startswith("the solve ended in a local minimum") and "objects[3].es = 31.6" in r.warnings[0]
+    assert abs(r.value("objects[3].es") - 32.4) < 2 and r.value("objects[3].cs") == 1.0, r.summary()
+    assert r.goodness.verdict == "consistent"
+
+
 def test_noise_estimate_and_chi2_tail():
     rng = np.random.default_rng(4)
     yy, xx = np.mgrid[0:64, 0:64] / 64.0
