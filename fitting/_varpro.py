@@ -62,14 +62,27 @@ def box_lsq(G, b, pinned, pinned_value):
     tol = max(1e-9, 100 * float(eps))  # rounding of a solution on a bound: float32's is 1e-7
     ok = jnp.all(fixed[..., :3] | ((ci >= -tol) & (ci <= 1 + tol)), axis=-1)
     ok = ok & (fixed[..., 3] | ((cs >= -tol) & (cs <= 1 + tol)))
+    x = jnp.concatenate([ci, cs[..., None]], axis=-1)  # (…, 81, 4)
+    # Each active set's objective less its value at a reference point r, the first set's
+    # solution (every unknown free but the pinned: the unconstrained optimum):
+    # (x - r).G.(x - r) + 2 (x - r).(G r - b). The expansion x.G.x - 2 b.x cancels: on
+    # an object of thousands of values it is thousands of times what tells two sets
+    # apart (cs at 0 or at 1 with ci free), which float32 then cannot resolve.
+    ref = jnp.clip(x[..., :1, :], -1e6, 1e6)  # (…, 1, 4)
+    d0c, d03 = d0[..., None, :3], d0[..., None, 3]
+    g = jnp.concatenate(
+        [d0c * ref[..., :3] + s * ref[..., 3:] - bc,
+         jnp.sum(s * ref[..., :3], axis=-1, keepdims=True) + d03[..., None] * ref[..., 3:] - b3[..., None]],
+        axis=-1,
+    )
+    dx = x - ref
     f = (
-        jnp.sum(d0[..., None, :3] * ci * ci + 2 * s * ci * cs[..., None] - 2 * bc * ci, axis=-1)
-        + d0[..., None, 3] * cs * cs
-        - 2 * b3 * cs
+        jnp.sum(d0c * dx[..., :3] ** 2 + 2 * s * dx[..., :3] * dx[..., 3:], axis=-1)
+        + d03 * dx[..., 3] ** 2
+        + 2 * jnp.sum(dx * g, axis=-1)
     )
     best = jnp.argmin(jnp.where(ok, f, jnp.inf), axis=-1)
     pick = jnp.arange(combos.shape[0]) == best[..., None]  # (…, 81)
-    x = jnp.concatenate([ci, cs[..., None]], axis=-1)
     return jnp.clip(jnp.sum(jnp.where(pick[..., None], x, 0), axis=-2), 0, 1)
 
 

@@ -122,6 +122,32 @@ def test_box_lsq_meets_the_optimality_conditions():
     assert np.all(cost(solve(np.float32)) - cost(x) <= 1e-6 * np.abs(cost(x)))
 
 
+def test_box_lsq_in_float32_on_objects_of_thousands_of_values():
+    # Planes of 10,000 values a channel with a faint, narrow highlight: x.G.x - 2 b.x is
+    # thousands of times what tells cs at 0 from cs at 1 (or inside) apart, and compared
+    # so, float32 took cs to 0 for 4 of these 16 objects (float64: 1 or inside). Each
+    # active set is compared by its objective above the unconstrained optimum.
+    from fitting._varpro import box_lsq
+
+    rng = np.random.default_rng(3)
+    o, m = 16, 10_000
+    D = 10 * rng.uniform(0.3, 1.0, (o, 3, m))
+    S = np.broadcast_to(1e-2 * rng.uniform(0, 1, (o, 1, m)) ** rng.uniform(20, 80, (o, 1, 1)), (o, 3, m))
+    t = rng.uniform(0.2, 0.9, (o, 3, 1)) * D + rng.uniform(0.3, 3.0, (o, 1, 1)) * S + 1e-3 * rng.normal(size=(o, 3, m))
+    G = np.zeros((o, 4, 4))
+    G[:, [0, 1, 2], [0, 1, 2]] = np.sum(D * D, -1)
+    G[:, :3, 3] = G[:, 3, :3] = np.sum(D * S, -1)
+    G[:, 3, 3] = np.sum(S * S, (-2, -1))
+    b = np.concatenate([np.sum(D * t, -1), np.sum(S * t, (-2, -1))[:, None]], axis=1)
+    free = jnp.zeros((o, 4), bool)
+    x64, x32 = (
+        np.asarray(box_lsq(jnp.asarray(G, d), jnp.asarray(b, d), free, jnp.zeros((o, 4), d)), np.float64)
+        for d in (jnp.float64, jnp.float32)
+    )
+    assert np.sum(x64[:, 3] == 1) >= 8 and np.sum((x64[:, 3] > 0) & (x64[:, 3] < 1)) >= 4, x64[:, 3]
+    np.testing.assert_allclose(x32, x64, rtol=0, atol=1e-4)
+
+
 @pytest.mark.parametrize("free", [("ci", "cs", "es"), {0: ("es",), 2: ("ci", "cs", "es")}, {1: ("cs", "ci")}])
 def test_structured_jacobian_equals_dense(truth, free):
     # The coloured pass (one tangent per kind: objects' rows and ci's channels disjoint)
