@@ -297,19 +297,13 @@ def _restarted(result, problem, scene, features, start, restart, options) -> Fit
         # A start of the user's that ends in a misfit may be a local minimum: try the
         # start that needs no guess (same problem, same trace), and keep the better.
         again = _fit_problem(problem, scene, features, start="varpro", **options)
-        if again.cost < result.cost:
-            again.warnings.insert(
-                0,
-                f"start={start!r} ended in a misfit (cost {result.cost:.3g}); restarted from "
-                f"start='varpro', which reached cost {again.cost:.3g}",
-            )
-            again.compile_s += result.compile_s
-            again.run_s += result.run_s
-            return again
-        result.warnings.append(
-            f"a restart from start='varpro' reached no lower cost ({again.cost:.3g} against {result.cost:.3g})"
+        return _the_lower(
+            result, again,
+            f"start={start!r} ended in a misfit (cost {result.cost:.3g}); restarted from "
+            f"start='varpro', which reached cost {again.cost:.3g}",
+            f"a restart from start='varpro' reached no lower cost ({again.cost:.3g} against {result.cost:.3g})",
         )
-    elif stuck:
+    if stuck:
         result.warnings.append(
             f"start={start!r} ended in a misfit: it may be a local minimum; start='varpro' needs no guess "
             "(restart=True tries it)"
@@ -332,19 +326,24 @@ def _from_better(result, problem, features, restart, options) -> FitResult:
         )
     again = _fit_problem(problem, scene, features, start="project", **options)
     where = ", ".join(f"objects[{o}].es = {es:.3g}" for o, (es, _) in result.better.items())
+    return _the_lower(
+        result, again,
+        f"the solve ended in a local minimum (cost {result.cost:.3g}); the exponents' profile found "
+        f"{where} fitting better, and the fit from there reached cost {again.cost:.3g}",
+        f"a fit from {where} (the profile's better values) reached no lower cost "
+        f"({again.cost:.3g} against {result.cost:.3g})",
+    )
+
+
+def _the_lower(result: FitResult, again: FitResult, lower: str, not_lower: str) -> FitResult:
+    """A second fit `again` of `result`'s problem, with `lower` as its first warning and
+    both fits' times, where its cost is lower; else `result` with `not_lower` added."""
     if again.cost < result.cost:
-        again.warnings.insert(
-            0,
-            f"the solve ended in a local minimum (cost {result.cost:.3g}); the exponents' profile found "
-            f"{where} fitting better, and the fit from there reached cost {again.cost:.3g}",
-        )
+        again.warnings.insert(0, lower)
         again.compile_s += result.compile_s
         again.run_s += result.run_s
         return again
-    result.warnings.append(
-        f"a fit from {where} (the profile's better values) reached no lower cost "
-        f"({again.cost:.3g} against {result.cost:.3g})"
-    )
+    result.warnings.append(not_lower)
     return result
 
 
