@@ -93,12 +93,32 @@ def test_an_es_on_its_bound_is_tested_for_a_highlight_and_cs_gets_its_range():
 def test_the_profiles_baseline_is_the_fit_where_float32s_normal_equations_miss_it():
     # Seed 23's plane (true es 32.4, cs 0.69; 10,000 values): the float32 fit ends at es
     # 0.34, cs 2.8e-4, chi^2 0.38 above the float64 fit's minimum (es 33.8, cs 1; both
-    # costs summed in float64). The profile's exact (ci, cs) at the fitted es, from
-    # normal equations in float32, had fitted worse than the solution itself, and every
-    # es of the grid was said to fit better (es 31.6 by chi^2 1.5): the profile takes
-    # the fit's own (ci, cs) where they fit better.
+    # costs summed in float64). The profile's (ci, cs) at the fitted es, from the box
+    # solve of float32 normal equations, had fitted worse than the solution itself, and
+    # every es of the grid was said to fit better (es 31.6 by chi^2 1.5). Either mend
+    # keeps it from saying so: the box solve's comparison of its active sets
+    # (tests/test_fitting.py), and the profile taking the fit's own (ci, cs) where they
+    # fit better (below).
     r = fit32(23, 0.01)
     es, cs = "objects[3].es", "objects[3].cs"
     assert not r.better and not any("best value" in w for w in r.warnings), r.summary()
     assert r.intervals[es]["95%"] == (None, None) and r.intervals[cs]["95%"] == (0.0, 1.0), r.intervals
     assert any(w.startswith(f"{es} = ") and "may not show" in w for w in r.warnings)
+
+
+def test_where_the_box_solve_misses_its_optimum_the_profile_keeps_the_fits_own_values(monkeypatch):
+    # A box solve that misses its optimum (float32's normal equations can) would put the
+    # profile's row at the fitted es above the fit itself, and every es elsewhere would
+    # seem to fit better: the profile takes the fit's own (ci, cs) where they fit better.
+    from fitting import _varpro
+
+    scene, target = spheres_on_a_plane(5, size=32, noise=0.01)
+    r = fitting.fit(scene, target, noise=0.01)
+    pb = fitting.make_problem(r.scene, target)
+    feat = _varpro.features(r.scene, pb.compact, pb.scale)
+    at_fit = np.array([[float(o.material.es) for o in r.scene.objects]])
+    x, cost, _ = _varpro.profile(feat, pb.layout, r.scene, at_fit)
+    monkeypatch.setattr(_varpro, "box_lsq", lambda G, b, pinned, value: jnp.zeros_like(b))
+    x_missed, cost_missed, _ = _varpro.profile(feat, pb.layout, r.scene, at_fit)
+    np.testing.assert_allclose(np.asarray(cost_missed), np.asarray(cost), rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(x_missed), np.asarray(x), atol=1e-6)
