@@ -272,25 +272,29 @@ def test_a_bounded_solve_ends_on_the_box_minimum(kind):
     from fitting._params import reflect
     from fitting._solvers import StructuredGaussNewton
 
+    # One program for the eight problems: M, b and the start are its arguments.
+    def residual(y, args):
+        M, b = args
+        return M @ reflect(y) - b
+
+    def derivatives(y, args):
+        r, J = residual(y, args), jax.jacfwd(residual)(y, args)
+        return 0.5 * r @ r, J.T @ r, J.T @ J
+
+    solver = StructuredGaussNewton(
+        derivatives, kind=kind, rtol=1e-12, atol=1e-12, box=lambda args: (np.zeros(4), np.ones(4))
+    )
+    solve = jax.jit(
+        lambda y0, args: optx.minimise(
+            lambda y, args: 0.5 * jnp.sum(residual(y, args) ** 2), solver, y0, args, max_steps=100, throw=False
+        )
+    )
     rng = np.random.default_rng(0)
     for _ in range(8):
         M = rng.normal(size=(10, 4))
         b = M @ rng.uniform(-0.6, 1.6, 4) + 0.05 * rng.normal(size=10)
         y0 = jnp.asarray(rng.choice([0.0, 0.3, 0.5, 1.0], size=4))
-
-        def residual(y, M=jnp.asarray(M), b=jnp.asarray(b)):
-            return M @ reflect(y) - b
-
-        def derivatives(y, args, residual=residual):
-            r, J = residual(y), jax.jacfwd(residual)(y)
-            return 0.5 * r @ r, J.T @ r, J.T @ J
-
-        solver = StructuredGaussNewton(
-            derivatives, kind=kind, rtol=1e-12, atol=1e-12, box=lambda args: (np.zeros(4), np.ones(4))
-        )
-        sol = optx.minimise(
-            lambda y, args, residual=residual: 0.5 * jnp.sum(residual(y) ** 2), solver, y0, max_steps=100, throw=False
-        )
+        sol = solve(y0, (jnp.asarray(M), jnp.asarray(b)))
         x = np.asarray(sol.value)
         assert sol.result == optx.RESULTS.successful and np.all((x >= 0) & (x <= 1)), (sol.result, x)
         np.testing.assert_allclose(x, _box_reference(M, b), rtol=0, atol=1e-8)

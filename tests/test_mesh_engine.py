@@ -26,9 +26,12 @@ def _params(mesh):
 def _engines(mesh):
     """(brute force, host) nearest-hit functions of rays given as (n, 3) arrays."""
     params = _params(mesh)
-    brute = jax.jit(lambda o, d: _mesh.ray_mesh(params, tuple(o.T), tuple(d.T)))
-    host = jax.jit(lambda o, d: _embree.nearest(params, tuple(o.T), tuple(d.T)))
-    return brute, host
+    return (lambda o, d: _BRUTE(params, o, d)), (lambda o, d: _HOST(params, o, d))
+
+
+# The mesh is an argument (as in a render), not a constant of each test's program.
+_BRUTE = jax.jit(lambda params, o, d: _mesh.ray_mesh(params, tuple(o.T), tuple(d.T)))
+_HOST = jax.jit(lambda params, o, d: _embree.nearest(params, tuple(o.T), tuple(d.T)))
 
 
 def _soup(rng, n=400):
