@@ -116,6 +116,8 @@ class Goodness:
     - `rounding`: the rms rounding error of a quantised target (an 8-bit PNG: one code
       step over sqrt(12), in linear units), added to the noise in quadrature; 0 for
       exact targets.
+      `rounded_to`: what it rounded to, "codes" (an image's integer codes) or
+      "float16" (a half-float image); "" for exact targets.
     - `ratio`: ``rms / sqrt(noise^2 + rounding^2)``.
     - `chi2`, `dof`, `p_value`: with the noise given, ``sum(r^2) / noise^2``, its
       degrees of freedom (used channels minus free parameters) and the probability of
@@ -172,6 +174,7 @@ class Goodness:
     trend_z: float = float("nan")
     flat_top: int = 0
     top: float = float("nan")
+    rounded_to: str = ""
 
     def to_dict(self) -> dict:
         """The fields as JSON values (None for a number that is not finite)."""
@@ -242,8 +245,10 @@ class Goodness:
 
     def rounding_is_most(self) -> bool:
         """Whether the target's rounding to its codes is most of its noise (an 8-bit
-        target's, on smooth shading: not independent from pixel to pixel)."""
-        return self.rounding > 0 and not self.rounding < self.noise
+        target's, on smooth shading: not independent from pixel to pixel), or most of
+        the residual (half its square or more: where the noise estimated from the
+        target's second differences holds the shading's own curvature between pixels)."""
+        return self.rounding > 0 and (not self.rounding < self.noise or 2 * self.rounding**2 >= self.rms**2)
 
     def correlated(self) -> bool:
         """Whether the residual is correlated between neighbouring pixels well beyond
@@ -982,7 +987,7 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
     g = Goodness(
         verdict, rms, sigma, source, ratio, chi2, dof, p, edge_fraction, edge_share, background_share, cause,
         math.sqrt(q2_mean), estimated, floor, near, pairs, narrower, chi2_scale, trend, trend_z,
-        int(at_top.sum()), top,
+        int(at_top.sum()), top, target.rounded if q2_mean > 0 else "",
     )
     if g.understated():
         cause = f"the residual is at the noise estimated from the target alone ({estimated:.3g}): the noise given is too small"

@@ -513,7 +513,15 @@ def build_result(
         warnings.append(why)
     if goodness is not None:
         warnings += goodness.warnings()
-    if goodness is not None and goodness.rounding_is_most():
+    if goodness is not None and goodness.rounding_is_most() and goodness.rounded_to == "float16":
+        warnings.append(
+            f"the target's rounding to float16 ({goodness.rounding:.3g} rms; a half-float value is within "
+            "2^-11 of its own size) is most of its noise: that error is the same for every fit of this "
+            "image and grows with the brightness, so the standard errors can understate the error "
+            "(noise-free float16 targets of random scenes: 79% of the values within 2 standard errors of "
+            "the truth, 90% within 2 robust ones, `robust_stderr`); a float32 image avoids it"
+        )
+    elif goodness is not None and goodness.rounding_is_most():
         warnings.append(
             f"the target's rounding to its codes ({goodness.rounding:.3g} rms, an 8-bit image's) is most of "
             "its noise: on smooth shading that error is not independent from pixel to pixel, so the "

@@ -15,6 +15,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 import difftrace as dt
+from difftrace._image import half_steps
 from difftrace._ops import device_array
 
 __all__ = ["Target", "make_target", "load_target", "TargetError"]
@@ -29,13 +30,16 @@ class Target(eqx.Module):
     - `weight`: per-channel least-squares weight (0 masks a channel out).
     - `clipped`: True where the value is censored from above (a saturated PNG code).
     - `step`: the linear width of the code each value was rounded to (an 8-bit PNG's
-      quantisation, which the goodness of fit counts as noise of variance step^2/12),
-      or None for exact values."""
+      quantisation, a float16 image's rounding, which the goodness of fit counts as
+      noise of variance step^2/12), or None for exact values.
+    - `rounded`: what the values were rounded to, for the report's words: "float16"
+      (a half-float image), "codes" (an image's integer codes, or steps given), "" (none)."""
 
     image: Float[Array, "height width 3"]
     weight: Float[Array, "height width 3"]
     clipped: Bool[Array, "height width 3"]
     step: Float[Array, "height width 3"] | None = None
+    rounded: str = eqx.field(static=True, default="")
 
 
 #: How far beyond [0, 1] a target's values may lie (its noise) for `srgb_decoded`.
@@ -91,7 +95,8 @@ def make_target(
 
     `mask`: boolean ``(height, width)`` or ``(height, width, 3)``, True where used.
     `weights`: non-negative, same shapes as `mask`. `clipped`: censored channels.
-    `step`: the linear width of each value's code where the image was quantised.
+    `step`: the linear width of each value's code where the image was quantised (for
+    a float16 image, default: the float16 step at each value, `difftrace._image.half_steps`).
     """
     h, w = scene.camera.height, scene.camera.width
     if isinstance(image, jax.core.Tracer):
@@ -118,6 +123,8 @@ def make_target(
             "brightness: pass the image file's path, or difftrace.read_image(path)[0], which decode "
             "a PNG's sRGB codes (and count their rounding as noise), or float linear brightness"
         )
+    if step is None:
+        step = half_steps(raw)  # a float16 image's rounding (None for others)
     img = np.asarray(raw, np.float64)
     if img.ndim == 2:
         img = np.repeat(img[..., None], 3, axis=-1)
@@ -169,10 +176,19 @@ def make_target(
         )
     cl = np.zeros(img.shape, bool) if clipped is None else per_channel(clipped, "clipped").astype(bool)
     dtype = scene.dtype
-    q = None
+    q, rounded = None, ""
     if step is not None and np.any(np.asarray(step) > 0):
-        q = device_array(per_channel(step, "step").astype(np.float64), dtype)
-    return Target(device_array(img, dtype), device_array(wt, dtype), device_array(cl), q)
+        q = per_channel(step, "step").astype(np.float64)
+        rounded = "float16" if _half_rounded(img, q) else "codes"
+        q = device_array(q, dtype)
+    return Target(device_array(img, dtype), device_array(wt, dtype), device_array(cl), q, rounded)
+
+
+def _half_rounded(img, step) -> bool:
+    """Whether every value of `img` is a float16 number and `step` its float16 step
+    (`half_steps`): a half-float image, as an array or read from a file."""
+    half = img.astype(np.float16)
+    return bool(np.array_equal(half.astype(np.float64), img) and np.array_equal(half_steps(half), step))
 
 
 def _traced_target(image, scene: dt.Scene, *, mask, weights, clipped, name) -> Target:

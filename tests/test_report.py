@@ -680,6 +680,42 @@ def test_an_8bit_target_of_the_right_model_is_consistent(tmp_path):
     assert off.goodness.verdict == "misfit" and off.goodness.edge_share > 0.9, str(off.goodness)
 
 
+def test_a_float16_target_counts_its_rounding_as_noise(tmp_path):
+    # A half-float image rounds each value to within 2^-11 of its size: an error that
+    # grows with the brightness and that the noise estimated from the target's second
+    # differences misses (random scene 3, noise-free: 6.0e-5 against a residual of
+    # 1.26e-4, "misfit", ratio 2.1). Counted as the target's rounding (each value's
+    # float16 step over sqrt(12)), the right model is consistent, and the warning names
+    # float16, not photon noise. Read from a float16 .npy file, the same.
+    scene, _ = spheres_on_a_plane(3, size=64, noise=0.0)
+    clean = np.asarray(dt.render(scene))
+    half = clean.astype(np.float16)
+    r = fitting.fit(scene, half)
+    g = r.goodness
+    actual = np.sqrt(np.mean((half.astype(np.float64) - clean) ** 2))
+    assert g.verdict == "consistent" and g.rounded_to == "float16", str(g)
+    assert abs(g.rounding / actual - 1) < 0.02, (g.rounding, actual)
+    assert any(w.startswith("the target's rounding to float16") for w in r.warnings), r.warnings
+    assert not any("photon noise" in w or "8-bit" in w for w in r.warnings), r.warnings
+    path = tmp_path / "half.npy"
+    np.save(path, half)
+    target = fitting.load_target(path, scene)
+    assert target.rounded == "float16"
+    np.testing.assert_array_equal(np.asarray(target.step), np.spacing(np.abs(half)).astype(np.float64))
+    # With noise of 0.01 the rounding is a small part of it: no word of it.
+    noisy = (clean + 0.01 * np.random.default_rng(3).normal(size=clean.shape)).astype(np.float16)
+    r = fitting.fit(scene, noisy)
+    assert r.goodness.verdict == "consistent" and not any("float16" in w for w in r.warnings), r.warnings
+    # A small render, where the target's second differences hold the shading's own
+    # curvature (noise estimated 1.8e-4, residual 5.1e-5, its rounding 5.0e-5): the
+    # rounding is still named as most of the residual, and the level that grows with
+    # the brightness is not called photon noise.
+    small = dt.example_scene("one_sphere", size=32).astype(jnp.float64)
+    r = fitting.fit(small, np.asarray(dt.render(small)).astype(np.float16))
+    assert r.goodness.rounding_is_most(), str(r.goodness)
+    assert not any("photon noise" in w for w in r.warnings), r.warnings
+
+
 def test_error_bars_allow_for_a_parameter_that_ended_on_its_bound():
     # The true cs = 1 sits on its bound; in this noise draw the fit ends there. Held at
     # 1, cs would pass none of its uncertainty to the es it trades off against; a bound
