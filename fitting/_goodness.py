@@ -97,6 +97,23 @@ _LAG = 2
 # with error bars this many times too narrow, is a correlated residual.
 _Z_CORRELATED = 5.0
 _NARROWER = 1.2
+# Rounding (a quantised target's) of at least this share of the variance of the noise
+# estimated from the target: its second differences may miss it, and the limit on a fit
+# without a noise given is the loose one (`_without_noise_limit`). A float16 target's
+# rounding is about 1e-4 of noise of 0.01, an 8-bit target's about 1%.
+_ROUNDED = 0.01
+
+# The residual's means over blocks of `_BLOCK` x `_BLOCK` pixels of the objects' smooth
+# surfaces (channels with at least `_BLOCK_MIN` values) this many spreads beyond what noise
+# of each block's own level, correlated between neighbours as the residual is, gives: it
+# varies smoothly over the surfaces, a misfit (`residual_structure`). Noise-free targets
+# whose rounding is `_ROUNDED_STRUCTURE` or more of the noise's variance are left out:
+# rounding is not random where the shading changes by less than one step over a block.
+_BLOCK = 8
+_BLOCK_MIN = 32
+_Z_STRUCTURED = 5.0
+_ROUNDED_STRUCTURE = 0.1
+
 # The squared residual's correlation with brightness this many times its spread under one
 # noise level is noise that grows with the brightness.
 _Z_UNEVEN = 5.0
@@ -149,6 +166,14 @@ class Goodness:
       brightness over the used channels, and `trend_z` it over its spread under one
       noise level (1/sqrt(channels)): photon noise, whose variance grows with the
       brightness, gives a clear positive one (`uneven`).
+    - `structure`, `structure_z`, `blocks`: the residual's squared means over `blocks`
+      blocks of 8x8 pixels of the objects' smooth surfaces (each channel apart), over
+      what noise of each block's own level gives (allowing for the residual's
+      correlation between neighbours): about 1 for noise; `structure_z` its excess in
+      spreads. Above 5 (`structured`) the residual varies smoothly over the surfaces,
+      which noise does not: a misfit (light the model does not produce, or a local
+      minimum). NaN where too few blocks, for an exact fit, or where the target's
+      rounding is most of its noise.
     """
 
     verdict: str
@@ -175,6 +200,9 @@ class Goodness:
     flat_top: int = 0
     top: float = float("nan")
     rounded_to: str = ""
+    structure: float = float("nan")
+    structure_z: float = float("nan")
+    blocks: int = 0
 
     def to_dict(self) -> dict:
         """The fields as JSON values (None for a number that is not finite)."""
@@ -219,6 +247,11 @@ class Goodness:
         """A misfit that a noise given too small does not explain (`understated`): the
         model, its start or the target is wrong."""
         return self.verdict == "misfit" and not self.understated()
+
+    def structured(self) -> bool:
+        """Whether the residual varies smoothly over the objects' surfaces beyond what
+        noise gives (`structure_z` above `_Z_STRUCTURED`): a misfit."""
+        return math.isfinite(self.structure_z) and self.structure_z > _Z_STRUCTURED
 
     def uneven(self) -> bool:
         """Whether the model explains the target ("consistent", its residual the noise)
@@ -406,6 +439,39 @@ def residual_correlation(e, usable) -> tuple[float, int, float, float]:
     return near, pairs, math.sqrt(max(total, 1.0)), 1.0 + 2.0 * sum(r * r for r in rho.values())
 
 
+def residual_structure(e, usable, c: float, block: int = _BLOCK) -> tuple[float, float, int]:
+    """``(structure, z, blocks)`` of the residual `e` ``(h, w, k)`` over the channels
+    `usable` (see `Goodness`): in each block of `block` x `block` pixels and channel
+    with n >= `_BLOCK_MIN` usable values, the squared mean over its own spread,
+    ``t = n mean^2 / (s^2 c)`` (s^2 the values' sample variance, `c` the variance of a
+    mean of correlated values over that of independent ones), which noise of any level
+    gives as F(1, n - 1) (times about 1); `structure` is their sum over its expectation
+    under noise, `z` its excess over its spread. NaN with fewer than 8 blocks."""
+    h, w, k = e.shape
+    H, W = -(-h // block) * block, -(-w // block) * block
+    ok = np.zeros((H, W, k), bool)
+    ok[:h, :w] = usable
+    x = np.zeros((H, W, k))
+    x[:h, :w] = np.where(usable, e, 0.0)
+    shape = (H // block, block, W // block, block, k)
+    ok, x = ok.reshape(shape), x.reshape(shape)
+    n = ok.sum((1, 3)).astype(np.float64)
+    total, squares = x.sum((1, 3)), (x * x).sum((1, 3))
+    keep = n >= _BLOCK_MIN
+    n, total, squares = n[keep], total[keep], squares[keep]
+    mean = total / np.maximum(n, 1)
+    var = (squares - n * mean * mean) / np.maximum(n - 1, 1)
+    keep = var > 0
+    n, mean, var = n[keep], mean[keep], var[keep]
+    if n.size < 8:
+        return float("nan"), float("nan"), int(n.size)
+    t = n * mean * mean / (var * max(c, 1.0))
+    nu = n - 1  # F(1, nu): mean nu / (nu - 2), variance 2 nu^2 (nu - 1) / ((nu - 2)^2 (nu - 4))
+    expected = nu / (nu - 2)
+    spread = 2 * nu**2 * (nu - 1) / ((nu - 2) ** 2 * (nu - 4))
+    return float(t.sum() / expected.sum()), float((t.sum() - expected.sum()) / math.sqrt(spread.sum())), int(n.size)
+
+
 def brightness_trend(model, r2, usable) -> tuple[float, float]:
     """``(correlation, z)`` of the squared residual `r2` with the model's brightness
     over the `usable` channels (Breusch and Pagan's test, on one regressor), z the
@@ -512,13 +578,16 @@ def _is_correlated(r: float, pairs: int, narrower: float) -> bool:
     return math.isfinite(r) and r * math.sqrt(pairs) > _Z_CORRELATED and narrower >= _NARROWER
 
 
-def _without_noise_limit(target, weight, used, trend_z, correlated: bool, responses: int, m: int) -> float:
+def _without_noise_limit(
+    rounded: bool, weight, used, trend_z, correlated: bool, responses: int, m: int
+) -> float:
     """The residual rms over the noise estimated from the target above which a fit with
     no noise given is a misfit.
 
     Where that estimate measures the noise of every pixel (a float target of one noise
-    level: no rounding, weights 0 or 1, a squared residual neither growing with the
-    brightness nor `correlated` between neighbours, which second differences miss), the
+    level: no `rounded` values, rounding `_ROUNDED` or more of its variance; weights 0
+    or 1; a squared residual neither growing with the brightness nor `correlated`
+    between neighbours, which second differences miss), the
     ratio of a fit that explains the target lies within a few of its spreads of 1 (the
     estimate's, `_ESTIMATE_SPREAD` over the root of its `responses`, and the rms's own
     over `m` channels): the limit is `_EVEN_SPREADS` spreads above 1, and at least
@@ -526,7 +595,7 @@ def _without_noise_limit(target, weight, used, trend_z, correlated: bool, respon
     level it measures, weighted pixels, correlated noise) it is `_RATIO`."""
     w = weight[used]
     even_noise = math.isfinite(trend_z) and trend_z <= _Z_UNEVEN and not correlated
-    if target.step is not None or not np.all(w == 1) or not even_noise or responses < 64 or m < 1:
+    if rounded or not np.all(w == 1) or not even_noise or responses < 64 or m < 1:
         return _RATIO
     spread = math.sqrt(_ESTIMATE_SPREAD**2 / responses + 0.5 / m)
     return min(_RATIO, max(_RATIO_EVEN, 1 + _EVEN_SPREADS * spread))
@@ -874,16 +943,25 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
     ref = max(math.sqrt(sigma**2 + q2_mean), floor) if math.isfinite(sigma) else float("nan")
     ratio = rms / ref if math.isfinite(ref) and ref > 0 else float("nan")
 
+    # Smooth structure in the residual (not for an exact fit, nor a target whose
+    # rounding, which is not random on slowly varying shading, is most of its noise).
+    structure, structure_z, blocks = residual_structure(np.sqrt(weight) * diff, smooth, narrower**2)
+    if not rms > floor or (q2_mean > 0 and not q2_mean < _ROUNDED_STRUCTURE * estimated**2):
+        structure, structure_z = float("nan"), float("nan")
+    structured = math.isfinite(structure_z) and structure_z > _Z_STRUCTURED
+
     dof = m - int(n_free)
     if noise is not None and dof > 0:
         chi2 = float(np.sum(np.where(used, r2 / (sigma**2 + q2), 0.0)))
         p = _chi2_sf(chi2 / chi2_scale, dof / chi2_scale)
-        misfit = p < _P_MISFIT and rms > floor
+        by_level = p < _P_MISFIT and rms > floor
     else:
         chi2, p = float("nan"), float("nan")
         correlated = _is_correlated(near, pairs, narrower)
-        limit = _without_noise_limit(target, weight, used, trend_z, correlated, responses, m)
-        misfit = math.isfinite(ratio) and ratio > limit
+        rounded = q2_mean > 0 and not q2_mean < _ROUNDED * estimated**2  # (NaN estimate: rounded)
+        limit = _without_noise_limit(rounded, weight, used, trend_z, correlated, responses, m)
+        by_level = math.isfinite(ratio) and ratio > limit
+    misfit = by_level or structured
     verdict = "misfit" if misfit else ("consistent" if math.isfinite(ratio) else "unknown")
 
     # Where the residual lies: in a misfit with a noise level at hand, its part beyond
@@ -897,7 +975,16 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
     flip = _orientation(img, model, used_px, hit, sigma, target) if misfit else None
     noise2 = sigma**2 + q2 if math.isfinite(sigma) else np.zeros_like(img)  # each value's noise variance
     on_light = False  # a cause that light the model cannot make may explain
-    if (flat := _flat_top(at_top, excess, total_excess)) is not None:
+    if misfit and not by_level:  # a residual at the noise's level, but smooth over the surfaces
+        cause = (
+            f"it varies smoothly over the objects' surfaces, as noise does not (its means over {blocks} blocks "
+            f"of {_BLOCK}x{_BLOCK} pixels are {structure:.3g} times as large, squared, as noise of the "
+            f"residual's own level gives: {structure_z:.0f} spreads): light the model does not produce (a "
+            "brightness or exposure that changes across the image, other lights, materials or effects in the "
+            "target), or a local minimum"
+        )
+        on_light = True
+    elif (flat := _flat_top(at_top, excess, total_excess)) is not None:
         share, n = flat
         cause = (
             f"{100 * share:.0f}% {of_it} lies on the {n} channels at the target's largest value, {top:.6g}, "
@@ -987,7 +1074,7 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
     g = Goodness(
         verdict, rms, sigma, source, ratio, chi2, dof, p, edge_fraction, edge_share, background_share, cause,
         math.sqrt(q2_mean), estimated, floor, near, pairs, narrower, chi2_scale, trend, trend_z,
-        int(at_top.sum()), top, target.rounded if q2_mean > 0 else "",
+        int(at_top.sum()), top, target.rounded if q2_mean > 0 else "", structure, structure_z, blocks,
     )
     if g.understated():
         cause = f"the residual is at the noise estimated from the target alone ({estimated:.3g}): the noise given is too small"

@@ -680,6 +680,31 @@ def test_an_8bit_target_of_the_right_model_is_consistent(tmp_path):
     assert off.goodness.verdict == "misfit" and off.goodness.edge_share > 0.9, str(off.goodness)
 
 
+def test_a_residual_smooth_over_the_surfaces_is_a_misfit_at_the_noise_level():
+    # Random scene 2 (64x64, noise 0.01) with the left half of the target 2% brighter: the
+    # residual is 1.17x the noise estimated from the target, under the 1.5x allowed where
+    # the squared residual grows with the brightness and neighbours correlate (photon or
+    # blurred noise), and it was "consistent" with the truth up to 23 standard errors
+    # off. Its means over 8x8 blocks of the surfaces are 3.6 times (squared) what noise of
+    # its own level gives: a misfit. White and photon noise give about 1 (25 scenes at
+    # 48x48 and 96x96 with white, photon and blurred noise: no block test above 1.8).
+    scene, clean = spheres_on_a_plane(2, size=64, noise=0.0)
+    clean = np.asarray(clean)
+    rng = np.random.default_rng(102)
+    white = clean + 0.01 * rng.normal(size=clean.shape)
+    brighter = white.copy()
+    brighter[:, :32] *= 1.02
+    r = fitting.fit(scene, brighter, truth=scene)
+    g = r.goodness
+    assert g.verdict == "misfit" and g.structured() and g.ratio < 1.5 and g.structure > 2, str(g.to_dict())
+    assert g.cause.startswith("it varies smoothly over the objects' surfaces"), g.cause
+    assert any("does not explain the target" in w and "varies smoothly" in w for w in r.warnings), r.warnings
+    photon = clean + 0.03 * np.sqrt(np.maximum(clean, 0)) * rng.normal(size=clean.shape)
+    for target in (white, photon):
+        g = fitting.fit(scene, target).goodness
+        assert g.verdict == "consistent" and abs(g.structure_z) < 3 and g.blocks > 50, str(g.to_dict())
+
+
 def test_a_float16_target_counts_its_rounding_as_noise(tmp_path):
     # A half-float image rounds each value to within 2^-11 of its size: an error that
     # grows with the brightness and that the noise estimated from the target's second
