@@ -686,8 +686,8 @@ def test_a_residual_smooth_over_the_surfaces_is_a_misfit_at_the_noise_level():
     # the squared residual grows with the brightness and neighbours correlate (photon or
     # blurred noise), and it was "consistent" with the truth up to 23 standard errors
     # off. Its means over 8x8 blocks of the surfaces are 3.6 times (squared) what noise of
-    # its own level gives: a misfit. White and photon noise give about 1 (25 scenes at
-    # 48x48 and 96x96 with white, photon and blurred noise: no block test above 1.8).
+    # its own level gives: a misfit. Noise gives about 1 (64 fits of 16 scenes at 48x48
+    # and 96x96 with white, photon and 3x3 blurred noise: at most 1.7 spreads).
     scene, clean = spheres_on_a_plane(2, size=64, noise=0.0)
     clean = np.asarray(clean)
     rng = np.random.default_rng(102)
