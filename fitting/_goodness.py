@@ -981,7 +981,8 @@ def assess(target, model, gbuffer, *, noise, n_free, n_objects, dtype) -> Goodne
             f"of {_BLOCK}x{_BLOCK} pixels are {structure:.3g} times as large, squared, as noise of the "
             f"residual's own level gives: {structure_z:.0f} spreads): light the model does not produce (a "
             "brightness or exposure that changes across the image, other lights, materials or effects in the "
-            "target), or a local minimum"
+            "target), or a local minimum; or noise correlated over many pixels (a denoised or heavily filtered "
+            "render), for which independent-pixel error bars are too narrow"
         )
         on_light = True
     elif (flat := _flat_top(at_top, excess, total_excess)) is not None:
