@@ -728,9 +728,17 @@ def test_a_float16_target_counts_its_rounding_as_noise(tmp_path):
     assert target.rounded == "float16"
     np.testing.assert_array_equal(np.asarray(target.step), np.spacing(np.abs(half)).astype(np.float64))
     # With noise of 0.01 the rounding is a small part of it: no word of it.
-    noisy = (clean + 0.01 * np.random.default_rng(3).normal(size=clean.shape)).astype(np.float16)
-    r = fitting.fit(scene, noisy)
+    rng = np.random.default_rng(3)
+    noisy = clean + 0.01 * rng.normal(size=clean.shape)
+    r = fitting.fit(scene, noisy.astype(np.float16))
     assert r.goodness.verdict == "consistent" and not any("float16" in w for w in r.warnings), r.warnings
+    # ... and the noise estimated from the target measures that noise: 20 hot pixels
+    # (+0.1, residual 1.16x) are a misfit as in float64, not within a rounded target's
+    # looser 1.5x.
+    noisy.reshape(-1, 3)[rng.choice(64 * 64, 20, replace=False)] += 0.1
+    for target in (noisy, noisy.astype(np.float16)):
+        g = fitting.fit(scene, target).goodness
+        assert g.verdict == "misfit" and g.ratio < 1.5 and "pixels" in g.cause, str(g.to_dict())
     # A small render, where the target's second differences hold the shading's own
     # curvature (noise estimated 1.8e-4, residual 5.1e-5, its rounding 5.0e-5): the
     # rounding is still named as most of the residual, and the level that grows with
