@@ -348,7 +348,7 @@ class Goodness:
                     f" (the residual is correlated between neighbouring pixels, r = {self.neighbour_correlation:.2f}: "
                     "a smooth misfit gives that, and so does a blurred or resampled target, whose noise the "
                     "estimate from pixel differences misses; for such a target, give its noise as `noise`)"
-                    if self.noise_source != "given" and self.correlated()
+                    if self.noise_source != "given" and self.correlated() and not self.structured()
                     else ""
                 )
             )

@@ -698,7 +698,8 @@ def test_a_residual_smooth_over_the_surfaces_is_a_misfit_at_the_noise_level():
     g = r.goodness
     assert g.verdict == "misfit" and g.structured() and g.ratio < 1.5 and g.structure > 2, str(g.to_dict())
     assert g.cause.startswith("it varies smoothly over the objects' surfaces"), g.cause
-    assert any("does not explain the target" in w and "varies smoothly" in w for w in r.warnings), r.warnings
+    (w,) = [w for w in r.warnings if "does not explain the target" in w]
+    assert "varies smoothly" in w and "give its noise as `noise`" not in w, w  # (a blurred target's advice)
     photon = clean + 0.03 * np.sqrt(np.maximum(clean, 0)) * rng.normal(size=clean.shape)
     for target in (white, photon):
         g = fitting.fit(scene, target).goodness
