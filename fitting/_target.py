@@ -52,17 +52,20 @@ def srgb_decoded(target: Target, decode=dt.srgb_decode) -> Target | None:
     encoding clipped what was brighter, and an encoded 1 may have come out a rounding
     below 1), where its values could be codes taken for linear brightness (a PNG read as
     codes / 255, an sRGB render saved as an array): within [0, 1] to `_MARGIN`, some
-    above 0, and no rounding step of their own (a PNG path is decoded already). None
-    otherwise."""
-    if target.step is not None:
+    above 0, and no codes' rounding step of their own (a PNG path is decoded already; a
+    float16 image's step is decoded with its values). None otherwise."""
+    if target.step is not None and target.rounded != "float16":
         return None
     values = np.asarray(target.image)[np.asarray(target.weight) > 0]
     if not values.size or values.min() < -_MARGIN or values.max() > 1 + _MARGIN or values.max() <= 0:
         return None
     top = 1 - 8 * jnp.finfo(target.image.dtype).eps
-    return eqx.tree_at(
-        lambda t: (t.image, t.clipped), target, (decode(target.image), target.clipped | (target.image >= top))
-    )
+    image, clipped = decode(target.image), target.clipped | (target.image >= top)
+    if target.step is None:
+        return eqx.tree_at(lambda t: (t.image, t.clipped), target, (image, clipped))
+    half = target.step / 2  # the step's ends, decoded
+    step = jnp.abs(decode(target.image + half) - decode(target.image - half))
+    return eqx.tree_at(lambda t: (t.image, t.clipped, t.step), target, (image, clipped, step))
 
 
 #: The plain power law many programs encode with (``value ** (1 / GAMMA)``).

@@ -740,6 +740,11 @@ def test_a_float16_target_counts_its_rounding_as_noise(tmp_path):
     for target in (noisy, noisy.astype(np.float16)):
         g = fitting.fit(scene, target).goodness
         assert g.verdict == "misfit" and g.ratio < 1.5 and "pixels" in g.cause, str(g.to_dict())
+    # A float16 array of sRGB codes is named as one of float64 is (its step decoded too).
+    codes = np.asarray(dt.srgb_encode(np.clip(clean, 0, 1))).astype(np.float16)
+    r = fitting.fit(scene, codes)
+    (w,) = [w for w in r.warnings if "looks sRGB-encoded" in w]
+    assert "(consistent)" in w and "decode it first" in w, w
     # A small render, where the target's second differences hold the shading's own
     # curvature (noise estimated 1.8e-4, residual 5.1e-5, its rounding 5.0e-5): the
     # rounding is still named as most of the residual, and the level that grows with
