@@ -130,7 +130,8 @@ def half_steps(values) -> np.ndarray | None:
     values = np.asarray(values)
     if values.dtype != np.float16:
         return None
-    return np.spacing(np.abs(values)).astype(np.float64)
+    with np.errstate(invalid="ignore"):  # a NaN's step is NaN; the caller refuses the value
+        return np.spacing(np.abs(values)).astype(np.float64)
 
 
 def read_image(path: str, *, steps: bool = False, alpha: bool = False) -> tuple[np.ndarray, ...]:

@@ -723,6 +723,12 @@ def test_a_float16_target_counts_its_rounding_as_noise(tmp_path):
     assert abs(g.rounding / actual - 1) < 0.02, (g.rounding, actual)
     assert any(w.startswith("the target's rounding to float16") for w in r.warnings), r.warnings
     assert not any("photon noise" in w or "8-bit" in w for w in r.warnings), r.warnings
+    bad = half.copy()
+    bad[2, 3, 0] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the one error below, no numpy warning before it
+        with pytest.raises(fitting.TargetError, match=r"non-finite value at pixel \(row 2, column 3\)"):
+            fitting.make_target(bad, scene)
     path = tmp_path / "half.npy"
     np.save(path, half)
     target = fitting.load_target(path, scene)
