@@ -35,21 +35,42 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
 @pytest.fixture(autouse=True)
-def _quick_solves(request):
-    """The fits' start and solve programs compiled as the command lines compile them
-    (`fitting._compile.quick_solves`: XLA's older loop emitter, about half the compile
-    time; the same results to rounding). Most of the suite's time is compiling, and a
-    fit's solve is its largest program (a cold run of tests/test_report.py: 90 s with
-    XLA's defaults, 81 s so). The library's own defaults are what every subprocess of
-    the suite compiles (the README's and the docs' code, the examples, the fresh-process
-    tests) and what a test marked `library_options` compiles."""
+def _quick_solves(request, monkeypatch):
+    """The fits' programs compiled quickly: as the command lines compile them
+    (`fitting._compile.quick_solves`: XLA's older loop emitter), and with LLVM's
+    optimisation off (`_UNOPTIMISED`), for every program the fitting drivers compile
+    (`fitting._compile.CompileCache`: starts, solves, the report's statistics and
+    profiles). Most of the suite's time is compiling, and a fit's solve is its largest
+    program: a first fit of a random 64x64 scene compiles in 1.5 s so, 3.2 s as the
+    command lines compile it; its results are the same to rounding (7e-15 relative), its
+    steps about 3x slower, which the suite's small images do not feel. Rendering and
+    shading programs keep the library's options (their images are compared bit for bit).
+    The library's own options are what every subprocess of the suite compiles (the
+    README's and the docs' code, the examples, the fresh-process tests) and what a test
+    marked `library_options` compiles."""
     if request.node.get_closest_marker("library_options"):
         yield
         return
-    from fitting._compile import quick_solves
+    from fitting import _compile
 
-    with quick_solves():
+    monkeypatch.setattr(_compile, "quick_options", _suite_options)
+    with _compile.quick_solves():
         yield
+
+
+_UNOPTIMISED = {"xla_backend_optimization_level": 0}
+
+
+def _suite_options() -> dict:
+    """The options of the fitting drivers' programs in the suite (see `_quick_solves`)."""
+    from difftrace import _xla
+
+    if not _known_unoptimised:
+        _known_unoptimised.append(_xla._known(_UNOPTIMISED))
+    return {**_xla.quick_options(), **_known_unoptimised[0]}
+
+
+_known_unoptimised = []
 
 
 # A worker killed by a fatal signal (a crash in native code) is reported by pytest-xdist

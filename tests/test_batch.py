@@ -133,6 +133,7 @@ def test_one_scene_many_targets(members):
         assert_same_fit(batch[i], fitting.fit(scene, targets[i], truth=scene), steps=False)
 
 
+@pytest.mark.library_options  # the same printed values: the same programs as a user's fits
 def test_batch_reports_what_single_fits_report():
     # A member whose highlight is absent (cs = 0): the same warnings as its own fit.
     truths = family(2, seed=3)
@@ -303,6 +304,7 @@ def test_two_host_devices_give_the_single_device_answers():
     assert "ok 6 fits on 2 device(s) (vmap)" in out.stdout, out.stdout
 
 
+@pytest.mark.library_options  # the same steps: the same programs as a user's fits
 def test_noisy_members_stop_by_their_own_criterion():
     # Three spheres on a plane at 96x96, sigma = 0.01, each member with its own lights
     # and materials. Mapped and vmapped: every member's result, values and steps are its

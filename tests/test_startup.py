@@ -239,9 +239,12 @@ def test_the_command_lines_compile_solves_quickly_and_leave_the_library_as_it_wa
     assert seen == [quick_options()] and _compile.solve_options() is None
 
 
-def test_the_suite_compiles_solves_as_the_command_lines_do():
+def test_the_suite_compiles_the_drivers_programs_quickly_and_renders_as_the_library_does():
     # tests/conftest.py: every test not marked `library_options`.
-    from difftrace._xla import quick_options
+    from conftest import _UNOPTIMISED
+
+    from difftrace import _xla
     from fitting import _compile
 
-    assert _compile.solve_options() == quick_options()
+    assert _compile.solve_options() == {**_xla.quick_options(), **_UNOPTIMISED}
+    assert _xla.quick_options() == _xla._QUICK  # the geometry pass's, untouched
