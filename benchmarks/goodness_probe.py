@@ -11,8 +11,9 @@ Scenes are `data_synthetic/random_scenes.py`'s spheres on a plane, fitted with
   spreads (`Goodness.structure_z`) and how many fits it calls structured.
 - Targets it cannot explain (64x64, 5 scenes, noise 0.01): the left half 1%, 2%, 3%
   brighter; the ambient 0.03 higher; a third light of 0.15: how many are misfits.
-- Noise-free float16 targets (64x64, 8 scenes): verdicts, and how many values lie
-  within 2 standard errors (plain and robust) of the truth.
+- Noise-free float16 and float32 targets (64x64, 8 scenes): verdicts, how many values
+  lie within 2 standard errors (plain and robust) of the truth, and what the warnings
+  name as the residual's cause.
 """
 
 import argparse
@@ -84,20 +85,24 @@ def misfit_rows():
               f"{min(ratio):.2f} to {max(ratio):.2f} | {min(z):.1f} to {max(z):.1f} |")
 
 
-def float16_rows():
-    z, zr, verdicts = [], [], []
-    for seed in range(8):
-        scene, clean = spheres_on_a_plane(seed, size=64, noise=0.0)
-        r = fitting.fit(scene, np.asarray(clean).astype(np.float16), truth=scene)
-        verdicts.append(r.goodness.verdict)
-        for err, out in (((r.values - r.truth) / r.stderr, z), ((r.values - r.truth) / r.robust_stderr, zr)):
-            out += err[np.isfinite(err)].tolist()
-    z, zr = np.abs(z), np.abs(zr)
-    print("\nNoise-free float16 targets (8 scenes, 64x64):\n")
-    print("| verdicts | values | within 2 standard errors | within 2 robust ones |")
-    print("|---|---:|---:|---:|")
-    counts = ", ".join(f"{v} {verdicts.count(v)}" for v in sorted(set(verdicts)))
-    print(f"| {counts} | {len(z)} | {np.mean(z < 2):.0%} | {np.mean(zr < 2):.0%} |")
+def float_rows():
+    print("\nNoise-free float16 and float32 targets of a float64 fit (8 scenes, 64x64):\n")
+    print("| target | verdicts | values | within 2 standard errors | within 2 robust ones | warning names |")
+    print("|---|---|---:|---:|---:|---|")
+    for dtype in ("float16", "float32"):
+        z, zr, verdicts, named = [], [], [], []
+        for seed in range(8):
+            scene, clean = spheres_on_a_plane(seed, size=64, noise=0.0)
+            r = fitting.fit(scene, np.asarray(clean).astype(dtype), truth=scene)
+            verdicts.append(r.goodness.verdict)
+            for err, out in (((r.values - r.truth) / r.stderr, z), ((r.values - r.truth) / r.robust_stderr, zr)):
+                out += err[np.isfinite(err)].tolist()
+            text = " ".join(r.warnings)
+            named += [w for w in (f"rounding to {dtype}", "photon noise") if w in text]
+        z, zr = np.abs(z), np.abs(zr)
+        counts = ", ".join(f"{v} {verdicts.count(v)}" for v in sorted(set(verdicts)))
+        names = ", ".join(f"{w} {named.count(w)}" for w in sorted(set(named))) or "nothing"
+        print(f"| {dtype} | {counts} | {len(z)} | {np.mean(z < 2):.0%} | {np.mean(zr < 2):.0%} | {names} |")
 
 
 def main():
@@ -107,7 +112,7 @@ def main():
     args = parser.parse_args()
     noise_rows(args.seeds, args.size)
     misfit_rows()
-    float16_rows()
+    float_rows()
 
 
 if __name__ == "__main__":

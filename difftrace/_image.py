@@ -123,12 +123,13 @@ def _read_png(path: str) -> np.ndarray:
     return data
 
 
-def half_steps(values) -> np.ndarray | None:
-    """The width of the float16 step each of `values` was rounded to, where they are
-    float16 (a half-float image: each value the nearest of numbers 2^-10 of its power of
-    two apart, an error uniform over that step), as float64; None for other dtypes."""
+def float_steps(values) -> np.ndarray | None:
+    """The width of the float step each of `values` was rounded to, where they are
+    float16 or float32 (a half-float or single-precision image: each value the nearest
+    of numbers 2^-10 or 2^-23 of its power of two apart, an error uniform over that
+    step), as float64; None for other dtypes."""
     values = np.asarray(values)
-    if values.dtype != np.float16:
+    if values.dtype not in (np.float16, np.float32):
         return None
     with np.errstate(invalid="ignore"):  # a NaN's step is NaN; the caller refuses the value
         return np.spacing(np.abs(values)).astype(np.float64)
@@ -143,7 +144,7 @@ def read_image(path: str, *, steps: bool = False, alpha: bool = False) -> tuple[
     broadcast to three channels; a PNG's alpha channel is not part of the image. With
     ``steps=True``, `step` follows: the linear width of the code each value was rounded
     to (a PNG's quantisation: its rounding error is uniform over one step; a float16
-    file's, `half_steps`), 0 for float32 and float64 files. With ``alpha=True``, `opacity` comes last: ``(height, width)``,
+    or float32 file's, `float_steps`), 0 for float64 files. With ``alpha=True``, `opacity` comes last: ``(height, width)``,
     a PNG's alpha channel over its top code (1 where the file has none).
     """
     kind = _kind(path)
@@ -207,7 +208,7 @@ def read_image(path: str, *, steps: bool = False, alpha: bool = False) -> tuple[
             f"image {path!r} has a non-finite value at pixel (row {bad[0]}, column {bad[1]}): "
             f"{linear[tuple(bad)]}"
         )
-    half = half_steps(data)
-    step = np.zeros(linear.shape) if half is None else half
+    rounded = float_steps(data)
+    step = np.zeros(linear.shape) if rounded is None else rounded
     out = (linear, np.zeros(linear.shape, bool)) + ((step,) if steps else ())
     return out + ((opacity,) if alpha else ())

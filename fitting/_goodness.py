@@ -133,8 +133,9 @@ class Goodness:
     - `rounding`: the rms rounding error of a quantised target (an 8-bit PNG: one code
       step over sqrt(12), in linear units), added to the noise in quadrature; 0 for
       exact targets.
-      `rounded_to`: what it rounded to, "codes" (an image's integer codes) or
-      "float16" (a half-float image); "" for exact targets.
+      `rounded_to`: what it rounded to, "codes" (an image's integer codes),
+      "float16" (a half-float image) or "float32" (a single-precision image fitted in
+      float64); "" for exact targets.
     - `ratio`: ``rms / sqrt(noise^2 + rounding^2)``.
     - `chi2`, `dof`, `p_value`: with the noise given, ``sum(r^2) / noise^2``, its
       degrees of freedom (used channels minus free parameters) and the probability of

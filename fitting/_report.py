@@ -182,6 +182,25 @@ def robust_covariance(inv, M, keep):
 #: smaller), where the residual's level grows with brightness, is named in a warning.
 _UNEVEN = 1.2
 
+#: Per float dtype a target's values were rounded to (`Goodness.rounded_to`): how near
+#: each value is to its own size, how often noise-free targets of random scenes rounded
+#: so held the truth within their error bars (`benchmarks/goodness_probe.py`), and the
+#: dtype that avoids the rounding.
+_FLOAT_ROUNDING = {
+    "float16": (
+        "2^-11",
+        "noise-free float16 targets of random scenes: 79% of the values within 2 standard errors of the "
+        "truth, 90% within 2 robust ones, `robust_stderr`",
+        "float32",
+    ),
+    "float32": (
+        "2^-24",
+        "noise-free float32 targets of random scenes: 79% of the values within 2 standard errors of the "
+        "truth, 89% within 2 robust ones, `robust_stderr`",
+        "float64",
+    ),
+}
+
 
 def _uneven_noise(cov, inv, M, keep, names, ssq, dof, goodness):
     """``(robust standard errors of the kept parameters, a warning or None)``: the
@@ -513,13 +532,13 @@ def build_result(
         warnings.append(why)
     if goodness is not None:
         warnings += goodness.warnings()
-    if goodness is not None and goodness.rounding_is_most() and goodness.rounded_to == "float16":
+    if goodness is not None and goodness.rounding_is_most() and goodness.rounded_to in _FLOAT_ROUNDING:
+        within, measured, wider = _FLOAT_ROUNDING[goodness.rounded_to]
         warnings.append(
-            f"the target's rounding to float16 ({goodness.rounding:.3g} rms; a half-float value is within "
-            "2^-11 of its own size) is most of its noise: that error is the same for every fit of this "
+            f"the target's rounding to {goodness.rounded_to} ({goodness.rounding:.3g} rms; each value is within "
+            f"{within} of its own size) is most of its noise: that error is the same for every fit of this "
             "image and grows with the brightness, so the standard errors can understate the error "
-            "(noise-free float16 targets of random scenes: 79% of the values within 2 standard errors of "
-            "the truth, 90% within 2 robust ones, `robust_stderr`); a float32 image avoids it"
+            f"({measured}); a {wider} image avoids it"
         )
     elif goodness is not None and goodness.rounding_is_most():
         warnings.append(

@@ -15,7 +15,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 import difftrace as dt
-from difftrace._image import half_steps
+from difftrace._image import float_steps
 from difftrace._ops import device_array
 
 __all__ = ["Target", "make_target", "load_target", "TargetError"]
@@ -30,10 +30,12 @@ class Target(eqx.Module):
     - `weight`: per-channel least-squares weight (0 masks a channel out).
     - `clipped`: True where the value is censored from above (a saturated PNG code).
     - `step`: the linear width of the code each value was rounded to (an 8-bit PNG's
-      quantisation, a float16 image's rounding, which the goodness of fit counts as
-      noise of variance step^2/12), or None for exact values.
+      quantisation, a float16 image's rounding, a float32 image's in a float64 fit,
+      which the goodness of fit counts as noise of variance step^2/12), or None for
+      exact values.
     - `rounded`: what the values were rounded to, for the report's words: "float16"
-      (a half-float image), "codes" (an image's integer codes, or steps given), "" (none)."""
+      (a half-float image), "float32" (a single-precision image, fitted in float64),
+      "codes" (an image's integer codes, or steps given), "" (none)."""
 
     image: Float[Array, "height width 3"]
     weight: Float[Array, "height width 3"]
@@ -41,6 +43,9 @@ class Target(eqx.Module):
     step: Float[Array, "height width 3"] | None = None
     rounded: str = eqx.field(static=True, default="")
 
+
+#: The float dtypes whose rounding a target's step can be (`Target.rounded`).
+_FLOATS = ("float16", "float32")
 
 #: How far beyond [0, 1] a target's values may lie (its noise) for `srgb_decoded`.
 _MARGIN = 0.1
@@ -53,8 +58,8 @@ def srgb_decoded(target: Target, decode=dt.srgb_decode) -> Target | None:
     below 1), where its values could be codes taken for linear brightness (a PNG read as
     codes / 255, an sRGB render saved as an array): within [0, 1] to `_MARGIN`, some
     above 0, and no codes' rounding step of their own (a PNG path is decoded already; a
-    float16 image's step is decoded with its values). None otherwise."""
-    if target.step is not None and target.rounded != "float16":
+    float16 or float32 image's step is decoded with its values). None otherwise."""
+    if target.step is not None and target.rounded not in _FLOATS:
         return None
     values = np.asarray(target.image)[np.asarray(target.weight) > 0]
     if not values.size or values.min() < -_MARGIN or values.max() > 1 + _MARGIN or values.max() <= 0:
@@ -99,7 +104,9 @@ def make_target(
     `mask`: boolean ``(height, width)`` or ``(height, width, 3)``, True where used.
     `weights`: non-negative, same shapes as `mask`. `clipped`: censored channels.
     `step`: the linear width of each value's code where the image was quantised (for
-    a float16 image, default: the float16 step at each value, `difftrace._image.half_steps`).
+    a float16 image, default: the float16 step at each value, `difftrace._image.float_steps`;
+    for a float32 image, its float32 step where the scene is float64: in a float32 scene
+    that rounding is the arithmetic's own, which the goodness of fit allows for already).
     """
     h, w = scene.camera.height, scene.camera.width
     if isinstance(image, jax.core.Tracer):
@@ -127,7 +134,7 @@ def make_target(
             "a PNG's sRGB codes (and count their rounding as noise), or float linear brightness"
         )
     if step is None:
-        step = half_steps(raw)  # a float16 image's rounding (None for others)
+        step = float_steps(raw)  # a float16 or float32 image's rounding (None for others)
     img = np.asarray(raw, np.float64)
     if img.ndim == 2:
         img = np.repeat(img[..., None], 3, axis=-1)
@@ -182,16 +189,23 @@ def make_target(
     q, rounded = None, ""
     if step is not None and np.any(np.asarray(step) > 0):
         q = per_channel(step, "step").astype(np.float64)
-        rounded = "float16" if _half_rounded(img, q) else "codes"
-        q = device_array(q, dtype)
+        rounded = _float_rounded(img, q) or "codes"
+        if rounded == "float32" and jnp.finfo(dtype).bits <= 32:  # the fit's own precision
+            q, rounded = None, ""
+        else:
+            q = device_array(q, dtype)
     return Target(device_array(img, dtype), device_array(wt, dtype), device_array(cl), q, rounded)
 
 
-def _half_rounded(img, step) -> bool:
-    """Whether every value of `img` is a float16 number and `step` its float16 step
-    (`half_steps`): a half-float image, as an array or read from a file."""
-    half = img.astype(np.float16)
-    return bool(np.array_equal(half.astype(np.float64), img) and np.array_equal(half_steps(half), step))
+def _float_rounded(img, step) -> str:
+    """The float dtype ("float16" or "float32") of which every value of `img` is a
+    number and `step` its step (`float_steps`): a half-float or single-precision
+    image, as an array or read from a file; "" where none is."""
+    for name in _FLOATS:
+        rounded = img.astype(name)
+        if np.array_equal(rounded.astype(np.float64), img) and np.array_equal(float_steps(rounded), step):
+            return name
+    return ""
 
 
 def _traced_target(image, scene: dt.Scene, *, mask, weights, clipped, name) -> Target:

@@ -761,6 +761,35 @@ def test_a_float16_target_counts_its_rounding_as_noise(tmp_path):
     assert not any("photon noise" in w for w in r.warnings), r.warnings
 
 
+
+def test_a_float32_target_of_a_float64_fit_counts_its_rounding_as_noise(tmp_path):
+    # A float32 image rounds each value to within 2^-24 of its size. Fitted in float64
+    # with no noise, that rounding is the whole residual, and it grows with the
+    # brightness: it was taken for photon noise (noise-free float32 targets of 8 random
+    # scenes: every report blamed "photon noise, a Monte Carlo render"). Counted as the
+    # target's rounding, the warning names float32. In a float32 fit that rounding is
+    # the arithmetic's own: no step.
+    scene, _ = spheres_on_a_plane(3, size=48, noise=0.0)
+    clean = np.asarray(dt.render(scene))
+    single = clean.astype(np.float32)
+    r = fitting.fit(scene, single)
+    g = r.goodness
+    actual = np.sqrt(np.mean((single.astype(np.float64) - clean) ** 2))
+    assert g.verdict == "consistent" and g.rounded_to == "float32", str(g)
+    assert abs(g.rounding / actual - 1) < 0.05, (g.rounding, actual)
+    assert any(w.startswith("the target's rounding to float32") for w in r.warnings), r.warnings
+    assert not any("photon noise" in w for w in r.warnings), r.warnings
+    path = tmp_path / "single.npy"
+    np.save(path, single)
+    target = fitting.load_target(path, scene)
+    assert target.rounded == "float32"
+    np.testing.assert_array_equal(np.asarray(target.step), np.spacing(np.abs(single)).astype(np.float64))
+    for target in (fitting.make_target(single, scene.astype(jnp.float32)), fitting.load_target(path, scene.astype(jnp.float32))):
+        assert target.step is None and target.rounded == "", target
+    rng = np.random.default_rng(3)
+    r = fitting.fit(scene, (clean + 0.01 * rng.normal(size=clean.shape)).astype(np.float32))
+    assert r.goodness.verdict == "consistent" and not any("float32" in w for w in r.warnings), r.warnings
+
 def test_error_bars_allow_for_a_parameter_that_ended_on_its_bound():
     # The true cs = 1 sits on its bound; in this noise draw the fit ends there. Held at
     # 1, cs would pass none of its uncertainty to the es it trades off against; a bound
