@@ -15,7 +15,8 @@ import difftrace as dt
 def _sphere_t(o, d, c, r):
     p = [o[i] - c[i] for i in range(3)]
     b = d[0] * p[0] + d[1] * p[1] + d[2] * p[2]
-    disc = b * b - (p[0] * p[0] + p[1] * p[1] + p[2] * p[2] - r * r)
+    f = [p[i] - b * d[i] for i in range(3)]  # the centre to the ray's nearest point
+    disc = r * r - (f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
     s = jnp.sqrt(jnp.maximum(disc, 0))
     t0, t1 = -b - s, -b + s
     t = jnp.where(t0 > 0, t0, jnp.where(t1 > 0, t1, jnp.inf))

@@ -30,8 +30,11 @@ def ray_sphere(
     d = _vec.split(direction)
     oc = _vec.sub(_vec.split(origin), _vec.split(center))
     b = _vec.dot(d, oc)
-    c = _vec.dot(oc, oc) - radius * radius
-    disc = b * b - c
+    # The discriminant b^2 - (oc.oc - r^2) as r^2 minus the squared distance from the
+    # centre to the ray (the same number): the textbook form loses what the sphere's
+    # size is of its distance squared to cancellation.
+    f = _vec.sub(oc, _vec.scale(d, b))
+    disc = radius * radius - _vec.dot(f, f)
     s = safe_sqrt(disc)
     t0 = -b - s
     t1 = -b + s

@@ -39,10 +39,10 @@ def test_a_value_within_float32s_rounding_of_a_bound_is_on_it():
     assert lower.tolist() == [True, False, False, False]
 
 
-@pytest.mark.parametrize("seed, o, open68", [(14, 1, True), (16, 3, False)])
+@pytest.mark.parametrize("seed, o, open68", [(48, 1, True), (16, 3, False)])
 def test_where_the_image_may_not_show_a_highlight_cs_gets_its_range_over_every_es(seed, o, open68):
-    # The fits end on a faint broad highlight (es 0.79, 2.6) of a true es 21, 13 and cs
-    # 0.78, 0.65: the image allows any cs at some es. The profile of the plane (seed 16,
+    # The fits end on a faint broad highlight (es 1.44, 2.5) of a true es 22, 13 and cs
+    # 0.60, 0.65, as the float64 fits do: the image allows any cs at some es. The profile of the plane (seed 16,
     # 7,155 values) is resolved in float32.
     r = fit32(seed, 0.01)
     es, cs = f"objects[{o}].es", f"objects[{o}].cs"

@@ -165,3 +165,19 @@ def test_fit_recovers_or_says_why(name):
             if abs(r.values[i] - r.truth[i]) > 1e-6 * max(1.0, abs(r.truth[i])) and n not in flagged
         ]
         assert not bad, (bad, r.summary())
+
+
+def test_a_far_sphere_renders_in_float32_as_in_float64_to_its_rounding():
+    # A sphere 30 radii from the eye: its discriminant b^2 - (oc.oc - r^2) in the
+    # textbook form loses 900x the sphere's size squared to cancellation, and a float32
+    # render's highlight (es 40) was 2.6e-3 from float64's. As r^2 minus the squared
+    # distance from the centre to the ray: 1.4e-4, what the hit point's own rounding
+    # (30 times float32's, through the highlight's power) gives.
+    d = 30.0
+    ball = sphere(ci=(0.6, 0.5, 0.4), cs=0.5, es=40.0)
+    camera = dt.Camera(eye=(0.0, 0.0, -d), look_at=(0.0, 0.0, 0.0), fov=float(2 * np.degrees(np.arctan(1.3 / d))),
+                       width=48, height=48)
+    scene = dt.Scene(camera, [ball], [dt.PointLight((-2 * d, 2 * d, -2 * d), 1.0)], ambient=0.1).astype(jnp.float64)
+    exact = np.asarray(dt.render(scene))
+    single = np.asarray(dt.render(scene.astype(jnp.float32)), np.float64)
+    assert np.max(np.abs(single - exact)) < 4e-4, np.max(np.abs(single - exact))
