@@ -146,9 +146,14 @@ def test_a_fit_to_a_target_without_a_highlight_says_its_exponent_is_not_determin
     assert not any(
         w.startswith("objects[0].es is weakly") or "strongly correlated" in w for w in r.warnings
     ), r.warnings
-    # The same in float32 arithmetic.
+    # In float32 arithmetic es gets no error bar either: the solve ends on the faint
+    # highlight (p = 0.74) or, along the flat valley, at cs 8e-7 and es 3e4, where cs and
+    # es are not identifiable one by one.
     r32 = fitting.fit(truth.astype(jnp.float32), noisy(truth, 2).astype(np.float32), noise=0.01)
-    assert any("(p = 0.74)" in w for w in r32.warnings), r32.summary()
+    assert np.isnan(r32.stderr[r32.names.index("objects[0].es")]), r32.summary()
+    assert any(
+        "(p = 0.74)" in w or w.startswith("objects[0].cs, objects[0].es are not identifiable") for w in r32.warnings
+    ), r32.summary()
     assert not any(re.search(r"\b(nan|inf)\b", w, re.IGNORECASE) for w in r.warnings), r.warnings
     assert "objects[0].es" in r.summary()
     # In 6% of images: the 68% range stands, the 95% one is open.
