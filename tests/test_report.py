@@ -706,6 +706,29 @@ def test_a_residual_smooth_over_the_surfaces_is_a_misfit_at_the_noise_level():
         assert g.verdict == "consistent" and abs(g.structure_z) < 3 and g.blocks > 50, str(g.to_dict())
 
 
+def _fitted_rounded(dtype, size, tmp_path, within):
+    """Random scene 3's noise-free render rounded to `dtype` and fitted in float64:
+    consistent, the rounding counted (its rms that of the actual rounding error, to
+    `within`), a warning naming `dtype` and none photon noise; a `.npy` file of that
+    dtype gets the same step. ``(scene, clean render, rounded image, result)``."""
+    scene, _ = spheres_on_a_plane(3, size=size, noise=0.0)
+    clean = np.asarray(dt.render(scene))
+    rounded = clean.astype(dtype)
+    r = fitting.fit(scene, rounded)
+    g = r.goodness
+    actual = np.sqrt(np.mean((rounded.astype(np.float64) - clean) ** 2))
+    assert g.verdict == "consistent" and g.rounded_to == np.dtype(dtype).name, str(g)
+    assert abs(g.rounding / actual - 1) < within, (g.rounding, actual)
+    assert any(w.startswith(f"the target's rounding to {np.dtype(dtype).name}") for w in r.warnings), r.warnings
+    assert not any("photon noise" in w or "8-bit" in w for w in r.warnings), r.warnings
+    path = tmp_path / "rounded.npy"
+    np.save(path, rounded)
+    target = fitting.load_target(path, scene)
+    assert target.rounded == np.dtype(dtype).name
+    np.testing.assert_array_equal(np.asarray(target.step), np.spacing(np.abs(rounded)).astype(np.float64))
+    return scene, clean, rounded, r
+
+
 def test_a_float16_target_counts_its_rounding_as_noise(tmp_path):
     # A half-float image rounds each value to within 2^-11 of its size: an error that
     # grows with the brightness and that the noise estimated from the target's second
@@ -713,27 +736,13 @@ def test_a_float16_target_counts_its_rounding_as_noise(tmp_path):
     # 1.26e-4, "misfit", ratio 2.1). Counted as the target's rounding (each value's
     # float16 step over sqrt(12)), the right model is consistent, and the warning names
     # float16, not photon noise. Read from a float16 .npy file, the same.
-    scene, _ = spheres_on_a_plane(3, size=64, noise=0.0)
-    clean = np.asarray(dt.render(scene))
-    half = clean.astype(np.float16)
-    r = fitting.fit(scene, half)
-    g = r.goodness
-    actual = np.sqrt(np.mean((half.astype(np.float64) - clean) ** 2))
-    assert g.verdict == "consistent" and g.rounded_to == "float16", str(g)
-    assert abs(g.rounding / actual - 1) < 0.02, (g.rounding, actual)
-    assert any(w.startswith("the target's rounding to float16") for w in r.warnings), r.warnings
-    assert not any("photon noise" in w or "8-bit" in w for w in r.warnings), r.warnings
+    scene, clean, half, _ = _fitted_rounded(np.float16, 64, tmp_path, 0.02)
     bad = half.copy()
     bad[2, 3, 0] = np.nan
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the one error below, no numpy warning before it
         with pytest.raises(fitting.TargetError, match=r"non-finite value at pixel \(row 2, column 3\)"):
             fitting.make_target(bad, scene)
-    path = tmp_path / "half.npy"
-    np.save(path, half)
-    target = fitting.load_target(path, scene)
-    assert target.rounded == "float16"
-    np.testing.assert_array_equal(np.asarray(target.step), np.spacing(np.abs(half)).astype(np.float64))
     # With noise of 0.01 the rounding is a small part of it: no word of it.
     rng = np.random.default_rng(3)
     noisy = clean + 0.01 * rng.normal(size=clean.shape)
@@ -761,7 +770,6 @@ def test_a_float16_target_counts_its_rounding_as_noise(tmp_path):
     assert not any("photon noise" in w for w in r.warnings), r.warnings
 
 
-
 def test_a_float32_target_of_a_float64_fit_counts_its_rounding_as_noise(tmp_path):
     # A float32 image rounds each value to within 2^-24 of its size. Fitted in float64
     # with no noise, that rounding is the whole residual, and it grows with the
@@ -769,26 +777,14 @@ def test_a_float32_target_of_a_float64_fit_counts_its_rounding_as_noise(tmp_path
     # scenes: every report blamed "photon noise, a Monte Carlo render"). Counted as the
     # target's rounding, the warning names float32. In a float32 fit that rounding is
     # the arithmetic's own: no step.
-    scene, _ = spheres_on_a_plane(3, size=48, noise=0.0)
-    clean = np.asarray(dt.render(scene))
-    single = clean.astype(np.float32)
-    r = fitting.fit(scene, single)
-    g = r.goodness
-    actual = np.sqrt(np.mean((single.astype(np.float64) - clean) ** 2))
-    assert g.verdict == "consistent" and g.rounded_to == "float32", str(g)
-    assert abs(g.rounding / actual - 1) < 0.05, (g.rounding, actual)
-    assert any(w.startswith("the target's rounding to float32") for w in r.warnings), r.warnings
-    assert not any("photon noise" in w for w in r.warnings), r.warnings
-    path = tmp_path / "single.npy"
-    np.save(path, single)
-    target = fitting.load_target(path, scene)
-    assert target.rounded == "float32"
-    np.testing.assert_array_equal(np.asarray(target.step), np.spacing(np.abs(single)).astype(np.float64))
-    for target in (fitting.make_target(single, scene.astype(jnp.float32)), fitting.load_target(path, scene.astype(jnp.float32))):
+    scene, clean, single, _ = _fitted_rounded(np.float32, 48, tmp_path, 0.05)
+    single32 = scene.astype(jnp.float32)
+    for target in (fitting.make_target(single, single32), fitting.load_target(tmp_path / "rounded.npy", single32)):
         assert target.step is None and target.rounded == "", target
     rng = np.random.default_rng(3)
     r = fitting.fit(scene, (clean + 0.01 * rng.normal(size=clean.shape)).astype(np.float32))
     assert r.goodness.verdict == "consistent" and not any("float32" in w for w in r.warnings), r.warnings
+
 
 def test_error_bars_allow_for_a_parameter_that_ended_on_its_bound():
     # The true cs = 1 sits on its bound; in this noise draw the fit ends there. Held at
