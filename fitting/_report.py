@@ -183,24 +183,10 @@ def robust_covariance(inv, M, keep):
 _UNEVEN = 1.2
 
 #: Per float dtype a target's values were rounded to (`Goodness.rounded_to`): how near
-#: each value is to its own size, how often noise-free targets of random scenes rounded
-#: so held the truth within their error bars (`benchmarks/goodness_probe.py`), and the
-#: dtype that avoids the rounding.
-_FLOAT_ROUNDING = {
-    "float16": (
-        "2^-11",
-        "noise-free float16 targets of random scenes: 79% of the values within 2 standard errors of the "
-        "truth, 90% within 2 robust ones, `robust_stderr`",
-        "float32",
-    ),
-    "float32": (
-        "2^-24",
-        "noise-free float32 targets of random scenes: 79% of the values within 2 standard errors of the "
-        "truth, 89% within 2 robust ones, `robust_stderr`",
-        "float64",
-    ),
-}
-
+#: each value is to its own size, the share of values of noise-free targets of random
+#: scenes rounded so within 2 standard errors of the truth and within 2 robust ones
+#: (`benchmarks/goodness_probe.py`), and the dtype that avoids the rounding.
+_FLOAT_ROUNDING = {"float16": ("2^-11", 79, 90, "float32"), "float32": ("2^-24", 79, 89, "float64")}
 
 def _uneven_noise(cov, inv, M, keep, names, ssq, dof, goodness):
     """``(robust standard errors of the kept parameters, a warning or None)``: the
@@ -533,12 +519,14 @@ def build_result(
     if goodness is not None:
         warnings += goodness.warnings()
     if goodness is not None and goodness.rounding_is_most() and goodness.rounded_to in _FLOAT_ROUNDING:
-        within, measured, wider = _FLOAT_ROUNDING[goodness.rounded_to]
+        within, plain, robust, wider = _FLOAT_ROUNDING[goodness.rounded_to]
         warnings.append(
             f"the target's rounding to {goodness.rounded_to} ({goodness.rounding:.3g} rms; each value is within "
             f"{within} of its own size) is most of its noise: that error is the same for every fit of this "
             "image and grows with the brightness, so the standard errors can understate the error "
-            f"({measured}); a {wider} image avoids it"
+            f"(noise-free {goodness.rounded_to} targets of random scenes: {plain}% of the values within 2 "
+            f"standard errors of the truth, {robust}% within 2 robust ones, `robust_stderr`); a {wider} image "
+            "avoids it"
         )
     elif goodness is not None and goodness.rounding_is_most():
         warnings.append(

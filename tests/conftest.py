@@ -1,4 +1,5 @@
 import faulthandler
+import functools
 import os
 import re
 import shutil
@@ -61,16 +62,13 @@ def _quick_solves(request, monkeypatch):
 _UNOPTIMISED = {"xla_backend_optimization_level": 0}
 
 
+@functools.cache
 def _suite_options() -> dict:
-    """The options of the fitting drivers' programs in the suite (see `_quick_solves`)."""
+    """The options of the fitting drivers' programs in the suite (see `_quick_solves`):
+    `_UNOPTIMISED` where this XLA knows it."""
     from difftrace import _xla
 
-    if not _known_unoptimised:
-        _known_unoptimised.append(_xla._known(_UNOPTIMISED))
-    return {**_xla.quick_options(), **_known_unoptimised[0]}
-
-
-_known_unoptimised = []
+    return {**_xla.quick_options(), **_xla._known(_UNOPTIMISED)}
 
 
 # A worker killed by a fatal signal (a crash in native code) is reported by pytest-xdist
