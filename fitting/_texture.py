@@ -835,13 +835,14 @@ def _solve(problem: _Problem, y0, max_steps, rtol, atol):
     )
 
 
-_PROBES_AT_ONCE = 4
+#: Probes solved side by side (`_probe_solves`).
+_PROBES_AT_ONCE = 1
 
 
 @eqx.filter_jit
-def _probe_solves(problem: _Problem, y, probes):
-    """``(J^T J)^-1 b`` at `y` for every probe `b` (stacked), by conjugate gradients;
-    with the iterations each took."""
+def _probe_solves(problem: _Problem, y, probes, at_once: int):
+    """``(J^T J)^-1 b`` at `y` for every probe `b` (stacked), by conjugate gradients,
+    `at_once` side by side; with the iterations each took."""
     _, jvp_fn = jax.linearize(problem.residual, y)
     vjp_fn = jax.linear_transpose(jvp_fn, y)
     mask, maps = problem.mask, problem.maps
@@ -861,9 +862,11 @@ def _probe_solves(problem: _Problem, y, probes):
         sol = lx.linear_solve(op, b, cg, throw=False)
         return sol.value, sol.stats["num_steps"]
 
-    # Four probes side by side at a time: all of them at once is slower, and holds every
-    # probe's working arrays together (`benchmarks/texture_fit.py`, `errors s`).
-    return jax.lax.map(one, probes, batch_size=_PROBES_AT_ONCE)
+    # One probe at a time: four side by side (vmapped) took 1.5x as long a probe for J v
+    # and 2.6x for J^T w (the texture lookups' transposes: batched scatters) on the CPU,
+    # and hold every probe's working arrays together (`benchmarks/texture_fit.py`,
+    # "probes at once").
+    return jax.lax.map(one, probes, batch_size=at_once)
 
 
 def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
@@ -916,7 +919,7 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
         unit[idx] = 1.0
         probes.append({**zeros, k: unit})
     stacked = {k: jnp.asarray(np.stack([pr[k] for pr in probes])) for k in free}
-    values, counts = _probe_solves(problem, y, stacked)
+    values, counts = _probe_solves(problem, y, stacked, _PROBES_AT_ONCE)
     x = {k: _host(v) for k, v in values.items()}
     cg_steps = int(np.max(_host(counts)))
     n_cls = len(blocks) * spacing * spacing
