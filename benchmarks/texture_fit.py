@@ -11,9 +11,11 @@ solving), "solve s" the steady solve; "CG / step" the conjugate-gradient iterati
 the first Levenberg-Marquardt step's normal equations (solved apart, with the fit's
 tolerances); "errors s" the standard-error map by probing (spacing 8: 64 solves),
 "CG / probe" the most iterations one took, "probing" the estimate of its relative error
-the fit reports. "RSS MB" is the process's peak resident memory after the row. "probes
-at once": the standard-error map's time with 4 probes solved side by side (vmapped)
-and with 1 (the fit's choice), interleaved, noise given; the speed-up is over 4.
+the fit reports. "RSS MB" is the process's peak resident memory after the row. "route":
+the standard-error map's time with its conjugate-gradient solves on J^T J's own
+products (a linearised shading pass and its transpose), 4 probes side by side
+(vmapped) or 1 at a time, and on J^T J assembled as a stencil (`fitting._stencil`), as
+the fit solves them; interleaved, noise given; the speed-up is over the first.
 
 Adam (optax) minimises the same sum of squares over the texels (clipped to [0, 1]
 after each step), from the same start, at the learning rates listed; "to 1e-3" is the
@@ -108,36 +110,40 @@ def row(size, texels, errors=True):
     return r
 
 
-def probes_header():
-    print("\n| image | texture | probes at once | errors s | speed-up | largest change of a standard error |")
-    print("|---|---|---:|---:|---:|---:|")
+ROUTES = (
+    ("J^T J's products, 4 side by side", (), 4),
+    ("J^T J's products, 1 at a time", (), 1),
+    ("J^T J's stencil, 1 at a time (the fit's)", _texture._STENCIL_REACHES, 1),
+)
 
 
-def probes_at_once(size, texels, counts=(4, 1), rounds=2):
-    """The standard-error map's time with `counts` probes solved side by side, in
-    interleaved rounds (the median a count); the fitted maps agree to the CG's tolerance."""
+def routes_header():
+    print("\n| image | texture | route | errors s | speed-up | largest change of a standard error |")
+    print("|---|---|---|---:|---:|---:|")
+
+
+def routes(size, texels, rounds=2):
+    """The standard-error map's time by each of `ROUTES`, in interleaved rounds (the
+    median a route; the speed-up over the first); noise given."""
     scene, start, _ = wall(size, texels)
     target = dt.render(scene)
-    times, maps = {n: [] for n in counts}, {}
-    before = _texture._PROBES_AT_ONCE
+    times, maps = {n: [] for n, _, _ in ROUTES}, {}
+    before = _texture._STENCIL_REACHES, _texture._PROBES_AT_ONCE
     try:
         for _ in range(rounds + 1):  # the first round compiles
-            for n in counts:
-                _texture._PROBES_AT_ONCE = n
+            for name, reaches, at_once in ROUTES:
+                _texture._STENCIL_REACHES, _texture._PROBES_AT_ONCE = reaches, at_once
                 r = fitting.fit_texture(start, target, noise=0.01)
-                times[n].append(r.timings["errors"])
-                maps[n] = r.standard_errors["ci"]
+                times[name].append(r.timings["errors"])
+                maps[name] = r.standard_errors["ci"]
     finally:
-        _texture._PROBES_AT_ONCE = before
-    first = counts[0]
-    for n in counts:
-        t = float(np.median(times[n][1:]))
-        diff = float(np.nanmax(np.abs(maps[n] / maps[first] - 1)))
-        print(
-            f"| {size}x{size} | {texels}x{texels} | {n} | {t:.2f} | "
-            f"{float(np.median(times[first][1:])) / t:.2f} | {diff:.1e} |",
-            flush=True,
-        )
+        _texture._STENCIL_REACHES, _texture._PROBES_AT_ONCE = before
+    first = ROUTES[0][0]
+    base = float(np.median(times[first][1:]))
+    for name, _, _ in ROUTES:
+        t = float(np.median(times[name][1:]))
+        diff = float(np.nanmax(np.abs(maps[name] / maps[first] - 1)))
+        print(f"| {size}x{size} | {texels}x{texels} | {name} | {t:.2f} | {base / t:.1f} | {diff:.1e} |", flush=True)
 
 
 def adam(size, texels, rates, budget_s):
@@ -224,17 +230,17 @@ def main():
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     if args.quick:
         row(64, 16)
-        probes_header()
-        probes_at_once(64, 16, rounds=1)
+        routes_header()
+        routes(64, 16, rounds=1)
         return
     for texels in (32, 64, 128):
         row(256, texels)
     row(512, 256)
     for size in (128, 512):
         row(size, 64)
-    probes_header()
-    for size, texels in ((64, 16), (96, 24), (128, 32), (256, 64)):
-        probes_at_once(size, texels)
+    routes_header()
+    for size, texels in ((64, 16), (128, 32), (256, 64), (512, 256)):
+        routes(size, texels, rounds=1 if size > 256 else 2)
     print(
         "\n| route (256x256, 64x64 texture) | time to max error 1e-3 | to 1e-6 | max error at the end | steps |"
     )

@@ -25,7 +25,9 @@ pass on the kept G-buffer, and J and J^T are its forward- and reverse-mode deriv
   inverse of a banded, diagonally dominant matrix decays away from its diagonal, so the
   entries of same-coloured texels, `spacing` apart, are small; the coupling through
   the free scalars, which does not decay, is removed exactly (their columns of the
-  inverse, one solve each). The result states an estimate of its own error: the change
+  inverse, one solve each). The solves run on J^T J assembled as a stencil
+  (`fitting._stencil`) where it reproduces J^T J, else on its products. The result
+  states an estimate of its own error: the change
   from probing at half the spacing (the same solves, summed); against a dense inverse
   the actual error was below it in the tests.
 - Views: several scenes and targets share the values; the residual joins theirs.
@@ -48,6 +50,7 @@ import optimistix as optx
 
 import difftrace as dt
 
+from . import _stencil
 from ._goodness import Goodness, assess, encoded_warning, view_levels
 from ._options import check_options, per_member_noise
 from ._params import ES_RANGE, reflect
@@ -835,24 +838,34 @@ def _solve(problem: _Problem, y0, max_steps, rtol, atol):
     )
 
 
-#: Probes solved side by side (`_probe_solves`).
+#: Probes solved side by side (`_cg_solves`).
 _PROBES_AT_ONCE = 1
+#: The reaches a stencil of J^T J is tried at (`fitting._stencil`), in order.
+_STENCIL_REACHES = (1, 2)
 
 
-@eqx.filter_jit
-def _probe_solves(problem: _Problem, y, probes, at_once: int):
-    """``(J^T J)^-1 b`` at `y` for every probe `b` (stacked), by conjugate gradients,
-    `at_once` side by side; with the iterations each took."""
+def _normal(problem: _Problem, y):
+    """J^T J at `y`, as a function of a dict of the free values (the identity on the
+    texels not fitted, whose entries are not read)."""
     _, jvp_fn = jax.linearize(problem.residual, y)
     vjp_fn = jax.linear_transpose(jvp_fn, y)
     mask, maps = problem.mask, problem.maps
 
     def normal(v):
         out = vjp_fn(jvp_fn({k: v[k] * mask[k] for k in v}))[0]
-        # Texels not fitted: the identity (their entries are not read).
         return {k: out[k] * mask[k] + v[k] * (1 - mask[k]) if k in maps else out[k] for k in v}
 
-    op = lx.FunctionLinearOperator(normal, jax.eval_shape(lambda: y), tags=lx.positive_semidefinite_tag)
+    return normal
+
+
+def _cg_solves(normal, structure, probes, at_once: int):
+    """``normal^-1 b`` for every probe `b` (stacked), by conjugate gradients, `at_once`
+    side by side; with the iterations each took. One at a time: four side by side
+    (vmapped) on J^T J's own products took 1.5x as long a probe for J v and 2.6x for
+    J^T w (the texture lookups' transposes: batched scatters) on the CPU, eight on a
+    stencil 1.8x at 512x512, and they hold every probe's working arrays together
+    (`benchmarks/texture_fit.py`, "routes")."""
+    op = lx.FunctionLinearOperator(normal, structure, tags=lx.positive_semidefinite_tag)
     # lineax's tolerances are per entry: a probe's zeros need the absolute one. An error
     # needs a few digits: these moved the errors by 2e-7 relative against rtol 1e-8,
     # far below the probing's own (about 1e-2), in two thirds of the iterations.
@@ -862,11 +875,41 @@ def _probe_solves(problem: _Problem, y, probes, at_once: int):
         sol = lx.linear_solve(op, b, cg, throw=False)
         return sol.value, sol.stats["num_steps"]
 
-    # One probe at a time: four side by side (vmapped) took 1.5x as long a probe for J v
-    # and 2.6x for J^T w (the texture lookups' transposes: batched scatters) on the CPU,
-    # and hold every probe's working arrays together (`benchmarks/texture_fit.py`,
-    # "probes at once").
     return jax.lax.map(one, probes, batch_size=at_once)
+
+
+@eqx.filter_jit
+def _probe_solves(problem: _Problem, y, probes, at_once: int):
+    """``(J^T J)^-1 b`` at `y` for every probe `b` on J^T J's own products."""
+    return _cg_solves(_normal(problem, y), jax.eval_shape(lambda: y), probes, at_once)
+
+
+@eqx.filter_jit
+def _stencil_solves(stencil: _stencil.Stencil, structure, probes, at_once: int):
+    """``(J^T J)^-1 b`` for every probe `b` on J^T J's stencil (the free values of
+    `structure`, `jax.ShapeDtypeStruct`s)."""
+    return _cg_solves(stencil, structure, probes, at_once)
+
+
+@eqx.filter_jit
+def _products(problem: _Problem, y, vectors):
+    """J^T J at `y` applied to each of `vectors` (stacked)."""
+    return jax.lax.map(_normal(problem, y), vectors)
+
+
+def _assembled(problem: _Problem, y, blocks, entries):
+    """J^T J at `y` as a stencil (`fitting._stencil`) at the first of `_STENCIL_REACHES`
+    that reproduces it, or None."""
+    wrap = {k: dict(problem.wrap)[k[0]] for k in problem.maps}
+
+    def products(stacked):
+        return {k: _host(v) for k, v in _products(problem, y, stacked).items()}
+
+    for reach in _STENCIL_REACHES:
+        stencil = _stencil.assemble(products, y, blocks, entries, wrap, reach)
+        if stencil is not None:
+            return stencil
+    return None
 
 
 def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
@@ -919,7 +962,12 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
         unit[idx] = 1.0
         probes.append({**zeros, k: unit})
     stacked = {k: jnp.asarray(np.stack([pr[k] for pr in probes])) for k in free}
-    values, counts = _probe_solves(problem, y, stacked, _PROBES_AT_ONCE)
+    stencil = _assembled(problem, y, blocks, entries)
+    if stencil is None:
+        values, counts = _probe_solves(problem, y, stacked, _PROBES_AT_ONCE)
+    else:
+        structure = {k: jax.ShapeDtypeStruct(np.shape(v), v.dtype) for k, v in y.items()}
+        values, counts = _stencil_solves(stencil, structure, stacked, _PROBES_AT_ONCE)
     x = {k: _host(v) for k, v in values.items()}
     cg_steps = int(np.max(_host(counts)))
     n_cls = len(blocks) * spacing * spacing
@@ -930,7 +978,9 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
         else {}
     )
     s_inv = (
-        np.linalg.inv(np.array([[float(x[j][n_cls + s][jdx]) for j, jdx in entries] for s in range(len(entries))]))
+        np.linalg.inv(
+            np.array([[float(x[j][n_cls + s][jdx]) for j, jdx in entries] for s in range(len(entries))])
+        )
         if scalars
         else None
     )

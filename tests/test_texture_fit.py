@@ -2,12 +2,14 @@
 
 import equinox as eqx
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import difftrace as dt
 import fitting
+from fitting import _stencil, _texture
 
 jax.config.update("jax_enable_x64", True)
 
@@ -58,12 +60,33 @@ def test_a_noise_free_wall_is_recovered_texel_by_texel_with_the_scalars():
     assert r.goodness.verdict == "consistent"
 
 
-def test_probed_standard_errors_match_the_dense_inverse_within_their_stated_error():
+def _spy_stencil(monkeypatch):
+    """What each texture fit's standard errors assembled J^T J from (`_texture._assembled`)."""
+    seen = []
+    assembled = _texture._assembled
+
+    def spy(problem, y, blocks, entries):
+        stencil = assembled(problem, y, blocks, entries)
+        seen.append({"problem": problem, "y": y, "blocks": blocks, "entries": entries, "stencil": stencil})
+        return stencil
+
+    monkeypatch.setattr(_texture, "_assembled", spy)
+    return seen
+
+
+@pytest.mark.parametrize("route", ["stencil", "products"])
+def test_probed_standard_errors_match_the_dense_inverse_within_their_stated_error(route, monkeypatch):
+    # The probes' solves run on J^T J assembled as a stencil where it reproduces J^T J,
+    # else on J^T J's own products (forced here by trying no reach): both as exact.
+    if route == "products":
+        monkeypatch.setattr(_texture, "_STENCIL_REACHES", ())
+    seen = _spy_stencil(monkeypatch)
     scene, _ = wall(size=24, texels=12)
     rng = np.random.default_rng(1)
     noise = 0.01
     target = np.asarray(dt.render(scene)) + noise * rng.normal(size=(24, 24, 3))
     r = fitting.fit_texture(start_of(scene), target, free=("ci", "cs", "es"), noise=noise, spacing=8)
+    assert [x["stencil"] is not None for x in seen] == [route == "stencil"]
     # The exact covariance: J of the image w.r.t. (ci texels, cs, log es) at the fit, dense.
     fitted = r.scene
     used = r.determined["ci"].reshape(-1)
@@ -94,6 +117,53 @@ def test_probed_standard_errors_match_the_dense_inverse_within_their_stated_erro
     err = np.abs(probed / exact - 1)
     assert err.max() <= max(r.probing_error, 1e-6), (err.max(), r.probing_error)
     assert r.probing_error < 0.05 and np.median(err) < 0.01
+
+
+def _dense(products, n, unravel):
+    """A linear map of the free values (dicts) as a dense matrix, column by column."""
+    units = jax.vmap(unravel)(jnp.eye(n))
+    return np.asarray(jax.vmap(lambda d: jax.flatten_util.ravel_pytree(d)[0])(products(units))).T
+
+
+@pytest.mark.parametrize("case", ["wall", "ball, antialiased", "two objects, antialiased"])
+def test_the_stencil_of_jtj_is_jtj_or_is_not_used(case, monkeypatch):
+    # A stencil assembled on an assumed reach is kept only where it reproduces J^T J:
+    # compared here entry by entry with the dense J^T J of the same problem, and a reach
+    # too short (0: texels one apart share pixels) is refused.
+    seen = _spy_stencil(monkeypatch)
+    if case == "wall":
+        scene, _ = wall(size=24, texels=12)
+        start, free, samples = start_of(scene), ("ci", "cs", "es"), 1
+    else:
+        v, u = np.meshgrid(np.linspace(0.2, 0.8, 6), np.linspace(0.2, 0.8, 12), indexing="ij")
+        true = np.stack([u, v, 0.5 + 0 * u], -1)
+        (scene,) = ball_views(true, [0.3], 28)
+        if case.startswith("two"):
+            wall_scene, _ = wall(size=28, texels=6)
+            back = eqx.tree_at(lambda p: p.point, wall_scene.objects[0], jnp.asarray([-1.0, 1.0, 1.5]))
+            scene = dt.Scene(scene.camera, [scene.objects[0], back], scene.lights, ambient=scene.ambient)
+            start = scene.with_materials([dt.Material(dt.Texture(np.full(true.shape, 0.5)), 0.0, 10.0)] * 2)
+        else:
+            start = scene.with_materials([dt.Material(dt.Texture(np.full(true.shape, 0.5)), 0.0, 10.0)])
+        free, samples = ("ci",), 2
+    target = dt.render(scene, samples=samples)
+    fitting.fit_texture(start, target, free=free, noise=0.01, samples=samples)
+    (x,) = seen
+    flat, unravel = jax.flatten_util.ravel_pytree(x["y"])
+    exact = _dense(lambda units: _texture._products(x["problem"], x["y"], units), flat.size, unravel)
+    assert np.abs(exact - exact.T).max() <= 1e-12 * np.abs(exact).max()
+    stencil = x["stencil"]
+    if case == "wall":
+        assert stencil is not None and stencil.reach == 1
+    if stencil is not None:
+        got = _dense(jax.vmap(stencil), flat.size, unravel)
+        assert np.abs(got - exact).max() <= 1e-12 * np.abs(exact).max(), np.abs(got - exact).max()
+
+    def products(stacked):
+        return {k: np.asarray(v) for k, v in _texture._products(x["problem"], x["y"], stacked).items()}
+
+    wrap = {k: dict(x["problem"].wrap)[k[0]] for k in x["problem"].maps}
+    assert _stencil.assemble(products, x["y"], x["blocks"], x["entries"], wrap, reach=0) is None
 
 
 def test_standard_errors_agree_with_the_spread_over_noisy_draws():
