@@ -13,9 +13,10 @@ linearised shading pass and its transpose; the standard errors' conjugate-gradie
 solves run on it.
 
 The stencil is assembled for an assumed reach, and one more product, of a random
-vector, checks it: where they differ beyond rounding (pixels see texels further apart:
-an antialiased silhouette between two textured objects, a mesh's texture seams, texels
-smaller than pixels), `assemble` returns None and the solves use J^T J's own products.
+vector, checks it: where they differ beyond rounding (pixels see texels further apart,
+as antialiased pixels can at texels smaller than a pixel, a mesh's texture seams or a
+silhouette between two textured objects), `assemble` returns None and the solves use
+J^T J's own products.
 """
 
 import math

@@ -135,11 +135,11 @@ def test_the_stencil_of_jtj_is_jtj_or_is_not_used(case, monkeypatch):
         scene, _ = wall(size=24, texels=12)
         start, free, samples = start_of(scene), ("ci", "cs", "es"), 1
     else:
-        v, u = np.meshgrid(np.linspace(0.2, 0.8, 6), np.linspace(0.2, 0.8, 12), indexing="ij")
+        v, u = np.meshgrid(np.linspace(0.2, 0.8, 4), np.linspace(0.2, 0.8, 8), indexing="ij")
         true = np.stack([u, v, 0.5 + 0 * u], -1)
-        (scene,) = ball_views(true, [0.3], 28)
+        (scene,) = ball_views(true, [0.3], 20)
         if case.startswith("two"):
-            wall_scene, _ = wall(size=28, texels=6)
+            wall_scene, _ = wall(size=20, texels=4)
             back = eqx.tree_at(lambda p: p.point, wall_scene.objects[0], jnp.asarray([-1.0, 1.0, 1.5]))
             scene = dt.Scene(scene.camera, [scene.objects[0], back], scene.lights, ambient=scene.ambient)
             start = scene.with_materials([dt.Material(dt.Texture(np.full(true.shape, 0.5)), 0.0, 10.0)] * 2)
@@ -147,7 +147,7 @@ def test_the_stencil_of_jtj_is_jtj_or_is_not_used(case, monkeypatch):
             start = scene.with_materials([dt.Material(dt.Texture(np.full(true.shape, 0.5)), 0.0, 10.0)])
         free, samples = ("ci",), 2
     target = dt.render(scene, samples=samples)
-    fitting.fit_texture(start, target, free=free, noise=0.01, samples=samples)
+    fitting.fit_texture(start, target, free=free, noise=0.01, samples=samples, max_steps=4)  # any point will do
     (x,) = seen
     flat, unravel = jax.flatten_util.ravel_pytree(x["y"])
     exact = _dense(lambda units: _texture._products(x["problem"], x["y"], units), flat.size, unravel)
@@ -158,6 +158,25 @@ def test_the_stencil_of_jtj_is_jtj_or_is_not_used(case, monkeypatch):
     if stencil is not None:
         got = _dense(jax.vmap(stencil), flat.size, unravel)
         assert np.abs(got - exact).max() <= 1e-12 * np.abs(exact).max(), np.abs(got - exact).max()
+    else:
+        # Refused: at each reach tried, J^T J couples two textures or texels further
+        # apart, or an axis that wraps has no period of classes that far apart.
+        maps, wrap = x["problem"].maps, dict(x["problem"].wrap)
+        (h, w), label = np.shape(x["y"][maps[0]])[:2], {}
+        for n, k in enumerate(maps):
+            shape = np.shape(x["y"][k])
+            i, j = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
+            label[k] = np.stack([np.broadcast_to(a[..., None], shape) for a in (i, j, np.full(i.shape, n))])
+        rows, cols, keys = (
+            np.asarray(jax.flatten_util.ravel_pytree({k: v[m] for k, v in label.items()})[0]) for m in range(3)
+        )
+        a, b = np.nonzero(np.abs(exact) > 1e-12 * np.abs(exact).max())
+        wrap_u, wrap_v = (any(wrap[k[0]][m] for k in maps) for m in (0, 1))
+        di, dj = np.abs(rows[a] - rows[b]), np.abs(cols[a] - cols[b])
+        di, dj = (np.minimum(di, h - di) if wrap_v else di), (np.minimum(dj, w - dj) if wrap_u else dj)
+        for reach in _texture._STENCIL_REACHES:
+            no_period = _stencil._period(w, reach, wrap_u) is None or _stencil._period(h, reach, wrap_v) is None
+            assert no_period or np.any((keys[a] != keys[b]) | (np.maximum(di, dj) > reach)), (case, reach)
 
     def products(stacked):
         return {k: np.asarray(v) for k, v in _texture._products(x["problem"], x["y"], stacked).items()}
