@@ -512,9 +512,9 @@ def fit_texture(
 
     warnings = []
     t2 = time.perf_counter()
-    se_tex, se_val, probing_error, cg_steps, weak = {}, {}, float("nan"), 0, 0
+    se_tex, se_val, probing_error, cg_steps, weak, (unsolved, probes) = {}, {}, float("nan"), 0, 0, (0, 0)
     if errors:
-        se_tex, se_val, probing_error, cg_steps, weak = _standard_errors(
+        se_tex, se_val, probing_error, cg_steps, weak, (unsolved, probes) = _standard_errors(
             problem, sol.value, theta, sigma, spacing
         )
     t_err = time.perf_counter() - t2
@@ -567,6 +567,12 @@ def fit_texture(
             f"{weak} texel values are weakly determined: their standard errors are over "
             f"{math.sqrt(WEAK):.0f}x what the pixels that see each would give it alone (neighbouring texels trade "
             "off against each other: the texture is finer than the image there)"
+        )
+    if unsolved:
+        warnings.append(
+            f"no standard errors: {unsolved} of the {probes} conjugate-gradient solves that probe (J^T J)^-1 did "
+            f"not converge in {_CG_STEPS} iterations ({np.dtype(dtype).name}: J^T J too ill-conditioned for its "
+            "rounding, or a value the image barely determines)"
         )
     if errors and probing_error > 0.05:
         warnings.append(
@@ -838,8 +844,9 @@ def _solve(problem: _Problem, y0, max_steps, rtol, atol):
     )
 
 
-#: Probes solved side by side (`_cg_solves`).
+#: Probes solved side by side (`_cg_solves`), and the iterations one may take.
 _PROBES_AT_ONCE = 1
+_CG_STEPS = 2000
 #: The reaches a stencil of J^T J is tried at (`fitting._stencil`), in order.
 _STENCIL_REACHES = (1, 2)
 
@@ -858,9 +865,10 @@ def _normal(problem: _Problem, y):
     return normal
 
 
-def _cg_solves(normal, structure, probes, at_once: int):
+def _cg_solves(normal, structure, probes, at_once: int, max_steps: int):
     """``normal^-1 b`` for every probe `b` (stacked), by conjugate gradients, `at_once`
-    side by side; with the iterations each took. One at a time: four side by side
+    side by side, at most `max_steps` iterations each; with the iterations each took
+    and whether it converged (to a finite value). One at a time: four side by side
     (vmapped) on J^T J's own products took 1.5x as long a probe for J v and 2.6x for
     J^T w (the texture lookups' transposes: batched scatters) on the CPU, eight on a
     stencil 1.8x at 512x512, and they hold every probe's working arrays together
@@ -868,27 +876,34 @@ def _cg_solves(normal, structure, probes, at_once: int):
     op = lx.FunctionLinearOperator(normal, structure, tags=lx.positive_semidefinite_tag)
     # lineax's tolerances are per entry: a probe's zeros need the absolute one. An error
     # needs a few digits: these moved the errors by 2e-7 relative against rtol 1e-8,
-    # far below the probing's own (about 1e-2), in two thirds of the iterations.
-    cg = lx.CG(rtol=1e-4, atol=1e-6, max_steps=2000)
+    # far below the probing's own (about 1e-2), in two thirds of the iterations. The
+    # absolute one is at least 1e4 eps: rounding leaves each entry of the residual about
+    # eps |J^T J| |x|, and a weakly determined scalar's probe (|x| about 2e3 in float32's
+    # test) kept float32's above 1e-6 until conjugate gradients broke down.
+    eps = float(jnp.finfo(jax.tree.leaves(structure)[0].dtype).eps)
+    cg = lx.CG(rtol=1e-4, atol=max(1e-6, 1e4 * eps), max_steps=max_steps)
 
     def one(b):
         sol = lx.linear_solve(op, b, cg, throw=False)
-        return sol.value, sol.stats["num_steps"]
+        ok = (sol.result == lx.RESULTS.successful) & jnp.all(
+            jnp.asarray([jnp.all(jnp.isfinite(v)) for v in jax.tree.leaves(sol.value)])
+        )
+        return sol.value, sol.stats["num_steps"], ok
 
     return jax.lax.map(one, probes, batch_size=at_once)
 
 
 @eqx.filter_jit
-def _probe_solves(problem: _Problem, y, probes, at_once: int):
+def _probe_solves(problem: _Problem, y, probes, at_once: int, max_steps: int):
     """``(J^T J)^-1 b`` at `y` for every probe `b` on J^T J's own products."""
-    return _cg_solves(_normal(problem, y), jax.eval_shape(lambda: y), probes, at_once)
+    return _cg_solves(_normal(problem, y), jax.eval_shape(lambda: y), probes, at_once, max_steps)
 
 
 @eqx.filter_jit
-def _stencil_solves(stencil: _stencil.Stencil, structure, probes, at_once: int):
+def _stencil_solves(stencil: _stencil.Stencil, structure, probes, at_once: int, max_steps: int):
     """``(J^T J)^-1 b`` for every probe `b` on J^T J's stencil (the free values of
     `structure`, `jax.ShapeDtypeStruct`s)."""
-    return _cg_solves(stencil, structure, probes, at_once)
+    return _cg_solves(stencil, structure, probes, at_once, max_steps)
 
 
 @eqx.filter_jit
@@ -915,7 +930,9 @@ def _assembled(problem: _Problem, y, blocks, entries):
 def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
     """Standard errors of the free values at `y` (scaled variables): the diagonal of
     ``sigma^2 (J^T J)^-1`` by probing (see the module's docstring). Returns ``(per
-    texture, per scalar, probing error, CG iterations)``.
+    texture, per scalar, probing error, CG iterations, weakly determined values,
+    (probes whose solve did not converge, probes))``; where any did not, every error
+    is NaN.
 
     A probe is one colour class (texels `spacing` apart) of one block: a whole texture
     where it is the only free one (its channels couple only through the free scalars,
@@ -964,12 +981,13 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
     stacked = {k: jnp.asarray(np.stack([pr[k] for pr in probes])) for k in free}
     stencil = _assembled(problem, y, blocks, entries)
     if stencil is None:
-        values, counts = _probe_solves(problem, y, stacked, _PROBES_AT_ONCE)
+        values, counts, ok = _probe_solves(problem, y, stacked, _PROBES_AT_ONCE, _CG_STEPS)
     else:
         structure = {k: jax.ShapeDtypeStruct(np.shape(v), v.dtype) for k, v in y.items()}
-        values, counts = _stencil_solves(stencil, structure, stacked, _PROBES_AT_ONCE)
+        values, counts, ok = _stencil_solves(stencil, structure, stacked, _PROBES_AT_ONCE, _CG_STEPS)
     x = {k: _host(v) for k, v in values.items()}
     cg_steps = int(np.max(_host(counts)))
+    failed = int(np.sum(~_host(ok)))
     n_cls = len(blocks) * spacing * spacing
     # The scalars' columns of the inverse: at the texels (X_t) and at the scalars (their block).
     xt = (
@@ -1033,4 +1051,8 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
         var = float(x[k][n_cls + s][idx]) / float(np.asarray(_host(scale[k]))[idx]) ** 2
         se = sigma * math.sqrt(max(var, 0.0))
         se_val[k][idx] = se * float(np.exp(np.asarray(_host(theta[k]))[idx])) if k[1] == "es" else se
-    return se_tex, se_val, worst, cg_steps, weak
+    if failed:  # an unconverged solve's column is not the inverse's: no error is given
+        se_tex = {k: np.full_like(v, np.nan) for k, v in se_tex.items()}
+        se_val = {k: np.full_like(v, np.nan) for k, v in se_val.items()}
+        worst = float("nan")
+    return se_tex, se_val, worst, cg_steps, weak, (failed, len(probes))

@@ -185,6 +185,36 @@ def test_the_stencil_of_jtj_is_jtj_or_is_not_used(case, monkeypatch):
     assert _stencil.assemble(products, x["y"], x["blocks"], x["entries"], wrap, reach=0) is None
 
 
+def test_a_float32_fit_gets_float64s_standard_errors_or_none_and_says_so(monkeypatch):
+    # float32's rounding leaves each entry of a probe's residual about eps |J^T J| |x|:
+    # with a weakly determined es, above an absolute tolerance of 1e-6, where the solves
+    # ran to their limit and broke down (errors of 0, NaN or 144 for 0.005, reported
+    # as if exact). Now as float64's; a solve that does not converge gives no errors.
+    rng = np.random.default_rng(0)
+    true = rng.uniform(0.1, 0.9, (12, 12, 3))
+    plane = dt.Plane(
+        (-1, 1, 0), (0, 0, -1), dt.Material(dt.Texture(true), 0.3, 20.0), u_axis=(0.5, 0, 0), v_axis=(0, -0.5, 0)
+    )
+    cam = dt.Camera(eye=(0, 0, -1.75), look_at=(0, 0, 0), fov=60, width=48, height=48)
+    scene = dt.Scene(cam, [plane], [dt.PointLight((0.5, 0.6, -1.5))], ambient=0.15)
+    target = (np.asarray(dt.render(scene)) + 0.01 * rng.normal(size=(48, 48, 3))).astype(np.float32)
+    start = scene.with_materials([dt.Material(dt.Texture(np.full((12, 12, 3), 0.5)), 0.5, 10.0)])
+    a = fitting.fit_texture(start, target, free=("ci", "cs", "es"), noise=0.01)
+    with jax.enable_x64(False):  # as a user's float32 session is
+        b = fitting.fit_texture(start.astype(jnp.float32), target, free=("ci", "cs", "es"), noise=0.01)
+    assert b.cg_steps < 100 and not any("conjugate-gradient" in w for w in b.warnings), b
+    for k in ("cs", "es"):
+        assert abs(b.errors[k] / a.errors[k] - 1) < 0.01, (k, b.errors[k], a.errors[k])
+    ratio = b.standard_errors["ci"] / a.standard_errors["ci"]
+    assert np.nanmax(np.abs(ratio - 1)) < 0.01 and np.isfinite(ratio).sum() == 432
+    monkeypatch.setattr(_texture, "_CG_STEPS", 3)
+    with jax.enable_x64(False):
+        short = fitting.fit_texture(start.astype(jnp.float32), target, free=("ci", "cs", "es"), noise=0.01)
+    assert np.isnan(short.errors["es"]) and np.isnan(short.standard_errors["ci"]).all()
+    (said,) = [w for w in short.warnings if "conjugate-gradient" in w]
+    assert said.startswith("no standard errors: ") and "did not converge in 3 iterations (float32" in said, said
+
+
 def test_standard_errors_agree_with_the_spread_over_noisy_draws():
     scene, true = wall(size=32, texels=8)
     clean = np.asarray(dt.render(scene))
