@@ -839,9 +839,20 @@ def _solve(problem: _Problem, y0, max_steps, rtol, atol):
     solver = optx.LevenbergMarquardt(
         rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.CG(rtol=1e-6, atol=_tiny(y0), max_steps=1000))
     )
-    return optx.least_squares(
-        _residual, solver, y0, args=problem, max_steps=max_steps, throw=False, options={"jac": "fwd"}
+    dtypes = jax.tree.map(lambda v: v.dtype, y0)
+    # Under x64 optimistix's damping is a float64 scalar, which would make the damped
+    # system's variables float64 and refuse float32 ones: a float32 problem's variables
+    # are then solved for in float64 (its residual, the shading, stays float32).
+    wide = jax.config.jax_enable_x64 and any(d == jnp.float32 for d in jax.tree.leaves(dtypes))
+
+    def residual(y, problem):
+        return _residual(jax.tree.map(lambda v, d: v.astype(d), y, dtypes) if wide else y, problem)
+
+    start = jax.tree.map(lambda v: v.astype(jnp.float64), y0) if wide else y0
+    sol = optx.least_squares(
+        residual, solver, start, args=problem, max_steps=max_steps, throw=False, options={"jac": "fwd"}
     )
+    return eqx.tree_at(lambda s: s.value, sol, jax.tree.map(lambda v, d: v.astype(d), sol.value, dtypes))
 
 
 #: Probes solved side by side (`_cg_solves`), and the iterations one may take.

@@ -202,11 +202,16 @@ def test_a_float32_fit_gets_float64s_standard_errors_or_none_and_says_so(monkeyp
     a = fitting.fit_texture(start, target, free=("ci", "cs", "es"), noise=0.01)
     with jax.enable_x64(False):  # as a user's float32 session is
         b = fitting.fit_texture(start.astype(jnp.float32), target, free=("ci", "cs", "es"), noise=0.01)
-    assert b.cg_steps < 100 and not any("conjugate-gradient" in w for w in b.warnings), b
-    for k in ("cs", "es"):
-        assert abs(b.errors[k] / a.errors[k] - 1) < 0.01, (k, b.errors[k], a.errors[k])
-    ratio = b.standard_errors["ci"] / a.standard_errors["ci"]
-    assert np.nanmax(np.abs(ratio - 1)) < 0.01 and np.isfinite(ratio).sum() == 432
+    # A float32 scene in a float64 session (optimistix's damping was float64 there, and
+    # the solve raised "Vector and operator structures do not match").
+    c = fitting.fit_texture(start.astype(jnp.float32), target, free=("ci", "cs", "es"), noise=0.01)
+    for f in (b, c):
+        assert f.textures["ci"].dtype == np.float32 and f.converged, f
+        assert f.cg_steps < 100 and not any("conjugate-gradient" in w for w in f.warnings), f
+        for k in ("cs", "es"):
+            assert abs(f.errors[k] / a.errors[k] - 1) < 0.01, (k, f.errors[k], a.errors[k])
+        ratio = f.standard_errors["ci"] / a.standard_errors["ci"]
+        assert np.nanmax(np.abs(ratio - 1)) < 0.01 and np.isfinite(ratio).sum() == 432
     monkeypatch.setattr(_texture, "_CG_STEPS", 3)
     with jax.enable_x64(False):
         short = fitting.fit_texture(start.astype(jnp.float32), target, free=("ci", "cs", "es"), noise=0.01)
