@@ -883,7 +883,7 @@ def _cg_solves(normal, structure, probes, at_once: int, max_steps: int):
     (vmapped) on J^T J's own products took 1.5x as long a probe for J v and 2.6x for
     J^T w (the texture lookups' transposes: batched scatters) on the CPU, eight on a
     stencil 1.8x at 512x512, and they hold every probe's working arrays together
-    (`benchmarks/texture_fit.py`, "routes")."""
+    (`benchmarks/texture_fit.py`, "route")."""
     op = lx.FunctionLinearOperator(normal, structure, tags=lx.positive_semidefinite_tag)
     # lineax's tolerances are per entry: a probe's zeros need the absolute one. An error
     # needs a few digits: these moved the errors by 2e-7 relative against rtol 1e-8,
@@ -999,6 +999,9 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
     x = {k: _host(v) for k, v in values.items()}
     cg_steps = int(np.max(_host(counts)))
     failed = int(np.sum(~_host(ok)))
+    if failed:  # an unconverged solve's column is not the inverse's: no error is given
+        nan = {k: np.full(np.shape(y[k]), np.nan) for k in free}
+        return {k: nan[k] for k in maps}, {k: nan[k] for k in scalars}, float("nan"), cg_steps, 0, (failed, len(probes))
     n_cls = len(blocks) * spacing * spacing
     # The scalars' columns of the inverse: at the texels (X_t) and at the scalars (their block).
     xt = (
@@ -1007,9 +1010,7 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
         else {}
     )
     s_inv = (
-        np.linalg.inv(
-            np.array([[float(x[j][n_cls + s][jdx]) for j, jdx in entries] for s in range(len(entries))])
-        )
+        np.linalg.inv(np.array([[float(x[j][n_cls + s][jdx]) for j, jdx in entries] for s in range(len(entries))]))
         if scalars
         else None
     )
@@ -1062,8 +1063,4 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
         var = float(x[k][n_cls + s][idx]) / float(np.asarray(_host(scale[k]))[idx]) ** 2
         se = sigma * math.sqrt(max(var, 0.0))
         se_val[k][idx] = se * float(np.exp(np.asarray(_host(theta[k]))[idx])) if k[1] == "es" else se
-    if failed:  # an unconverged solve's column is not the inverse's: no error is given
-        se_tex = {k: np.full_like(v, np.nan) for k, v in se_tex.items()}
-        se_val = {k: np.full_like(v, np.nan) for k, v in se_val.items()}
-        worst = float("nan")
-    return se_tex, se_val, worst, cg_steps, weak, (failed, len(probes))
+    return se_tex, se_val, worst, cg_steps, weak, (0, len(probes))
