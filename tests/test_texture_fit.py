@@ -220,6 +220,27 @@ def test_a_float32_fit_gets_float64s_standard_errors_or_none_and_says_so(monkeyp
     assert said.startswith("no standard errors: ") and "did not converge in 3 iterations (float32" in said, said
 
 
+def test_a_wrong_ambient_is_absorbed_by_the_texels_as_the_docs_say():
+    # docs/textures.md, Limits: the lighting is held, and a ci texture absorbs much of an
+    # error in it; no verdict can see it.
+    rng = np.random.default_rng(0)
+    true = rng.uniform(0.1, 0.9, (12, 12, 3))
+
+    def scene_with(ambient):
+        plane = dt.Plane(
+            (-1, 1, 0), (0, 0, -1), dt.Material(dt.Texture(true), 0.3, 20.0), u_axis=(0.5, 0, 0), v_axis=(0, -0.5, 0)
+        )
+        cam = dt.Camera(eye=(0, 0, -1.75), look_at=(0, 0, 0), fov=60, width=48, height=48)
+        return dt.Scene(cam, [plane], [dt.PointLight((0.5, 0.6, -1.5))], ambient=ambient)
+
+    target = np.asarray(dt.render(scene_with(0.25))) + 0.01 * np.random.default_rng(1).normal(size=(48, 48, 3))
+    start = scene_with(0.15).with_materials([dt.Material(dt.Texture(np.full((12, 12, 3), 0.5)), 0.5, 10.0)])
+    r = fitting.fit_texture(start, target, free=("ci", "cs", "es"), noise=0.01)
+    z = (r.textures["ci"] - true) / r.standard_errors["ci"]
+    assert r.goodness.verdict == "consistent" and r.goodness.p_value > 0.01, r
+    assert np.sqrt(np.nanmean(z**2)) > 8, np.sqrt(np.nanmean(z**2))
+
+
 def test_standard_errors_agree_with_the_spread_over_noisy_draws():
     scene, true = wall(size=32, texels=8)
     clean = np.asarray(dt.render(scene))
