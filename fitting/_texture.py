@@ -94,13 +94,18 @@ class TextureFit:
       at `spacing` and at half of it (an estimate of the errors' own relative error,
       above the actual one in the tests).
     - `steps`, `converged`, `cg_steps` (the most iterations a conjugate-gradient solve
-      for the errors took), `timings` (seconds: trace, solve, errors, and
-      `srgb_check` where a misfit's decoded values were fitted as well), `warnings`.
+      for the errors took), `timings` (seconds: trace, solve, errors, `prior` with a
+      smoothness prior, and `srgb_check` where a misfit's decoded values were fitted as
+      well), `warnings`.
     - `residual`: ``model - target`` ``(height, width, 3)``, linear, on the pixels the
       fit used (0 elsewhere); a list of them, one a view, for several views.
     - `views`: each view's `fitting.Goodness` (`goodness` is the first misfit's, else the
       first view's). With several views `scene` is the list of the fitted views.
     - `devices`: how many devices the pixels were spread over (`mesh`).
+    - `n_effective`: the fitted values' share of the data's degrees of freedom, which
+      the goodness of fit and an estimated noise level allow for: each value's one
+      without a smoothness prior; with one, fewer (a value the prior alone sets takes
+      none), estimated from random probes of the fit's covariance.
     """
 
     scene: dt.Scene | list
@@ -122,6 +127,7 @@ class TextureFit:
     residual: np.ndarray | list
     views: list
     devices: int = 1
+    n_effective: float = float("nan")
 
     def to_dict(self) -> dict:
         """The fit's numbers as JSON values: scalar values and errors, the verdicts, the
@@ -141,6 +147,7 @@ class TextureFit:
             "errors": {k: plain(v) for k, v in self.errors.items()},
             "textures": {k: list(np.shape(v)) for k, v in self.textures.items()},
             "n_determined": int(self.n_determined),
+            "n_effective": plain(self.n_effective),
             "noise": plain(self.noise),
             "probing_error": plain(self.probing_error),
             "goodness": self.goodness.to_dict(),
@@ -195,7 +202,12 @@ class TextureFit:
     def __str__(self) -> str:
         lines = [
             f"texture fit: {'converged' if self.converged else 'did not converge'} in {self.steps} steps; "
-            f"{self.n_determined} texel values determined",
+            f"{self.n_determined} texel values determined"
+            + (
+                f" (with the scalars, worth {self.n_effective:.0f} parameters under the smoothness prior)"
+                if "prior" in self.timings and math.isfinite(self.n_effective)
+                else ""
+            ),
         ]
         for k, tex in self.textures.items():
             se = self.standard_errors[k]
@@ -490,7 +502,27 @@ def fit_texture(
     n_fitted = sum(int(np.sum(_host(fitted[k]))) for k in maps)  # entries: a ci texel counts 3
     n_fitted += sum(int(np.size(p[k])) for k in free if k not in maps)
     n_used = sum(int(np.sum(w > 0)) for w in weights)
-    dof = n_used - n_fitted
+    # (J^T J)^-1's solves, for the standard errors and the prior's share of the fit.
+    warnings = []
+    t2 = time.perf_counter()
+    layout = _layout(problem, sol.value) if errors or lam > 0 else None
+    solve = _inverse(problem, sol.value, *layout[1:]) if layout is not None else None
+    t_assembly = time.perf_counter() - t2
+    returned = 0.0  # the degrees of freedom the prior gives back (`_prior_share`)
+    if lam > 0:
+        t3 = time.perf_counter()
+        returned, _, solved = _prior_share(problem, sol.value, solve)
+        timings_prior = time.perf_counter() - t3 + (0.0 if errors else t_assembly)
+        if not solved:
+            returned = 0.0
+            warnings.append(
+                "the goodness of fit counts every texel value as a whole parameter: the smoothness prior's "
+                f"share could not be estimated (a conjugate-gradient solve did not converge in {_CG_STEPS} "
+                "iterations); with the prior each takes less, so the residual is held to a lower level than it "
+                "should be and a 'misfit' verdict may be wrong"
+            )
+    consumed = n_fitted - returned  # the fitted values' share of the data's degrees of freedom
+    dof = n_used - consumed
     # Each view's verdict; the parameters are shared, so each view is charged its share of them.
     views = [
         assess(
@@ -498,7 +530,7 @@ def fit_texture(
             model,
             g,
             noise=v_noise,
-            n_free=round(n_fitted * int(np.sum(w > 0)) / max(n_used, 1)),
+            n_free=round(consumed * int(np.sum(w > 0)) / max(n_used, 1)),
             n_objects=len(x.objects),
             dtype=dtype,
         )
@@ -510,14 +542,13 @@ def fit_texture(
     else:
         sigma = math.sqrt(float(np.sum(r_data**2)) / dof) if dof > 0 else float("nan")
 
-    warnings = []
-    t2 = time.perf_counter()
+    t4 = time.perf_counter()
     se_tex, se_val, probing_error, cg_steps, weak, (unsolved, probes) = {}, {}, float("nan"), 0, 0, (0, 0)
     if errors:
         se_tex, se_val, probing_error, cg_steps, weak, (unsolved, probes) = _standard_errors(
-            problem, sol.value, theta, sigma, spacing
+            problem, sol.value, theta, sigma, spacing, layout, solve
         )
-    t_err = time.perf_counter() - t2
+    t_err = time.perf_counter() - t4 + t_assembly if errors else 0.0
 
     textures, standard_errors = {}, {}
     for k in maps:
@@ -562,6 +593,14 @@ def fit_texture(
                 "level of the whole image over what its own pixels determine)"
             )
         warnings += [w if len(views) == 1 else f"view {v}: {w}" for w in found]
+    if lam > 0 and any(g.verdict == "misfit" for g in views):
+        prior_loss = float(np.sum(_host(problem.prior(theta)).astype(np.float64) ** 2))
+        share = prior_loss / (prior_loss + float(np.sum(r_data**2)))
+        warnings.append(
+            f"the smoothness prior (weight {lam:g}) may cause the misfit: it holds the texture smoother than the "
+            f"target shows wherever the texture varies faster, and its terms are {100 * share:.2g}% of the "
+            "fitted loss; fit with a smaller smoothness (or 0) to tell"
+        )
     if weak:
         warnings.append(
             f"{weak} texel values are weakly determined: their standard errors are over "
@@ -584,6 +623,8 @@ def fit_texture(
         warnings.append(f"{n_clipped} clipped (censored) channels of the target are left out of the fit")
     residuals = [np.where(w > 0, model - image, 0.0) for w, model, image in zip(weights, models, images)]
     timings = {"trace": t_trace, "solve": t_solve, "errors": t_err}
+    if lam > 0:
+        timings["prior"] = timings_prior
     if len(scenes) == 1 and not _decoding.get():  # a target of sRGB codes? (as `fit` checks)
 
         def refit(decoded):
@@ -621,6 +662,7 @@ def fit_texture(
         warnings=warnings,
         residual=residuals[0] if len(scenes) == 1 else residuals,
         views=views,
+        n_effective=consumed,
     )
 
 
@@ -738,15 +780,18 @@ class _Problem(eqx.Module):
             parts.append((sw * (model - image)).reshape(-1))
         return parts[0] if len(parts) == 1 else jnp.concatenate(parts)
 
-    def residual(self, y):
-        theta = self.unscale(y)
-        r = self.data_residual(theta)
-        if self.smoothness == 0:
-            return r
+    def prior(self, theta):
+        """The smoothness prior's residual: sqrt(w) times each free texture's
+        neighbour differences (needs `smoothness` > 0)."""
         p = self.physical(theta)
         wrap = dict(self.wrap)
         prior = [_neighbour_differences(p[k], wrap[k[0]]) for k in self.maps]
-        return jnp.concatenate([r, math.sqrt(self.smoothness) * jnp.concatenate(prior)])
+        return math.sqrt(self.smoothness) * jnp.concatenate(prior)
+
+    def residual(self, y):
+        theta = self.unscale(y)
+        r = self.data_residual(theta)
+        return r if self.smoothness == 0 else jnp.concatenate([r, self.prior(theta)])
 
 
 def _tiny(y) -> float:
@@ -938,9 +983,79 @@ def _assembled(problem: _Problem, y, blocks, entries):
     return None
 
 
-def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
+def _layout(problem: _Problem, y):
+    """Per texture every flat entry's row, column and channel; the blocks a probe covers
+    one colour class of (see `_standard_errors`); each scalar coefficient's entries."""
+    where = {}
+    for k in problem.maps:
+        shape = y[k].shape
+        i, j = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
+        ch = np.zeros(shape[:2], int)
+        if len(shape) == 3:
+            i, j = (np.repeat(x[..., None], shape[2], -1) for x in (i, j))
+            ch = np.broadcast_to(np.arange(shape[2]), shape)
+        where[k] = (i.reshape(-1), j.reshape(-1), np.asarray(ch).reshape(-1))
+    blocks = (
+        [(k, None) for k in problem.maps]
+        if len(problem.maps) == 1
+        else [(k, c) for k in problem.maps for c in range(y[k].shape[2] if y[k].ndim == 3 else 1)]
+    )
+    entries = [(k, idx) for k in problem.free if k not in problem.maps for idx in np.ndindex(y[k].shape)]
+    return where, blocks, entries
+
+
+def _inverse(problem: _Problem, y, blocks, entries):
+    """A function of stacked probes `b` giving ``(J^T J)^-1 b`` at `y` (with each solve's
+    iterations and whether it converged): on J^T J's stencil where one reproduces it,
+    else on its own products."""
+    stencil = _assembled(problem, y, blocks, entries)
+    if stencil is None:
+        return lambda stacked: _probe_solves(problem, y, stacked, _PROBES_AT_ONCE, _CG_STEPS)
+    structure = {k: jax.ShapeDtypeStruct(np.shape(v), v.dtype) for k, v in y.items()}
+    return lambda stacked: _stencil_solves(stencil, structure, stacked, _PROBES_AT_ONCE, _CG_STEPS)
+
+
+#: Random sign vectors that estimate the smoothness prior's share (`_prior_share`).
+_PRIOR_PROBES = 32
+
+
+@eqx.filter_jit
+def _prior_probes(problem: _Problem, y, z):
+    """``J_p^T z`` for each row of `z` (stacked), J_p the prior's rows of J at `y`."""
+    _, vjp_fn = jax.vjp(lambda v: problem.prior(problem.unscale(v)), y)
+    return jax.vmap(lambda row: vjp_fn(row)[0])(z)
+
+
+@eqx.filter_jit
+def _prior_norms(problem: _Problem, y, vectors):
+    """``|J_p v|^2`` for each of `vectors` (stacked)."""
+    _, jvp_fn = jax.linearize(lambda v: problem.prior(problem.unscale(v)), y)
+    return jax.vmap(lambda v: jnp.sum(jvp_fn(v) ** 2))(vectors)
+
+
+def _prior_share(problem: _Problem, y, solve):
+    """The degrees of freedom the smoothness prior gives back to the residual:
+    ``tr((C A)^2)``, C = (J^T J)^-1 and A = J_p^T J_p the prior's part of J^T J.
+
+    The residual of a fit with P values and a prior has ``E|r|^2 = sigma^2 (m - P +
+    tr((C A)^2))`` (m data values; a value the prior alone sets takes none, one the
+    data alone sets a whole one). Estimated as the mean of ``|J_p C J_p^T z|^2`` over
+    `_PRIOR_PROBES` random sign vectors z (Hutchinson's estimator of the trace of
+    ``(J_p C J_p^T)^2``). Returns ``(estimate, its standard error, whether every solve
+    converged)``."""
+    rows = jax.eval_shape(lambda: problem.prior(problem.unscale(y)))
+    z = np.random.default_rng(0).choice(np.array([-1.0, 1.0]), size=(_PRIOR_PROBES,) + rows.shape)
+    values, _, ok = solve(_prior_probes(problem, y, jnp.asarray(z, rows.dtype)))
+    if not bool(np.all(_host(ok))):
+        return float("nan"), float("nan"), False
+    q = _host(_prior_norms(problem, y, values)).astype(np.float64)
+    return float(q.mean()), float(q.std(ddof=1) / math.sqrt(q.size)), True
+
+
+def _standard_errors(problem: _Problem, y, theta, sigma, spacing, layout, solve):
     """Standard errors of the free values at `y` (scaled variables): the diagonal of
-    ``sigma^2 (J^T J)^-1`` by probing (see the module's docstring). Returns ``(per
+    ``sigma^2 (J^T J)^-1`` by probing (see the module's docstring), its solves by
+    `solve` (`_inverse`) on the probes of `layout` (`_layout`). Returns ``(per
     texture, per scalar, probing error, CG iterations, weakly determined values,
     (probes whose solve did not converge, probes))``; where any did not, every error
     is NaN.
@@ -951,22 +1066,7 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
     the cs texel at the same place see the same pixels: their entry of the inverse is
     large)."""
     free, maps, mask, scale = problem.free, problem.maps, problem.mask, problem.scale
-    # Per texture, every flat entry's row, column and channel.
-    where = {}
-    for k in maps:
-        shape = y[k].shape
-        i, j = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
-        ch = np.zeros(shape[:2], int)
-        if len(shape) == 3:
-            i, j = (np.repeat(x[..., None], shape[2], -1) for x in (i, j))
-            ch = np.broadcast_to(np.arange(shape[2]), shape)
-        where[k] = (i.reshape(-1), j.reshape(-1), np.asarray(ch).reshape(-1))
-    single = len(maps) == 1
-    blocks = (
-        [(k, None) for k in maps]
-        if single
-        else [(k, c) for k in maps for c in range(y[k].shape[2] if y[k].ndim == 3 else 1)]
-    )
+    where, blocks, entries = layout
     scalars = [k for k in free if k not in maps]
     zeros = {k: np.zeros(y[k].shape, np.asarray(y[k]).dtype) for k in free}
 
@@ -984,18 +1084,12 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing):
                 index[(bk, a, b)] = len(probes)
                 probes.append(v)
     # One probe an entry of each scalar coefficient (an RGB ci has three).
-    entries = [(k, idx) for k in scalars for idx in np.ndindex(y[k].shape)]
     for k, idx in entries:
         unit = np.zeros(y[k].shape, zeros[k].dtype)
         unit[idx] = 1.0
         probes.append({**zeros, k: unit})
     stacked = {k: jnp.asarray(np.stack([pr[k] for pr in probes])) for k in free}
-    stencil = _assembled(problem, y, blocks, entries)
-    if stencil is None:
-        values, counts, ok = _probe_solves(problem, y, stacked, _PROBES_AT_ONCE, _CG_STEPS)
-    else:
-        structure = {k: jax.ShapeDtypeStruct(np.shape(v), v.dtype) for k, v in y.items()}
-        values, counts, ok = _stencil_solves(stencil, structure, stacked, _PROBES_AT_ONCE, _CG_STEPS)
+    values, counts, ok = solve(stacked)
     x = {k: _host(v) for k, v in values.items()}
     cg_steps = int(np.max(_host(counts)))
     failed = int(np.sum(~_host(ok)))

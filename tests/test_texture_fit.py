@@ -287,6 +287,66 @@ def test_texels_no_pixel_sees_are_named_and_a_prior_fills_them():
     assert any("smoothness prior alone (weight 0.001)" in w for w in full.warnings)
 
 
+def smooth_wall(size=40, texels=16, *, vary=0.0):
+    """A wall whose ci texture is smooth (a constant colour, plus `vary` times a ripple
+    four texels long) and its flat start."""
+    scene, _ = wall(size=size, texels=texels)
+    i, j = np.mgrid[0:texels, 0:texels]
+    ripple = np.sin(np.pi * i / 2)[..., None] * np.sin(np.pi * j / 2)[..., None]
+    true = np.array([0.6, 0.5, 0.4]) + vary * ripple * np.ones(3)
+    scene = eqx.tree_at(lambda s: s.objects[0].material.ci, scene, dt.Texture(true))
+    return scene, true
+
+
+def test_with_a_smoothness_prior_the_residual_is_charged_only_the_values_it_determines():
+    """A texel the prior ties to its neighbours takes less than one of the data's degrees
+    of freedom: the goodness of fit and the estimated noise count what each takes
+    (`n_effective`, against the dense Jacobian's P - tr((C A)^2)), so a smooth texture
+    in noise is 'consistent' under a strong prior, and the noise is estimated right."""
+    scene, _ = smooth_wall()
+    clean = np.asarray(dt.render(scene))
+    target = clean + 0.01 * np.random.default_rng(1).normal(size=clean.shape)
+    start = start_of(scene)
+    captured = {}
+    solve = _texture._solve
+
+    def spy(problem, y0, *args):
+        sol = solve(problem, y0, *args)
+        captured["problem"], captured["y"] = problem, sol.value
+        return sol
+
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(_texture, "_solve", spy)
+        given = fitting.fit_texture(start, target, free=("ci", "cs", "es"), noise=0.01, smoothness=10.0, errors=False)
+    problem, y = captured["problem"], captured["y"]
+    flat, unravel = jax.flatten_util.ravel_pytree(y)
+    jac = np.asarray(jax.jacfwd(lambda f: problem.residual(unravel(f)))(flat))
+    rows = problem.data_residual(problem.unscale(y)).shape[0]
+    data, prior = jac[:rows], jac[rows:]
+    ca = np.linalg.solve(data.T @ data + prior.T @ prior, prior.T @ prior)
+    exact = flat.size - np.trace(ca @ ca)
+    nu = given.goodness.dof
+    assert exact < 0.5 * flat.size  # the prior sets most of it
+    assert abs(given.n_effective - exact) < 0.1 * np.sqrt(2 * nu), (given.n_effective, exact)
+    assert given.goodness.verdict == "consistent", given
+    assert 0.05 < given.goodness.p_value
+    assert "worth" in str(given) and "under the smoothness prior" in str(given)
+    estimated = fitting.fit_texture(start, target, free=("ci", "cs", "es"), smoothness=10.0, errors=False)
+    assert abs(estimated.noise / 0.01 - 1) < 0.03, estimated.noise
+    assert estimated.goodness.verdict == "consistent"
+
+
+def test_a_prior_too_strong_for_the_texture_is_a_misfit_that_names_the_prior():
+    scene, _ = smooth_wall(vary=0.25)
+    clean = np.asarray(dt.render(scene))
+    target = clean + 0.01 * np.random.default_rng(2).normal(size=clean.shape)
+    r = fitting.fit_texture(start_of(scene), target, noise=0.01, smoothness=10.0, errors=False)
+    assert r.goodness.verdict == "misfit"
+    assert any("smoothness prior (weight 10) may cause the misfit" in w for w in r.warnings), r.warnings
+    weak = fitting.fit_texture(start_of(scene), target, noise=0.01, smoothness=1e-4, errors=False)
+    assert weak.goodness.verdict == "consistent", weak
+
+
 def test_a_target_the_model_cannot_explain_says_so():
     scene, _ = wall(size=32, texels=8)
     shifted = eqx.tree_at(lambda s: s.lights[0].position, scene, jnp.asarray([-0.8, -0.5, -1.0]))
