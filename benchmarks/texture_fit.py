@@ -7,15 +7,18 @@ The problem: a wall (a plane) seen face on, lit by a point light and an ambient 
 its ci a texture of random texels in [0.1, 0.9]; the target is rendered by the same
 code (noise-free), the fit starts from a texture of 0.5 everywhere, float64. "first s"
 is the first call of `fitting.fit_texture` with `errors=False` (tracing, compiling,
-solving), "solve s" the steady solve; "CG / step" the conjugate-gradient iterations of
-the first Levenberg-Marquardt step's normal equations (solved apart, with the fit's
-tolerances); "errors s" the standard-error map by probing (spacing 8: 64 solves),
+solving), "solve s" the steady solve (the minimum over the linear values, then
+Levenberg-Marquardt); "CG / step" the conjugate-gradient iterations of the normal
+equations at the start (solved apart, to tolerance 1e-6); "errors s" the standard-error map by probing (spacing 8: 64 solves),
 "CG / probe" the most iterations one took, "probing" the estimate of its relative error
 the fit reports. "RSS MB" is the process's peak resident memory after the row. "route":
 the standard-error map's time with its conjugate-gradient solves on J^T J's own
 products (a linearised shading pass and its transpose), 4 probes side by side
 (vmapped) or 1 at a time, and on J^T J assembled as a stencil (`fitting._stencil`), as
 the fit solves them; interleaved, noise given; the speed-up is over the first.
+"solve": a noisy target (noise 0.01) fitted for ci, cs and es from cs 0.5 and es 10, by
+Levenberg-Marquardt alone from there and as the fit solves it (the minimum over ci and
+cs for the best es, then Levenberg-Marquardt); interleaved, steady.
 
 Adam (optax) minimises the same sum of squares over the texels (clipped to [0, 1]
 after each step), from the same start, at the learning rates listed; "to 1e-3" is the
@@ -64,19 +67,20 @@ def rss_mb() -> float:
 
 
 def first_step_cg(start, target) -> int:
-    """CG iterations of the first LM step's normal equations, with the fit's tolerances."""
+    """CG iterations of the normal equations at the start (the first solve of the fit's
+    linear part; Levenberg-Marquardt's first step's, to its tolerance 1e-6)."""
     captured = {}
-    original = _texture._solve
+    original = _texture._projected_start
 
-    def spy(problem, y0, *a):
+    def spy(problem, y0):
         captured["problem"], captured["y0"] = problem, y0
-        return original(problem, y0, *a)
+        return original(problem, y0)
 
-    _texture._solve = spy
+    _texture._projected_start = spy
     try:
         fitting.fit_texture(start, target, errors=False, max_steps=1)
     finally:
-        _texture._solve = original
+        _texture._projected_start = original
     problem, y0 = captured["problem"], captured["y0"]
 
     @jax.jit
@@ -144,6 +148,43 @@ def routes(size, texels, rounds=2):
         t = float(np.median(times[name][1:]))
         diff = float(np.nanmax(np.abs(maps[name] / maps[first] - 1)))
         print(f"| {size}x{size} | {texels}x{texels} | {name} | {t:.2f} | {base / t:.1f} | {diff:.1e} |", flush=True)
+
+
+def starts_header():
+    print("\n| image | texture | solve | solve s | LM steps | converged | es | cs |")
+    print("|---|---|---|---:|---:|---|---:|---:|")
+
+
+def starts(size, texels, rounds=2):
+    """A noisy target (noise 0.01) fitted for ci, cs and es from cs 0.5, es 10: by
+    Levenberg-Marquardt alone from that start (at most 64 steps, the default), and as the
+    fit solves it (`_texture._projected_start`, then Levenberg-Marquardt); the steady
+    solve's median over interleaved rounds."""
+    scene, start, _ = wall(size, texels)
+    start = eqx.tree_at(
+        lambda s: (s.objects[0].material.cs, s.objects[0].material.es), start, (jnp.asarray(0.5), jnp.asarray(10.0))
+    )
+    clean = np.asarray(dt.render(scene))
+    target = clean + 0.01 * np.random.default_rng(0).normal(size=clean.shape)
+    projected = _texture._projected_start
+    ways = (("Levenberg-Marquardt alone", lambda problem, y0: (y0, 0)), ("projected start, then LM (the fit's)", projected))
+    times, last = {n: [] for n, _ in ways}, {}
+    try:
+        for _ in range(rounds + 1):  # the first round compiles
+            for name, way in ways:
+                _texture._projected_start = way
+                r = fitting.fit_texture(start, target, free=("ci", "cs", "es"), noise=0.01, errors=False)
+                times[name].append(r.timings["solve"])
+                last[name] = r
+    finally:
+        _texture._projected_start = projected
+    for name, _ in ways:
+        r = last[name]
+        print(
+            f"| {size}x{size} | {texels}x{texels} | {name} | {float(np.median(times[name][1:])):.2f} | {r.steps} | "
+            f"{'yes' if r.converged else 'no'} | {r.values['es']:.6f} | {r.values['cs']:.6f} |",
+            flush=True,
+        )
 
 
 def adam(size, texels, rates, budget_s):
@@ -232,6 +273,8 @@ def main():
         row(64, 16)
         routes_header()
         routes(64, 16, rounds=1)
+        starts_header()
+        starts(64, 16, rounds=1)
         return
     for texels in (32, 64, 128):
         row(256, texels)
@@ -241,6 +284,9 @@ def main():
     routes_header()
     for size, texels in ((64, 16), (128, 32), (256, 64), (512, 256)):
         routes(size, texels, rounds=1 if size > 256 else 2)
+    starts_header()
+    for size, texels in ((64, 16), (128, 32), (256, 64)):
+        starts(size, texels)
     print(
         "\n| route (256x256, 64x64 texture) | time to max error 1e-3 | to 1e-6 | max error at the end | steps |"
     )

@@ -484,6 +484,7 @@ def fit_texture(
     problem = eqx.tree_at(lambda q: (q.scale, q.mask), base, (scale, mask))
     y0 = {k: theta0[k] * scale[k] for k in free}
     t1 = time.perf_counter()
+    y0, _ = _projected_start(problem, y0)
     sol = _solve(problem, y0, max_steps, rtol, atol)
     theta = problem.unscale(sol.value)
     jax.block_until_ready(theta)
@@ -900,6 +901,173 @@ def _solve(problem: _Problem, y0, max_steps, rtol, atol):
     return eqx.tree_at(lambda s: s.value, sol, jax.tree.map(lambda v, d: v.astype(d), sol.value, dtypes))
 
 
+@eqx.filter_jit
+def _linear_part(problem: _Problem, y, linear: tuple, rtol):
+    """`y` with its `linear` entries moved to the minimiser of |r|^2 over them, the
+    others (the free exponents) held; with |r|^2 there, its derivative w.r.t. each
+    held entry's variable, and whether the solve converged to a finite value.
+
+    Brightness is linear in ci and cs (an RGB texel, a texture's lookup and the box
+    filter are linear too, as is the reflection that keeps them in [0, 1] inside it), so
+    r is affine in them: one conjugate-gradient solve of the normal equations, linearised
+    at `y`, finds the minimiser (outside [0, 1] that of the linear extension). There
+    the linear entries' own derivatives of |r|^2 are 0, so a held entry's derivative is
+    that of the minimum over the linear ones, the function `_projected_start` searches."""
+    held = {k: v for k, v in y.items() if k not in linear}
+    # Linearised inside [0, 1], where the reflection is the identity (beyond it its slope is -1).
+    part = {k: jnp.clip(y[k] / problem.scale[k], _EDGE, 1 - _EDGE) * problem.scale[k] for k in linear}
+    r0, jvp_fn = jax.linearize(lambda v: _residual({**held, **v}, problem), part)
+    vjp_fn = jax.linear_transpose(jvp_fn, part)
+    op = lx.FunctionLinearOperator(
+        _masked_normal(problem, jvp_fn, vjp_fn), jax.eval_shape(lambda: part), tags=lx.positive_semidefinite_tag
+    )
+    eps = float(jnp.finfo(r0.dtype).eps)
+    cg = lx.CG(rtol=jnp.maximum(rtol, 1e3 * eps), atol=_tiny(y), max_steps=_CG_STEPS)
+    sol = lx.linear_solve(op, jax.tree.map(jnp.negative, vjp_fn(r0)[0]), cg, throw=False)
+    new = {**held, **{k: part[k] + sol.value[k] for k in part}}
+    r = r0 + jvp_fn(sol.value)
+    ok = (sol.result == lx.RESULTS.successful) & jnp.all(jnp.isfinite(r))
+
+    def model(values):  # the linearised residual at the solution, as a function of the held values
+        at_part, step = jax.jvp(lambda v: _residual({**values, **v}, problem), (part,), (sol.value,))
+        return at_part + step
+
+    zeros = jax.tree.map(jnp.zeros_like, held)
+    grads = {k: 2 * jnp.vdot(r, jax.jvp(model, (held,), ({**zeros, k: jnp.ones_like(held[k])},))[1]) for k in held}
+    return new, jnp.sum(r**2), grads, ok
+
+
+#: Each free exponent's search (`_projected_start`): its grid in log es (from es = 1 to
+#: 1e4, as `fit`'s start), the first step that widens a bracket beyond the grid and how
+#: often it doubles, the steps within a bracket, and the sweeps over several exponents.
+_ES_GRID = tuple(float(t) for t in np.log(np.geomspace(1.0, 1e4, 7)))
+_ES_STEP = 0.25
+_WIDEN = 12
+_NARROW = 40
+_SWEEPS = 3
+#: The linear solves' relative tolerances (traced: one program): the searches', and the last one's.
+_SEARCH_RTOL = np.asarray(1e-8)
+_FINAL_RTOL = np.asarray(1e-12)
+
+
+def _projected_start(problem: _Problem, y0):
+    """Where Levenberg-Marquardt starts: the minimum of |r|^2 over every free value but
+    the exponents, at each exponent (`_linear_part`), minimised over the exponents (each
+    a scalar: log es) one at a time (`_search`; a grid first, as the scalar fits' start,
+    so that a start in another basin does not decide). With noise, |r|^2 falls along a
+    long shallow valley where es trades off against cs and the texels, which
+    Levenberg-Marquardt from the start followed in linear steps (64 did not reach its
+    tolerances with a 32 x 32 ci texture and free cs and es in a 128 x 128 image). The
+    linear values are then put inside their bounds (where a minimum over them lies
+    outside, Levenberg-Marquardt takes it from there). Returns ``(start, solves)``; the
+    start `y0` where an exponent is a texture (not linear given the rest) or a solve did
+    not converge."""
+    if any(k[1] == "es" for k in problem.maps):
+        return y0, 0
+    linear = tuple(k for k in problem.free if k[1] != "es")
+    exponents = [k for k in problem.free if k[1] == "es"]
+    if not linear:
+        return y0, 0
+    solves = 0
+
+    def at(y):
+        nonlocal solves
+        solves += 1
+        new, phi, grads, ok = _linear_part(problem, y, linear, _SEARCH_RTOL)
+        return new, float(phi), {k: float(g) for k, g in grads.items()}, bool(ok)
+
+    y, phi, grads, ok = at(y0)
+    if not ok:
+        return y0, solves
+    for sweep in range(_SWEEPS if exponents else 0):
+        moved = 0.0
+        for k in exponents:
+            scale = float(problem.scale[k])
+            t0 = float(y[k]) / scale
+            found = _search(at, (y, phi, grads), k, scale, grid=sweep == 0)
+            if found is None:
+                return y0, solves
+            (y, phi, grads), t = found
+            moved = max(moved, abs(t - t0))
+        if len(exponents) == 1 or moved <= 1e-9:
+            break
+    # The last solve to a tolerance near rounding (the searches' suffice to compare points).
+    exact, _, _, ok = _linear_part(problem, y, linear, _FINAL_RTOL)
+    solves += 1
+    y = exact if bool(ok) else y
+    theta = problem.unscale(y)
+    inside = {k: jnp.clip(theta[k], _EDGE, 1 - _EDGE) * problem.scale[k] for k in linear}
+    return {**y, **inside}, solves
+
+
+def _search(at, state, k, scale, grid: bool):
+    """The minimum over one exponent (log es `t`) of the projected |r|^2 (`at`: a
+    `_linear_part` there), the others held, from `state` ``(y, |r|^2, derivatives)``:
+    with `grid`, each point of `_ES_GRID` too; from the best point seen, a bracket
+    towards its downhill side (the nearest point seen there, else steps that double
+    until |r|^2 rises or its slope turns), closed by regula falsi (Illinois) on the
+    slope. Returns the best point's state and `t`, or None where a solve failed."""
+    y = state[0]
+    seen = {float(y[k]) / scale: state}
+
+    def point(t, base):
+        new, f, g, ok = at({**base, k: jnp.asarray(t * scale, base[k].dtype)})
+        if ok:
+            seen[t] = (new, f, g)
+        return ok
+
+    def slope(t):
+        return seen[t][2][k] * scale
+
+    if grid:
+        base = y
+        for t in _ES_GRID:
+            if not point(t, base):
+                return None
+            base = seen[t][0]
+    a = min(seen, key=lambda t: seen[t][1])
+    if slope(a) == 0:
+        return seen[a], a
+    d = -math.copysign(1.0, slope(a))
+    ahead = sorted((t for t in seen if (t - a) * d > 0), key=lambda t: abs(t - a))
+    b = ahead[0] if ahead else None
+    h = _ES_STEP
+    for _ in range(0 if b is not None else _WIDEN):
+        tb = min(max(a + d * h, _LOG_ES[0]), _LOG_ES[1])
+        if tb == a or not point(tb, seen[a][0]):
+            break
+        if seen[tb][1] > seen[a][1] or math.copysign(1.0, slope(tb)) != math.copysign(1.0, slope(a)):
+            b = tb
+            break
+        a, h = tb, 2 * h
+    if b is not None:  # regula falsi (Illinois) on the slope over [a, b], the slope at a downhill
+        ga, gb = slope(a), slope(b)
+        if math.copysign(1.0, gb) == math.copysign(1.0, ga):  # |r|^2 rose without the slope turning
+            gb = -ga
+        side = 0
+        for _ in range(_NARROW):
+            if abs(b - a) <= 1e-8 * max(1.0, abs(a)):
+                break
+            c = b - gb * (b - a) / (gb - ga)
+            if not min(a, b) < c < max(a, b):
+                c = 0.5 * (a + b)
+            if not point(c, seen[a][0]):
+                return None
+            gc = slope(c)
+            if gc == 0:
+                break
+            if math.copysign(1.0, gc) == math.copysign(1.0, ga):
+                a, ga = c, gc
+                gb = gb / 2 if side == -1 else gb
+                side = -1
+            else:
+                b, gb = c, gc
+                ga = ga / 2 if side == 1 else ga
+                side = 1
+    best = min(seen, key=lambda t: seen[t][1])
+    return seen[best], best
+
+
 #: Probes solved side by side (`_cg_solves`), and the iterations one may take.
 _PROBES_AT_ONCE = 1
 _CG_STEPS = 2000
@@ -907,11 +1075,10 @@ _CG_STEPS = 2000
 _STENCIL_REACHES = (1, 2)
 
 
-def _normal(problem: _Problem, y):
-    """J^T J at `y`, as a function of a dict of the free values (the identity on the
-    texels not fitted, whose entries are not read)."""
-    _, jvp_fn = jax.linearize(problem.residual, y)
-    vjp_fn = jax.linear_transpose(jvp_fn, y)
+def _masked_normal(problem: _Problem, jvp_fn, vjp_fn):
+    """``J^T J`` from a linearised residual's product and its transpose, as a function
+    of a dict of free values: the identity on the texels not fitted, whose entries are
+    not read."""
     mask, maps = problem.mask, problem.maps
 
     def normal(v):
@@ -919,6 +1086,12 @@ def _normal(problem: _Problem, y):
         return {k: out[k] * mask[k] + v[k] * (1 - mask[k]) if k in maps else out[k] for k in v}
 
     return normal
+
+
+def _normal(problem: _Problem, y):
+    """J^T J at `y`, as a function of a dict of the free values (`_masked_normal`)."""
+    _, jvp_fn = jax.linearize(problem.residual, y)
+    return _masked_normal(problem, jvp_fn, jax.linear_transpose(jvp_fn, y))
 
 
 def _cg_solves(normal, structure, probes, at_once: int, max_steps: int):

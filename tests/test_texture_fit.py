@@ -347,6 +347,34 @@ def test_a_prior_too_strong_for_the_texture_is_a_misfit_that_names_the_prior():
     assert weak.goodness.verdict == "consistent", weak
 
 
+def test_a_noisy_fit_of_the_texture_with_cs_and_es_reaches_its_minimum_in_a_few_steps(monkeypatch):
+    """With noise, |r|^2 falls along a long shallow valley (es against cs and the texels),
+    which Levenberg-Marquardt from the start follows in linear steps. The fit starts it
+    at the minimum over ci and cs for the best es (a grid, then a bracket), so it
+    converges in a few steps, to the minimum Levenberg-Marquardt alone reaches in far
+    more, from a start in another basin too."""
+    scene, _ = wall(size=64, texels=16)
+    face_on = dt.Camera(eye=(0.0, 0.0, -1.75), look_at=(0, 0, 0), fov=60.0, width=64, height=64)
+    scene = dt.Scene(face_on, scene.objects, scene.lights, ambient=0.15)
+    clean = np.asarray(dt.render(scene))
+    target = clean + 0.01 * np.random.default_rng(1).normal(size=clean.shape)
+    fits = {
+        es: fitting.fit_texture(start_of(scene, cs=0.5, es=es), target, free=("ci", "cs", "es"), noise=0.01, errors=False)
+        for es in (10.0, 2.0, 300.0)
+    }
+    for r in fits.values():
+        assert r.converged and r.steps <= 4, (r.steps, r.warnings)
+    monkeypatch.setattr(_texture, "_projected_start", lambda problem, y0: (y0, 0))
+    alone = fitting.fit_texture(
+        start_of(scene, cs=0.5, es=10.0), target, free=("ci", "cs", "es"), noise=0.01, errors=False, max_steps=2000
+    )
+    assert alone.converged and alone.steps > 64, alone.steps
+    for r in fits.values():
+        assert abs(r.values["es"] / alone.values["es"] - 1) < 1e-6, (r.values, alone.values)
+        assert abs(r.values["cs"] - alone.values["cs"]) < 1e-6
+        np.testing.assert_allclose(r.textures["ci"], alone.textures["ci"], atol=1e-6)
+
+
 def test_a_target_the_model_cannot_explain_says_so():
     scene, _ = wall(size=32, texels=8)
     shifted = eqx.tree_at(lambda s: s.lights[0].position, scene, jnp.asarray([-0.8, -0.5, -1.0]))
