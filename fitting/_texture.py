@@ -293,7 +293,7 @@ def fit_texture(
     scene: dt.Scene | Sequence[dt.Scene],
     target,
     *,
-    object: int | None = None,
+    object: int | Sequence[int] | None = None,
     free=None,
     noise: float | Sequence | None = None,
     smoothness: float = 0.0,
@@ -484,7 +484,40 @@ def fit_texture(
     problem = eqx.tree_at(lambda q: (q.scale, q.mask), base, (scale, mask))
     y0 = {k: theta0[k] * scale[k] for k in free}
     t1 = time.perf_counter()
-    y0, _ = _projected_start(problem, y0)
+    y0, _, below = _projected_start(problem, y0)
+    # A scalar cs best below 0 is 0, its object's es undetermined: both held there, and
+    # the rest fitted again (each object keeping something free).
+    pinned = {k[0] for k in below}
+    kept = {i: tuple(x for x in kinds[i] if i not in pinned or x not in ("cs", "es")) for i in indices}
+    if pinned and all(kept.values()):
+        held = [
+            x.with_materials(
+                [
+                    dt.Material(o.material.ci, 0.0, o.material.es) if i in pinned else o.material
+                    for i, o in enumerate(x.objects)
+                ]
+            ).astype(x.dtype)
+            for x in scenes
+        ]
+        out = fit_texture(
+            held[0] if len(scenes) == 1 else held, targets[0] if len(scenes) == 1 else targets,
+            object=list(indices), free=kept, noise=noise, smoothness=smoothness, samples=samples, adaptive=adaptive,
+            max_steps=max_steps, rtol=rtol, atol=atol, errors=errors, spacing=spacing, mesh=mesh,
+        )
+        for i in sorted(pinned):
+            es_free = "es" in kinds[i]
+            for k in ("cs", "es") if es_free else ("cs",):
+                out.values[_name((i, k), single)] = 0.0 if k == "cs" else float(scene.objects[i].material.es)
+                out.errors[_name((i, k), single)] = float("nan")
+            out.warnings.insert(
+                0,
+                f"objects[{i}].material.cs is 0, its lower bound: the target shows no highlight of it (its best "
+                "value, the others fitted, is below 0)"
+                + (", so its es is not determined (kept at its start value)" if es_free else "")
+                + "; held there, with no standard error, the rest fitted and its errors computed without it",
+            )
+        out.timings["solve"] += time.perf_counter() - t1
+        return out
     sol = _solve(problem, y0, max_steps, rtol, atol)
     theta = problem.unscale(sol.value)
     jax.block_until_ready(theta)
@@ -959,15 +992,15 @@ def _projected_start(problem: _Problem, y0):
     Levenberg-Marquardt from the start followed in linear steps (64 did not reach its
     tolerances with a 32 x 32 ci texture and free cs and es in a 128 x 128 image). The
     linear values are then put inside their bounds (where a minimum over them lies
-    outside, Levenberg-Marquardt takes it from there). Returns ``(start, solves)``; the
-    start `y0` where an exponent is a texture (not linear given the rest) or a solve did
-    not converge."""
+    outside, Levenberg-Marquardt takes it from there). Returns ``(start, solves, the
+    scalar cs whose minimum lies below 0)``; the start `y0` where an exponent is a
+    texture (not linear given the rest) or a solve did not converge."""
     if any(k[1] == "es" for k in problem.maps):
-        return y0, 0
+        return y0, 0, ()
     linear = tuple(k for k in problem.free if k[1] != "es")
     exponents = [k for k in problem.free if k[1] == "es"]
     if not linear:
-        return y0, 0
+        return y0, 0, ()
     solves = 0
 
     def at(y):
@@ -978,7 +1011,7 @@ def _projected_start(problem: _Problem, y0):
 
     y, phi, grads, ok = at(y0)
     if not ok:
-        return y0, solves
+        return y0, solves, ()
     for sweep in range(_SWEEPS if exponents else 0):
         moved = 0.0
         for k in exponents:
@@ -986,7 +1019,7 @@ def _projected_start(problem: _Problem, y0):
             t0 = float(y[k]) / scale
             found = _search(at, (y, phi, grads), k, scale, grid=sweep == 0)
             if found is None:
-                return y0, solves
+                return y0, solves, ()
             (y, phi, grads), t = found
             moved = max(moved, abs(t - t0))
         if len(exponents) == 1 or moved <= 1e-9:
@@ -996,8 +1029,11 @@ def _projected_start(problem: _Problem, y0):
     solves += 1
     y = exact if bool(ok) else y
     theta = problem.unscale(y)
+    # A scalar cs whose best value is below 0 has its constrained one at 0 (|r|^2 is
+    # convex in the linear values), where its object's es does nothing.
+    below = tuple(k for k in linear if k[1] == "cs" and k not in problem.maps and float(theta[k]) < 0)
     inside = {k: jnp.clip(theta[k], _EDGE, 1 - _EDGE) * problem.scale[k] for k in linear}
-    return {**y, **inside}, solves
+    return {**y, **inside}, solves, below
 
 
 def _search(at, state, k, scale, grid: bool):

@@ -364,7 +364,7 @@ def test_a_noisy_fit_of_the_texture_with_cs_and_es_reaches_its_minimum_in_a_few_
     }
     for r in fits.values():
         assert r.converged and r.steps <= 4, (r.steps, r.warnings)
-    monkeypatch.setattr(_texture, "_projected_start", lambda problem, y0: (y0, 0))
+    monkeypatch.setattr(_texture, "_projected_start", lambda problem, y0: (y0, 0, ()))
     alone = fitting.fit_texture(
         start_of(scene, cs=0.5, es=10.0), target, free=("ci", "cs", "es"), noise=0.01, errors=False, max_steps=2000
     )
@@ -373,6 +373,25 @@ def test_a_noisy_fit_of_the_texture_with_cs_and_es_reaches_its_minimum_in_a_few_
         assert abs(r.values["es"] / alone.values["es"] - 1) < 1e-6, (r.values, alone.values)
         assert abs(r.values["cs"] - alone.values["cs"]) < 1e-6
         np.testing.assert_allclose(r.textures["ci"], alone.textures["ci"], atol=1e-6)
+
+
+def test_a_matte_texture_fitted_with_cs_and_es_holds_cs_at_0_and_names_es_undetermined():
+    """A scalar cs whose best value is below 0 is 0, where es does nothing: both are held,
+    the texels fitted with errors that hold (Levenberg-Marquardt from the start took 63
+    steps to cs = 1e-15 and gave no standard errors). A draw of the noise whose best cs
+    is below 0 (in others it is a little above, with its error)."""
+    scene, true = wall(size=48, texels=12, cs=0.0)
+    clean = np.asarray(dt.render(scene))
+    target = clean + 0.01 * np.random.default_rng(8).normal(size=clean.shape)
+    r = fitting.fit_texture(start_of(scene, cs=0.5, es=10.0), target, free=("ci", "cs", "es"), noise=0.01)
+    assert r.converged, r.warnings
+    assert r.values["cs"] == 0.0 and r.values["es"] == 10.0
+    assert np.isnan(r.errors["cs"]) and np.isnan(r.errors["es"])
+    assert any("cs is 0, its lower bound" in w and "es is not determined" in w for w in r.warnings), r.warnings
+    assert r.goodness.verdict == "consistent"
+    det = r.determined["ci"]
+    z = ((r.textures["ci"] - true) / r.standard_errors["ci"])[det]
+    assert 0.8 < np.sqrt(np.mean(z**2)) < 1.2
 
 
 def test_a_target_the_model_cannot_explain_says_so():
