@@ -167,7 +167,7 @@ def starts(size, texels, rounds=2):
     clean = np.asarray(dt.render(scene))
     target = clean + 0.01 * np.random.default_rng(0).normal(size=clean.shape)
     projected = _texture._projected_start
-    ways = (("Levenberg-Marquardt alone", lambda problem, y0: (y0, 0, ())), ("projected start, then LM (the fit's)", projected))
+    ways = (("Levenberg-Marquardt alone", lambda problem, y0: (y0, ())), ("projected start, then LM (the fit's)", projected))
     times, last = {n: [] for n, _ in ways}, {}
     try:
         for _ in range(rounds + 1):  # the first round compiles

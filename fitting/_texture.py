@@ -484,7 +484,7 @@ def fit_texture(
     problem = eqx.tree_at(lambda q: (q.scale, q.mask), base, (scale, mask))
     y0 = {k: theta0[k] * scale[k] for k in free}
     t1 = time.perf_counter()
-    y0, _, below = _projected_start(problem, y0)
+    y0, below = _projected_start(problem, y0)
     # A scalar cs best below 0 is 0, its object's es undetermined: both held there, and
     # the rest fitted again (each object keeping something free).
     pinned = {k[0] for k in below}
@@ -545,7 +545,7 @@ def fit_texture(
     returned = 0.0  # the degrees of freedom the prior gives back (`_prior_share`)
     if lam > 0:
         t3 = time.perf_counter()
-        returned, _, solved = _prior_share(problem, sol.value, solve)
+        returned, solved = _prior_share(problem, sol.value, solve)
         timings_prior = time.perf_counter() - t3 + (0.0 if errors else t_assembly)
         if not solved:
             returned = 0.0
@@ -992,26 +992,21 @@ def _projected_start(problem: _Problem, y0):
     Levenberg-Marquardt from the start followed in linear steps (64 did not reach its
     tolerances with a 32 x 32 ci texture and free cs and es in a 128 x 128 image). The
     linear values are then put inside their bounds (where a minimum over them lies
-    outside, Levenberg-Marquardt takes it from there). Returns ``(start, solves, the
-    scalar cs whose minimum lies below 0)``; the start `y0` where an exponent is a
-    texture (not linear given the rest) or a solve did not converge."""
-    if any(k[1] == "es" for k in problem.maps):
-        return y0, 0, ()
+    outside, Levenberg-Marquardt takes it from there). Returns ``(start, the scalar cs
+    whose minimum lies below 0)``; the start `y0` where an exponent is a texture (not
+    linear given the rest) or a solve did not converge."""
     linear = tuple(k for k in problem.free if k[1] != "es")
     exponents = [k for k in problem.free if k[1] == "es"]
-    if not linear:
-        return y0, 0, ()
-    solves = 0
+    if any(k[1] == "es" for k in problem.maps) or not linear:
+        return y0, ()
 
     def at(y):
-        nonlocal solves
-        solves += 1
         new, phi, grads, ok = _linear_part(problem, y, linear, _SEARCH_RTOL)
         return new, float(phi), {k: float(g) for k, g in grads.items()}, bool(ok)
 
     y, phi, grads, ok = at(y0)
     if not ok:
-        return y0, solves, ()
+        return y0, ()
     for sweep in range(_SWEEPS if exponents else 0):
         moved = 0.0
         for k in exponents:
@@ -1019,21 +1014,20 @@ def _projected_start(problem: _Problem, y0):
             t0 = float(y[k]) / scale
             found = _search(at, (y, phi, grads), k, scale, grid=sweep == 0)
             if found is None:
-                return y0, solves, ()
+                return y0, ()
             (y, phi, grads), t = found
             moved = max(moved, abs(t - t0))
         if len(exponents) == 1 or moved <= 1e-9:
             break
     # The last solve to a tolerance near rounding (the searches' suffice to compare points).
     exact, _, _, ok = _linear_part(problem, y, linear, _FINAL_RTOL)
-    solves += 1
     y = exact if bool(ok) else y
     theta = problem.unscale(y)
     # A scalar cs whose best value is below 0 has its constrained one at 0 (|r|^2 is
     # convex in the linear values), where its object's es does nothing.
     below = tuple(k for k in linear if k[1] == "cs" and k not in problem.maps and float(theta[k]) < 0)
     inside = {k: jnp.clip(theta[k], _EDGE, 1 - _EDGE) * problem.scale[k] for k in linear}
-    return {**y, **inside}, solves, below
+    return {**y, **inside}, below
 
 
 def _search(at, state, k, scale, grid: bool):
@@ -1065,8 +1059,7 @@ def _search(at, state, k, scale, grid: bool):
     if slope(a) == 0:
         return seen[a], a
     d = -math.copysign(1.0, slope(a))
-    ahead = sorted((t for t in seen if (t - a) * d > 0), key=lambda t: abs(t - a))
-    b = ahead[0] if ahead else None
+    b = min((t for t in seen if (t - a) * d > 0), key=lambda t: abs(t - a), default=None)
     h = _ES_STEP
     for _ in range(0 if b is not None else _WIDEN):
         tb = min(max(a + d * h, _LOG_ES[0]), _LOG_ES[1])
@@ -1250,15 +1243,15 @@ def _prior_share(problem: _Problem, y, solve):
     tr((C A)^2))`` (m data values; a value the prior alone sets takes none, one the
     data alone sets a whole one). Estimated as the mean of ``|J_p C J_p^T z|^2`` over
     `_PRIOR_PROBES` random sign vectors z (Hutchinson's estimator of the trace of
-    ``(J_p C J_p^T)^2``). Returns ``(estimate, its standard error, whether every solve
-    converged)``."""
+    ``(J_p C J_p^T)^2``, whose eigenvalues lie in [0, 1]: for a trace t its standard
+    error is at most sqrt(2 t / 32)).
+    Returns ``(estimate, whether every solve converged)``."""
     rows = jax.eval_shape(lambda: problem.prior(problem.unscale(y)))
     z = np.random.default_rng(0).choice(np.array([-1.0, 1.0]), size=(_PRIOR_PROBES,) + rows.shape)
     values, _, ok = solve(_prior_probes(problem, y, jnp.asarray(z, rows.dtype)))
     if not bool(np.all(_host(ok))):
-        return float("nan"), float("nan"), False
-    q = _host(_prior_norms(problem, y, values)).astype(np.float64)
-    return float(q.mean()), float(q.std(ddof=1) / math.sqrt(q.size)), True
+        return float("nan"), False
+    return float(np.mean(_host(_prior_norms(problem, y, values)).astype(np.float64))), True
 
 
 def _standard_errors(problem: _Problem, y, theta, sigma, spacing, layout, solve):

@@ -364,7 +364,7 @@ def test_a_noisy_fit_of_the_texture_with_cs_and_es_reaches_its_minimum_in_a_few_
     }
     for r in fits.values():
         assert r.converged and r.steps <= 4, (r.steps, r.warnings)
-    monkeypatch.setattr(_texture, "_projected_start", lambda problem, y0: (y0, 0, ()))
+    monkeypatch.setattr(_texture, "_projected_start", lambda problem, y0: (y0, ()))
     alone = fitting.fit_texture(
         start_of(scene, cs=0.5, es=10.0), target, free=("ci", "cs", "es"), noise=0.01, errors=False, max_steps=2000
     )
