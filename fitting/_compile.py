@@ -10,11 +10,14 @@ compiling is most of the time) they are compiled quickly too."""
 
 import collections
 import contextlib
+import functools
+
+import equinox as eqx
 
 from difftrace._release import maybe_release, register
-from difftrace._xla import quick_options
+from difftrace._xla import _compiled_alone, quick_options
 
-__all__ = ["CompileCache", "MAX_PROGRAMS", "quick_solves", "solve_options"]
+__all__ = ["CompileCache", "MAX_PROGRAMS", "quick_solves", "solve_jit", "solve_options"]
 
 MAX_PROGRAMS = 64
 
@@ -71,3 +74,23 @@ def quick_solves():
 def solve_options() -> dict | None:
     """The compile options of a start or solve program now (see `quick_solves`)."""
     return quick_options() if _quick[0] else None
+
+
+def solve_jit(fn):
+    """`eqx.filter_jit` of `fn`, compiled with `solve_options()` as they are at the call
+    (XLA's defaults outside `quick_solves`) where the call compiles a program of its own;
+    inside another program's trace it is inlined there. For drivers that keep their
+    programs in `filter_jit`'s cache rather than a `CompileCache` (`fit_texture`'s)."""
+    plain, made = eqx.filter_jit(fn), {}
+
+    @functools.wraps(fn)
+    def program(*args, **kwargs):
+        options = solve_options()
+        if not options or not _compiled_alone((args, kwargs)):
+            return plain(*args, **kwargs)
+        key = tuple(sorted(options.items()))
+        if key not in made:
+            made[key] = eqx.filter_jit(fn, compiler_options=options)
+        return made[key](*args, **kwargs)
+
+    return program

@@ -26,6 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._compile import solve_jit
+
 __all__ = ["Stencil", "assemble"]
 
 #: Products asked for at a time (at least a class of every block).
@@ -214,6 +216,6 @@ def _decode(coef, got, blocks, i, cl, period, periodic, r, dtype):
                 table[p + r, q + r][at] = value[at]
 
 
-@eqx.filter_jit
+@solve_jit
 def _apply(stencil: Stencil, v: dict) -> dict:
     return stencil(v)

@@ -51,6 +51,7 @@ import optimistix as optx
 import difftrace as dt
 
 from . import _stencil
+from ._compile import solve_jit
 from ._goodness import Goodness, assess, encoded_warning, view_levels
 from ._options import check_options, per_member_noise
 from ._params import ES_RANGE, reflect
@@ -839,7 +840,7 @@ def _residual(y, problem: _Problem):
     return problem.residual(y)
 
 
-@eqx.filter_jit
+@solve_jit
 def _columns(problem: _Problem, used: tuple):
     """Per free entry at the start: the squared norm of its column of J (for a texture,
     bounded from above by the row sums of its block of J^T J: its entries share one sign,
@@ -893,7 +894,7 @@ def _ambient_only(scene: dt.Scene) -> dt.Scene:
     ).astype(scene.dtype)
 
 
-@eqx.filter_jit
+@solve_jit
 def _touching(problem: _Problem, unfitted: dict) -> tuple:
     """Per view, per pixel and channel, whether it sees one of the `unfitted` texels (per
     free texture, boolean, its shape): their ci, with an ambient light of 1 alone."""
@@ -913,7 +914,7 @@ def _touching(problem: _Problem, unfitted: dict) -> tuple:
     return tuple(out)
 
 
-@eqx.filter_jit
+@solve_jit
 def _solve(problem: _Problem, y0, max_steps, rtol, atol):
     solver = optx.LevenbergMarquardt(
         rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.CG(rtol=1e-6, atol=_tiny(y0), max_steps=1000))
@@ -934,7 +935,7 @@ def _solve(problem: _Problem, y0, max_steps, rtol, atol):
     return eqx.tree_at(lambda s: s.value, sol, jax.tree.map(lambda v, d: v.astype(d), sol.value, dtypes))
 
 
-@eqx.filter_jit
+@solve_jit
 def _linear_part(problem: _Problem, y, linear: tuple, rtol):
     """`y` with its `linear` entries moved to the minimiser of |r|^2 over them, the
     others (the free exponents) held; with |r|^2 there, its derivative w.r.t. each
@@ -1151,20 +1152,20 @@ def _cg_solves(normal, structure, probes, at_once: int, max_steps: int):
     return jax.lax.map(one, probes, batch_size=at_once)
 
 
-@eqx.filter_jit
+@solve_jit
 def _probe_solves(problem: _Problem, y, probes, at_once: int, max_steps: int):
     """``(J^T J)^-1 b`` at `y` for every probe `b` on J^T J's own products."""
     return _cg_solves(_normal(problem, y), jax.eval_shape(lambda: y), probes, at_once, max_steps)
 
 
-@eqx.filter_jit
+@solve_jit
 def _stencil_solves(stencil: _stencil.Stencil, structure, probes, at_once: int, max_steps: int):
     """``(J^T J)^-1 b`` for every probe `b` on J^T J's stencil (the free values of
     `structure`, `jax.ShapeDtypeStruct`s)."""
     return _cg_solves(stencil, structure, probes, at_once, max_steps)
 
 
-@eqx.filter_jit
+@solve_jit
 def _products(problem: _Problem, y, vectors):
     """J^T J at `y` applied to each of `vectors` (stacked)."""
     return jax.lax.map(_normal(problem, y), vectors)
@@ -1221,14 +1222,14 @@ def _inverse(problem: _Problem, y, blocks, entries):
 _PRIOR_PROBES = 32
 
 
-@eqx.filter_jit
+@solve_jit
 def _prior_probes(problem: _Problem, y, z):
     """``J_p^T z`` for each row of `z` (stacked), J_p the prior's rows of J at `y`."""
     _, vjp_fn = jax.vjp(lambda v: problem.prior(problem.unscale(v)), y)
     return jax.vmap(lambda row: vjp_fn(row)[0])(z)
 
 
-@eqx.filter_jit
+@solve_jit
 def _prior_norms(problem: _Problem, y, vectors):
     """``|J_p v|^2`` for each of `vectors` (stacked)."""
     _, jvp_fn = jax.linearize(lambda v: problem.prior(problem.unscale(v)), y)

@@ -40,8 +40,8 @@ def _quick_solves(request, monkeypatch):
     """The fits' programs compiled quickly: as the command lines compile them
     (`fitting._compile.quick_solves`: XLA's older loop emitter), and with LLVM's
     optimisation off (`_UNOPTIMISED`), for every program the fitting drivers compile
-    (`fitting._compile.CompileCache`: starts, solves, the report's statistics and
-    profiles). Most of the suite's time is compiling, and a fit's solve is its largest
+    (`fitting._compile.CompileCache` and `solve_jit`: starts, solves, the report's
+    statistics and profiles, and the texture fits' programs). Most of the suite's time is compiling, and a fit's solve is its largest
     program: a first fit of a random 64x64 scene compiles in 1.5 s so, 3.2 s as the
     command lines compile it; its results are the same to rounding (7e-15 relative), its
     steps about 3x slower, which the suite's small images do not feel. Rendering and

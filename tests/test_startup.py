@@ -239,6 +239,40 @@ def test_the_command_lines_compile_solves_quickly_and_leave_the_library_as_it_wa
     assert seen == [quick_options()] and _compile.solve_options() is None
 
 
+@pytest.mark.library_options
+def test_solve_jit_compiles_with_the_options_of_the_call_and_inlines_under_a_trace():
+    # fit_texture's programs: compiled with XLA's defaults in a library fit, with the
+    # command lines' options inside `quick_solves`, each once; inside another program's
+    # trace inlined (JAX refuses options on a nested jit).
+    import jax.monitoring
+
+    from fitting import _compile
+
+    lowered = []
+
+    def listen(event, duration, **kw):
+        lowered.append(event.endswith("jaxpr_to_mlir_module_duration"))
+
+    program = _compile.solve_jit(lambda x, n: jnp.sin(x) * n)
+    x = jnp.linspace(0.0, 1.0, 7)
+    _compile.quick_options()  # asked of XLA once a process, by compiling a probe
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        plain = program(x, 2)
+        with _compile.quick_solves():
+            quick = program(x, 2)
+            once = sum(lowered)
+            again = program(x, 2)
+            inlined = jax.jit(lambda x: program(x, 2))(x)
+        twice = sum(lowered)
+        program(x, 2)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert (once, twice, sum(lowered)) == (2, 3, 3)  # one program each, and the outer jit's
+    for y in (quick, again, inlined):
+        np.testing.assert_allclose(y, plain, rtol=1e-15)
+
+
 def test_the_suite_compiles_the_drivers_programs_quickly_and_renders_as_the_library_does():
     # tests/conftest.py: every test not marked `library_options`.
     from conftest import _UNOPTIMISED
