@@ -1,7 +1,7 @@
 """Texture fits: time, accuracy and memory against texture and image size, Adam on the
 same problem, and the standard errors against the spread over noisy draws.
 
-    python benchmarks/texture_fit.py [--quick]
+    python benchmarks/texture_fit.py [--quick] [--only fits,route,solve,adam,spread]
 
 The problem: a wall (a plane) seen face on, lit by a point light and an ambient light,
 its ci a texture of random texels in [0.1, 0.9]; the target is rendered by the same
@@ -257,46 +257,54 @@ def spread(size, texels, draws, noise):
     )
 
 
+TABLES = ("fits", "route", "solve", "adam", "spread")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="small sizes only")
+    ap.add_argument("--only", default=",".join(TABLES), help=f"the tables to print, of {','.join(TABLES)}")
     args = ap.parse_args()
+    only = [t.strip() for t in args.only.split(",") if t.strip()]
+    if unknown := [t for t in only if t not in TABLES]:
+        ap.error(f"--only {unknown[0]!r}: not a table (the tables: {', '.join(TABLES)})")
     print(
         f"# texture_fit: jax {jax.__version__}, {jax.devices()[0].device_kind}, {os.cpu_count()} cores, "
         f"{platform.processor() or platform.machine()}, float64\n"
     )
-    print(
-        "| image | texture | values fitted | first s | solve s | LM steps | CG / step | max error | errors s | CG / probe | probing | RSS MB |"
-    )
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-    if args.quick:
-        row(64, 16)
+    if "fits" in only:
+        print(
+            "| image | texture | values fitted | first s | solve s | LM steps | CG / step | max error | errors s | CG / probe | probing | RSS MB |"
+        )
+        print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+        if args.quick:
+            row(64, 16)
+        else:
+            for texels in (32, 64, 128):
+                row(256, texels)
+            row(512, 256)
+            for size in (128, 512):
+                row(size, 64)
+    if "route" in only:
         routes_header()
-        routes(64, 16, rounds=1)
+        for size, texels in ((64, 16),) if args.quick else ((64, 16), (128, 32), (256, 64), (512, 256)):
+            routes(size, texels, rounds=1 if args.quick or size > 256 else 2)
+    if "solve" in only:
         starts_header()
-        starts(64, 16, rounds=1)
-        return
-    for texels in (32, 64, 128):
-        row(256, texels)
-    row(512, 256)
-    for size in (128, 512):
-        row(size, 64)
-    routes_header()
-    for size, texels in ((64, 16), (128, 32), (256, 64), (512, 256)):
-        routes(size, texels, rounds=1 if size > 256 else 2)
-    starts_header()
-    for size, texels in ((64, 16), (128, 32), (256, 64)):
-        starts(size, texels)
-    print(
-        "\n| route (256x256, 64x64 texture) | time to max error 1e-3 | to 1e-6 | max error at the end | steps |"
-    )
-    print("|---|---:|---:|---:|---:|")
-    adam(256, 64, (0.01, 0.03, 0.1), budget_s=30)
-    print(
-        "\n| image | texture | draws | noise | spread / standard error (median) | 10%..90% of texels | sampling spread of the ratio |"
-    )
-    print("|---|---|---:|---:|---:|---:|---:|")
-    spread(128, 32, 30, 0.02)
+        for size, texels in ((64, 16),) if args.quick else ((64, 16), (128, 32), (256, 64)):
+            starts(size, texels, rounds=1 if args.quick else 2)
+    if "adam" in only and not args.quick:
+        print(
+            "\n| route (256x256, 64x64 texture) | time to max error 1e-3 | to 1e-6 | max error at the end | steps |"
+        )
+        print("|---|---:|---:|---:|---:|")
+        adam(256, 64, (0.01, 0.03, 0.1), budget_s=30)
+    if "spread" in only and not args.quick:
+        print(
+            "\n| image | texture | draws | noise | spread / standard error (median) | 10%..90% of texels | sampling spread of the ratio |"
+        )
+        print("|---|---|---:|---:|---:|---:|---:|")
+        spread(128, 32, 30, 0.02)
 
 
 if __name__ == "__main__":

@@ -108,6 +108,18 @@ class Stencil(eqx.Module):
                 result[k] = result[k].at[idx].set(at_scalars[s])
         return result
 
+    def replaced(self, slots: tuple, got: dict) -> "Stencil":
+        """The stencil with the columns of the scalars' entries `slots` (indices into
+        `entries`) replaced by `got` (J^T J applied to each one's unit vector, stacked
+        in that order): for a matrix whose other entries are unchanged."""
+        columns, corner = dict(self.columns), self.corner
+        for n, s in enumerate(slots):
+            for k in columns:
+                columns[k] = columns[k].at[s].set(got[k][n])
+            column = jnp.stack([got[k][n][idx] for k, idx in self.entries])
+            corner = corner.at[:, s].set(column).at[s, :].set(column)
+        return eqx.tree_at(lambda t: (t.columns, t.corner), self, (columns, corner))
+
 
 def assemble(products, y: dict, blocks: list, entries: list, wrap: dict, reach: int) -> Stencil | None:
     """J^T J as a `Stencil` of the given `reach`, from ``products(stacked)`` (J^T J

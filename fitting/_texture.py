@@ -935,8 +935,20 @@ def _solve(problem: _Problem, y0, max_steps, rtol, atol):
     return eqx.tree_at(lambda s: s.value, sol, jax.tree.map(lambda v, d: v.astype(d), sol.value, dtypes))
 
 
+def _linearised(problem: _Problem, y, linear: tuple):
+    """The residual as an affine function of the `linear` entries of `y`, the others
+    held (`_linear_part`): ``(held, point, r there, J's product, its transpose, J^T J's
+    product)``."""
+    held = {k: v for k, v in y.items() if k not in linear}
+    # Linearised inside [0, 1], where the reflection is the identity (beyond it its slope is -1).
+    part = {k: jnp.clip(y[k] / problem.scale[k], _EDGE, 1 - _EDGE) * problem.scale[k] for k in linear}
+    r0, jvp_fn = jax.linearize(lambda v: _residual({**held, **v}, problem), part)
+    vjp_fn = jax.linear_transpose(jvp_fn, part)
+    return held, part, r0, jvp_fn, vjp_fn, _masked_normal(problem, jvp_fn, vjp_fn)
+
+
 @solve_jit
-def _linear_part(problem: _Problem, y, linear: tuple, rtol):
+def _linear_part(problem: _Problem, y, linear: tuple, rtol, stencil=None):
     """`y` with its `linear` entries moved to the minimiser of |r|^2 over them, the
     others (the free exponents) held; with |r|^2 there, its derivative w.r.t. each
     held entry's variable, and whether the solve converged to a finite value.
@@ -946,18 +958,39 @@ def _linear_part(problem: _Problem, y, linear: tuple, rtol):
     r is affine in them: one conjugate-gradient solve of the normal equations, linearised
     at `y`, finds the minimiser (outside [0, 1] that of the linear extension). There
     the linear entries' own derivatives of |r|^2 are 0, so a held entry's derivative is
-    that of the minimum over the linear ones, the function `_projected_start` searches."""
-    held = {k: v for k, v in y.items() if k not in linear}
-    # Linearised inside [0, 1], where the reflection is the identity (beyond it its slope is -1).
-    part = {k: jnp.clip(y[k] / problem.scale[k], _EDGE, 1 - _EDGE) * problem.scale[k] for k in linear}
-    r0, jvp_fn = jax.linearize(lambda v: _residual({**held, **v}, problem), part)
-    vjp_fn = jax.linear_transpose(jvp_fn, part)
-    op = lx.FunctionLinearOperator(
-        _masked_normal(problem, jvp_fn, vjp_fn), jax.eval_shape(lambda: part), tags=lx.positive_semidefinite_tag
-    )
+    that of the minimum over the linear ones, the function `_projected_start` searches.
+
+    With `stencil` (`_linear_stencil`: J^T J over the linear entries, in which only the
+    scalar cs's columns depend on the exponents) those columns are made at `y`, the
+    system is solved on the stencil, and the solve on J^T J's own products starts from
+    that solution, to the same tolerances (one iteration where it meets them)."""
+    held, part, r0, jvp_fn, vjp_fn, normal = _linearised(problem, y, linear)
     eps = float(jnp.finfo(r0.dtype).eps)
     cg = lx.CG(rtol=jnp.maximum(rtol, 1e3 * eps), atol=_tiny(y), max_steps=_CG_STEPS)
-    sol = lx.linear_solve(op, jax.tree.map(jnp.negative, vjp_fn(r0)[0]), cg, throw=False)
+    structure = jax.eval_shape(lambda: part)
+    b = jax.tree.map(jnp.negative, vjp_fn(r0)[0])
+    options = {}
+    if stencil is not None:
+        slots = tuple(s for s, (k, _) in enumerate(stencil.entries) if k[1] == "cs")
+        if slots:
+            units = [
+                {**jax.tree.map(jnp.zeros_like, part), k: jnp.zeros_like(part[k]).at[idx].set(1.0)}
+                for k, idx in (stencil.entries[s] for s in slots)
+            ]
+            got = jax.lax.map(normal, jax.tree.map(lambda *x: jnp.stack(x), *units))
+            stencil = stencil.replaced(slots, got)
+        on_stencil = lx.FunctionLinearOperator(stencil, structure, tags=lx.positive_semidefinite_tag)
+        # Closer than the tolerance asked of the solve (that solve would stop there at
+        # once, with float32's tolerance 1e-4 a cruder minimiser than from 0), at most
+        # `_STENCIL_STEPS` of the stencil's cheap iterations: a start, not checked.
+        tight = lx.CG(rtol=jnp.maximum(rtol, 10 * eps), atol=_tiny(y), max_steps=_STENCIL_STEPS)
+        x0 = lx.linear_solve(on_stencil, b, tight, throw=False).value
+        # Kept where it is nearer the solution than 0 (in J^T J's norm), as it is unless
+        # the stencil is wrong: from a worse start conjugate gradients take more steps.
+        error = sum(jnp.vdot(x, ax - 2 * bb) for x, ax, bb in zip(*map(jax.tree.leaves, (x0, normal(x0), b))))
+        options["y0"] = jax.tree.map(lambda x: jnp.where(error < 0, x, 0.0), x0)
+    op = lx.FunctionLinearOperator(normal, structure, tags=lx.positive_semidefinite_tag)
+    sol = lx.linear_solve(op, b, cg, options=options, throw=False)
     new = {**held, **{k: part[k] + sol.value[k] for k in part}}
     r = r0 + jvp_fn(sol.value)
     ok = (sol.result == lx.RESULTS.successful) & jnp.all(jnp.isfinite(r))
@@ -968,7 +1001,30 @@ def _linear_part(problem: _Problem, y, linear: tuple, rtol):
 
     zeros = jax.tree.map(jnp.zeros_like, held)
     grads = {k: 2 * jnp.vdot(r, jax.jvp(model, (held,), ({**zeros, k: jnp.ones_like(held[k])},))[1]) for k in held}
-    return new, jnp.sum(r**2), grads, ok
+    return new, jnp.sum(r**2), grads, ok, sol.stats["num_steps"]
+
+
+@solve_jit
+def _linear_products(problem: _Problem, y, linear: tuple, vectors):
+    """J^T J over the `linear` entries, linearised at `y` as `_linear_part` is, applied
+    to each of `vectors` (stacked)."""
+    return jax.lax.map(_linearised(problem, y, linear)[-1], vectors)
+
+
+def _linear_stencil(problem: _Problem, y, linear: tuple):
+    """J^T J over the `linear` entries at `y` as a stencil (`_first_stencil`), for
+    `_linear_part`, or None: where a texture is cs's (its block changes with the
+    exponents) or none reproduces J^T J. A ci's columns do not depend on es or on
+    any linear value (brightness is linear in each, with no product of two)."""
+    if any(k[1] != "ci" for k in problem.maps):
+        return None
+    _, blocks, entries = _layout(problem, y)
+    part = {k: y[k] for k in linear}
+
+    def products(stacked):
+        return _linear_products(problem, y, linear, stacked)
+
+    return _first_stencil(problem, part, blocks, [e for e in entries if e[0] in part], products)
 
 
 #: Each free exponent's search (`_projected_start`): its grid in log es (from es = 1 to
@@ -1001,8 +1057,12 @@ def _projected_start(problem: _Problem, y0):
     if any(k[1] == "es" for k in problem.maps) or not linear:
         return y0, ()
 
+    # The search's solves start on J^T J's stencil; without exponents there are two
+    # solves, and assembling it (and compiling its programs) costs more than it saves.
+    stencil = _linear_stencil(problem, y0, linear) if exponents else None
+
     def at(y):
-        new, phi, grads, ok = _linear_part(problem, y, linear, _SEARCH_RTOL)
+        new, phi, grads, ok, _ = _linear_part(problem, y, linear, _SEARCH_RTOL, stencil)
         return new, float(phi), {k: float(g) for k, g in grads.items()}, bool(ok)
 
     y, phi, grads, ok = at(y0)
@@ -1021,7 +1081,7 @@ def _projected_start(problem: _Problem, y0):
         if len(exponents) == 1 or moved <= 1e-9:
             break
     # The last solve to a tolerance near rounding (the searches' suffice to compare points).
-    exact, _, _, ok = _linear_part(problem, y, linear, _FINAL_RTOL)
+    exact, _, _, ok, _ = _linear_part(problem, y, linear, _FINAL_RTOL, stencil)
     y = exact if bool(ok) else y
     theta = problem.unscale(y)
     # A scalar cs whose best value is below 0 has its constrained one at 0 (|r|^2 is
@@ -1101,6 +1161,8 @@ def _search(at, state, k, scale, grid: bool):
 #: Probes solved side by side (`_cg_solves`), and the iterations one may take.
 _PROBES_AT_ONCE = 1
 _CG_STEPS = 2000
+#: The iterations a linear solve's start on J^T J's stencil may take (`_linear_part`).
+_STENCIL_STEPS = 500
 #: The reaches a stencil of J^T J is tried at (`fitting._stencil`), in order.
 _STENCIL_REACHES = (1, 2)
 
@@ -1174,13 +1236,19 @@ def _products(problem: _Problem, y, vectors):
 def _assembled(problem: _Problem, y, blocks, entries):
     """J^T J at `y` as a stencil (`fitting._stencil`) at the first of `_STENCIL_REACHES`
     that reproduces it, or None."""
+    return _first_stencil(problem, y, blocks, entries, lambda stacked: _products(problem, y, stacked))
+
+
+def _first_stencil(problem: _Problem, y, blocks, entries, products):
+    """The stencil of the matrix whose `products` (of stacked vectors of `y`'s
+    structure) are given, at the first of `_STENCIL_REACHES` that reproduces them, or None."""
     wrap = {k: dict(problem.wrap)[k[0]] for k in problem.maps}
 
-    def products(stacked):
-        return {k: _host(v) for k, v in _products(problem, y, stacked).items()}
+    def on_host(stacked):
+        return {k: _host(v) for k, v in products(stacked).items()}
 
     for reach in _STENCIL_REACHES:
-        stencil = _stencil.assemble(products, y, blocks, entries, wrap, reach)
+        stencil = _stencil.assemble(on_host, y, blocks, entries, wrap, reach)
         if stencil is not None:
             return stencil
     return None

@@ -185,6 +185,78 @@ def test_the_stencil_of_jtj_is_jtj_or_is_not_used(case, monkeypatch):
     assert _stencil.assemble(products, x["y"], x["blocks"], x["entries"], wrap, reach=0) is None
 
 
+class _Stop(Exception):
+    pass
+
+
+def _start_problem(monkeypatch, *args, **kwargs):
+    """The problem and start a texture fit's search (`_texture._projected_start`) gets
+    (the fit stopped there)."""
+    seen = []
+
+    def spy(problem, y0):
+        seen.append((problem, y0))
+        raise _Stop
+
+    monkeypatch.setattr(_texture, "_projected_start", spy)
+    with pytest.raises(_Stop):
+        fitting.fit_texture(*args, errors=False, **kwargs)
+    monkeypatch.undo()
+    return seen[0]
+
+
+@pytest.mark.parametrize("case", ["wall and ball", "unseen texels, prior"])
+def test_the_linear_part_solved_from_the_stencil_is_the_linear_part(case, monkeypatch):
+    # The search's linear solves start from the solution on J^T J's stencil, assembled
+    # once, with only the scalar cs's columns made again at each es: at es values far
+    # from the one it was assembled at, the same minimiser, |r|^2 and derivatives as the
+    # solve on J^T J's own products, in one of their iterations (about 50 without).
+    scene, _ = wall(size=32, texels=8)
+    free, kw = ("ci", "cs", "es"), {}
+    if case == "wall and ball":
+        ball = dt.Sphere((0.2, 0.0, -0.6), 0.3, dt.Material((0.7, 0.3, 0.2), 0.5, 25.0))
+        scene = dt.Scene(scene.camera, [scene.objects[0], ball], scene.lights, ambient=0.15).astype(jnp.float64)
+        free = {0: ("ci", "cs", "es"), 1: ("ci", "cs", "es")}
+    elif case.startswith("unseen"):
+        (scene,) = ball_views(np.random.default_rng(2).uniform(0.2, 0.8, (8, 16, 3)), [0.0], 32)
+        scene = eqx.tree_at(lambda s: s.objects[0].material.cs, scene, jnp.asarray(0.3))
+        kw = {"smoothness": 1e-3}
+    target = np.asarray(dt.render(scene)) + 0.01 * np.random.default_rng(0).normal(size=(32, 32, 3))
+    start = scene.with_materials(
+        [dt.Material(dt.Texture(np.full(np.shape(scene.objects[0].material.ci.values), 0.5)), 0.5, 10.0)]
+        + [dt.Material(0.5, 0.5, 10.0)] * (len(scene.objects) - 1)
+    )
+    problem, y0 = _start_problem(monkeypatch, start, target, free=free, noise=0.01, **kw)
+    linear = tuple(k for k in problem.free if k[1] != "es")
+    stencil = _texture._linear_stencil(problem, y0, linear)
+    assert stencil is not None and sum(k[1] == "cs" for k, _ in stencil.entries) == len(problem.free) // 3
+    for es in (10.0, 2.0, 400.0):
+        y = {k: (jnp.log(es) * problem.scale[k] if k[1] == "es" else v) for k, v in y0.items()}
+        a = _texture._linear_part(problem, y, linear, _texture._FINAL_RTOL)
+        b = _texture._linear_part(problem, y, linear, _texture._FINAL_RTOL, stencil)
+        assert bool(a[3]) and bool(b[3]) and int(b[4]) == 1 and int(a[4]) > 20, (es, int(a[4]), int(b[4]))
+        for k in linear:
+            np.testing.assert_allclose(b[0][k], a[0][k], rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(a[0][k]))))
+        assert abs(float(b[1]) / float(a[1]) - 1) < 1e-12
+        for k in a[2]:
+            assert abs(float(b[2][k]) - float(a[2][k])) <= 1e-7 * abs(float(a[2][k])) + 1e-10, (es, k)
+
+
+def test_a_cs_texture_is_solved_on_jtjs_own_products(monkeypatch):
+    # Its block of J^T J changes with es: no stencil is assembled for the search.
+    scene, _ = wall(size=24, texels=6)
+    scene = eqx.tree_at(lambda s: s.objects[0].material.cs, scene, dt.Texture(np.full((6, 6), 0.3)))
+    seen, original = [], _texture._linear_stencil
+
+    def spy(problem, y0, linear):
+        seen.append(original(problem, y0, linear))
+        return seen[-1]
+
+    monkeypatch.setattr(_texture, "_linear_stencil", spy)
+    r = fitting.fit_texture(scene, np.asarray(dt.render(scene)), free=("ci", "cs", "es"), errors=False)
+    assert seen == [None] and r.converged, r.warnings
+
+
 def test_a_float32_fit_gets_float64s_standard_errors_or_none_and_says_so(monkeypatch):
     # float32's rounding leaves each entry of a probe's residual about eps |J^T J| |x|:
     # with a weakly determined es, above an absolute tolerance of 1e-6, where the solves
