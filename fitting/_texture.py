@@ -39,7 +39,7 @@ import contextvars
 import dataclasses
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import equinox as eqx
 import jax
@@ -56,6 +56,8 @@ from ._goodness import Goodness, assess, encoded_warning, view_levels
 from ._options import check_options, per_member_noise
 from ._params import ES_RANGE, reflect
 from ._report import is_success
+from ._result import SHORT
+from ._solvers import _quiet
 from ._target import Target, load_target, make_target
 
 __all__ = ["TextureFit", "fit_texture"]
@@ -107,6 +109,12 @@ class TextureFit:
       the goodness of fit and an estimated noise level allow for: each value's one
       without a smoothness prior; with one, fewer (a value the prior alone sets takes
       none), estimated from random probes of the fit's covariance.
+    - `remaining`: a bound on how far every fitted value, and any combination of them,
+      lies from the Gauss-Newton minimum the derivatives at the end point to, in
+      standard errors: ``sqrt(g^T (J^T J)^-1 g) / noise``. Above `fitting.SHORT` (0.1)
+      the fit is not converged. Computed with the standard errors (or a smoothness
+      prior), and where the solve met no tolerance (it stopped where steps no longer
+      lowered the residual, or ran out of steps); else NaN.
     """
 
     scene: dt.Scene | list
@@ -129,6 +137,7 @@ class TextureFit:
     views: list
     devices: int = 1
     n_effective: float = float("nan")
+    remaining: float = float("nan")
 
     def to_dict(self) -> dict:
         """The fit's numbers as JSON values: scalar values and errors, the verdicts, the
@@ -150,6 +159,7 @@ class TextureFit:
             "n_determined": int(self.n_determined),
             "n_effective": plain(self.n_effective),
             "noise": plain(self.noise),
+            "remaining": plain(self.remaining),
             "probing_error": plain(self.probing_error),
             "goodness": self.goodness.to_dict(),
             "views": [g.to_dict() for g in self.views],
@@ -202,8 +212,13 @@ class TextureFit:
 
     def __str__(self) -> str:
         lines = [
-            f"texture fit: {'converged' if self.converged else 'did not converge'} in {self.steps} steps; "
-            f"{self.n_determined} texel values determined"
+            f"texture fit: {'converged' if self.converged else 'did not converge'} in {self.steps} steps"
+            + (
+                f" (within {self.remaining:.2g} standard errors of the minimum)"
+                if math.isfinite(self.remaining)
+                else ""
+            )
+            + f"; {self.n_determined} texel values determined"
             + (
                 f" (with the scalars, worth {self.n_effective:.0f} parameters under the smoothness prior)"
                 if "prior" in self.timings and math.isfinite(self.n_effective)
@@ -524,7 +539,10 @@ def fit_texture(
     jax.block_until_ready(theta)
     t_solve = time.perf_counter() - t1
     steps = int(sol.stats["num_steps"])
-    converged = is_success(sol.result)
+    # Stopped by the tolerances, where steps no longer lowered |r|^2 (`_StallingLM`), or
+    # out of steps: how far from the minimum is bounded below (`_remaining`).
+    stopped = is_success(sol.result)
+    stalled = stopped and bool(_stalled(sol.state))
 
     # The report is made on the host from whole arrays (the values, then each view's
     # model image shaded from its whole G-buffer).
@@ -577,6 +595,13 @@ def fit_texture(
     else:
         sigma = math.sqrt(float(np.sum(r_data**2)) / dof) if dof > 0 else float("nan")
 
+    # Where the solves for the errors are at hand, or the tolerances were not met.
+    remaining = float("nan")
+    if solve is not None or stalled or not stopped:
+        solve = solve or _inverse(problem, sol.value, *_layout(problem, sol.value)[1:])
+        remaining = _remaining(problem, sol.value, sigma, solve)
+    short = remaining > SHORT or (stalled and not math.isfinite(remaining))
+    converged = stopped and not short
     t4 = time.perf_counter()
     se_tex, se_val, probing_error, cg_steps, weak, (unsolved, probes) = {}, {}, float("nan"), 0, 0, (0, 0)
     if errors:
@@ -617,8 +642,17 @@ def fit_texture(
             f"{n_unseen} texel values are not determined by the target {why}: their values and standard errors "
             f"come from the smoothness prior alone (weight {lam:g})"
         )
-    if not converged:
-        warnings.append(f"the solver did not converge in {steps} steps (max_steps = {max_steps})")
+    far = f"at most {remaining:.2g}" if math.isfinite(remaining) else "an unknown number of"
+    if stopped and not converged:
+        warnings.append(
+            f"the solver stopped short: the values lie {far} standard errors from the minimum the derivatives "
+            f"there point to (above {SHORT})"
+        )
+    elif not converged:
+        warnings.append(
+            f"the solver did not converge in {steps} steps (max_steps = {max_steps}); the values lie {far} "
+            "standard errors from the minimum the derivatives there point to"
+        )
     for v, g in enumerate(views):
         found = g.warnings()
         if g.uneven():
@@ -698,6 +732,7 @@ def fit_texture(
         residual=residuals[0] if len(scenes) == 1 else residuals,
         views=views,
         n_effective=consumed,
+        remaining=remaining,
     )
 
 
@@ -914,11 +949,58 @@ def _touching(problem: _Problem, unfitted: dict) -> tuple:
     return tuple(out)
 
 
+#: The trust region's size (from 1) below which Levenberg-Marquardt stops
+#: (`_StallingLM`): eight more steps that did not lower |r|^2 than steps that did well.
+_SMALLEST_STEP = 0.25**8
+
+
+class _Lowering(optx.ClassicalTrustRegion):
+    """Optimistix's classical trust region, shrunk after a step that did not lower
+    |r|^2 even where it accepts it (it kept its size after one that left |r|^2 as it
+    was, rounding moving y and r)."""
+
+    def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
+        step_size, accept, result, new_state = super().step(first_step, y, y_eval, f_info, f_eval_info, state)
+        level = ~first_step & (f_eval_info.as_min() >= f_info.as_min())
+        step_size = jnp.where(level, self.low_constant * state.step_size, step_size)
+        return step_size, accept, result, eqx.tree_at(lambda s: s.step_size, new_state, step_size)
+
+
+class _StallingLM(optx.AbstractGaussNewton):
+    """Optimistix's Levenberg-Marquardt whose trust region shrinks after every step
+    that does not lower |r|^2 (`_Lowering`), and that also stops where it has shrunk
+    below `_SMALLEST_STEP`. At the minimum within float32's rounding no step lowers
+    |r|^2 and its tolerances (a small change of y and r over an accepted step) are not
+    met: it took steps that left |r|^2 as it was, to `max_steps` (2 of 8 noisy draws)
+    or to a chance stop. The fit then bounds how far the point lies from the minimum
+    (`_remaining`)."""
+
+    rtol: float
+    atol: float
+    norm: Callable
+    descent: optx.DampedNewtonDescent
+    search: optx.ClassicalTrustRegion
+    verbose: Callable
+
+    def __init__(self, rtol, atol, linear_solver):
+        self.rtol, self.atol, self.norm = rtol, atol, optx.max_norm
+        self.descent = optx.DampedNewtonDescent(linear_solver=linear_solver)
+        self.search = _Lowering()
+        self.verbose = _quiet
+
+    def terminate(self, fn, y, args, options, state, tags):
+        done, result = super().terminate(fn, y, args, options, state, tags)
+        return done | _stalled(state), result
+
+
+def _stalled(state) -> jax.Array:
+    """Whether `_StallingLM`'s trust region has shrunk below `_SMALLEST_STEP`."""
+    return state.search_state.step_size < _SMALLEST_STEP
+
+
 @solve_jit
 def _solve(problem: _Problem, y0, max_steps, rtol, atol):
-    solver = optx.LevenbergMarquardt(
-        rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.CG(rtol=1e-6, atol=_tiny(y0), max_steps=1000))
-    )
+    solver = _StallingLM(rtol, atol, lx.Normal(lx.CG(rtol=1e-6, atol=_tiny(y0), max_steps=1000)))
     dtypes = jax.tree.map(lambda v: v.dtype, y0)
     # Under x64 optimistix's damping is a float64 scalar, which would make the damped
     # system's variables float64 and refuse float32 ones: a float32 problem's variables
@@ -1284,6 +1366,30 @@ def _inverse(problem: _Problem, y, blocks, entries):
         return lambda stacked: _probe_solves(problem, y, stacked, _PROBES_AT_ONCE, _CG_STEPS)
     structure = {k: jax.ShapeDtypeStruct(np.shape(v), v.dtype) for k, v in y.items()}
     return lambda stacked: _stencil_solves(stencil, structure, stacked, _PROBES_AT_ONCE, _CG_STEPS)
+
+
+@solve_jit
+def _gradient(problem: _Problem, y):
+    """J^T r at `y` (scaled variables), stacked as one probe."""
+    _, vjp_fn = jax.vjp(problem.residual, y)
+    (g,) = vjp_fn(problem.residual(y))
+    return jax.tree.map(lambda v: v[None], g)
+
+
+def _remaining(problem: _Problem, y, sigma: float, solve) -> float:
+    """How far, at most, any fitted value (or combination) lies from the Gauss-Newton
+    minimum the derivatives at `y` point to, in standard errors of noise `sigma`:
+    ``sqrt(g^T C g) / sigma``, g = J^T r, C = (J^T J)^-1 by `solve` (`_inverse`). The
+    step is ``dx = -C g`` and a combination's standard error ``sigma sqrt(u^T C u)``,
+    so ``|u^T dx|`` is at most that many of them (Cauchy-Schwarz in J^T J's norm). NaN
+    where the solve did not converge."""
+    g = _gradient(problem, y)
+    dx, _, ok = solve(g)
+    if not bool(np.all(_host(ok))) or not sigma > 0:
+        return float("nan")
+    mask = {k: problem.mask[k] for k in g}
+    quad = sum(float(np.sum(_host(g[k] * dx[k] * mask[k]).astype(np.float64))) for k in g)
+    return math.sqrt(max(quad, 0.0)) / sigma
 
 
 #: Random sign vectors that estimate the smoothness prior's share (`_prior_share`).

@@ -292,6 +292,49 @@ def test_a_float32_fit_gets_float64s_standard_errors_or_none_and_says_so(monkeyp
     assert said.startswith("no standard errors: ") and "did not converge in 3 iterations (float32" in said, said
 
 
+def test_a_float32_fit_stops_at_its_rounding_within_a_bound_on_the_distance_to_the_minimum():
+    # At float32's rounding no step lowers |r|^2 and the tolerances are never met:
+    # Levenberg-Marquardt took steps that left |r|^2 as it was, to max_steps in 2 of 8
+    # draws. Its trust region now shrinks at each (its steps then meet the tolerances),
+    # and the bound on the distance to the minimum, computed with the errors, holds it
+    # to a hundredth of a standard error.
+    true = np.random.default_rng(0).uniform(0.1, 0.9, (12, 12, 3))
+    plane = dt.Plane(
+        (-1, 1, 0), (0, 0, -1), dt.Material(dt.Texture(true), 0.3, 20.0), u_axis=(0.5, 0, 0), v_axis=(0, -0.5, 0)
+    )
+    cam = dt.Camera(eye=(0, 0, -1.75), look_at=(0, 0, 0), fov=60, width=48, height=48)
+    scene = dt.Scene(cam, [plane], [dt.PointLight((0.5, 0.6, -1.5))], ambient=0.15)
+    start = scene.with_materials([dt.Material(dt.Texture(np.full((12, 12, 3), 0.5)), 0.5, 10.0)])
+    clean = np.asarray(dt.render(scene))
+    for seed in (1, 6):  # the two draws that ran to max_steps
+        rng = np.random.default_rng(seed)
+        target = (clean + 0.01 * rng.normal(size=clean.shape)).astype(np.float32)
+        with jax.enable_x64(False):
+            f = fitting.fit_texture(start.astype(jnp.float32), target, free=("ci", "cs", "es"), noise=0.01, spacing=6)
+        assert f.converged and f.steps <= 12 and not f.warnings, (seed, f.steps, f.warnings)
+        assert 0 < f.remaining < 0.01, f.remaining
+        exact = fitting.fit_texture(start, target.astype(np.float64), free=("ci", "cs", "es"), noise=0.01, errors=False)
+        assert np.isnan(exact.remaining) and exact.converged, exact.warnings
+        assert abs(f.values["es"] - exact.values["es"]) < 0.01 * f.errors["es"]
+
+
+def test_a_fit_out_of_steps_bounds_its_distance_to_the_minimum(monkeypatch):
+    # ci alone is linear: the Gauss-Newton minimum is the minimum. One damped step from
+    # the start stops short; every texel's distance to the fit run to its end, in its
+    # standard errors, is within the bound reported (and the worst near it).
+    scene, _ = wall(size=32, texels=8, cs=0.0)
+    target = np.asarray(dt.render(scene)) + 0.01 * np.random.default_rng(3).normal(size=(32, 32, 3))
+    monkeypatch.setattr(_texture, "_projected_start", lambda problem, y0: (y0, ()))
+    short = fitting.fit_texture(start_of(scene, ci=0.1), target, free=("ci",), noise=0.01, errors=False, max_steps=1)
+    full = fitting.fit_texture(start_of(scene, ci=0.1), target, free=("ci",), noise=0.01)
+    assert full.converged and not short.converged and short.remaining > fitting.SHORT
+    (said,) = [w for w in short.warnings if "did not converge in 1 steps" in w]
+    assert f"at most {short.remaining:.2g} standard errors from the minimum" in said, said
+    det = full.determined["ci"]
+    z = np.abs(short.textures["ci"] - full.textures["ci"])[det] / full.standard_errors["ci"][det]
+    assert z.max() <= short.remaining * (1 + 1e-6) and z.max() > 0.02 * short.remaining, (z.max(), short.remaining)
+
+
 def test_a_wrong_ambient_is_absorbed_by_the_texels_as_the_docs_say():
     # docs/textures.md, Limits: the lighting is held, and a ci texture absorbs much of an
     # error in it; no verdict can see it.
