@@ -506,6 +506,7 @@ def fit_texture(
     pinned = {k[0] for k in below}
     kept = {i: tuple(x for x in kinds[i] if i not in pinned or x not in ("cs", "es")) for i in indices}
     if pinned and all(kept.values()):
+        searched = time.perf_counter() - t1  # the search that found cs below 0, before the fit again
         held = [
             x.with_materials(
                 [
@@ -532,7 +533,7 @@ def fit_texture(
                 + (", so its es is not determined (kept at its start value)" if es_free else "")
                 + "; held there, with no standard error, the rest fitted and its errors computed without it",
             )
-        out.timings["solve"] += time.perf_counter() - t1
+        out.timings["solve"] += searched
         return out
     sol = _solve(problem, y0, max_steps, rtol, atol)
     theta = problem.unscale(sol.value)
@@ -596,10 +597,11 @@ def fit_texture(
         sigma = math.sqrt(float(np.sum(r_data**2)) / dof) if dof > 0 else float("nan")
 
     # Where the solves for the errors are at hand, or the tolerances were not met.
-    remaining = float("nan")
+    remaining, t5 = float("nan"), time.perf_counter()
     if solve is not None or stalled or not stopped:
         solve = solve or _inverse(problem, sol.value, *_layout(problem, sol.value)[1:])
         remaining = _remaining(problem, sol.value, sigma, solve)
+    t_solve += time.perf_counter() - t5  # judging where the solve stopped is part of it
     short = remaining > SHORT or (stalled and not math.isfinite(remaining))
     converged = stopped and not short
     t4 = time.perf_counter()

@@ -1,5 +1,7 @@
 """`fitting.fit_texture`: every texel fitted, with standard errors that hold."""
 
+import time
+
 import equinox as eqx
 import jax
 import jax.flatten_util
@@ -498,8 +500,12 @@ def test_a_matte_texture_fitted_with_cs_and_es_holds_cs_at_0_and_names_es_undete
     scene, true = wall(size=48, texels=12, cs=0.0)
     clean = np.asarray(dt.render(scene))
     target = clean + 0.01 * np.random.default_rng(8).normal(size=clean.shape)
+    began = time.perf_counter()
     r = fitting.fit_texture(start_of(scene, cs=0.5, es=10.0), target, free=("ci", "cs", "es"), noise=0.01)
+    took = time.perf_counter() - began
     assert r.converged, r.warnings
+    # The fit again without cs and es is timed once (its solve was counted twice).
+    assert sum(r.timings.values()) <= took, (r.timings, took)
     assert r.values["cs"] == 0.0 and r.values["es"] == 10.0
     assert np.isnan(r.errors["cs"]) and np.isnan(r.errors["es"])
     assert any("cs is 0, its lower bound" in w and "es is not determined" in w for w in r.warnings), r.warnings
