@@ -54,7 +54,7 @@ from . import _stencil
 from ._compile import solve_jit
 from ._goodness import Goodness, assess, encoded_warning, view_levels
 from ._options import check_options, per_member_noise
-from ._params import ES_RANGE, reflect
+from ._params import ES_RANGE, bound_tol, reflect
 from ._report import is_success
 from ._result import SHORT
 from ._solvers import _quiet
@@ -109,12 +109,13 @@ class TextureFit:
       the goodness of fit and an estimated noise level allow for: each value's one
       without a smoothness prior; with one, fewer (a value the prior alone sets takes
       none), estimated from random probes of the fit's covariance.
-    - `remaining`: a bound on how far every fitted value, and any combination of them,
-      lies from the Gauss-Newton minimum the derivatives at the end point to, in
-      standard errors: ``sqrt(g^T (J^T J)^-1 g) / noise``. Above `fitting.SHORT` (0.1)
-      the fit is not converged. Computed with the standard errors (or a smoothness
-      prior), and where the solve met no tolerance (it stopped where steps no longer
-      lowered the residual, or ran out of steps); else NaN.
+    - `remaining`: where the solve met no tolerance (it stopped where steps no longer
+      lowered the residual, or ran out of steps), a bound on how far every fitted
+      value not on a bound, and any combination of them, lies from the Gauss-Newton
+      minimum the derivatives at the end point to, in standard errors: ``sqrt(g^T
+      (J^T J)^-1 g) / noise`` (0 where that step is below the values' rounding). Such
+      a stop counts as converged where it is at most `fitting.SHORT` (0.1). NaN where
+      the solve met its tolerances.
     """
 
     scene: dt.Scene | list
@@ -596,9 +597,10 @@ def fit_texture(
     else:
         sigma = math.sqrt(float(np.sum(r_data**2)) / dof) if dof > 0 else float("nan")
 
-    # Where the solves for the errors are at hand, or the tolerances were not met.
+    # Where the tolerances were not met (with them, as before: a noise-free fit's noise
+    # level is the residual's rounding, against which the step they leave is large).
     remaining, t5 = float("nan"), time.perf_counter()
-    if solve is not None or stalled or not stopped:
+    if stalled or not stopped:
         solve = solve or _inverse(problem, sol.value, *_layout(problem, sol.value)[1:])
         remaining = _remaining(problem, sol.value, sigma, solve)
     t_solve += time.perf_counter() - t5  # judging where the solve stopped is part of it
@@ -647,8 +649,8 @@ def fit_texture(
     far = f"at most {remaining:.2g}" if math.isfinite(remaining) else "an unknown number of"
     if stopped and not converged:
         warnings.append(
-            f"the solver stopped short: the values lie {far} standard errors from the minimum the derivatives "
-            f"there point to (above {SHORT})"
+            f"the solver stopped where its steps no longer lowered the residual, {far} standard errors from the "
+            f"minimum the derivatives there point to (above {SHORT})"
         )
     elif not converged:
         warnings.append(
@@ -1383,14 +1385,38 @@ def _remaining(problem: _Problem, y, sigma: float, solve) -> float:
     minimum the derivatives at `y` point to, in standard errors of noise `sigma`:
     ``sqrt(g^T C g) / sigma``, g = J^T r, C = (J^T J)^-1 by `solve` (`_inverse`). The
     step is ``dx = -C g`` and a combination's standard error ``sigma sqrt(u^T C u)``,
-    so ``|u^T dx|`` is at most that many of them (Cauchy-Schwarz in J^T J's norm). NaN
-    where the solve did not converge."""
+    so ``|u^T dx|`` is at most that many of them (Cauchy-Schwarz in J^T J's norm).
+
+    Values on a bound (a texel of ci at 0 or 1: the minimum lies beyond it) are held:
+    their entries of g are left out, which leaves a bound on the step of the others
+    (C's block of them is at least the inverse of J^T J's). 0 where the step is below
+    the values' rounding (``1e3 eps`` of each, as `fit`'s report): a noise-free fit's
+    step and its noise level are both rounding. NaN where the solve did not converge."""
+    theta = problem.unscale(y)
+    p = problem.physical(theta)
+    tol = bound_tol(jax.tree.leaves(y)[0].dtype)
+    lo, hi = ES_RANGE
+
+    def on_bound(k):
+        v = _host(p[k])
+        if k[1] == "es":
+            return (v <= lo * (1 + 1e-5)) | (v >= hi * (1 - 1e-5))
+        return (v <= tol) | (v >= 1 - tol)
+
+    free = {k: (_host(problem.mask[k]) > 0) & ~on_bound(k) for k in y}
     g = _gradient(problem, y)
+    g = {k: jnp.where(jnp.asarray(free[k])[None], v, 0) for k, v in g.items()}
     dx, _, ok = solve(g)
     if not bool(np.all(_host(ok))) or not sigma > 0:
         return float("nan")
-    mask = {k: problem.mask[k] for k in g}
-    quad = sum(float(np.sum(_host(g[k] * dx[k] * mask[k]).astype(np.float64))) for k in g)
+    eps = float(np.finfo(np.dtype(jax.tree.leaves(y)[0].dtype)).eps)
+    resolved = any(
+        bool(np.any(np.abs(_host(dx[k])[0]) > 1e3 * eps * np.maximum(np.abs(_host(y[k])), _host(problem.scale[k]))))
+        for k in y
+    )
+    if not resolved:
+        return 0.0
+    quad = sum(float(np.sum(_host(g[k] * dx[k]).astype(np.float64))) for k in g)
     return math.sqrt(max(quad, 0.0)) / sigma
 
 

@@ -297,9 +297,9 @@ def test_a_float32_fit_gets_float64s_standard_errors_or_none_and_says_so(monkeyp
 def test_a_float32_fit_stops_at_its_rounding_within_a_bound_on_the_distance_to_the_minimum():
     # At float32's rounding no step lowers |r|^2 and the tolerances are never met:
     # Levenberg-Marquardt took steps that left |r|^2 as it was, to max_steps in 2 of 8
-    # draws. Its trust region now shrinks at each (its steps then meet the tolerances),
-    # and the bound on the distance to the minimum, computed with the errors, holds it
-    # to a hundredth of a standard error.
+    # draws. Its trust region now shrinks at each: its steps then meet the tolerances,
+    # or (none given) it stops once the region is below 4^-8 and the bound on the
+    # distance to the minimum decides.
     true = np.random.default_rng(0).uniform(0.1, 0.9, (12, 12, 3))
     plane = dt.Plane(
         (-1, 1, 0), (0, 0, -1), dt.Material(dt.Texture(true), 0.3, 20.0), u_axis=(0.5, 0, 0), v_axis=(0, -0.5, 0)
@@ -313,11 +313,38 @@ def test_a_float32_fit_stops_at_its_rounding_within_a_bound_on_the_distance_to_t
         target = (clean + 0.01 * rng.normal(size=clean.shape)).astype(np.float32)
         with jax.enable_x64(False):
             f = fitting.fit_texture(start.astype(jnp.float32), target, free=("ci", "cs", "es"), noise=0.01, spacing=6)
-        assert f.converged and f.steps <= 12 and not f.warnings, (seed, f.steps, f.warnings)
-        assert 0 < f.remaining < 0.01, f.remaining
+        assert f.converged and f.steps <= 8 and not f.warnings, (seed, f.steps, f.warnings)
         exact = fitting.fit_texture(start, target.astype(np.float64), free=("ci", "cs", "es"), noise=0.01, errors=False)
-        assert np.isnan(exact.remaining) and exact.converged, exact.warnings
+        assert exact.converged, exact.warnings
         assert abs(f.values["es"] - exact.values["es"]) < 0.01 * f.errors["es"]
+        np.testing.assert_array_less(np.abs(f.textures["ci"] - exact.textures["ci"]), 0.01 * f.standard_errors["ci"])
+
+
+def test_levenberg_marquardt_stops_where_its_steps_no_longer_lower_the_residual():
+    # Without tolerances (0: never met) it stops once its trust region has shrunk
+    # below 4^-8, at the least-squares solution to float32's rounding, long before
+    # max_steps; optimistix's own ran to max_steps.
+    import lineax as lx
+    import optimistix as optx
+
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(40, 6)), rng.normal(size=40)
+    exact = np.linalg.lstsq(a, b, rcond=None)[0]
+
+    def residual(y, _):
+        return jnp.asarray(a, jnp.float32) @ y - jnp.asarray(b, jnp.float32)
+
+    linear = lx.Normal(lx.CG(rtol=1e-6, atol=1e-6, max_steps=100))
+    with jax.enable_x64(False):  # float32 throughout (under x64 optimistix's damping is float64)
+        y0 = jnp.zeros(6, jnp.float32)
+        sol = optx.least_squares(residual, _texture._StallingLM(0.0, 0.0, linear), y0, max_steps=500, throw=False)
+        plain = optx.least_squares(
+            residual, optx.LevenbergMarquardt(0.0, 0.0, linear_solver=linear), y0, max_steps=500, throw=False
+        )
+        assert sol.result == optx.RESULTS.successful and bool(_texture._stalled(sol.state))
+    assert int(sol.stats["num_steps"]) < 60, int(sol.stats["num_steps"])
+    np.testing.assert_allclose(np.asarray(sol.value), exact, atol=1e-5)
+    assert int(plain.stats["num_steps"]) == 500
 
 
 def test_a_fit_out_of_steps_bounds_its_distance_to_the_minimum(monkeypatch):
