@@ -599,10 +599,10 @@ def fit_texture(
 
     # Where the tolerances were not met (with them, as before: a noise-free fit's noise
     # level is the residual's rounding, against which the step they leave is large).
-    remaining, t5 = float("nan"), time.perf_counter()
+    (remaining, on_bounds), t5 = (float("nan"), 0), time.perf_counter()
     if stalled or not stopped:
         solve = solve or _inverse(problem, sol.value, *_layout(problem, sol.value)[1:])
-        remaining = _remaining(problem, sol.value, sigma, solve)
+        remaining, on_bounds = _remaining(problem, sol.value, sigma, solve)
     t_solve += time.perf_counter() - t5  # judging where the solve stopped is part of it
     short = remaining > SHORT or (stalled and not math.isfinite(remaining))
     converged = stopped and not short
@@ -647,15 +647,16 @@ def fit_texture(
             f"come from the smoothness prior alone (weight {lam:g})"
         )
     far = f"at most {remaining:.2g}" if math.isfinite(remaining) else "an unknown number of"
+    held = f"; {on_bounds} value{'s' if on_bounds != 1 else ''} on a bound held there" if on_bounds else ""
     if stopped and not converged:
         warnings.append(
             f"the solver stopped where its steps no longer lowered the residual, {far} standard errors from the "
-            f"minimum the derivatives there point to (above {SHORT})"
+            f"minimum the derivatives there point to (above {SHORT}){held}"
         )
     elif not converged:
         warnings.append(
             f"the solver did not converge in {steps} steps (max_steps = {max_steps}); the values lie {far} "
-            "standard errors from the minimum the derivatives there point to"
+            "standard errors from the minimum the derivatives there point to" + held
         )
     for v, g in enumerate(views):
         found = g.warnings()
@@ -1380,7 +1381,7 @@ def _gradient(problem: _Problem, y):
     return jax.tree.map(lambda v: v[None], g)
 
 
-def _remaining(problem: _Problem, y, sigma: float, solve) -> float:
+def _remaining(problem: _Problem, y, sigma: float, solve) -> tuple[float, int]:
     """How far, at most, any fitted value (or combination) lies from the Gauss-Newton
     minimum the derivatives at `y` point to, in standard errors of noise `sigma`:
     ``sqrt(g^T C g) / sigma``, g = J^T r, C = (J^T J)^-1 by `solve` (`_inverse`). The
@@ -1391,7 +1392,8 @@ def _remaining(problem: _Problem, y, sigma: float, solve) -> float:
     their entries of g are left out, which leaves a bound on the step of the others
     (C's block of them is at least the inverse of J^T J's). 0 where the step is below
     the values' rounding (``1e3 eps`` of each, as `fit`'s report): a noise-free fit's
-    step and its noise level are both rounding. NaN where the solve did not converge."""
+    step and its noise level are both rounding. NaN where the solve did not converge.
+    Returns ``(bound, how many values were held on a bound)``."""
     theta = problem.unscale(y)
     p = problem.physical(theta)
     tol = bound_tol(jax.tree.leaves(y)[0].dtype)
@@ -1403,21 +1405,23 @@ def _remaining(problem: _Problem, y, sigma: float, solve) -> float:
             return (v <= lo * (1 + 1e-5)) | (v >= hi * (1 - 1e-5))
         return (v <= tol) | (v >= 1 - tol)
 
+    bounded = {k: (_host(problem.mask[k]) > 0) & on_bound(k) for k in y}
     free = {k: (_host(problem.mask[k]) > 0) & ~on_bound(k) for k in y}
+    held = sum(int(np.sum(v)) for v in bounded.values())
     g = _gradient(problem, y)
     g = {k: jnp.where(jnp.asarray(free[k])[None], v, 0) for k, v in g.items()}
     dx, _, ok = solve(g)
     if not bool(np.all(_host(ok))) or not sigma > 0:
-        return float("nan")
+        return float("nan"), held
     eps = float(np.finfo(np.dtype(jax.tree.leaves(y)[0].dtype)).eps)
     resolved = any(
         bool(np.any(np.abs(_host(dx[k])[0]) > 1e3 * eps * np.maximum(np.abs(_host(y[k])), _host(problem.scale[k]))))
         for k in y
     )
     if not resolved:
-        return 0.0
+        return 0.0, held
     quad = sum(float(np.sum(_host(g[k] * dx[k]).astype(np.float64))) for k in g)
-    return math.sqrt(max(quad, 0.0)) / sigma
+    return math.sqrt(max(quad, 0.0)) / sigma, held
 
 
 #: Random sign vectors that estimate the smoothness prior's share (`_prior_share`).
