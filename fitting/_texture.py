@@ -39,7 +39,7 @@ import contextvars
 import dataclasses
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import equinox as eqx
 import jax
@@ -54,10 +54,9 @@ from . import _stencil
 from ._compile import solve_jit
 from ._goodness import Goodness, assess, encoded_warning, view_levels
 from ._options import check_options, per_member_noise
-from ._params import ES_RANGE, bound_tol, reflect
+from ._params import ES_RANGE, bound_sides, reflect
 from ._report import is_success
 from ._result import SHORT
-from ._solvers import _quiet
 from ._target import Target, load_target, make_target
 
 __all__ = ["TextureFit", "fit_texture"]
@@ -971,7 +970,7 @@ class _Lowering(optx.ClassicalTrustRegion):
         return step_size, accept, result, eqx.tree_at(lambda s: s.step_size, new_state, step_size)
 
 
-class _StallingLM(optx.AbstractGaussNewton):
+class _StallingLM(optx.LevenbergMarquardt):
     """Optimistix's Levenberg-Marquardt whose trust region shrinks after every step
     that does not lower |r|^2 (`_Lowering`), and that also stops where it has shrunk
     below `_SMALLEST_STEP`. At the minimum within float32's rounding no step lowers
@@ -980,18 +979,9 @@ class _StallingLM(optx.AbstractGaussNewton):
     or to a chance stop. The fit then bounds how far the point lies from the minimum
     (`_remaining`)."""
 
-    rtol: float
-    atol: float
-    norm: Callable
-    descent: optx.DampedNewtonDescent
-    search: optx.ClassicalTrustRegion
-    verbose: Callable
-
     def __init__(self, rtol, atol, linear_solver):
-        self.rtol, self.atol, self.norm = rtol, atol, optx.max_norm
-        self.descent = optx.DampedNewtonDescent(linear_solver=linear_solver)
+        super().__init__(rtol, atol, linear_solver=linear_solver)
         self.search = _Lowering()
-        self.verbose = _quiet
 
     def terminate(self, fn, y, args, options, state, tags):
         done, result = super().terminate(fn, y, args, options, state, tags)
@@ -1376,8 +1366,8 @@ def _inverse(problem: _Problem, y, blocks, entries):
 @solve_jit
 def _gradient(problem: _Problem, y):
     """J^T r at `y` (scaled variables), stacked as one probe."""
-    _, vjp_fn = jax.vjp(problem.residual, y)
-    (g,) = vjp_fn(problem.residual(y))
+    r, vjp_fn = jax.vjp(problem.residual, y)
+    (g,) = vjp_fn(r)
     return jax.tree.map(lambda v: v[None], g)
 
 
@@ -1394,20 +1384,14 @@ def _remaining(problem: _Problem, y, sigma: float, solve) -> tuple[float, int]:
     the values' rounding (``1e3 eps`` of each, as `fit`'s report): a noise-free fit's
     step and its noise level are both rounding. NaN where the solve did not converge.
     Returns ``(bound, how many values were held on a bound)``."""
-    theta = problem.unscale(y)
-    p = problem.physical(theta)
-    tol = bound_tol(jax.tree.leaves(y)[0].dtype)
-    lo, hi = ES_RANGE
-
-    def on_bound(k):
+    p = problem.physical(problem.unscale(y))
+    free, held = {}, 0
+    for k in y:
         v = _host(p[k])
-        if k[1] == "es":
-            return (v <= lo * (1 + 1e-5)) | (v >= hi * (1 - 1e-5))
-        return (v <= tol) | (v >= 1 - tol)
-
-    bounded = {k: (_host(problem.mask[k]) > 0) & on_bound(k) for k in y}
-    free = {k: (_host(problem.mask[k]) > 0) & ~on_bound(k) for k in y}
-    held = sum(int(np.sum(v)) for v in bounded.values())
+        lower, upper = bound_sides(v.reshape(-1), np.full(v.size, k[1]), jax.tree.leaves(y)[0].dtype)
+        fitted = _host(problem.mask[k]) > 0
+        on = (lower | upper).reshape(v.shape) & fitted
+        free[k], held = fitted & ~on, held + int(np.sum(on))
     g = _gradient(problem, y)
     g = {k: jnp.where(jnp.asarray(free[k])[None], v, 0) for k, v in g.items()}
     dx, _, ok = solve(g)
