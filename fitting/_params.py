@@ -90,6 +90,14 @@ def reflect(u):
     return jnp.abs(jnp.mod(u + 1, 2) - 1)
 
 
+@_with_slope(lambda u: jnp.where((u >= 0) & (u <= 1), 1, 0))
+def clip_unit(u):
+    """`u` clipped to [0, 1], with slope 1 on [0, 1], its ends included, and 0 beyond: a
+    value that crosses a bound stays on it, flat, where the reflection's corner would
+    turn it back (a texture fit's texels, `fitting._texture._solve_in_bounds`)."""
+    return jnp.clip(u, 0, 1)
+
+
 @_with_slope(lambda u: jnp.where(u >= 0, 1, -1))
 def _magnitude(u):
     """``|u|`` with slope +1 at 0 (into the box ``u >= 0``)."""

@@ -37,6 +37,7 @@ pass on the kept G-buffer, and J and J^T are its forward- and reverse-mode deriv
 
 import contextvars
 import dataclasses
+import functools
 import math
 import time
 from collections.abc import Sequence
@@ -54,7 +55,7 @@ from . import _stencil
 from ._compile import solve_jit
 from ._goodness import Goodness, assess, encoded_warning, view_levels
 from ._options import check_options, per_member_noise
-from ._params import ES_RANGE, bound_sides, reflect
+from ._params import ES_RANGE, bound_sides, clip_unit, reflect
 from ._report import is_success
 from ._result import SHORT
 from ._target import Target, load_target, make_target
@@ -89,7 +90,10 @@ class TextureFit:
       standard errors (a number for cs and es, an RGB array for ci).
     - `determined`: per free texture, of its texels' shape (``(height, width, 3)`` for
       ci), True where the image (or the smoothness prior) determines the value;
-      `n_determined` counts them.
+      `n_determined` counts them. `on_bound`, keyed alike (textures of ci and cs): True
+      where the value ended on a bound of [0, 1], the image's best value lying beyond
+      it; its standard error is then one-sided (the value lies within about that much
+      inside the bound).
     - `noise`: the noise standard deviation the errors are scaled by (given, or
       estimated from the residual); `goodness`: the goodness of fit (`fitting.Goodness`).
     - `probing_error`: the largest relative change of a standard error between probing
@@ -138,6 +142,7 @@ class TextureFit:
     devices: int = 1
     n_effective: float = float("nan")
     remaining: float = float("nan")
+    on_bound: dict = dataclasses.field(default_factory=dict)
 
     def to_dict(self) -> dict:
         """The fit's numbers as JSON values: scalar values and errors, the verdicts, the
@@ -157,6 +162,7 @@ class TextureFit:
             "errors": {k: plain(v) for k, v in self.errors.items()},
             "textures": {k: list(np.shape(v)) for k, v in self.textures.items()},
             "n_determined": int(self.n_determined),
+            "n_on_bound": int(sum(int(np.sum(v)) for v in self.on_bound.values())),
             "n_effective": plain(self.n_effective),
             "noise": plain(self.noise),
             "remaining": plain(self.remaining),
@@ -241,10 +247,13 @@ class TextureFit:
         return "\n".join(lines)
 
 
-def _to_physical(kind: str, theta):
+def _to_physical(kind: str, theta, texture: bool = False):
+    """A coefficient from its variable: es from log es, a texture's texels of ci or cs
+    clipped to [0, 1] (`clip_unit`, see `_solve_in_bounds`), a scalar ci or cs
+    reflected into it."""
     if kind == "es":
         return jnp.exp(jnp.clip(theta, *_LOG_ES))
-    return reflect(theta)
+    return clip_unit(theta) if texture else reflect(theta)
 
 
 def _to_theta(kind: str, p):
@@ -535,11 +544,12 @@ def fit_texture(
             )
         out.timings["solve"] += searched
         return out
-    sol = _solve(problem, y0, max_steps, rtol, atol)
+    sol, at, settled, steps = _solve_in_bounds(problem, y0, max_steps, rtol, atol)
     theta = problem.unscale(sol.value)
     jax.block_until_ready(theta)
     t_solve = time.perf_counter() - t1
-    steps = int(sol.stats["num_steps"])
+    on_bound = {k: ~np.isnan(a) for k, a in at.items()}
+    n_on_bound = sum(int(v.sum()) for v in on_bound.values())
     # Stopped by the tolerances, where steps no longer lowered |r|^2 (`_StallingLM`), or
     # out of steps: how far from the minimum is bounded below (`_remaining`).
     stopped = is_success(sol.result)
@@ -553,7 +563,8 @@ def fit_texture(
     weights = [_host(w) for w in weights]
     images = [np.asarray(t.image) for t in targets]
     r_data = np.concatenate([(np.sqrt(w) * (m - i)).reshape(-1) for w, m, i in zip(weights, models, images)])
-    n_fitted = sum(int(np.sum(_host(fitted[k]))) for k in maps)  # entries: a ci texel counts 3
+    # Entries: a ci texel counts 3; one held on a bound takes none (it absorbs no noise).
+    n_fitted = sum(int(np.sum(_host(fitted[k]))) for k in maps) - n_on_bound
     n_fitted += sum(int(np.size(p[k])) for k in free if k not in maps)
     n_used = sum(int(np.sum(w > 0)) for w in weights)
     # (J^T J)^-1's solves, for the standard errors and the prior's share of the fit.
@@ -604,7 +615,7 @@ def fit_texture(
         remaining, on_bounds = _remaining(problem, sol.value, sigma, solve)
     t_solve += time.perf_counter() - t5  # judging where the solve stopped is part of it
     short = remaining > SHORT or (stalled and not math.isfinite(remaining))
-    converged = stopped and not short
+    converged = stopped and not short and settled
     t4 = time.perf_counter()
     se_tex, se_val, probing_error, cg_steps, weak, (unsolved, probes) = {}, {}, float("nan"), 0, 0, (0, 0)
     if errors:
@@ -644,6 +655,19 @@ def fit_texture(
         warnings.append(
             f"{n_unseen} texel values are not determined by the target {why}: their values and standard errors "
             f"come from the smoothness prior alone (weight {lam:g})"
+        )
+    if n_on_bound:
+        warnings.append(
+            f"{n_on_bound} texel values ended on a bound of [0, 1] (the image puts their best value beyond it: "
+            "black or white texels, texels the image barely determines, or light the scene does not make): held "
+            "there; their standard errors are one-sided (the value lies within about that much inside the "
+            "bound), and the others' allow for them (see `on_bound`)"
+        )
+    if not settled:
+        warnings.append(
+            f"the texel values on a bound did not settle in {_BOUND_ROUNDS} rounds of holding those whose minimum "
+            "lies beyond it and letting go of those whose derivative points inside: the values are not the "
+            "minimum within the bounds"
         )
     far = f"at most {remaining:.2g}" if math.isfinite(remaining) else "an unknown number of"
     held = f"; {on_bounds} value{'s' if on_bounds != 1 else ''} on a bound held there" if on_bounds else ""
@@ -723,6 +747,7 @@ def fit_texture(
         errors=errs,
         determined=determined,
         n_determined=n_det,
+        on_bound={_name(k, single): v for k, v in on_bound.items()},
         noise=sigma,
         goodness=goodness,
         probing_error=probing_error,
@@ -841,7 +866,7 @@ class _Problem(eqx.Module):
     smoothness: float = eqx.field(static=True)
 
     def physical(self, theta):
-        return {k: _to_physical(k[1], v) for k, v in theta.items()}
+        return {k: _to_physical(k[1], v, k in self.maps) for k, v in theta.items()}
 
     def unscale(self, y):
         return {k: jnp.where(self.mask[k] > 0, y[k] / self.scale[k], self.theta0[k]) for k in self.free}
@@ -1012,6 +1037,115 @@ def _solve(problem: _Problem, y0, max_steps, rtol, atol):
     return eqx.tree_at(lambda s: s.value, sol, jax.tree.map(lambda v, d: v.astype(d), sol.value, dtypes))
 
 
+#: Rounds of `_solve_in_bounds` (each a Levenberg-Marquardt solve) at most.
+_BOUND_ROUNDS = 6
+
+
+def _beyond(problem: _Problem, theta) -> dict:
+    """Per texture of ci or cs: the bound (0.0 or 1.0) each fitted texel's variable
+    `theta` has reached or crossed, NaN for those inside."""
+    out = {}
+    for k in problem.maps:
+        if k[1] != "es":
+            t, fitted = _host(theta[k]), _host(problem.mask[k]) > 0
+            out[k] = np.where(fitted & (t <= 0), 0.0, np.where(fitted & (t >= 1), 1.0, np.nan))
+    return out
+
+
+def _placed(problem: _Problem, y, at: dict, step: float = 0.0) -> dict:
+    """`y` with the texels `at` names on their bounds (`step` beyond them)."""
+    out = dict(y)
+    for k, a in at.items():
+        beyond = np.where(a == 0, -step, 1 + step)
+        value = jnp.asarray(beyond, y[k].dtype) * problem.scale[k].astype(y[k].dtype)
+        out[k] = jnp.where(jnp.asarray(~np.isnan(a)), value, y[k])
+    return out
+
+
+def _holding(problem: _Problem, at: dict) -> _Problem:
+    """`problem` with the texels `at` names (as `_beyond`) held on their bounds."""
+    held = {k: jnp.asarray(~np.isnan(a)) for k, a in at.items()}
+    theta0, mask = dict(problem.theta0), dict(problem.mask)
+    for k, a in at.items():
+        theta0[k] = jnp.where(held[k], jnp.asarray(np.nan_to_num(a), theta0[k].dtype), theta0[k])
+        mask[k] = jnp.where(held[k], 0.0, mask[k]).astype(mask[k].dtype)
+    return eqx.tree_at(lambda q: (q.theta0, q.mask), problem, (theta0, mask))
+
+
+def _inward(problem: _Problem, y, at: dict) -> dict:
+    """Of the texels `at` holds on a bound (on it in `y`), those where |r|^2 falls
+    moving them inside by more than their rounding (each one's own Newton step there
+    is -g, the diagonal of J^T J being 1 in these variables)."""
+    g = _gradient(problem, y)
+    eps = float(np.finfo(np.dtype(jax.tree.leaves(y)[0].dtype)).eps)
+    return {
+        k: ~np.isnan(a) & (np.where(a == 0, -1, 1) * _host(g[k])[0] > 1e3 * eps * _host(problem.scale[k]))
+        for k, a in at.items()
+    }
+
+
+def _bounded_linear(problem: _Problem, y, linear: tuple, stencil, at: dict | None = None):
+    """`y` with its `linear` entries moved to the minimiser of |r|^2 over them with
+    every texel of ci and cs within [0, 1], the exponents held (`_projected_start`): an
+    active set of `_linear_part` solves. Each round holds on its bound every free texel
+    that the last solve put beyond one and solves for the others; where none goes
+    beyond, those held whose derivative points inside (`_inward`) are let go. Returns
+    ``(y, the held texels as `_beyond`)``, those beyond their bounds in `y` (held,
+    `_solve_in_bounds`); `y` itself where a solve did not converge. `at`: the
+    texels held at first (default none)."""
+    if at is None:
+        at = {k: np.full(np.shape(problem.theta0[k]), np.nan) for k in problem.maps if k[1] != "es"}
+    start, none = y, {k: np.full(a.shape, np.nan) for k, a in at.items()}
+    for _ in range(4 * _BOUND_ROUNDS):
+        held = _holding(problem, at)
+        new, _, _, ok, _ = _linear_part(held, y, linear, _FINAL_RTOL, stencil)
+        if not bool(ok):
+            return start, none
+        y = _placed(problem, new, at)
+        joins = _beyond(held, held.unscale(new))
+        if any((~np.isnan(a)).any() for a in joins.values()):
+            at = {k: np.where(np.isnan(joins[k]), a, joins[k]) for k, a in at.items()}
+            continue
+        if all(np.isnan(a).all() for a in at.values()):
+            break
+        inward = _inward(problem, y, at)
+        if not any(v.any() for v in inward.values()):
+            break
+        at = {k: np.where(inward[k], np.nan, a) for k, a in at.items()}
+    return _placed(problem, y, at, step=1.0), at
+
+
+def _solve_in_bounds(problem: _Problem, y0, max_steps, rtol, atol):
+    """Levenberg-Marquardt (`_solve`) within the bounds [0, 1] of every texel of ci
+    and cs. Their values are their variables clipped (`clip_unit`): a step that takes a
+    texel beyond a bound leaves it there, its derivative 0, so that the solve goes on
+    with it held. (Reflected, as a scalar coefficient is, |r|^2 had a kink at the
+    bound where a texel's minimum lies beyond it, which the steps crossed back and
+    forth: a black and white checkerboard with noise 0.01 stalled after 10 steps,
+    reported up to 320 standard errors from its minimum.) The solve's end, the texels
+    beyond a bound put on it, is the minimum within the bounds unless the derivative
+    of one of those points inside: then the solve goes on with those on their bound
+    (where their slope is 1) and the others beyond it (held), up to `_BOUND_ROUNDS`
+    times (else not settled; on the bound, every texel's step would count in the
+    decrease the solve predicts, and those it takes beyond it lower nothing). Returns
+    ``(solution, its value with those texels on their bounds; them per texture, as
+    `_beyond`; settled; steps, every round's)``."""
+    y, steps = y0, 0
+    for _ in range(_BOUND_ROUNDS):
+        sol = _solve(problem, y, max_steps, rtol, atol)
+        steps += int(sol.stats["num_steps"])
+        at = _beyond(problem, problem.unscale(sol.value))
+        on = _placed(problem, sol.value, at)
+        sol = eqx.tree_at(lambda s: s.value, sol, on)
+        if all(np.isnan(a).all() for a in at.values()):
+            return sol, at, True, steps
+        inward = _inward(problem, on, at)
+        if not any(v.any() for v in inward.values()):
+            return sol, at, True, steps
+        y = _placed(problem, on, {k: np.where(inward[k], np.nan, a) for k, a in at.items()}, step=1.0)
+    return sol, at, False, steps
+
+
 def _linearised(problem: _Problem, y, linear: tuple):
     """The residual as an affine function of the `linear` entries of `y`, the others
     held (`_linear_part`): ``(held, point, r there, J's product, its transpose, J^T J's
@@ -1124,10 +1258,12 @@ def _projected_start(problem: _Problem, y0):
     so that a start in another basin does not decide). With noise, |r|^2 falls along a
     long shallow valley where es trades off against cs and the texels, which
     Levenberg-Marquardt from the start followed in linear steps (64 did not reach its
-    tolerances with a 32 x 32 ci texture and free cs and es in a 128 x 128 image). The
-    linear values are then put inside their bounds (where a minimum over them lies
-    outside, Levenberg-Marquardt takes it from there). Returns ``(start, the scalar cs
-    whose minimum lies below 0)``; the start `y0` where an exponent is a texture (not
+    tolerances with a 32 x 32 ci texture and free cs and es in a 128 x 128 image). At
+    the exponents found, the last solve keeps the texels in their bounds
+    (`_bounded_linear`; where it holds some on a bound, the exponents are searched
+    again with those held, until the same are held); the scalar linear values are then put inside theirs (where
+    a minimum over them lies outside, Levenberg-Marquardt takes it from there). Returns
+    ``(start, the scalar cs whose minimum lies below 0)``; the start `y0` where an exponent is a texture (not
     linear given the rest) or a solve did not converge."""
     linear = tuple(k for k in problem.free if k[1] != "es")
     exponents = [k for k in problem.free if k[1] == "es"]
@@ -1138,33 +1274,42 @@ def _projected_start(problem: _Problem, y0):
     # solves, and assembling it (and compiling its programs) costs more than it saves.
     stencil = _linear_stencil(problem, y0, linear) if exponents else None
 
-    def at(y):
-        new, phi, grads, ok, _ = _linear_part(problem, y, linear, _SEARCH_RTOL, stencil)
+    def at(y, held):
+        new, phi, grads, ok, _ = _linear_part(held, y, linear, _SEARCH_RTOL, stencil)
         return new, float(phi), {k: float(g) for k, g in grads.items()}, bool(ok)
 
-    y, phi, grads, ok = at(y0)
-    if not ok:
-        return y0, ()
-    for sweep in range(_SWEEPS if exponents else 0):
-        moved = 0.0
-        for k in exponents:
-            scale = float(problem.scale[k])
-            t0 = float(y[k]) / scale
-            found = _search(at, (y, phi, grads), k, scale, grid=sweep == 0)
-            if found is None:
-                return y0, ()
-            (y, phi, grads), t = found
-            moved = max(moved, abs(t - t0))
-        if len(exponents) == 1 or moved <= 1e-9:
+    y, bounds, held = y0, None, problem
+    for again in range(_BOUND_ROUNDS):
+        y, phi, grads, ok = at(y, held)
+        if not ok:
+            return y0, ()
+        for sweep in range(_SWEEPS if exponents else 0):
+            moved = 0.0
+            for k in exponents:
+                scale = float(problem.scale[k])
+                t0 = float(y[k]) / scale
+                found = _search(functools.partial(at, held=held), (y, phi, grads), k, scale, grid=not again and not sweep)
+                if found is None:
+                    return y0, ()
+                (y, phi, grads), t = found
+                moved = max(moved, abs(t - t0))
+            if len(exponents) == 1 or moved <= 1e-9:
+                break
+        # The last solve to a tolerance near rounding (the searches' suffice to compare
+        # points), within the texels' bounds; where it holds some on them, the
+        # exponents searched again with those held, until the same are held.
+        before = bounds
+        y, bounds = _bounded_linear(problem, y, linear, stencil, bounds)
+        if not exponents or all(np.isnan(a).all() for a in bounds.values()):
             break
-    # The last solve to a tolerance near rounding (the searches' suffice to compare points).
-    exact, _, _, ok, _ = _linear_part(problem, y, linear, _FINAL_RTOL, stencil)
-    y = exact if bool(ok) else y
+        if before is not None and all(np.array_equal(before[k], a, equal_nan=True) for k, a in bounds.items()):
+            break
+        held = _holding(problem, bounds)
     theta = problem.unscale(y)
     # A scalar cs whose best value is below 0 has its constrained one at 0 (|r|^2 is
     # convex in the linear values), where its object's es does nothing.
     below = tuple(k for k in linear if k[1] == "cs" and k not in problem.maps and float(theta[k]) < 0)
-    inside = {k: jnp.clip(theta[k], _EDGE, 1 - _EDGE) * problem.scale[k] for k in linear}
+    inside = {k: jnp.clip(theta[k], _EDGE, 1 - _EDGE) * problem.scale[k] for k in linear if k not in problem.maps}
     return {**y, **inside}, below
 
 

@@ -294,6 +294,49 @@ def test_a_float32_fit_gets_float64s_standard_errors_or_none_and_says_so(monkeyp
     assert said.startswith("no standard errors: ") and "did not converge in 3 iterations (float32" in said, said
 
 
+def test_black_and_white_texels_end_on_their_bounds_at_the_bounded_minimum():
+    # A texel of 0 or 1 with noise has its best value beyond its bound about half the
+    # time. Reflected into [0, 1], |r|^2 had a kink there that Levenberg-Marquardt's
+    # steps crossed back and forth: this checkerboard stalled after 10 steps, reported
+    # 9 to 320 standard errors from its minimum. Brightness is affine in the texels, so
+    # the minimum within the bounds is a bounded linear least-squares problem: scipy's
+    # BVLS on J (jax.jacfwd of shading) is the reference.
+    from scipy.optimize import lsq_linear
+
+    i, j = np.indices((12, 12))
+    true = np.repeat((((i // 3) + (j // 3)) % 2).astype(float)[..., None], 3, -1)
+    plane = dt.Plane(
+        (-1, 1, 0), (0, 0, -1), dt.Material(dt.Texture(true), 0.3, 20.0), u_axis=(0.5, 0, 0), v_axis=(0, -0.5, 0)
+    )
+    cam = dt.Camera(eye=(0, 0, -1.75), look_at=(0, 0, 0), fov=60, width=48, height=48)
+    scene = dt.Scene(cam, [plane], [dt.PointLight((0.5, 0.6, -1.5))], ambient=0.15)
+    clean = np.asarray(dt.render(scene))
+    target = clean + 0.01 * np.random.default_rng(0).normal(size=clean.shape)
+    gb = dt.trace(scene)
+
+    def bvls(fitted):  # the texels' minimum within [0, 1] at `fitted`'s cs and es
+        def image(t):
+            return dt.shade(gb, eqx.tree_at(lambda s: s.objects[0].material.ci.values, fitted, t)).reshape(-1)
+
+        zero = jnp.zeros(true.shape)
+        a = np.asarray(jax.jacfwd(image)(zero)).reshape(target.size, -1)
+        b = target.reshape(-1) - np.asarray(image(zero))
+        return lsq_linear(a, b, bounds=(0, 1), method="bvls", tol=1e-15).x.reshape(true.shape)
+
+    for free, start in ((("ci",), start_of(scene)), (("ci", "cs", "es"), start_of(scene, cs=0.5, es=10.0))):
+        r = fitting.fit_texture(start, target, free=free, noise=0.01)
+        assert r.converged and r.steps <= 8 and r.goodness.verdict == "consistent", r
+        held = r.on_bound["ci"]
+        assert r.determined["ci"].all() and 0.3 * held.size < held.sum() < 0.7 * held.size, held.sum()
+        np.testing.assert_array_equal(r.textures["ci"][held], true[held])
+        assert np.isfinite(r.standard_errors["ci"]).all()  # on a bound: one-sided
+        (said,) = [w for w in r.warnings if "bound" in w]
+        assert said.startswith(f"{held.sum()} texel values ended on a bound of [0, 1]"), said
+        np.testing.assert_allclose(r.textures["ci"], bvls(r.scene), atol=1e-8)
+        z = ((r.textures["ci"] - true) / r.standard_errors["ci"])[~held]
+        assert 0.5 < np.sqrt(np.mean(z**2)) < 1.2
+
+
 def test_a_float32_fit_stops_at_its_rounding_within_a_bound_on_the_distance_to_the_minimum():
     # At float32's rounding no step lowers |r|^2 and the tolerances are never met:
     # Levenberg-Marquardt took steps that left |r|^2 as it was, to max_steps in 2 of 8
