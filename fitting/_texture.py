@@ -358,6 +358,9 @@ def fit_texture(
       > 0: every texel is determined, the unseen ones by their neighbours, and the
       standard errors include the prior).
     - `samples`, `adaptive`: the box filter of the target's render (as for `fit`).
+    - `max_steps`, `rtol`, `atol`: Levenberg-Marquardt's steps and tolerances. Where
+      texels on a bound of [0, 1] are let go after a solve, it solves again from there
+      while fewer than `max_steps` steps have been taken in all.
     - `errors`: compute the standard-error maps (`spacing`^2 + 2 solves per free scalar
       of conjugate gradients at the solution; `spacing` even, at least 2).
     - `mesh`: a 1-D `jax.sharding.Mesh` to spread the pixels over (each view's samples
@@ -665,9 +668,9 @@ def fit_texture(
         )
     if not settled:
         warnings.append(
-            f"the texel values on a bound did not settle in {_BOUND_ROUNDS} rounds of holding those whose minimum "
-            "lies beyond it and letting go of those whose derivative points inside: the values are not the "
-            "minimum within the bounds"
+            f"the texel values on a bound did not settle in {steps} steps (max_steps = {max_steps}): some held on "
+            "a bound still have a derivative that points inside it, so the values are not the minimum within the "
+            "bounds"
         )
     far = f"at most {remaining:.2g}" if math.isfinite(remaining) else "an unknown number of"
     held = f"; {on_bounds} value{'s' if on_bounds != 1 else ''} on a bound held there" if on_bounds else ""
@@ -1125,9 +1128,11 @@ def _solve_in_bounds(problem: _Problem, y0, max_steps, rtol, atol):
     reported up to 320 standard errors from its minimum.) The solve's end, the texels
     beyond a bound put on it, is the minimum within the bounds unless the derivative
     of one of those points inside: then the solve goes on with those on their bound
-    (where their slope is 1) and the others beyond it (held), up to `_BOUND_ROUNDS`
-    times (else not settled; on the bound, every texel's step would count in the
-    decrease the solve predicts, and those it takes beyond it lower nothing). Returns
+    (where their slope is 1) and the others beyond it (held; on the bound, every
+    texel's step would count in the decrease the solve predicts, and those it takes
+    beyond it lower nothing), up to `_BOUND_ROUNDS` solves while fewer than
+    `max_steps` steps were taken in all (else not settled). A solve that runs out of
+    steps ends it: the fit is not converged, whatever the bounds. Returns
     ``(solution, its value with those texels on their bounds; them per texture, as
     `_beyond`; settled; steps, every round's)``."""
     y, steps = y0, 0
@@ -1137,11 +1142,13 @@ def _solve_in_bounds(problem: _Problem, y0, max_steps, rtol, atol):
         at = _beyond(problem, problem.unscale(sol.value))
         on = _placed(problem, sol.value, at)
         sol = eqx.tree_at(lambda s: s.value, sol, on)
-        if all(np.isnan(a).all() for a in at.values()):
+        if all(np.isnan(a).all() for a in at.values()) or not is_success(sol.result):
             return sol, at, True, steps
         inward = _inward(problem, on, at)
         if not any(v.any() for v in inward.values()):
             return sol, at, True, steps
+        if steps >= max_steps:
+            break
         y = _placed(problem, on, {k: np.where(inward[k], np.nan, a) for k, a in at.items()}, step=1.0)
     return sol, at, False, steps
 

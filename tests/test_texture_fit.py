@@ -335,6 +335,9 @@ def test_black_and_white_texels_end_on_their_bounds_at_the_bounded_minimum():
         np.testing.assert_allclose(r.textures["ci"], bvls(r.scene), atol=1e-8)
         z = ((r.textures["ci"] - true) / r.standard_errors["ci"])[~held]
         assert 0.5 < np.sqrt(np.mean(z**2)) < 1.2
+    # A solve that runs out of steps is the last: max_steps bounds them all.
+    short = fitting.fit_texture(start_of(scene), target, free=("ci",), noise=0.01, max_steps=1, errors=False)
+    assert short.steps == 1 and not short.converged
 
 
 def test_a_float32_fit_stops_at_its_rounding_within_a_bound_on_the_distance_to_the_minimum():
