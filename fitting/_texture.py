@@ -7,8 +7,9 @@ only the pixels that see it (through its bilinear weights), so J is sparse and J
 banded; nothing here forms it. The scene is traced once; every residual is the shading
 pass on the kept G-buffer, and J and J^T are its forward- and reverse-mode derivatives.
 
-- Variables: each texel and scalar through the same maps as `fit` (a reflection onto
-  [0, 1] for ci and cs, ``exp`` of a clipped log for es), scaled by the norm of its
+- Variables: each texel and scalar of ci and cs clipped to [0, 1] (slope 0 beyond: a
+  value a step takes past a bound is held there, `_solve_in_bounds`), es the ``exp``
+  of a clipped log (as `fit`'s), each scaled by the norm of its
   column of J at the start (Marquardt's scaling: J^T J's diagonal is about 1, the
   Jacobi preconditioner folded into the variables).
 - Solver: optimistix's Levenberg-Marquardt; each damped step's normal equations
@@ -55,7 +56,7 @@ from . import _stencil
 from ._compile import solve_jit
 from ._goodness import Goodness, assess, encoded_warning, view_levels
 from ._options import check_options, per_member_noise
-from ._params import ES_RANGE, bound_sides, clip_unit, reflect
+from ._params import ES_RANGE, bound_sides, clip_unit
 from ._report import is_success
 from ._result import SHORT
 from ._target import Target, load_target, make_target
@@ -90,10 +91,10 @@ class TextureFit:
       standard errors (a number for cs and es, an RGB array for ci).
     - `determined`: per free texture, of its texels' shape (``(height, width, 3)`` for
       ci), True where the image (or the smoothness prior) determines the value;
-      `n_determined` counts them. `on_bound`, keyed alike (textures of ci and cs): True
-      where the value ended on a bound of [0, 1], the image's best value lying beyond
-      it; its standard error is then one-sided (the value lies within about that much
-      inside the bound).
+      `n_determined` counts them. `on_bound`, keyed as `textures` and `values` (every
+      free ci and cs): True where the value (a texel's, a channel's) ended on a bound of
+      [0, 1], the image's best value lying beyond it; its standard error is then
+      one-sided (the value lies within about that much inside the bound).
     - `noise`: the noise standard deviation the errors are scaled by (given, or
       estimated from the residual); `goodness`: the goodness of fit (`fitting.Goodness`).
     - `probing_error`: the largest relative change of a standard error between probing
@@ -247,13 +248,12 @@ class TextureFit:
         return "\n".join(lines)
 
 
-def _to_physical(kind: str, theta, texture: bool = False):
-    """A coefficient from its variable: es from log es, a texture's texels of ci or cs
-    clipped to [0, 1] (`clip_unit`, see `_solve_in_bounds`), a scalar ci or cs
-    reflected into it."""
+def _to_physical(kind: str, theta):
+    """A coefficient from its variable: es from log es, ci and cs clipped to [0, 1]
+    (`clip_unit`, see `_solve_in_bounds`)."""
     if kind == "es":
         return jnp.exp(jnp.clip(theta, *_LOG_ES))
-    return clip_unit(theta) if texture else reflect(theta)
+    return clip_unit(theta)
 
 
 def _to_theta(kind: str, p):
@@ -458,7 +458,7 @@ def fit_texture(
 
     start = {k: getattr(scene.objects[k[0]].material, k[1]) for k in free}
     start = {k: v.values if k in maps else v for k, v in start.items()}
-    # A start on a bound of [0, 1] is moved just inside: the reflection has a corner there.
+    # A start on a bound of [0, 1] is moved just inside (beyond it, a value is held).
     theta0 = {
         k: _to_theta(
             k[1], jnp.asarray(v, dtype) if k[1] == "es" else jnp.clip(jnp.asarray(v, dtype), _EDGE, 1 - _EDGE)
@@ -552,7 +552,14 @@ def fit_texture(
     jax.block_until_ready(theta)
     t_solve = time.perf_counter() - t1
     on_bound = {k: ~np.isnan(a) for k, a in at.items()}
-    n_on_bound = sum(int(v.sum()) for v in on_bound.values())
+    n_on_bound = sum(int(v.sum()) for v in on_bound.values())  # values: an RGB ci counts 3
+    n_texels_on_bound = sum(int(v.sum()) for k, v in on_bound.items() if k in maps)
+    scalars_on_bound = [
+        _name(k, single) + (f"[{c}]" if np.ndim(v) else "")
+        for k, v in on_bound.items()
+        if k not in maps
+        for c in (np.flatnonzero(v) if np.ndim(v) else ([0] if v else []))
+    ]
     # Stopped by the tolerances, where steps no longer lowered |r|^2 (`_StallingLM`), or
     # out of steps: how far from the minimum is bounded below (`_remaining`).
     stopped = is_success(sol.result)
@@ -660,11 +667,13 @@ def fit_texture(
             f"come from the smoothness prior alone (weight {lam:g})"
         )
     if n_on_bound:
+        which = [f"{n_texels_on_bound} texel values"] if n_texels_on_bound else []
+        which += scalars_on_bound
         warnings.append(
-            f"{n_on_bound} texel values ended on a bound of [0, 1] (the image puts their best value beyond it: "
-            "black or white texels, texels the image barely determines, or light the scene does not make): held "
-            "there; their standard errors are one-sided (the value lies within about that much inside the "
-            "bound), and the others' allow for them (see `on_bound`)"
+            f"{' and '.join(which)} ended on a bound of [0, 1] (the image puts the best value beyond it: black "
+            "or white texels and colours, values the image barely determines, or light the scene does not "
+            "make): held there; their standard errors are one-sided (the value lies within about that much "
+            "inside the bound), and the others' allow for them (see `on_bound`)"
         )
     if not settled:
         warnings.append(
@@ -869,7 +878,7 @@ class _Problem(eqx.Module):
     smoothness: float = eqx.field(static=True)
 
     def physical(self, theta):
-        return {k: _to_physical(k[1], v, k in self.maps) for k, v in theta.items()}
+        return {k: _to_physical(k[1], v) for k, v in theta.items()}
 
     def unscale(self, y):
         return {k: jnp.where(self.mask[k] > 0, y[k] / self.scale[k], self.theta0[k]) for k in self.free}
@@ -1045,10 +1054,11 @@ _BOUND_ROUNDS = 6
 
 
 def _beyond(problem: _Problem, theta) -> dict:
-    """Per texture of ci or cs: the bound (0.0 or 1.0) each fitted texel's variable
-    `theta` has reached or crossed, NaN for those inside."""
+    """Per free ci or cs (a texture's texels, a scalar, an RGB ci's channels): the
+    bound (0.0 or 1.0) each fitted value's variable `theta` has reached or crossed,
+    NaN for those inside."""
     out = {}
-    for k in problem.maps:
+    for k in problem.free:
         if k[1] != "es":
             t, fitted = _host(theta[k]), _host(problem.mask[k]) > 0
             out[k] = np.where(fitted & (t <= 0), 0.0, np.where(fitted & (t >= 1), 1.0, np.nan))
@@ -1097,7 +1107,7 @@ def _bounded_linear(problem: _Problem, y, linear: tuple, stencil, at: dict | Non
     `_solve_in_bounds`); `y` itself where a solve did not converge. `at`: the
     texels held at first (default none)."""
     if at is None:
-        at = {k: np.full(np.shape(problem.theta0[k]), np.nan) for k in problem.maps if k[1] != "es"}
+        at = {k: np.full(np.shape(problem.theta0[k]), np.nan) for k in problem.free if k[1] != "es"}
     start, none = y, {k: np.full(a.shape, np.nan) for k, a in at.items()}
     for _ in range(4 * _BOUND_ROUNDS):
         held = _holding(problem, at)
@@ -1158,7 +1168,7 @@ def _linearised(problem: _Problem, y, linear: tuple):
     held (`_linear_part`): ``(held, point, r there, J's product, its transpose, J^T J's
     product)``."""
     held = {k: v for k, v in y.items() if k not in linear}
-    # Linearised inside [0, 1], where the reflection is the identity (beyond it its slope is -1).
+    # Linearised inside [0, 1], where the clip is the identity (beyond it its slope is 0).
     part = {k: jnp.clip(y[k] / problem.scale[k], _EDGE, 1 - _EDGE) * problem.scale[k] for k in linear}
     r0, jvp_fn = jax.linearize(lambda v: _residual({**held, **v}, problem), part)
     vjp_fn = jax.linear_transpose(jvp_fn, part)
@@ -1172,7 +1182,7 @@ def _linear_part(problem: _Problem, y, linear: tuple, rtol, stencil=None):
     held entry's variable, and whether the solve converged to a finite value.
 
     Brightness is linear in ci and cs (an RGB texel, a texture's lookup and the box
-    filter are linear too, as is the reflection that keeps them in [0, 1] inside it), so
+    filter are linear too, as is the clip that keeps them in [0, 1] inside it), so
     r is affine in them: one conjugate-gradient solve of the normal equations, linearised
     at `y`, finds the minimiser (outside [0, 1] that of the linear extension). There
     the linear entries' own derivatives of |r|^2 are 0, so a held entry's derivative is
@@ -1287,9 +1297,10 @@ def _projected_start(problem: _Problem, y0):
 
     y, bounds, held = y0, None, problem
     for again in range(_BOUND_ROUNDS):
-        y, phi, grads, ok = at(y, held)
-        if not ok:
+        new, phi, grads, ok = at(y, held)
+        if not ok and not (exponents and not again):  # (the grid may find points that solve)
             return y0, ()
+        y, phi = (new, phi) if ok else (y, None)
         for sweep in range(_SWEEPS if exponents else 0):
             moved = 0.0
             for k in exponents:
@@ -1326,9 +1337,12 @@ def _search(at, state, k, scale, grid: bool):
     with `grid`, each point of `_ES_GRID` too; from the best point seen, a bracket
     towards its downhill side (the nearest point seen there, else steps that double
     until |r|^2 rises or its slope turns), closed by regula falsi (Illinois) on the
-    slope. Returns the best point's state and `t`, or None where a solve failed."""
+    slope. A point whose solve failed is left out (at an extreme es a cs's column can
+    vanish, and conjugate gradients break down on it). Returns the best point's state
+    and `t`, or None where no solve succeeded (`state`'s own included: None where its
+    |r|^2 is)."""
     y = state[0]
-    seen = {float(y[k]) / scale: state}
+    seen = {} if state[1] is None else {float(y[k]) / scale: state}
 
     def point(t, base):
         new, f, g, ok = at({**base, k: jnp.asarray(t * scale, base[k].dtype)})
@@ -1342,9 +1356,10 @@ def _search(at, state, k, scale, grid: bool):
     if grid:
         base = y
         for t in _ES_GRID:
-            if not point(t, base):
-                return None
-            base = seen[t][0]
+            if point(t, base):
+                base = seen[t][0]
+    if not seen:
+        return None
     a = min(seen, key=lambda t: seen[t][1])
     if slope(a) == 0:
         return seen[a], a
@@ -1371,7 +1386,7 @@ def _search(at, state, k, scale, grid: bool):
             if not min(a, b) < c < max(a, b):
                 c = 0.5 * (a + b)
             if not point(c, seen[a][0]):
-                return None
+                break
             gc = slope(c)
             if gc == 0:
                 break
@@ -1398,13 +1413,13 @@ _STENCIL_REACHES = (1, 2)
 
 def _masked_normal(problem: _Problem, jvp_fn, vjp_fn):
     """``J^T J`` from a linearised residual's product and its transpose, as a function
-    of a dict of free values: the identity on the texels not fitted, whose entries are
-    not read."""
-    mask, maps = problem.mask, problem.maps
+    of a dict of free values: the identity on the values not fitted (texels the
+    target does not determine, values held on a bound), whose entries are not read."""
+    mask = problem.mask
 
     def normal(v):
         out = vjp_fn(jvp_fn({k: v[k] * mask[k] for k in v}))[0]
-        return {k: out[k] * mask[k] + v[k] * (1 - mask[k]) if k in maps else out[k] for k in v}
+        return {k: out[k] * mask[k] + v[k] * (1 - mask[k]) for k in v}
 
     return normal
 

@@ -340,6 +340,35 @@ def test_black_and_white_texels_end_on_their_bounds_at_the_bounded_minimum():
     assert short.steps == 1 and not short.converged
 
 
+def test_a_scalar_colour_on_its_bound_is_held_there_and_named():
+    # A ball of ci (0, 0.6, 1) before a textured wall: its red and blue end on their
+    # bounds (held, named, one-sided errors). Its search's linear solve broke down at
+    # es = 2154 (cs's column vanishes there), which dropped the whole start: 42 steps to
+    # a stall. Now that point is left out of the search.
+    tex = np.random.default_rng(1).uniform(0.1, 0.9, (8, 8, 3))
+
+    def scene(tex, ci, cs, es):
+        wall = dt.Plane(
+            (-1.5, 1.5, 1.0), (0, 0, -1), dt.Material(dt.Texture(tex), 0.0, 1.0), u_axis=(1 / 3, 0, 0),
+            v_axis=(0, -1 / 3, 0),
+        )
+        ball = dt.Sphere((0.2, -0.2, 0.0), 0.6, dt.Material(ci, cs, es))
+        cam = dt.Camera(eye=(0, 0, -3), look_at=(0, 0, 0), fov=60, width=64, height=64)
+        return dt.Scene(cam, [wall, ball], [dt.PointLight((0.5, 0.8, -2.0))], ambient=0.1)
+
+    clean = np.asarray(dt.render(scene(tex, (0.0, 0.6, 1.0), 0.4, 20.0)))
+    target = clean + 0.01 * np.random.default_rng(0).normal(size=clean.shape)
+    start = scene(np.full((8, 8, 3), 0.5), (0.5, 0.5, 0.5), 0.2, 10.0)
+    r = fitting.fit_texture(start, target, free={0: ("ci",), 1: ("ci", "cs", "es")}, noise=0.01)
+    assert r.converged and r.steps <= 12 and r.goodness.verdict == "consistent", r
+    np.testing.assert_array_equal(r.on_bound["objects[1].ci"], [True, False, True])
+    np.testing.assert_array_equal(r.values["objects[1].ci"][[0, 2]], [0.0, 1.0])
+    assert not r.on_bound["objects[1].cs"] and not r.on_bound["objects[0].ci"].any()
+    assert np.isfinite(r.errors["objects[1].ci"]).all()
+    assert any(w.startswith("objects[1].ci[0] and objects[1].ci[2] ended on a bound") for w in r.warnings), r.warnings
+    assert abs(r.values["objects[1].es"] - 20) < 3 * r.errors["objects[1].es"]
+
+
 def test_a_float32_fit_stops_at_its_rounding_within_a_bound_on_the_distance_to_the_minimum():
     # At float32's rounding no step lowers |r|^2 and the tolerances are never met:
     # Levenberg-Marquardt took steps that left |r|^2 as it was, to max_steps in 2 of 8
