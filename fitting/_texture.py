@@ -238,11 +238,12 @@ class TextureFit:
             med = float(np.median(se[good])) if good.any() else float("nan")
             lines.append(f"  {k}: texture {tex.shape[:2]}, median standard error {med:.3g}")
         for k, v in self.values.items():
-            if np.ndim(v) == 0:
-                lines.append(f"  {k} = {v:.6g} +- {self.errors[k]:.2g}")
-            else:
-                shown = ", ".join(f"{a:.6g} +- {e:.2g}" for a, e in zip(np.ravel(v), np.ravel(self.errors[k])))
-                lines.append(f"  {k} = ({shown})")
+            bound = np.ravel(self.on_bound.get(k, np.zeros(np.shape(v), bool)))
+            shown = [
+                f"{a:.6g} +- {e:.2g}" + (" (on a bound)" if b else "")
+                for a, e, b in zip(np.ravel(v), np.ravel(self.errors[k]), bound)
+            ]
+            lines.append(f"  {k} = {shown[0]}" if np.ndim(v) == 0 else f"  {k} = ({', '.join(shown)})")
         lines.append("  " + str(self.goodness))
         lines += [f"  warning: {w}" for w in self.warnings]
         return "\n".join(lines)
@@ -677,7 +678,7 @@ def fit_texture(
         )
     if not settled:
         warnings.append(
-            f"the texel values on a bound did not settle in {steps} steps (max_steps = {max_steps}): some held on "
+            f"the values on a bound did not settle in {steps} steps (max_steps = {max_steps}): some held on "
             "a bound still have a derivative that points inside it, so the values are not the minimum within the "
             "bounds"
         )
@@ -1066,7 +1067,7 @@ def _beyond(problem: _Problem, theta) -> dict:
 
 
 def _placed(problem: _Problem, y, at: dict, step: float = 0.0) -> dict:
-    """`y` with the texels `at` names on their bounds (`step` beyond them)."""
+    """`y` with the values `at` names (as `_beyond`) on their bounds (`step` beyond)."""
     out = dict(y)
     for k, a in at.items():
         beyond = np.where(a == 0, -step, 1 + step)
@@ -1076,7 +1077,7 @@ def _placed(problem: _Problem, y, at: dict, step: float = 0.0) -> dict:
 
 
 def _holding(problem: _Problem, at: dict) -> _Problem:
-    """`problem` with the texels `at` names (as `_beyond`) held on their bounds."""
+    """`problem` with the values `at` names (as `_beyond`) held on their bounds."""
     held = {k: jnp.asarray(~np.isnan(a)) for k, a in at.items()}
     theta0, mask = dict(problem.theta0), dict(problem.mask)
     for k, a in at.items():
@@ -1086,7 +1087,7 @@ def _holding(problem: _Problem, at: dict) -> _Problem:
 
 
 def _inward(problem: _Problem, y, at: dict) -> dict:
-    """Of the texels `at` holds on a bound (on it in `y`), those where |r|^2 falls
+    """Of the values `at` holds on a bound (on it in `y`), those where |r|^2 falls
     moving them inside by more than their rounding (each one's own Newton step there
     is -g, the diagonal of J^T J being 1 in these variables)."""
     g = _gradient(problem, y)
@@ -1099,13 +1100,13 @@ def _inward(problem: _Problem, y, at: dict) -> dict:
 
 def _bounded_linear(problem: _Problem, y, linear: tuple, stencil, at: dict | None = None):
     """`y` with its `linear` entries moved to the minimiser of |r|^2 over them with
-    every texel of ci and cs within [0, 1], the exponents held (`_projected_start`): an
-    active set of `_linear_part` solves. Each round holds on its bound every free texel
+    every value of ci and cs within [0, 1], the exponents held (`_projected_start`): an
+    active set of `_linear_part` solves. Each round holds on its bound every free value
     that the last solve put beyond one and solves for the others; where none goes
     beyond, those held whose derivative points inside (`_inward`) are let go. Returns
-    ``(y, the held texels as `_beyond`)``, those beyond their bounds in `y` (held,
+    ``(y, the held values as `_beyond`)``, those beyond their bounds in `y` (held,
     `_solve_in_bounds`); `y` itself where a solve did not converge. `at`: the
-    texels held at first (default none)."""
+    values held at first (default none)."""
     if at is None:
         at = {k: np.full(np.shape(problem.theta0[k]), np.nan) for k in problem.free if k[1] != "es"}
     start, none = y, {k: np.full(a.shape, np.nan) for k, a in at.items()}
@@ -1129,22 +1130,22 @@ def _bounded_linear(problem: _Problem, y, linear: tuple, stencil, at: dict | Non
 
 
 def _solve_in_bounds(problem: _Problem, y0, max_steps, rtol, atol):
-    """Levenberg-Marquardt (`_solve`) within the bounds [0, 1] of every texel of ci
-    and cs. Their values are their variables clipped (`clip_unit`): a step that takes a
-    texel beyond a bound leaves it there, its derivative 0, so that the solve goes on
-    with it held. (Reflected, as a scalar coefficient is, |r|^2 had a kink at the
-    bound where a texel's minimum lies beyond it, which the steps crossed back and
-    forth: a black and white checkerboard with noise 0.01 stalled after 10 steps,
-    reported up to 320 standard errors from its minimum.) The solve's end, the texels
-    beyond a bound put on it, is the minimum within the bounds unless the derivative
-    of one of those points inside: then the solve goes on with those on their bound
-    (where their slope is 1) and the others beyond it (held; on the bound, every
-    texel's step would count in the decrease the solve predicts, and those it takes
-    beyond it lower nothing), up to `_BOUND_ROUNDS` solves while fewer than
-    `max_steps` steps were taken in all (else not settled). A solve that runs out of
-    steps ends it: the fit is not converged, whatever the bounds. Returns
-    ``(solution, its value with those texels on their bounds; them per texture, as
-    `_beyond`; settled; steps, every round's)``."""
+    """Levenberg-Marquardt (`_solve`) within the bounds [0, 1] of every value of ci
+    and cs (texels and scalars). Each is its variable clipped (`clip_unit`): a step
+    that takes one beyond a bound leaves it there, its derivative 0, so that the solve
+    goes on with it held. (Reflected, as `fit`'s are, |r|^2 had a kink at the bound
+    where a value's minimum lies beyond it, which the steps crossed back and forth: a
+    black and white checkerboard with noise 0.01 stalled after 10 steps, reported up
+    to 320 standard errors from its minimum.) The solve's end, the values beyond a
+    bound put on it, is the minimum within the bounds unless the derivative of one of
+    those points inside: then the solve goes on with those on their bound (where their
+    slope is 1) and the others beyond it (held; on the bound, every value's step would
+    count in the decrease the solve predicts, and those it takes beyond it lower
+    nothing), up to `_BOUND_ROUNDS` solves while fewer than `max_steps` steps were
+    taken in all (else not settled). A solve that runs out of steps ends it: the fit
+    is not converged, whatever the bounds. Returns ``(solution, its value with those
+    values on their bounds; them per coefficient, as `_beyond`; settled; steps, every
+    round's)``."""
     y, steps = y0, 0
     for _ in range(_BOUND_ROUNDS):
         sol = _solve(problem, y, max_steps, rtol, atol)
@@ -1276,11 +1277,10 @@ def _projected_start(problem: _Problem, y0):
     long shallow valley where es trades off against cs and the texels, which
     Levenberg-Marquardt from the start followed in linear steps (64 did not reach its
     tolerances with a 32 x 32 ci texture and free cs and es in a 128 x 128 image). At
-    the exponents found, the last solve keeps the texels in their bounds
+    the exponents found, the last solve keeps the linear values in their bounds
     (`_bounded_linear`; where it holds some on a bound, the exponents are searched
-    again with those held, until the same are held); the scalar linear values are then put inside theirs (where
-    a minimum over them lies outside, Levenberg-Marquardt takes it from there). Returns
-    ``(start, the scalar cs whose minimum lies below 0)``; the start `y0` where an exponent is a texture (not
+    again with those held, until the same are held). Returns ``(start, the scalar cs
+    whose minimum lies below 0)``; the start `y0` where an exponent is a texture (not
     linear given the rest) or a solve did not converge."""
     linear = tuple(k for k in problem.free if k[1] != "es")
     exponents = [k for k in problem.free if k[1] == "es"]
@@ -1327,8 +1327,7 @@ def _projected_start(problem: _Problem, y0):
     # A scalar cs whose best value is below 0 has its constrained one at 0 (|r|^2 is
     # convex in the linear values), where its object's es does nothing.
     below = tuple(k for k in linear if k[1] == "cs" and k not in problem.maps and float(theta[k]) < 0)
-    inside = {k: jnp.clip(theta[k], _EDGE, 1 - _EDGE) * problem.scale[k] for k in linear if k not in problem.maps}
-    return {**y, **inside}, below
+    return y, below
 
 
 def _search(at, state, k, scale, grid: bool):

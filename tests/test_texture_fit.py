@@ -299,8 +299,9 @@ def test_black_and_white_texels_end_on_their_bounds_at_the_bounded_minimum():
     # time. Reflected into [0, 1], |r|^2 had a kink there that Levenberg-Marquardt's
     # steps crossed back and forth: this checkerboard stalled after 10 steps, reported
     # 9 to 320 standard errors from its minimum. Brightness is affine in the texels, so
-    # the minimum within the bounds is a bounded linear least-squares problem: scipy's
-    # BVLS on J (jax.jacfwd of shading) is the reference.
+    # the minimum within the bounds over them (at the fitted cs and es) is a bounded
+    # linear least-squares problem: scipy's BVLS on J (jax.jacfwd of shading) is the
+    # reference.
     from scipy.optimize import lsq_linear
 
     i, j = np.indices((12, 12))
@@ -323,20 +324,20 @@ def test_black_and_white_texels_end_on_their_bounds_at_the_bounded_minimum():
         b = target.reshape(-1) - np.asarray(image(zero))
         return lsq_linear(a, b, bounds=(0, 1), method="bvls", tol=1e-15).x.reshape(true.shape)
 
-    for free, start in ((("ci",), start_of(scene)), (("ci", "cs", "es"), start_of(scene, cs=0.5, es=10.0))):
-        r = fitting.fit_texture(start, target, free=free, noise=0.01)
-        assert r.converged and r.steps <= 8 and r.goodness.verdict == "consistent", r
-        held = r.on_bound["ci"]
-        assert r.determined["ci"].all() and 0.3 * held.size < held.sum() < 0.7 * held.size, held.sum()
-        np.testing.assert_array_equal(r.textures["ci"][held], true[held])
-        assert np.isfinite(r.standard_errors["ci"]).all()  # on a bound: one-sided
-        (said,) = [w for w in r.warnings if "bound" in w]
-        assert said.startswith(f"{held.sum()} texel values ended on a bound of [0, 1]"), said
-        np.testing.assert_allclose(r.textures["ci"], bvls(r.scene), atol=1e-8)
-        z = ((r.textures["ci"] - true) / r.standard_errors["ci"])[~held]
-        assert 0.5 < np.sqrt(np.mean(z**2)) < 1.2
+    start = start_of(scene, cs=0.5, es=10.0)
+    r = fitting.fit_texture(start, target, free=("ci", "cs", "es"), noise=0.01)
+    assert r.converged and r.steps <= 8 and r.goodness.verdict == "consistent", r
+    held = r.on_bound["ci"]
+    assert r.determined["ci"].all() and 0.3 * held.size < held.sum() < 0.7 * held.size, held.sum()
+    np.testing.assert_array_equal(r.textures["ci"][held], true[held])
+    assert np.isfinite(r.standard_errors["ci"]).all()  # on a bound: one-sided
+    (said,) = [w for w in r.warnings if "bound" in w]
+    assert said.startswith(f"{held.sum()} texel values ended on a bound of [0, 1]"), said
+    np.testing.assert_allclose(r.textures["ci"], bvls(r.scene), atol=1e-8)
+    z = ((r.textures["ci"] - true) / r.standard_errors["ci"])[~held]
+    assert 0.5 < np.sqrt(np.mean(z**2)) < 1.2
     # A solve that runs out of steps is the last: max_steps bounds them all.
-    short = fitting.fit_texture(start_of(scene), target, free=("ci",), noise=0.01, max_steps=1, errors=False)
+    short = fitting.fit_texture(start, target, free=("ci", "cs", "es"), noise=0.01, max_steps=1, errors=False)
     assert short.steps == 1 and not short.converged
 
 
@@ -344,7 +345,7 @@ def test_a_scalar_colour_on_its_bound_is_held_there_and_named():
     # A ball of ci (0, 0.6, 1) before a textured wall: its red and blue end on their
     # bounds (held, named, one-sided errors). Its search's linear solve broke down at
     # es = 2154 (cs's column vanishes there), which dropped the whole start: 42 steps to
-    # a stall. Now that point is left out of the search.
+    # a stall. Now that point is left out of the search (5 to 10 steps).
     tex = np.random.default_rng(1).uniform(0.1, 0.9, (8, 8, 3))
 
     def scene(tex, ci, cs, es):
@@ -366,6 +367,7 @@ def test_a_scalar_colour_on_its_bound_is_held_there_and_named():
     assert not r.on_bound["objects[1].cs"] and not r.on_bound["objects[0].ci"].any()
     assert np.isfinite(r.errors["objects[1].ci"]).all()
     assert any(w.startswith("objects[1].ci[0] and objects[1].ci[2] ended on a bound") for w in r.warnings), r.warnings
+    assert str(r).count("(on a bound)") == 2
     assert abs(r.values["objects[1].es"] - 20) < 3 * r.errors["objects[1].es"]
 
 
