@@ -1133,10 +1133,10 @@ def _solve_in_bounds(problem: _Problem, y0, max_steps, rtol, atol):
     """Levenberg-Marquardt (`_solve`) within the bounds [0, 1] of every value of ci
     and cs (texels and scalars). Each is its variable clipped (`clip_unit`): a step
     that takes one beyond a bound leaves it there, its derivative 0, so that the solve
-    goes on with it held. (Reflected, as `fit`'s are, |r|^2 had a kink at the bound
-    where a value's minimum lies beyond it, which the steps crossed back and forth: a
-    black and white checkerboard with noise 0.01 stalled after 10 steps, reported up
-    to 320 standard errors from its minimum.) The solve's end, the values beyond a
+    goes on with it held. (Reflected, as `fit`'s are, |r|^2 would kink at the bound
+    where a value's minimum lies beyond it, and the steps cross the kink back and
+    forth: a black and white checkerboard with noise 0.01 then stalls after 10 steps,
+    short of its tolerances.) The solve's end, the values beyond a
     bound put on it, is the minimum within the bounds unless the derivative of one of
     those points inside: then the solve goes on with those on their bound (where their
     slope is 1) and the others beyond it (held; on the bound, every value's step would
