@@ -509,7 +509,9 @@ def fit_texture(
         else jnp.sqrt(diag[k])
         for k in free
     }
-    mask = {k: (fitted[k].astype(dtype) if k in maps else jnp.asarray(1.0, dtype)) for k in free}
+    # (a scalar's the shape of its value: holding one channel of an RGB ci on a bound,
+    # `_holding`, keeps the shapes and so the compiled programs)
+    mask = {k: (fitted[k].astype(dtype) if k in maps else jnp.ones(np.shape(theta0[k]), dtype)) for k in free}
     problem = eqx.tree_at(lambda q: (q.scale, q.mask), base, (scale, mask))
     y0 = {k: theta0[k] * scale[k] for k in free}
     t1 = time.perf_counter()
@@ -1086,16 +1088,22 @@ def _holding(problem: _Problem, at: dict) -> _Problem:
     return eqx.tree_at(lambda q: (q.theta0, q.mask), problem, (theta0, mask))
 
 
-def _inward(problem: _Problem, y, at: dict) -> dict:
-    """Of the values `at` holds on a bound (on it in `y`), those where |r|^2 falls
+def _let_go(problem: _Problem, y, at: dict) -> dict | None:
+    """`at` without the values it holds on a bound (on it in `y`) where |r|^2 falls
     moving them inside by more than their rounding (each one's own Newton step there
-    is -g, the diagonal of J^T J being 1 in these variables)."""
+    is -g, the diagonal of J^T J being 1 in these variables); None where there are
+    none (or none is held): `y` is the minimum within the bounds."""
+    if all(np.isnan(a).all() for a in at.values()):
+        return None
     g = _gradient(problem, y)
     eps = float(np.finfo(np.dtype(jax.tree.leaves(y)[0].dtype)).eps)
-    return {
+    inward = {
         k: ~np.isnan(a) & (np.where(a == 0, -1, 1) * _host(g[k])[0] > 1e3 * eps * _host(problem.scale[k]))
         for k, a in at.items()
     }
+    if not any(v.any() for v in inward.values()):
+        return None
+    return {k: np.where(inward[k], np.nan, a) for k, a in at.items()}
 
 
 def _bounded_linear(problem: _Problem, y, linear: tuple, stencil, at: dict | None = None):
@@ -1103,7 +1111,7 @@ def _bounded_linear(problem: _Problem, y, linear: tuple, stencil, at: dict | Non
     every value of ci and cs within [0, 1], the exponents held (`_projected_start`): an
     active set of `_linear_part` solves. Each round holds on its bound every free value
     that the last solve put beyond one and solves for the others; where none goes
-    beyond, those held whose derivative points inside (`_inward`) are let go. Returns
+    beyond, those held whose derivative points inside are let go (`_let_go`). Returns
     ``(y, the held values as `_beyond`)``, those beyond their bounds in `y` (held,
     `_solve_in_bounds`); `y` itself where a solve did not converge. `at`: the
     values held at first (default none)."""
@@ -1120,12 +1128,10 @@ def _bounded_linear(problem: _Problem, y, linear: tuple, stencil, at: dict | Non
         if any((~np.isnan(a)).any() for a in joins.values()):
             at = {k: np.where(np.isnan(joins[k]), a, joins[k]) for k, a in at.items()}
             continue
-        if all(np.isnan(a).all() for a in at.values()):
+        released = _let_go(problem, y, at)
+        if released is None:
             break
-        inward = _inward(problem, y, at)
-        if not any(v.any() for v in inward.values()):
-            break
-        at = {k: np.where(inward[k], np.nan, a) for k, a in at.items()}
+        at = released
     return _placed(problem, y, at, step=1.0), at
 
 
@@ -1153,14 +1159,12 @@ def _solve_in_bounds(problem: _Problem, y0, max_steps, rtol, atol):
         at = _beyond(problem, problem.unscale(sol.value))
         on = _placed(problem, sol.value, at)
         sol = eqx.tree_at(lambda s: s.value, sol, on)
-        if all(np.isnan(a).all() for a in at.values()) or not is_success(sol.result):
-            return sol, at, True, steps
-        inward = _inward(problem, on, at)
-        if not any(v.any() for v in inward.values()):
+        released = _let_go(problem, on, at) if is_success(sol.result) else None
+        if released is None:
             return sol, at, True, steps
         if steps >= max_steps:
             break
-        y = _placed(problem, on, {k: np.where(inward[k], np.nan, a) for k, a in at.items()}, step=1.0)
+        y = _placed(problem, on, released, step=1.0)
     return sol, at, False, steps
 
 
