@@ -94,7 +94,11 @@ class TextureFit:
       `n_determined` counts them. `on_bound`, keyed as `textures` and `values` (every
       free ci and cs): True where the value (a texel's, a channel's) ended on a bound of
       [0, 1], the image's best value lying beyond it; its standard error is then
-      one-sided (the value lies within about that much inside the bound).
+      one-sided (the value lies within about that much inside the bound). `unbounded`,
+      keyed as `textures` (each free es texture; with `errors`): True where the image
+      does not bound the texel's es as its error bar says (moved 3 or 6 standard
+      errors either way in log es, the others held, chi^2 rises by less than 1/1.5^2
+      of what its curvature at the value predicts): no standard error.
     - `noise`: the noise standard deviation the errors are scaled by (given, or
       estimated from the residual); `goodness`: the goodness of fit (`fitting.Goodness`).
     - `probing_error`: the largest relative change of a standard error between probing
@@ -144,6 +148,7 @@ class TextureFit:
     n_effective: float = float("nan")
     remaining: float = float("nan")
     on_bound: dict = dataclasses.field(default_factory=dict)
+    unbounded: dict = dataclasses.field(default_factory=dict)
 
     def to_dict(self) -> dict:
         """The fit's numbers as JSON values: scalar values and errors, the verdicts, the
@@ -164,6 +169,7 @@ class TextureFit:
             "textures": {k: list(np.shape(v)) for k, v in self.textures.items()},
             "n_determined": int(self.n_determined),
             "n_on_bound": int(sum(int(np.sum(v)) for v in self.on_bound.values())),
+            "n_unbounded": int(sum(int(np.sum(v)) for v in self.unbounded.values())),
             "n_effective": plain(self.n_effective),
             "noise": plain(self.noise),
             "remaining": plain(self.remaining),
@@ -493,9 +499,6 @@ def fit_texture(
         )
     seen = {k: _host(v) for k, v in seen.items()}
     weights = [jnp.where(u, w, 0.0) for u, w in zip(used, weights)]
-    if lam > 0:  # the prior ties every texel to its neighbours: its diagonal joins the scale
-        for k in maps:
-            diag[k] = diag[k] + lam * 4.0
     fitted = {k: (jnp.asarray(seen[k]) if lam == 0 else jnp.ones(seen[k].shape, bool)) for k in maps}
     if unseen_scalars := [k for k in free if k not in maps and float(np.min(_host(diag[k]))) <= UNSEEN * top]:
         raise ValueError(
@@ -503,12 +506,7 @@ def fit_texture(
             f"{unseen_scalars[0][1]} "
             "(no highlight or light reaches its pixels); leave it out of free"
         )
-    scale = {
-        k: jnp.where(fitted[k], jnp.sqrt(jnp.maximum(diag[k], 1e-300)), 1.0)
-        if k in maps
-        else jnp.sqrt(diag[k])
-        for k in free
-    }
+    scale = _variable_scale(base, diag, fitted)
     # (a scalar's the shape of its value: holding one channel of an RGB ci on a bound,
     # `_holding`, keeps the shapes and so the compiled programs)
     mask = {k: (fitted[k].astype(dtype) if k in maps else jnp.ones(np.shape(theta0[k]), dtype)) for k in free}
@@ -538,7 +536,8 @@ def fit_texture(
         )
         for i in sorted(pinned):
             es_free = "es" in kinds[i]
-            for k in ("cs", "es") if es_free else ("cs",):
+            es_scalar = es_free and (i, "es") not in maps  # (a held es texture is the fitted scene's)
+            for k in ("cs", "es") if es_scalar else ("cs",):
                 out.values[_name((i, k), single)] = 0.0 if k == "cs" else float(scene.objects[i].material.es)
                 out.errors[_name((i, k), single)] = float("nan")
             out.warnings.insert(
@@ -550,6 +549,8 @@ def fit_texture(
             )
         out.timings["solve"] += searched
         return out
+    if any(k[1] == "es" for k in maps):  # an es texture's columns, from the guess's to the start's
+        problem, y0 = _rescaled(problem, y0)
     sol, at, settled, steps = _solve_in_bounds(problem, y0, max_steps, rtol, atol)
     theta = problem.unscale(sol.value)
     jax.block_until_ready(theta)
@@ -635,6 +636,8 @@ def fit_texture(
         se_tex, se_val, probing_error, cg_steps, weak, (unsolved, probes) = _standard_errors(
             problem, sol.value, theta, sigma, spacing, layout, solve
         )
+    # es texels whose error bar the image does not support: none given (`_too_narrow`)
+    unbounded = _too_narrow(problem, sol.value, sigma, se_tex) if errors else {}
     t_err = time.perf_counter() - t4 + t_assembly if errors else 0.0
 
     textures, standard_errors = {}, {}
@@ -642,7 +645,7 @@ def fit_texture(
         name = _name(k, single)
         textures[name] = _host(p[k])
         if errors:
-            standard_errors[name] = np.where(_host(mask[k]) > 0, se_tex[k], np.nan)
+            standard_errors[name] = np.where((_host(mask[k]) > 0) & ~unbounded.get(k, False), se_tex[k], np.nan)
         else:
             standard_errors[name] = np.full(textures[name].shape, np.nan)
     def number(v):
@@ -713,6 +716,13 @@ def fit_texture(
             f"target shows wherever the texture varies faster, and its terms are {100 * share:.2g}% of the "
             "fitted loss; fit with a smaller smoothness (or 0) to tell"
         )
+    if n_unbounded := sum(int(v.sum()) for v in unbounded.values()):
+        warnings.append(
+            f"{n_unbounded} es texel values have no standard error: the image does not bound them as their "
+            f"error bars say (3 or 6 of them from the value, the rest held, chi^2 rises by less than 1/{NARROW:g}^2 "
+            "of what its curvature at the value predicts: far from a highlight the image shows its tail, not how "
+            "sharp it is; see `unbounded`)"
+        )
     if weak:
         warnings.append(
             f"{weak} texel values are weakly determined: their standard errors are over "
@@ -763,6 +773,7 @@ def fit_texture(
         determined=determined,
         n_determined=n_det,
         on_bound={_name(k, single): v for k, v in on_bound.items()},
+        unbounded={_name(k, single): v for k, v in unbounded.items()},
         noise=sigma,
         goodness=goodness,
         probing_error=probing_error,
@@ -920,26 +931,61 @@ def _residual(y, problem: _Problem):
 
 
 @solve_jit
-def _columns(problem: _Problem, used: tuple):
-    """Per free entry at the start: the squared norm of its column of J (for a texture,
+def _column_norms(problem: _Problem, theta) -> dict:
+    """Per free entry, the squared norm of its column of J at `theta` (for a texture,
     bounded from above by the row sums of its block of J^T J: its entries share one sign,
     since each texel's bilinear weights are >= 0, and so are the light it gets, the
-    highlight and minus its derivative in es), and for a texture the pixels' worth of
-    bilinear weight that sees each texel (`used` pixels' channels only, per view)."""
-    theta0 = problem.theta0
-    _, jvp_fn = jax.linearize(problem.data_residual, theta0)
-    vjp_fn = jax.linear_transpose(jvp_fn, theta0)
-    zeros = jax.tree.map(jnp.zeros_like, theta0)
+    highlight and minus its derivative in es)."""
+    _, jvp_fn = jax.linearize(problem.data_residual, theta)
+    vjp_fn = jax.linear_transpose(jvp_fn, theta)
+    zeros = jax.tree.map(jnp.zeros_like, theta)
     diag = {}
     for k in problem.free:
         if k in problem.maps:
-            diag[k] = jnp.abs(vjp_fn(jvp_fn({**zeros, k: jnp.ones_like(theta0[k])}))[0][k])
+            diag[k] = jnp.abs(vjp_fn(jvp_fn({**zeros, k: jnp.ones_like(theta[k])}))[0][k])
         else:  # a scalar coefficient (an RGB ci: each channel its own column)
             entries = [
-                jnp.sum(jvp_fn({**zeros, k: jnp.zeros_like(theta0[k]).at[idx].set(1.0)}) ** 2)
-                for idx in np.ndindex(theta0[k].shape)
+                jnp.sum(jvp_fn({**zeros, k: jnp.zeros_like(theta[k]).at[idx].set(1.0)}) ** 2)
+                for idx in np.ndindex(theta[k].shape)
             ]
-            diag[k] = jnp.stack(entries).reshape(theta0[k].shape)
+            diag[k] = jnp.stack(entries).reshape(theta[k].shape)
+    return diag
+
+
+def _variable_scale(problem: _Problem, diag: dict, fitted: dict) -> dict:
+    """Each free entry's scale, the square root of its column's squared norm `diag`
+    (with a smoothness prior, plus its diagonal): unit columns of J, the Jacobi
+    preconditioner folded into the variables (1 for texels not `fitted`)."""
+    lam = problem.smoothness
+    return {
+        k: jnp.where(fitted[k], jnp.sqrt(jnp.maximum(diag[k] + lam * 4.0, 1e-300)), 1.0)
+        if k in problem.maps
+        else jnp.sqrt(diag[k])
+        for k in problem.free
+    }
+
+
+def _rescaled(problem: _Problem, y):
+    """`problem` with its variables scaled to unit columns of J at `y` (`_variable_scale`),
+    and `y` in those variables. An es texture's values move its texels' columns (by
+    orders of magnitude, between a guess and the fit) and its object's cs's: scaled at
+    the guess, its J^T J was too ill-conditioned for the conjugate gradients of the
+    steps and of the standard errors (a solve of 2000 iterations did not converge).
+    Where a column is 0 at `y` the scale is kept."""
+    theta = problem.unscale(y)
+    diag = _column_norms(problem, theta)
+    fitted = {k: problem.mask[k] > 0 for k in problem.maps}
+    new = _variable_scale(problem, diag, fitted)
+    scale = {k: jnp.where(diag[k] > 0, new[k], problem.scale[k]) for k in problem.free}
+    return eqx.tree_at(lambda q: q.scale, problem, scale), {k: theta[k] * scale[k] for k in problem.free}
+
+
+def _columns(problem: _Problem, used: tuple):
+    """Per free entry at the start: the squared norm of its column of J
+    (`_column_norms`), and for a texture the pixels' worth of bilinear weight that
+    sees each texel (`used` pixels' channels only, per view)."""
+    theta0 = problem.theta0
+    diag = _column_norms(problem, theta0)
     # Coverage: the derivative of the image, lit by an ambient light of 1 alone, w.r.t. a
     # texture of ci on the object (nothing else reflecting).
     coverage = {}
@@ -991,6 +1037,86 @@ def _touching(problem: _Problem, unfitted: dict) -> tuple:
             touched = touched | (seen if unfitted[k].ndim == 3 else jnp.any(seen, axis=-1, keepdims=True))
         out.append(touched)
     return tuple(out)
+
+
+#: An es texel's error bar is kept where |r|^2, the other values held, rises at 3 and
+#: at 6 of its standard errors on each side of its log es by at least 1/1.5^2 of what
+#: its curvature there predicts (the error bar at most 1.5x too narrow on that side).
+RISES_AT = (3.0, 6.0)
+NARROW = 1.5
+
+
+@solve_jit
+def _texel_rises(problem: _Problem, theta, k, chosen, steps):
+    """Per view: per pixel, the rise of its squared residual (channels summed) with
+    the log es of the `chosen` texels of the es texture `k` (a boolean map) moved by
+    each of `steps` (maps; stacked), its squared derivative w.r.t. the log es of the
+    chosen texel it sees, and which that is (its flat index, -1 for none; one at most
+    where the chosen lie `_stencil`'s reach 2 apart)."""
+    index = jnp.arange(chosen.size, dtype=theta[k].dtype).reshape(chosen.shape) + 1
+    marks = jnp.stack([chosen.astype(index.dtype), jnp.where(chosen, index, 0), jnp.zeros_like(index)], -1)
+    out = []
+    for gb, scene, image, sw in zip(problem.gbuffers, problem.scenes, problem.images, problem.sqrt_weights):
+
+        def squares(t, gb=gb, scene=scene, image=image, sw=sw):
+            return jnp.sum((sw * (dt.shade(gb, _with(scene, problem.physical(t))) - image)) ** 2, axis=-1)
+
+        def residual(t, gb=gb, scene=scene, image=image, sw=sw):
+            return sw * (dt.shade(gb, _with(scene, problem.physical(t))) - image)
+
+        base = squares(theta)
+        tangent = {**jax.tree.map(jnp.zeros_like, theta), k: chosen.astype(theta[k].dtype)}
+        slope = jnp.sum(jax.jvp(residual, (theta,), (tangent,))[1] ** 2, axis=-1)
+        rises = jax.lax.map(lambda st: squares({**theta, k: jnp.where(chosen, theta[k] + st, theta[k])}) - base, steps)
+        flat = _ambient_only(scene)
+        seen = dt.shade(gb, eqx.tree_at(lambda x: x.objects[k[0]].material, flat, dt.Material(dt.Texture(marks), 0.0, 1.0)))
+        lit = seen[..., 0] > 0
+        which = jnp.where(lit, jnp.round(seen[..., 1] / jnp.where(lit, seen[..., 0], 1)) - 1, -1)
+        out.append((rises, slope, which.astype(jnp.int32)))
+    return tuple(out)
+
+
+def _too_narrow(problem: _Problem, y, sigma: float, se: dict) -> dict:
+    """Per free es texture, its texels with a standard error (`se`, of es) whose
+    error bar the image does not support: moved 3 or 6 of them either way in log es,
+    the others held, chi^2 (noise `sigma`) rises by less than 1/`NARROW`^2 of what the
+    curvature there (J^T J's diagonal entry) predicts. Far from a
+    highlight |r|^2 flattens in a texel's es: the image shows its highlight's tail, not
+    how sharp it is, and the curvature at the fitted value (often below the truth,
+    where the tail is broader) gives a narrow error bar over a range the image does
+    not tell apart (a wall of 8 x 8 es texels of 10 and 40, two lights, noise 0.01: 4 of
+    them 4 to 15 standard errors from the truth, chi^2 no more than 5 above the
+    minimum there). Computed in classes of texels `_stencil`'s reach 2 apart (each
+    pixel sees one of a class at most), five shading passes and a lookup a class."""
+    theta = problem.unscale(y)
+    wrap = dict(problem.wrap)
+    out = {}
+    for k in problem.maps:
+        if k[1] != "es":
+            continue
+        rows, cols = np.shape(theta[k])
+        unit = np.asarray(se[k], np.float64) / np.exp(_host(theta[k]).astype(np.float64))  # of log es
+        ok = (_host(problem.mask[k]) > 0) & np.isfinite(unit)
+        unit = np.where(ok, unit, 0.0)
+        steps = jnp.asarray(np.stack([sign * n * unit for n in RISES_AT for sign in (1, -1)]), theta[k].dtype)
+        pr = _stencil._period(rows, 2, wrap[k[0]][1]) or rows
+        pc = _stencil._period(cols, 2, wrap[k[0]][0]) or cols
+        rises, curvature = np.zeros((len(steps), rows * cols)), np.zeros(rows * cols)
+        for a in range(pr):
+            for b in range(pc):
+                chosen = np.zeros((rows, cols), bool)
+                chosen[a::pr, b::pc] = True
+                if not (chosen := chosen & ok).any():
+                    continue
+                for d, slope, which in _texel_rises(problem, theta, k, jnp.asarray(chosen), steps):
+                    which, d, slope = _host(which).reshape(-1), _host(d).reshape(len(steps), -1), _host(slope).reshape(-1)
+                    seen = which >= 0
+                    curvature += np.bincount(which[seen], weights=slope[seen], minlength=rows * cols)
+                    for n in range(len(steps)):
+                        rises[n] += np.bincount(which[seen], weights=d[n][seen], minlength=rows * cols)
+        predicted = np.asarray(steps, np.float64).reshape(len(steps), -1) ** 2 * curvature
+        out[k] = ok & np.any(rises < predicted / NARROW**2, axis=0).reshape(rows, cols)
+    return out
 
 
 #: The trust region's size (from 1) below which Levenberg-Marquardt stops
@@ -1184,7 +1310,8 @@ def _linearised(problem: _Problem, y, linear: tuple):
 def _linear_part(problem: _Problem, y, linear: tuple, rtol, stencil=None):
     """`y` with its `linear` entries moved to the minimiser of |r|^2 over them, the
     others (the free exponents) held; with |r|^2 there, its derivative w.r.t. each
-    held entry's variable, and whether the solve converged to a finite value.
+    held exponent's log es (an es texture's: one log es added to all its texels), and
+    whether the solve converged to a finite value.
 
     Brightness is linear in ci and cs (an RGB texel, a texture's lookup and the box
     filter are linear too, as is the clip that keeps them in [0, 1] inside it), so
@@ -1232,8 +1359,10 @@ def _linear_part(problem: _Problem, y, linear: tuple, rtol, stencil=None):
         at_part, step = jax.jvp(lambda v: _residual({**values, **v}, problem), (part,), (sol.value,))
         return at_part + step
 
+    # w.r.t. log es (y = log es x scale), an es texture's all texels' at once
     zeros = jax.tree.map(jnp.zeros_like, held)
-    grads = {k: 2 * jnp.vdot(r, jax.jvp(model, (held,), ({**zeros, k: jnp.ones_like(held[k])},))[1]) for k in held}
+    along = {k: jnp.broadcast_to(problem.scale[k], jnp.shape(held[k])).astype(held[k].dtype) for k in held}
+    grads = {k: 2 * jnp.vdot(r, jax.jvp(model, (held,), ({**zeros, k: along[k]},))[1]) for k in held}
     return new, jnp.sum(r**2), grads, ok, sol.stats["num_steps"]
 
 
@@ -1283,12 +1412,15 @@ def _projected_start(problem: _Problem, y0):
     tolerances with a 32 x 32 ci texture and free cs and es in a 128 x 128 image). At
     the exponents found, the last solve keeps the linear values in their bounds
     (`_bounded_linear`; where it holds some on a bound, the exponents are searched
-    again with those held, until the same are held). Returns ``(start, the scalar cs
-    whose minimum lies below 0)``; the start `y0` where an exponent is a texture (not
-    linear given the rest) or a solve did not converge."""
+    again with those held, until the same are held). An es texture is searched as one
+    exponent, all its fitted texels at one value: from a guess of the linear values,
+    Levenberg-Marquardt sent some texels' es to a plateau (|r|^2 flat in them, far
+    from the truth) and stopped at a local minimum; from that uniform exponent it
+    moves each texel from there. Returns ``(start, the scalar cs whose minimum lies
+    below 0)``; the start `y0` where a solve did not converge."""
     linear = tuple(k for k in problem.free if k[1] != "es")
     exponents = [k for k in problem.free if k[1] == "es"]
-    if any(k[1] == "es" for k in problem.maps) or not linear:
+    if not linear:
         return y0, ()
 
     # The search's solves start on J^T J's stencil; without exponents there are two
@@ -1308,13 +1440,15 @@ def _projected_start(problem: _Problem, y0):
         for sweep in range(_SWEEPS if exponents else 0):
             moved = 0.0
             for k in exponents:
-                scale = float(problem.scale[k])
-                t0 = float(y[k]) / scale
-                found = _search(functools.partial(at, held=held), (y, phi, grads), k, scale, grid=not again and not sweep)
+                t0 = _uniform(problem, y, k)
+                state = (y, phi if t0 is not None else None, grads)
+                grid = not again and not sweep
+                scale = _host(problem.scale[k]).astype(np.float64)
+                found = _search(functools.partial(at, held=held), state, k, scale, t0, grid=grid)
                 if found is None:
                     return y0, ()
                 (y, phi, grads), t = found
-                moved = max(moved, abs(t - t0))
+                moved = max(moved, math.inf if t0 is None else abs(t - t0))
             if len(exponents) == 1 or moved <= 1e-9:
                 break
         # The last solve to a tolerance near rounding (the searches' suffice to compare
@@ -1334,9 +1468,18 @@ def _projected_start(problem: _Problem, y0):
     return y, below
 
 
-def _search(at, state, k, scale, grid: bool):
-    """The minimum over one exponent (log es `t`) of the projected |r|^2 (`at`: a
-    `_linear_part` there), the others held, from `state` ``(y, |r|^2, derivatives)``:
+def _uniform(problem: _Problem, y, k) -> float | None:
+    """The log es of the exponent `k` in `y` (an es texture's where its fitted texels
+    share it, else None)."""
+    t = (_host(y[k]).astype(np.float64) / _host(problem.scale[k]).astype(np.float64))[_host(problem.mask[k]) > 0]
+    return float(t.flat[0]) if t.size and np.all(t == t.flat[0]) else None
+
+
+def _search(at, state, k, scale, t0, grid: bool):
+    """The minimum over one exponent (log es `t`, all of an es texture's texels at
+    one value, each scaled by its `scale`) of the projected |r|^2 (`at`: a
+    `_linear_part` there), the others held, from `state` ``(y, |r|^2, derivatives)``
+    (`t0`: its log es, or None where its |r|^2 is None, or it is not on that line):
     with `grid`, each point of `_ES_GRID` too; from the best point seen, a bracket
     towards its downhill side (the nearest point seen there, else steps that double
     until |r|^2 rises or its slope turns), closed by regula falsi (Illinois) on the
@@ -1345,7 +1488,7 @@ def _search(at, state, k, scale, grid: bool):
     and `t`, or None where no solve succeeded (`state`'s own included: None where its
     |r|^2 is)."""
     y = state[0]
-    seen = {} if state[1] is None else {float(y[k]) / scale: state}
+    seen = {} if state[1] is None else {t0: state}
 
     def point(t, base):
         new, f, g, ok = at({**base, k: jnp.asarray(t * scale, base[k].dtype)})
@@ -1354,7 +1497,7 @@ def _search(at, state, k, scale, grid: bool):
         return ok
 
     def slope(t):
-        return seen[t][2][k] * scale
+        return seen[t][2][k]
 
     if grid:
         base = y

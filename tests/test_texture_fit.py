@@ -967,3 +967,53 @@ def test_views_of_unequal_noise_are_weighted_by_it(tmp_path):
     names = r.save(tmp_path / "saved")  # several views: a residual each
     assert {"ci.npy", "ci_stderr.png", "residual_0.png", "residual_1.png", "result.json"} <= set(names)
     assert sorted(names) == sorted(p.name for p in (tmp_path / "saved").iterdir())
+
+
+def test_an_es_texture_reaches_its_minimum_and_withholds_error_bars_the_image_does_not_support():
+    # Two halves of es 10 and 40 under two lights: far from the highlights the image shows
+    # their tails only. The start (the linear values solved at the best uniform es) leads
+    # to the minimum, at or below the truth's chi^2, and consistent.
+    n, size, noise = 6, 48, 0.01
+    rng = np.random.default_rng(0)
+    es_true = np.where(np.arange(n)[None, :] < n // 2, 10.0, 40.0) * np.ones((n, 1))
+    ci = rng.uniform(0.2, 0.8, (n, n, 3))
+    cam = dt.Camera((0, 0, 3.0), (0, 0, 0), (0, 1, 0), 45.0, size, size)
+    lights = [dt.PointLight((0.3, 0.2, 2.0), 1.0), dt.PointLight((-0.6, -0.4, 1.5), 0.7)]
+    wall = dt.Plane(
+        (-1, 1, 0), (0, 0, 1), dt.Material(dt.Texture(ci), 0.5, dt.Texture(es_true)), u_axis=(0.5, 0, 0),
+        v_axis=(0, -0.5, 0),
+    )
+    scene = dt.Scene(cam, [wall], lights, 0.1)
+    clean = np.asarray(dt.render(scene))
+    target = clean + noise * rng.standard_normal(clean.shape)
+    guess = dt.Material(dt.Texture(np.full((n, n, 3), 0.5)), 0.3, dt.Texture(np.full((n, n), 20.0)))
+    r = fitting.fit_texture(scene.with_materials([guess]), target, free=("ci", "cs", "es"), noise=noise, max_steps=32)
+    assert r.goodness.verdict == "consistent", r
+    assert r.converged or r.remaining <= fitting.SHORT, r
+    gb = dt.trace(scene)
+
+    def chi2(es):
+        s = eqx.tree_at(lambda x: x.objects[0].material.es, r.scene, dt.Texture(es))
+        return jnp.sum(((dt.shade(gb, s) - target) / noise) ** 2)
+
+    assert float(chi2(r.textures["es"])) <= float(np.sum(((clean - target) / noise) ** 2))
+    # The error bars kept pass the test texel by texel (here, one texel a render): moved
+    # 3 and 6 standard errors either way in log es, the rest held, chi^2 rises by at
+    # least 1/1.5^2 of what its curvature (the squared derivative of the residual) predicts.
+    es, se, flagged = r.textures["es"], r.standard_errors["es"], r.unbounded["es"]
+    assert np.isnan(se[flagged]).all() and 0 < flagged.sum() <= n * n // 4, flagged
+    log_es = jnp.log(jnp.asarray(es))
+    chi2_at = jax.jit(lambda t: chi2(jnp.exp(t)))
+    slope = jax.jit(lambda u: jax.jvp(lambda t: dt.shade(gb, eqx.tree_at(
+        lambda x: x.objects[0].material.es, r.scene, dt.Texture(jnp.exp(t)))) / noise, (log_es,), (u,))[1])
+    base = float(chi2_at(log_es))
+    for (i, j), s in np.ndenumerate(se):
+        if np.isnan(s):
+            continue
+        one = jnp.zeros((n, n)).at[i, j].set(1.0)
+        curvature = float(jnp.sum(slope(one) ** 2))
+        for step in (3, -3, 6, -6):
+            dx = step * s / es[i, j]
+            assert float(chi2_at(log_es + dx * one)) - base >= dx**2 * curvature / 1.5**2, (i, j, step)
+    z = (es - es_true)[~flagged] / se[~flagged]
+    assert np.abs(z).max() < 4, z
