@@ -17,7 +17,7 @@ import equinox as eqx
 from difftrace._release import maybe_release, register
 from difftrace._xla import _compiled_alone, quick_options
 
-__all__ = ["CompileCache", "MAX_PROGRAMS", "quick_solves", "solve_jit", "solve_options"]
+__all__ = ["CompileCache", "MAX_PROGRAMS", "quick_solves", "once_jit", "solve_jit", "solve_options"]
 
 MAX_PROGRAMS = 64
 
@@ -81,11 +81,26 @@ def solve_jit(fn):
     (XLA's defaults outside `quick_solves`) where the call compiles a program of its own;
     inside another program's trace it is inlined there. For drivers that keep their
     programs in `filter_jit`'s cache rather than a `CompileCache` (`fit_texture`'s)."""
+    return _filter_jit_with(solve_options, fn)
+
+
+def once_jit(fn):
+    """`solve_jit` with `quick_options` always: for the programs a fit runs once, one
+    pass each (a texture fit's columns of J, its pixels that see a texel, a gradient,
+    the check of its es error bars), whose compile is most of their time
+    (`benchmarks/texture_fit.py --quick --only fits`: a first call 5.0 s against 6.9 s
+    with XLA's defaults, its error map's first call 1.28 s against 1.56 s, steady
+    times the same). The conjugate-gradient solves of the standard errors keep
+    `solve_jit`: with these options a 64x64 fit's error map ran 1.5x slower."""
+    return _filter_jit_with(quick_options, fn)
+
+
+def _filter_jit_with(options_now, fn):
     plain, made = eqx.filter_jit(fn), {}
 
     @functools.wraps(fn)
     def program(*args, **kwargs):
-        options = solve_options()
+        options = options_now()
         if not options or not _compiled_alone((args, kwargs)):
             return plain(*args, **kwargs)
         key = tuple(sorted(options.items()))

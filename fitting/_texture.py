@@ -53,7 +53,7 @@ import optimistix as optx
 import difftrace as dt
 
 from . import _stencil
-from ._compile import solve_jit
+from ._compile import once_jit, solve_jit
 from ._goodness import Goodness, assess, encoded_warning, view_levels
 from ._options import check_options, per_member_noise
 from ._params import ES_RANGE, bound_sides, clip_unit
@@ -930,7 +930,7 @@ def _residual(y, problem: _Problem):
     return problem.residual(y)
 
 
-@solve_jit
+@once_jit
 def _column_norms(problem: _Problem, theta) -> dict:
     """Per free entry, the squared norm of its column of J at `theta` (for a texture,
     bounded from above by the row sums of its block of J^T J: its entries share one sign,
@@ -980,6 +980,7 @@ def _rescaled(problem: _Problem, y):
     return eqx.tree_at(lambda q: q.scale, problem, scale), {k: theta[k] * scale[k] for k in problem.free}
 
 
+@once_jit
 def _columns(problem: _Problem, used: tuple):
     """Per free entry at the start: the squared norm of its column of J
     (`_column_norms`), and for a texture the pixels' worth of bilinear weight that
@@ -1019,7 +1020,7 @@ def _ambient_only(scene: dt.Scene) -> dt.Scene:
     ).astype(scene.dtype)
 
 
-@solve_jit
+@once_jit
 def _touching(problem: _Problem, unfitted: dict) -> tuple:
     """Per view, per pixel and channel, whether it sees one of the `unfitted` texels (per
     free texture, boolean, its shape): their ci, with an ambient light of 1 alone."""
@@ -1046,7 +1047,7 @@ RISES_AT = (3.0, 6.0)
 NARROW = 1.5
 
 
-@solve_jit
+@once_jit
 def _texel_rises(problem: _Problem, theta, k, chosen, steps):
     """Per view: per pixel, the rise of its squared residual (channels summed) with
     the log es of the `chosen` texels of the es texture `k` (a boolean map) moved by
@@ -1676,7 +1677,7 @@ def _inverse(problem: _Problem, y, blocks, entries):
     return lambda stacked: _stencil_solves(stencil, structure, stacked, _PROBES_AT_ONCE, _CG_STEPS)
 
 
-@solve_jit
+@once_jit
 def _gradient(problem: _Problem, y):
     """J^T r at `y` (scaled variables), stacked as one probe."""
     r, vjp_fn = jax.vjp(problem.residual, y)
