@@ -92,7 +92,7 @@ def once_jit(fn):
     with XLA's defaults, its error map's first call 1.28 s against 1.56 s, steady
     times the same). The conjugate-gradient solves of the standard errors keep
     `solve_jit`: with these options a 64x64 fit's error map ran 1.5x slower."""
-    return _filter_jit_with(quick_options, fn)
+    return _filter_jit_with(lambda: quick_options(), fn)  # (looked up at the call: the suite replaces it)
 
 
 def _filter_jit_with(options_now, fn):

@@ -969,8 +969,8 @@ def _rescaled(problem: _Problem, y):
     """`problem` with its variables scaled to unit columns of J at `y` (`_variable_scale`),
     and `y` in those variables. An es texture's values move its texels' columns (by
     orders of magnitude, between a guess and the fit) and its object's cs's: scaled at
-    the guess, its J^T J was too ill-conditioned for the conjugate gradients of the
-    steps and of the standard errors (a solve of 2000 iterations did not converge).
+    the guess, its J^T J can be too ill-conditioned for the conjugate gradients of the
+    steps and of the standard errors (a probe's 2000 iterations did not converge).
     Where a column is 0 at `y` the scale is kept."""
     theta = problem.unscale(y)
     diag = _column_norms(problem, theta)
@@ -1059,11 +1059,11 @@ def _texel_rises(problem: _Problem, theta, k, chosen, steps):
     out = []
     for gb, scene, image, sw in zip(problem.gbuffers, problem.scenes, problem.images, problem.sqrt_weights):
 
-        def squares(t, gb=gb, scene=scene, image=image, sw=sw):
-            return jnp.sum((sw * (dt.shade(gb, _with(scene, problem.physical(t))) - image)) ** 2, axis=-1)
-
         def residual(t, gb=gb, scene=scene, image=image, sw=sw):
             return sw * (dt.shade(gb, _with(scene, problem.physical(t))) - image)
+
+        def squares(t):
+            return jnp.sum(residual(t) ** 2, axis=-1)
 
         base = squares(theta)
         tangent = {**jax.tree.map(jnp.zeros_like, theta), k: chosen.astype(theta[k].dtype)}
@@ -1081,14 +1081,14 @@ def _too_narrow(problem: _Problem, y, sigma: float, se: dict) -> dict:
     """Per free es texture, its texels with a standard error (`se`, of es) whose
     error bar the image does not support: moved 3 or 6 of them either way in log es,
     the others held, chi^2 (noise `sigma`) rises by less than 1/`NARROW`^2 of what the
-    curvature there (J^T J's diagonal entry) predicts. Far from a
-    highlight |r|^2 flattens in a texel's es: the image shows its highlight's tail, not
+    curvature there (J^T J's diagonal entry) predicts. Far from a highlight |r|^2 flattens in a texel's es: the image shows its highlight's tail, not
     how sharp it is, and the curvature at the fitted value (often below the truth,
     where the tail is broader) gives a narrow error bar over a range the image does
     not tell apart (a wall of 8 x 8 es texels of 10 and 40, two lights, noise 0.01: 4 of
     them 4 to 15 standard errors from the truth, chi^2 no more than 5 above the
     minimum there). Computed in classes of texels `_stencil`'s reach 2 apart (each
-    pixel sees one of a class at most), five shading passes and a lookup a class."""
+    pixel sees one of a class at most): a class's texels moved together, five shading
+    passes, a derivative's and a lookup."""
     theta = problem.unscale(y)
     wrap = dict(problem.wrap)
     out = {}
@@ -1414,10 +1414,10 @@ def _projected_start(problem: _Problem, y0):
     the exponents found, the last solve keeps the linear values in their bounds
     (`_bounded_linear`; where it holds some on a bound, the exponents are searched
     again with those held, until the same are held). An es texture is searched as one
-    exponent, all its fitted texels at one value: from a guess of the linear values,
-    Levenberg-Marquardt sent some texels' es to a plateau (|r|^2 flat in them, far
-    from the truth) and stopped at a local minimum; from that uniform exponent it
-    moves each texel from there. Returns ``(start, the scalar cs whose minimum lies
+    exponent, all its fitted texels at one value, and Levenberg-Marquardt moves each
+    texel from there: from a guess of the linear values its steps can send texels' es
+    onto a plateau (|r|^2 flat in them, far from the truth) and stop at a local
+    minimum. Returns ``(start, the scalar cs whose minimum lies
     below 0)``; the start `y0` where a solve did not converge."""
     linear = tuple(k for k in problem.free if k[1] != "es")
     exponents = [k for k in problem.free if k[1] == "es"]
