@@ -552,6 +552,9 @@ def fit_texture(
     if any(k[1] == "es" for k in maps):  # an es texture's columns, from the guess's to the start's
         problem, y0 = _rescaled(problem, y0)
     sol, at, settled, steps = _solve_in_bounds(problem, y0, max_steps, rtol, atol)
+    if any(k[1] == "es" for k in maps):  # and from the start's to the solution's, for the errors
+        problem, y_end = _rescaled(problem, sol.value)
+        sol = eqx.tree_at(lambda s: s.value, sol, y_end)
     theta = problem.unscale(sol.value)
     jax.block_until_ready(theta)
     t_solve = time.perf_counter() - t1
