@@ -1417,10 +1417,10 @@ def _projected_start(problem: _Problem, y0):
     the exponents found, the last solve keeps the linear values in their bounds
     (`_bounded_linear`; where it holds some on a bound, the exponents are searched
     again with those held, until the same are held). An es texture is searched as one
-    exponent, all its fitted texels at one value, and Levenberg-Marquardt moves each
-    texel from there: from a guess of the linear values its steps can send texels' es
-    onto a plateau (|r|^2 flat in them, far from the truth) and stop at a local
-    minimum. Returns ``(start, the scalar cs whose minimum lies
+    exponent, all its fitted texels at one value (a start whose texture fits better,
+    its linear values solved, is kept), and Levenberg-Marquardt moves each texel from
+    there: from a guess of the linear values its steps can send texels' es onto a
+    plateau (|r|^2 flat in them, far from the truth) and stop at a local minimum. Returns ``(start, the scalar cs whose minimum lies
     below 0)``; the start `y0` where a solve did not converge."""
     linear = tuple(k for k in problem.free if k[1] != "es")
     exponents = [k for k in problem.free if k[1] == "es"]
@@ -1445,12 +1445,16 @@ def _projected_start(problem: _Problem, y0):
             moved = 0.0
             for k in exponents:
                 t0 = _uniform(problem, y, k)
-                state = (y, phi if t0 is not None else None, grads)
                 grid = not again and not sweep
+                if t0 is None and not grid:
+                    continue  # a start's es texture kept (below): searched once only
+                state = (y, phi if t0 is not None else None, grads)
                 scale = _host(problem.scale[k]).astype(np.float64)
                 found = _search(functools.partial(at, held=held), state, k, scale, t0, grid=grid)
                 if found is None:
                     return y0, ()
+                if t0 is None and phi is not None and phi <= found[0][1]:
+                    continue  # the start's es texture fits better than any uniform es: kept
                 (y, phi, grads), t = found
                 moved = max(moved, math.inf if t0 is None else abs(t - t0))
             if len(exponents) == 1 or moved <= 1e-9:

@@ -1017,3 +1017,7 @@ def test_an_es_texture_reaches_its_minimum_and_withholds_error_bars_the_image_do
             assert float(chi2_at(log_es + dx * one)) - base >= dx**2 * curvature / 1.5**2, (i, j, step)
     z = (es - es_true)[~flagged] / se[~flagged]
     assert np.abs(z).max() < 4, z
+    # Fitted again from its values, a start better than any uniform es: kept (one step
+    # from a uniform es would leave the two halves far from 10 and 40).
+    again = fitting.fit_texture(r.scene, target, free=("ci", "cs", "es"), noise=noise, max_steps=1, errors=False)
+    assert np.all(np.abs(again.textures["es"] - es)[~flagged] < 0.1 * se[~flagged])
