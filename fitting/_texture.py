@@ -1088,8 +1088,8 @@ def _too_narrow(problem: _Problem, y, sigma: float, se: dict) -> dict:
     how sharp it is, and the curvature at the fitted value (often below the truth,
     where the tail is broader) gives a narrow error bar over a range the image does
     not tell apart (a wall of 8 x 8 es texels of 10 and 40, two lights, noise 0.01: 4 of
-    them 4 to 15 standard errors from the truth, chi^2 no more than 5 above the
-    minimum there). Computed in classes of texels `_stencil`'s reach 2 apart (each
+    them 4 to 15 standard errors from the truth, where chi^2, the rest held, is 2.8 to
+    9.8 above its value at the fit). Computed in classes of texels `_stencil`'s reach 2 apart (each
     pixel sees one of a class at most): a class's texels moved together, five shading
     passes, a derivative's and a lookup."""
     theta = problem.unscale(y)
