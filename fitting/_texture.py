@@ -549,10 +549,11 @@ def fit_texture(
             )
         out.timings["solve"] += searched
         return out
-    if any(k[1] == "es" for k in maps):  # an es texture's columns, from the guess's to the start's
+    es_texture = any(k[1] == "es" for k in maps)
+    if es_texture:  # an es texture's columns, from the guess's to the start's
         problem, y0 = _rescaled(problem, y0)
     sol, at, settled, steps = _solve_in_bounds(problem, y0, max_steps, rtol, atol)
-    if any(k[1] == "es" for k in maps):  # and from the start's to the solution's, for the errors
+    if es_texture:  # and from the start's to the solution's, for the errors
         problem, y_end = _rescaled(problem, sol.value)
         sol = eqx.tree_at(lambda s: s.value, sol, y_end)
     theta = problem.unscale(sol.value)
@@ -997,15 +998,11 @@ def _columns(problem: _Problem, used: tuple):
         shape = theta0[k].shape[:2]
         cov = 0
         for gb, scene, u in zip(problem.gbuffers, problem.scenes, used):
-            flat = _ambient_only(scene)
 
-            def seen_by(t, gb=gb, flat=flat, u=u):
-                textured = eqx.tree_at(
-                    lambda s: s.objects[k[0]].material, flat, dt.Material(dt.Texture(t), 0.0, 1.0)
-                )
-                return jnp.sum(jnp.where(u, dt.shade(gb, textured), 0.0))
+            def seen_by(t, gb=gb, scene=scene, u=u):
+                return jnp.sum(jnp.where(u, _looked_up(gb, scene, k[0], t), 0.0))
 
-            cov = cov + jax.grad(seen_by)(jnp.zeros(shape + (3,), flat.dtype))
+            cov = cov + jax.grad(seen_by)(jnp.zeros(shape + (3,), scene.dtype))
         coverage[k] = cov if theta0[k].ndim == 3 else jnp.min(cov, axis=-1)
     return diag, coverage
 
@@ -1023,21 +1020,28 @@ def _ambient_only(scene: dt.Scene) -> dt.Scene:
     ).astype(scene.dtype)
 
 
+def _looked_up(gb, scene: dt.Scene, index: int, texels):
+    """`scene`'s image on the G-buffer `gb` with `texels` (RGB) the ci of object
+    `index`, lit by an ambient light of 1 alone, every other material black
+    (`_ambient_only`): each pixel's texture lookup, its bilinear and box-filter
+    weights applied to `texels`."""
+    textured = eqx.tree_at(
+        lambda s: s.objects[index].material, _ambient_only(scene), dt.Material(dt.Texture(texels), 0.0, 1.0)
+    )
+    return dt.shade(gb, textured)
+
+
 @once_jit
 def _touching(problem: _Problem, unfitted: dict) -> tuple:
     """Per view, per pixel and channel, whether it sees one of the `unfitted` texels (per
     free texture, boolean, its shape): their ci, with an ambient light of 1 alone."""
     out = []
     for gb, scene, image in zip(problem.gbuffers, problem.scenes, problem.images):
-        flat = _ambient_only(scene)
         touched = jnp.zeros(image.shape, bool)
         for k in problem.maps:
             t = unfitted[k].astype(image.dtype)
             t = t if t.ndim == 3 else jnp.broadcast_to(t[..., None], t.shape + (3,))
-            textured = eqx.tree_at(
-                lambda s, k=k: s.objects[k[0]].material, flat, dt.Material(dt.Texture(t), 0.0, 1.0)
-            )
-            seen = dt.shade(gb, textured) > 0
+            seen = _looked_up(gb, scene, k[0], t) > 0
             touched = touched | (seen if unfitted[k].ndim == 3 else jnp.any(seen, axis=-1, keepdims=True))
         out.append(touched)
     return tuple(out)
@@ -1072,8 +1076,7 @@ def _texel_rises(problem: _Problem, theta, k, chosen, steps):
         tangent = {**jax.tree.map(jnp.zeros_like, theta), k: chosen.astype(theta[k].dtype)}
         slope = jnp.sum(jax.jvp(residual, (theta,), (tangent,))[1] ** 2, axis=-1)
         rises = jax.lax.map(lambda st: squares({**theta, k: jnp.where(chosen, theta[k] + st, theta[k])}) - base, steps)
-        flat = _ambient_only(scene)
-        seen = dt.shade(gb, eqx.tree_at(lambda x: x.objects[k[0]].material, flat, dt.Material(dt.Texture(marks), 0.0, 1.0)))
+        seen = _looked_up(gb, scene, k[0], marks)
         lit = seen[..., 0] > 0
         which = jnp.where(lit, jnp.round(seen[..., 1] / jnp.where(lit, seen[..., 0], 1)) - 1, -1)
         out.append((rises, slope, which.astype(jnp.int32)))
@@ -1084,14 +1087,15 @@ def _too_narrow(problem: _Problem, y, sigma: float, se: dict) -> dict:
     """Per free es texture, its texels with a standard error (`se`, of es) whose
     error bar the image does not support: moved 3 or 6 of them either way in log es,
     the others held, chi^2 (noise `sigma`) rises by less than 1/`NARROW`^2 of what the
-    curvature there (J^T J's diagonal entry) predicts. Far from a highlight |r|^2 flattens in a texel's es: the image shows its highlight's tail, not
-    how sharp it is, and the curvature at the fitted value (often below the truth,
-    where the tail is broader) gives a narrow error bar over a range the image does
-    not tell apart (a wall of 8 x 8 es texels of 10 and 40, two lights, noise 0.01: 4 of
-    them 4 to 15 standard errors from the truth, where chi^2, the rest held, is 2.8 to
-    9.8 above its value at the fit). Computed in classes of texels `_stencil`'s reach 2 apart (each
-    pixel sees one of a class at most): a class's texels moved together, five shading
-    passes, a derivative's and a lookup."""
+    curvature there (J^T J's diagonal entry) predicts. Far from a highlight |r|^2
+    flattens in a texel's es: the image shows its highlight's tail, not how sharp it
+    is, and the curvature at the fitted value (often below the truth, where the tail is
+    broader) gives a narrow error bar over a range the image does not tell apart (a
+    wall of 8 x 8 es texels of 10 and 40, two lights, noise 0.01: 4 of them 4 to 15
+    standard errors from the truth, where chi^2, the rest held, is 2.8 to 9.8 above
+    its value at the fit). Computed in classes of texels `_stencil`'s reach 2 apart
+    (each pixel sees one of a class at most): a class's texels moved together, five
+    shading passes, a derivative's and a lookup (`_looked_up`)."""
     theta = problem.unscale(y)
     wrap = dict(problem.wrap)
     out = {}
@@ -1102,7 +1106,8 @@ def _too_narrow(problem: _Problem, y, sigma: float, se: dict) -> dict:
         unit = np.asarray(se[k], np.float64) / np.exp(_host(theta[k]).astype(np.float64))  # of log es
         ok = (_host(problem.mask[k]) > 0) & np.isfinite(unit)
         unit = np.where(ok, unit, 0.0)
-        steps = jnp.asarray(np.stack([sign * n * unit for n in RISES_AT for sign in (1, -1)]), theta[k].dtype)
+        offsets = np.stack([sign * n * unit for n in RISES_AT for sign in (1, -1)])
+        steps = jnp.asarray(offsets, theta[k].dtype)
         pr = _stencil._period(rows, 2, wrap[k[0]][1]) or rows
         pc = _stencil._period(cols, 2, wrap[k[0]][0]) or cols
         rises, curvature = np.zeros((len(steps), rows * cols)), np.zeros(rows * cols)
@@ -1118,7 +1123,7 @@ def _too_narrow(problem: _Problem, y, sigma: float, se: dict) -> dict:
                     curvature += np.bincount(which[seen], weights=slope[seen], minlength=rows * cols)
                     for n in range(len(steps)):
                         rises[n] += np.bincount(which[seen], weights=d[n][seen], minlength=rows * cols)
-        predicted = np.asarray(steps, np.float64).reshape(len(steps), -1) ** 2 * curvature
+        predicted = offsets.reshape(len(offsets), -1) ** 2 * curvature
         out[k] = ok & np.any(rises < predicted / NARROW**2, axis=0).reshape(rows, cols)
     return out
 
