@@ -172,7 +172,7 @@ def assemble(products, y: dict, blocks: list, entries: list, wrap: dict, reach: 
         part = asked[first : first + size]
         vectors = [vector(x) for x in part]
         vectors += [vectors[-1]] * (size - len(part))  # the last stack filled up
-        out = products({k: jnp.asarray(np.stack([v[k] for v in vectors])) for k in y})
+        out = products(jax.device_put({k: np.stack([v[k] for v in vectors]) for k in y}))
         for n, (kind, b, cl) in enumerate(part):
             got = {k: out[k][n] for k in out}
             if kind == "probe":
@@ -185,10 +185,10 @@ def assemble(products, y: dict, blocks: list, entries: list, wrap: dict, reach: 
                 _decode(coef, got, blocks, b, cl, (pv, pu), (periodic_v, periodic_u), r, dtype)
     pairs = tuple(sorted(coef))
     stencil = Stencil(
-        tuple(jnp.asarray(coef[p]) for p in pairs),
-        {k: jnp.asarray(np.stack(v)) for k, v in columns.items()} if entries else {},
+        jax.device_put(tuple(coef[p] for p in pairs)),
+        jax.device_put({k: np.stack(v) for k, v in columns.items()}) if entries else {},
         # Row s: column s's entries at the scalars (J^T J is symmetric).
-        jnp.asarray(np.asarray(corner, dtype).reshape(len(entries), len(entries)).T),
+        jax.device_put(np.asarray(corner, dtype).reshape(len(entries), len(entries)).T),
         pairs,
         tuple(blocks),
         tuple(tuple(wrap[k]) for k, _ in blocks),
@@ -196,7 +196,7 @@ def assemble(products, y: dict, blocks: list, entries: list, wrap: dict, reach: 
         tuple((k, tuple(np.shape(y[k]))) for k in y),
         r,
     )
-    got = _apply(stencil, {k: jnp.asarray(v) for k, v in probe.items()})
+    got = _apply(stencil, jax.device_put(dict(probe)))
     scale = max(float(np.max(np.abs(v))) for v in expected.values())
     worst = max(float(np.max(np.abs(np.asarray(got[k]) - expected[k]))) for k in expected)
     return stencil if worst <= math.sqrt(float(np.finfo(dtype).eps)) * scale else None

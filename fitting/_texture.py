@@ -255,16 +255,12 @@ class TextureFit:
         return "\n".join(lines)
 
 
-def _to_physical(kind: str, theta):
+def _to_physical(kind: str, theta, xp=jnp):
     """A coefficient from its variable: es from log es, ci and cs clipped to [0, 1]
-    (`clip_unit`, see `_solve_in_bounds`)."""
+    (`clip_unit`, see `_solve_in_bounds`). With `xp` numpy, on the host."""
     if kind == "es":
-        return jnp.exp(jnp.clip(theta, *_LOG_ES))
-    return clip_unit(theta)
-
-
-def _to_theta(kind: str, p):
-    return jnp.log(p) if kind == "es" else p
+        return xp.exp(xp.clip(theta, *_LOG_ES))
+    return clip_unit(theta) if xp is jnp else np.clip(theta, 0.0, 1.0)
 
 
 def _with(scene: dt.Scene, physical: dict) -> dt.Scene:
@@ -289,16 +285,17 @@ def _name(key, single: bool) -> str:
     return key[1] if single else f"objects[{key[0]}].{key[1]}"
 
 
-def _neighbour_differences(values, wrap):
+def _neighbour_differences(values, wrap, xp=jnp):
     """Differences of each texel with its right and lower neighbours (periodic where
-    `wrap` says so, else only inside), flattened: the smoothness prior's residual."""
-    du = jnp.roll(values, -1, axis=1) - values
+    `wrap` says so, else only inside), flattened: the smoothness prior's residual.
+    With `xp` numpy, on the host."""
+    du = xp.roll(values, -1, axis=1) - values
     if not wrap[0]:
         du = du[:, :-1]
-    dv = jnp.roll(values, -1, axis=0) - values
+    dv = xp.roll(values, -1, axis=0) - values
     if not wrap[1]:
         dv = dv[:-1]
-    return jnp.concatenate([du.reshape(-1), dv.reshape(-1)])
+    return xp.concatenate([du.reshape(-1), dv.reshape(-1)])
 
 
 def _choose_objects(scene: dt.Scene, object) -> tuple:
@@ -459,30 +456,28 @@ def fit_texture(
     levels = view_levels(noises, scenes, targets, gbs)
     factors = [(levels[0] / level) ** 2 for level in levels]
     # Censored channels are left out.
-    weights = [(f * jnp.where(t.clipped, 0.0, t.weight)).astype(dtype) for f, t in zip(factors, targets)]
+    weights = [(f * np.where(np.asarray(t.clipped), 0.0, np.asarray(t.weight))).astype(dtype) for f, t in zip(factors, targets)]
     lam = float(smoothness)
     t_trace = time.perf_counter() - t0
 
     start = {k: getattr(scene.objects[k[0]].material, k[1]) for k in free}
     start = {k: v.values if k in maps else v for k, v in start.items()}
     # A start on a bound of [0, 1] is moved just inside (beyond it, a value is held).
+    # (The set-up is on the host, in numpy: an eager jax operation compiles a program of
+    # its own, a shape, and a first fit ran some fifty of them.)
     theta0 = {
-        k: _to_theta(
-            k[1], jnp.asarray(v, dtype) if k[1] == "es" else jnp.clip(jnp.asarray(v, dtype), _EDGE, 1 - _EDGE)
-        )
+        k: np.log(np.asarray(v, dtype)) if k[1] == "es" else np.clip(np.asarray(v, dtype), _EDGE, 1 - _EDGE)
         for k, v in start.items()
     }
-    ones = {k: jnp.ones_like(v) for k, v in theta0.items()}
-    images = tuple(t.image.astype(dtype) for t in targets)
+    ones = jax.device_put({k: np.ones_like(v) for k, v in theta0.items()})
     local_gbs = gbs  # whole, in this process: the report reads them
-    if mesh is not None:
-        gbs, images, weights = _spread(mesh, gbs, images, weights)
+    gbs, place = _spread(mesh, gbs) if mesh is not None else (gbs, jax.device_put)
     base = _Problem(
         gbs,
         tuple(scenes),
-        images,
-        tuple(jnp.sqrt(w) for w in weights),
-        theta0,
+        tuple(place(np.asarray(t.image, dtype)) for t in targets),
+        tuple(place(np.sqrt(w)) for w in weights),
+        jax.device_put(theta0),
         ones,
         ones,
         indices,
@@ -491,16 +486,15 @@ def fit_texture(
         wrap,
         lam,
     )
-    base, diag, seen, used, top = _determined(base, weights, lam)
-    if maps and not any(bool(_host(jnp.any(v))) for v in seen.values()):
+    base, diag, seen, used, top = _determined(base, weights, lam, place)
+    if maps and not any(v.any() for v in seen.values()):
         raise ValueError(
             f"fit_texture: no texel of objects{list(indices)}'s textures is determined by the target: no lit pixel sees "
             "one for two pixels' worth of its bilinear weight (check the camera, the lights, and the texture's size)"
         )
-    seen = {k: _host(v) for k, v in seen.items()}
-    weights = [jnp.where(u, w, 0.0) for u, w in zip(used, weights)]
-    fitted = {k: (jnp.asarray(seen[k]) if lam == 0 else jnp.ones(seen[k].shape, bool)) for k in maps}
-    if unseen_scalars := [k for k in free if k not in maps and float(np.min(_host(diag[k]))) <= UNSEEN * top]:
+    weights = [np.where(u, w, 0.0) for u, w in zip(used, weights)]
+    fitted = {k: (seen[k] if lam == 0 else np.ones(seen[k].shape, bool)) for k in maps}
+    if unseen_scalars := [k for k in free if k not in maps and float(np.min(diag[k])) <= UNSEEN * top]:
         raise ValueError(
             f"fit_texture: the target does not depend on objects[{unseen_scalars[0][0]}].material."
             f"{unseen_scalars[0][1]} "
@@ -509,9 +503,9 @@ def fit_texture(
     scale = _variable_scale(base, diag, fitted)
     # (a scalar's the shape of its value: holding one channel of an RGB ci on a bound,
     # `_holding`, keeps the shapes and so the compiled programs)
-    mask = {k: (fitted[k].astype(dtype) if k in maps else jnp.ones(np.shape(theta0[k]), dtype)) for k in free}
-    problem = eqx.tree_at(lambda q: (q.scale, q.mask), base, (scale, mask))
-    y0 = {k: theta0[k] * scale[k] for k in free}
+    mask = {k: (fitted[k].astype(dtype) if k in maps else np.ones(np.shape(theta0[k]), dtype)) for k in free}
+    problem = eqx.tree_at(lambda q: (q.scale, q.mask), base, jax.device_put((scale, mask)))
+    y0 = jax.device_put({k: theta0[k] * scale[k] for k in free})
     t1 = time.perf_counter()
     y0, below = _projected_start(problem, y0)
     # A scalar cs best below 0 is 0, its object's es undetermined: both held there, and
@@ -556,8 +550,7 @@ def fit_texture(
     if es_texture:  # and from the start's to the solution's, for the errors
         problem, y_end = _rescaled(problem, sol.value)
         sol = eqx.tree_at(lambda s: s.value, sol, y_end)
-    theta = problem.unscale(sol.value)
-    jax.block_until_ready(theta)
+    theta = problem.host_unscale(sol.value)
     t_solve = time.perf_counter() - t1
     on_bound = {k: ~np.isnan(a) for k, a in at.items()}
     n_on_bound = sum(int(v.sum()) for v in on_bound.values())  # values: an RGB ci counts 3
@@ -571,14 +564,13 @@ def fit_texture(
     # Stopped by the tolerances, where steps no longer lowered |r|^2 (`_StallingLM`), or
     # out of steps: how far from the minimum is bounded below (`_remaining`).
     stopped = is_success(sol.result)
-    stalled = stopped and bool(_stalled(sol.state))
+    stalled = stopped and bool(_stalled(_host(sol.state.search_state.step_size)))
 
     # The report is made on the host from whole arrays (the values, then each view's
     # model image shaded from its whole G-buffer).
-    p = {k: jnp.asarray(_host(v)) for k, v in problem.physical(theta).items()}
+    p = jax.device_put(problem.physical(theta, np))
     fitted_scenes = [_with(x, p) for x in scenes]
     models = [np.asarray(dt.shade(g, x)) for g, x in zip(local_gbs, fitted_scenes)]
-    weights = [_host(w) for w in weights]
     images = [np.asarray(t.image) for t in targets]
     r_data = np.concatenate([(np.sqrt(w) * (m - i)).reshape(-1) for w, m, i in zip(weights, models, images)])
     # Entries: a ci texel counts 3; one held on a bound takes none (it absorbs no noise).
@@ -609,7 +601,7 @@ def fit_texture(
     # Each view's verdict; the parameters are shared, so each view is charged its share of them.
     views = [
         assess(
-            eqx.tree_at(lambda t: t.weight, t, jnp.asarray(w / f)),
+            eqx.tree_at(lambda t: t.weight, t, jax.device_put(w / f)),
             model,
             g,
             noise=v_noise,
@@ -713,7 +705,7 @@ def fit_texture(
             )
         warnings += [w if len(views) == 1 else f"view {v}: {w}" for w in found]
     if lam > 0 and any(g.verdict == "misfit" for g in views):
-        prior_loss = float(np.sum(_host(problem.prior(theta)).astype(np.float64) ** 2))
+        prior_loss = float(np.sum(problem.prior(theta, np).astype(np.float64) ** 2))
         share = prior_loss / (prior_loss + float(np.sum(r_data**2)))
         warnings.append(
             f"the smoothness prior (weight {lam:g}) may cause the misfit: it holds the texture smoother than the "
@@ -799,10 +791,11 @@ def fit_texture(
 _decoding = contextvars.ContextVar("decoding", default=False)
 
 
-def _determined(base: "_Problem", weights, lam: float):
+def _determined(base: "_Problem", weights, lam: float, place):
     """Which texels the target determines, and which pixels the fit uses: ``(problem
     with those pixels' weights, the columns' squared norms, the determined texels per
-    texture, the used pixels per view, the largest norm)``.
+    texture, the used pixels per view, the largest norm)``, on the host. `weights`: per
+    view its pixels' (numpy); `place` puts an image's array where the problem's are.
 
     A texel is fitted where the light reaches it and the pixels that see it (in every
     view) add up to two pixels' worth of its bilinear weight (`MIN_COVERAGE`): finer
@@ -814,20 +807,22 @@ def _determined(base: "_Problem", weights, lam: float):
     maps = base.maps
     used = tuple(w > 0 for w in weights)
     while True:
-        diag, coverage = _columns(base, used)
-        top = max(float(_host(jnp.max(diag[k]))) for k in (maps or base.free))
+        diag, coverage = (
+            {k: _host(v) for k, v in d.items()} for d in _columns(base, tuple(place(u) for u in used))
+        )
+        top = max(float(np.max(diag[k])) for k in (maps or base.free))
         seen = {k: (diag[k] > UNSEEN * top) & (coverage[k] >= MIN_COVERAGE) for k in maps}
         if lam > 0:
             break
-        touched = _touching(base, {k: ~seen[k] for k in maps})
-        keep = tuple(u & ~t for u, t in zip(used, touched))
-        if all(bool(_host(jnp.all(a == b))) for a, b in zip(keep, used)):
+        touched = _touching(base, jax.device_put({k: ~seen[k] for k in maps}))
+        keep = tuple(u & ~_host(t) for u, t in zip(used, touched))
+        if all(np.array_equal(a, b) for a, b in zip(keep, used)):
             break
         used = keep
         base = eqx.tree_at(
             lambda q: q.sqrt_weights,
             base,
-            tuple(jnp.sqrt(jnp.where(u, w, 0.0)) for u, w in zip(used, weights)),
+            tuple(place(np.sqrt(np.where(u, w, 0.0))) for u, w in zip(used, weights)),
         )
         if top == 0:
             break
@@ -846,11 +841,12 @@ def _host(x) -> np.ndarray:
     return np.asarray(x)
 
 
-def _spread(mesh, gbs, images, weights):
-    """The views' G-buffers (their per-sample arrays, split along the samples), images
-    and weights (split along the rows) placed over the devices of `mesh`, a 1-D
-    `jax.sharding.Mesh` (of this process's devices, or, with several processes, of
-    theirs); what does not split evenly, and everything else, on every device."""
+def _spread(mesh, gbs):
+    """The views' G-buffers (their per-sample arrays, split along the samples) placed
+    over the devices of `mesh`, a 1-D `jax.sharding.Mesh` (of this process's devices,
+    or, with several processes, of theirs), with a function that places an image's
+    array (a target's, its weights: split along the rows); what does not split evenly,
+    and everything else, on every device."""
     from jax.sharding import NamedSharding, PartitionSpec
 
     if not isinstance(mesh, jax.sharding.Mesh) or len(mesh.axis_names) != 1:
@@ -875,7 +871,7 @@ def _spread(mesh, gbs, images, weights):
     for gb in gbs:
         n = gb.object_id.shape[0]
         out.append(jax.tree.map(lambda x, n=n: put(x, -1 if x.ndim and x.shape[-1] == n else None), gb))
-    return tuple(out), tuple(put(x, 0) for x in images), [put(w, 0) for w in weights]
+    return tuple(out), lambda x: put(x, 0)
 
 
 class _Problem(eqx.Module):
@@ -895,11 +891,16 @@ class _Problem(eqx.Module):
     wrap: tuple = eqx.field(static=True)
     smoothness: float = eqx.field(static=True)
 
-    def physical(self, theta):
-        return {k: _to_physical(k[1], v) for k, v in theta.items()}
+    def physical(self, theta, xp=jnp):
+        return {k: _to_physical(k[1], v, xp) for k, v in theta.items()}
 
     def unscale(self, y):
         return {k: jnp.where(self.mask[k] > 0, y[k] / self.scale[k], self.theta0[k]) for k in self.free}
+
+    def host_unscale(self, y) -> dict:
+        """`unscale` on the host (numpy, the same values), of whole arrays."""
+        mask, scale, theta0 = (self.mask, self.scale, self.theta0)
+        return {k: np.where(_host(mask[k]) > 0, _host(y[k]) / _host(scale[k]), _host(theta0[k])) for k in self.free}
 
     def data_residual(self, theta):
         p = self.physical(theta)
@@ -909,13 +910,13 @@ class _Problem(eqx.Module):
             parts.append((sw * (model - image)).reshape(-1))
         return parts[0] if len(parts) == 1 else jnp.concatenate(parts)
 
-    def prior(self, theta):
+    def prior(self, theta, xp=jnp):
         """The smoothness prior's residual: sqrt(w) times each free texture's
-        neighbour differences (needs `smoothness` > 0)."""
-        p = self.physical(theta)
+        neighbour differences (needs `smoothness` > 0). With `xp` numpy, on the host."""
+        p = self.physical(theta, xp)
         wrap = dict(self.wrap)
-        prior = [_neighbour_differences(p[k], wrap[k[0]]) for k in self.maps]
-        return math.sqrt(self.smoothness) * jnp.concatenate(prior)
+        prior = [_neighbour_differences(p[k], wrap[k[0]], xp) for k in self.maps]
+        return math.sqrt(self.smoothness) * xp.concatenate(prior)
 
     def residual(self, y):
         theta = self.unscale(y)
@@ -959,12 +960,12 @@ def _column_norms(problem: _Problem, theta) -> dict:
 def _variable_scale(problem: _Problem, diag: dict, fitted: dict) -> dict:
     """Each free entry's scale, the square root of its column's squared norm `diag`
     (with a smoothness prior, plus its diagonal): unit columns of J, the Jacobi
-    preconditioner folded into the variables (1 for texels not `fitted`)."""
+    preconditioner folded into the variables (1 for texels not `fitted`). On the host."""
     lam = problem.smoothness
     return {
-        k: jnp.where(fitted[k], jnp.sqrt(jnp.maximum(diag[k] + lam * 4.0, 1e-300)), 1.0)
+        k: np.where(fitted[k], np.sqrt(np.maximum(diag[k] + lam * 4.0, 1e-300)), 1.0)
         if k in problem.maps
-        else jnp.sqrt(diag[k])
+        else np.sqrt(diag[k])
         for k in problem.free
     }
 
@@ -976,12 +977,13 @@ def _rescaled(problem: _Problem, y):
     the guess, its J^T J can be too ill-conditioned for the conjugate gradients of the
     steps and of the standard errors (a probe's 2000 iterations did not converge).
     Where a column is 0 at `y` the scale is kept."""
-    theta = problem.unscale(y)
-    diag = _column_norms(problem, theta)
-    fitted = {k: problem.mask[k] > 0 for k in problem.maps}
+    theta = problem.host_unscale(y)
+    diag = {k: _host(v) for k, v in _column_norms(problem, jax.device_put(theta)).items()}
+    fitted = {k: _host(problem.mask[k]) > 0 for k in problem.maps}
     new = _variable_scale(problem, diag, fitted)
-    scale = {k: jnp.where(diag[k] > 0, new[k], problem.scale[k]) for k in problem.free}
-    return eqx.tree_at(lambda q: q.scale, problem, scale), {k: theta[k] * scale[k] for k in problem.free}
+    scale = {k: np.where(diag[k] > 0, new[k], _host(problem.scale[k])) for k in problem.free}
+    y = {k: theta[k] * scale[k] for k in problem.free}
+    return eqx.tree_at(lambda q: q.scale, problem, jax.device_put(scale)), jax.device_put(y)
 
 
 @once_jit
@@ -1096,7 +1098,8 @@ def _too_narrow(problem: _Problem, y, sigma: float, se: dict) -> dict:
     its value at the fit). Computed in classes of texels `_stencil`'s reach 2 apart
     (each pixel sees one of a class at most): a class's texels moved together, five
     shading passes, a derivative's and a lookup (`_looked_up`)."""
-    theta = problem.unscale(y)
+    theta = problem.host_unscale(y)
+    on_device = jax.device_put(theta)
     wrap = dict(problem.wrap)
     out = {}
     for k in problem.maps:
@@ -1107,7 +1110,7 @@ def _too_narrow(problem: _Problem, y, sigma: float, se: dict) -> dict:
         ok = (_host(problem.mask[k]) > 0) & np.isfinite(unit)
         unit = np.where(ok, unit, 0.0)
         offsets = np.stack([sign * n * unit for n in RISES_AT for sign in (1, -1)])
-        steps = jnp.asarray(offsets, theta[k].dtype)
+        steps = jax.device_put(offsets.astype(theta[k].dtype))
         pr = _stencil._period(rows, 2, wrap[k[0]][1]) or rows
         pc = _stencil._period(cols, 2, wrap[k[0]][0]) or cols
         rises, curvature = np.zeros((len(steps), rows * cols)), np.zeros(rows * cols)
@@ -1117,7 +1120,7 @@ def _too_narrow(problem: _Problem, y, sigma: float, se: dict) -> dict:
                 chosen[a::pr, b::pc] = True
                 if not (chosen := chosen & ok).any():
                     continue
-                for d, slope, which in _texel_rises(problem, theta, k, jnp.asarray(chosen), steps):
+                for d, slope, which in _texel_rises(problem, on_device, k, jax.device_put(chosen), steps):
                     which, d, slope = _host(which).reshape(-1), _host(d).reshape(len(steps), -1), _host(slope).reshape(-1)
                     seen = which >= 0
                     curvature += np.bincount(which[seen], weights=slope[seen], minlength=rows * cols)
@@ -1160,12 +1163,12 @@ class _StallingLM(optx.LevenbergMarquardt):
 
     def terminate(self, fn, y, args, options, state, tags):
         done, result = super().terminate(fn, y, args, options, state, tags)
-        return done | _stalled(state), result
+        return done | _stalled(state.search_state.step_size), result
 
 
-def _stalled(state) -> jax.Array:
-    """Whether `_StallingLM`'s trust region has shrunk below `_SMALLEST_STEP`."""
-    return state.search_state.step_size < _SMALLEST_STEP
+def _stalled(step_size):
+    """Whether `_StallingLM`'s trust region (its `step_size`) has shrunk below `_SMALLEST_STEP`."""
+    return step_size < _SMALLEST_STEP
 
 
 @solve_jit
@@ -1207,19 +1210,19 @@ def _placed(problem: _Problem, y, at: dict, step: float = 0.0) -> dict:
     """`y` with the values `at` names (as `_beyond`) on their bounds (`step` beyond)."""
     out = dict(y)
     for k, a in at.items():
-        beyond = np.where(a == 0, -step, 1 + step)
-        value = jnp.asarray(beyond, y[k].dtype) * problem.scale[k].astype(y[k].dtype)
-        out[k] = jnp.where(jnp.asarray(~np.isnan(a)), value, y[k])
+        dtype = y[k].dtype
+        value = np.where(a == 0, -step, 1 + step).astype(dtype) * _host(problem.scale[k]).astype(dtype)
+        out[k] = jax.device_put(np.where(~np.isnan(a), value, _host(y[k])))
     return out
 
 
 def _holding(problem: _Problem, at: dict) -> _Problem:
     """`problem` with the values `at` names (as `_beyond`) held on their bounds."""
-    held = {k: jnp.asarray(~np.isnan(a)) for k, a in at.items()}
     theta0, mask = dict(problem.theta0), dict(problem.mask)
     for k, a in at.items():
-        theta0[k] = jnp.where(held[k], jnp.asarray(np.nan_to_num(a), theta0[k].dtype), theta0[k])
-        mask[k] = jnp.where(held[k], 0.0, mask[k]).astype(mask[k].dtype)
+        held, t, m = ~np.isnan(a), _host(theta0[k]), _host(mask[k])
+        theta0[k] = jax.device_put(np.where(held, np.nan_to_num(a).astype(t.dtype), t))
+        mask[k] = jax.device_put(np.where(held, 0.0, m).astype(m.dtype))
     return eqx.tree_at(lambda q: (q.theta0, q.mask), problem, (theta0, mask))
 
 
@@ -1259,7 +1262,7 @@ def _bounded_linear(problem: _Problem, y, linear: tuple, stencil, at: dict | Non
         if not bool(ok):
             return start, none
         y = _placed(problem, new, at)
-        joins = _beyond(held, held.unscale(new))
+        joins = _beyond(held, held.host_unscale(new))
         if any((~np.isnan(a)).any() for a in joins.values()):
             at = {k: np.where(np.isnan(joins[k]), a, joins[k]) for k, a in at.items()}
             continue
@@ -1291,7 +1294,7 @@ def _solve_in_bounds(problem: _Problem, y0, max_steps, rtol, atol):
     for _ in range(_BOUND_ROUNDS):
         sol = _solve(problem, y, max_steps, rtol, atol)
         steps += int(sol.stats["num_steps"])
-        at = _beyond(problem, problem.unscale(sol.value))
+        at = _beyond(problem, problem.host_unscale(sol.value))
         on = _placed(problem, sol.value, at)
         sol = eqx.tree_at(lambda s: s.value, sol, on)
         released = _let_go(problem, on, at) if is_success(sol.result) else None
@@ -1474,7 +1477,7 @@ def _projected_start(problem: _Problem, y0):
         if before is not None and all(np.array_equal(before[k], a, equal_nan=True) for k, a in bounds.items()):
             break
         held = _holding(problem, bounds)
-    theta = problem.unscale(y)
+    theta = problem.host_unscale(y)
     # A scalar cs whose best value is below 0 has its constrained one at 0 (|r|^2 is
     # convex in the linear values), where its object's es does nothing.
     below = tuple(k for k in linear if k[1] == "cs" and k not in problem.maps and float(theta[k]) < 0)
@@ -1504,7 +1507,7 @@ def _search(at, state, k, scale, t0, grid: bool):
     seen = {} if state[1] is None else {t0: state}
 
     def point(t, base):
-        new, f, g, ok = at({**base, k: jnp.asarray(t * scale, base[k].dtype)})
+        new, f, g, ok = at({**base, k: jax.device_put(np.asarray(t * scale, base[k].dtype))})
         if ok:
             seen[t] = (new, f, g)
         return ok
@@ -1710,7 +1713,7 @@ def _remaining(problem: _Problem, y, sigma: float, solve) -> tuple[float, int]:
     the values' rounding (``1e3 eps`` of each, as `fit`'s report): a noise-free fit's
     step and its noise level are both rounding. NaN where the solve did not converge.
     Returns ``(bound, how many values were held on a bound)``."""
-    p = problem.physical(problem.unscale(y))
+    p = problem.physical(problem.host_unscale(y), np)
     free, held = {}, 0
     for k in y:
         v = _host(p[k])
@@ -1718,19 +1721,19 @@ def _remaining(problem: _Problem, y, sigma: float, solve) -> tuple[float, int]:
         fitted = _host(problem.mask[k]) > 0
         on = (lower | upper).reshape(v.shape) & fitted
         free[k], held = fitted & ~on, held + int(np.sum(on))
-    g = _gradient(problem, y)
-    g = {k: jnp.where(jnp.asarray(free[k])[None], v, 0) for k, v in g.items()}
-    dx, _, ok = solve(g)
+    g = {k: np.where(free[k][None], _host(v), 0) for k, v in _gradient(problem, y).items()}
+    dx, _, ok = solve(jax.device_put(g))
+    dx = {k: _host(v) for k, v in dx.items()}
     if not bool(np.all(_host(ok))) or not sigma > 0:
         return float("nan"), held
     eps = float(np.finfo(np.dtype(jax.tree.leaves(y)[0].dtype)).eps)
     resolved = any(
-        bool(np.any(np.abs(_host(dx[k])[0]) > 1e3 * eps * np.maximum(np.abs(_host(y[k])), _host(problem.scale[k]))))
+        bool(np.any(np.abs(dx[k][0]) > 1e3 * eps * np.maximum(np.abs(_host(y[k])), _host(problem.scale[k]))))
         for k in y
     )
     if not resolved:
         return 0.0, held
-    quad = sum(float(np.sum(_host(g[k] * dx[k]).astype(np.float64))) for k in g)
+    quad = sum(float(np.sum((g[k] * dx[k]).astype(np.float64))) for k in g)
     return math.sqrt(max(quad, 0.0)) / sigma, held
 
 
@@ -1765,7 +1768,7 @@ def _prior_share(problem: _Problem, y, solve):
     Returns ``(estimate, whether every solve converged)``."""
     rows = jax.eval_shape(lambda: problem.prior(problem.unscale(y)))
     z = np.random.default_rng(0).choice(np.array([-1.0, 1.0]), size=(_PRIOR_PROBES,) + rows.shape)
-    values, _, ok = solve(_prior_probes(problem, y, jnp.asarray(z, rows.dtype)))
+    values, _, ok = solve(_prior_probes(problem, y, jax.device_put(np.asarray(z, rows.dtype))))
     if not bool(np.all(_host(ok))):
         return float("nan"), False
     return float(np.mean(_host(_prior_norms(problem, y, values)).astype(np.float64))), True
@@ -1807,7 +1810,7 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing, layout, solve)
         unit = np.zeros(y[k].shape, zeros[k].dtype)
         unit[idx] = 1.0
         probes.append({**zeros, k: unit})
-    stacked = {k: jnp.asarray(np.stack([pr[k] for pr in probes])) for k in free}
+    stacked = jax.device_put({k: np.stack([pr[k] for pr in probes]) for k in free})
     values, counts, ok = solve(stacked)
     x = {k: _host(v) for k, v in values.items()}
     cg_steps = int(np.max(_host(counts)))

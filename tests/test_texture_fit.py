@@ -418,7 +418,7 @@ def test_levenberg_marquardt_stops_where_its_steps_no_longer_lower_the_residual(
         plain = optx.least_squares(
             residual, optx.LevenbergMarquardt(0.0, 0.0, linear_solver=linear), y0, max_steps=500, throw=False
         )
-        assert sol.result == optx.RESULTS.successful and bool(_texture._stalled(sol.state))
+        assert sol.result == optx.RESULTS.successful and bool(_texture._stalled(sol.state.search_state.step_size))
     assert int(sol.stats["num_steps"]) < 60, int(sol.stats["num_steps"])
     np.testing.assert_allclose(np.asarray(sol.value), exact, atol=1e-5)
     assert int(plain.stats["num_steps"]) == 500
