@@ -84,7 +84,9 @@ class TextureFit:
 
     - `scene`: the scene with the fitted values.
     - `textures`, `standard_errors`: per free texture, the fitted texels and their
-      standard errors (NaN where the image determines no value), keyed by the
+      standard errors (NaN where the image determines no value, and where the
+      conjugate-gradient solve that probes a texel's did not converge: a warning
+      says so), keyed by the
       coefficient's name ("ci") where one object is fitted, else by the object's too
       ("objects[2].ci"); `values`, `errors`, `determined` are keyed alike.
     - `values`, `errors`: the free coefficients that are not textures and their
@@ -627,9 +629,9 @@ def fit_texture(
     short = remaining > SHORT or (stalled and not math.isfinite(remaining))
     converged = stopped and not short and settled
     t4 = time.perf_counter()
-    se_tex, se_val, probing_error, cg_steps, weak, (unsolved, probes) = {}, {}, float("nan"), 0, 0, (0, 0)
+    se_tex, se_val, probing_error, cg_steps, weak, unsolved = {}, {}, float("nan"), 0, 0, (0, 0, 0)
     if errors:
-        se_tex, se_val, probing_error, cg_steps, weak, (unsolved, probes) = _standard_errors(
+        se_tex, se_val, probing_error, cg_steps, weak, unsolved = _standard_errors(
             problem, sol.value, theta, sigma, spacing, layout, solve
         )
     # es texels whose error bar the image does not support: none given (`_too_narrow`)
@@ -725,11 +727,15 @@ def fit_texture(
             f"{math.sqrt(WEAK):.0f}x what the pixels that see each would give it alone (neighbouring texels trade "
             "off against each other: the texture is finer than the image there)"
         )
-    if unsolved:
+    if unsolved[0]:
+        failed, probes, missing = unsolved
+        everyone = not any(np.isfinite(np.asarray(v)).any() for v in [*se_tex.values(), *se_val.values()])
         warnings.append(
-            f"no standard errors: {unsolved} of the {probes} conjugate-gradient solves that probe (J^T J)^-1 did "
-            f"not converge in {_CG_STEPS} iterations ({np.dtype(dtype).name}: J^T J too ill-conditioned for its "
-            "rounding, or a value the image barely determines)"
+            ("no standard errors: " if everyone else f"{missing} texel values have no standard error: ")
+            + f"{failed} of the {probes} conjugate-gradient solves that probe (J^T J)^-1 did not converge in "
+            f"{_CG_STEPS} iterations ({np.dtype(dtype).name}: J^T J too ill-conditioned for its rounding, or a value "
+            "the image barely determines)"
+            + ("" if everyone else "; each texel's error is its own class's solve, the others' are computed")
         )
     if errors and probing_error > 0.05:
         warnings.append(
@@ -1779,8 +1785,9 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing, layout, solve)
     ``sigma^2 (J^T J)^-1`` by probing (see the module's docstring), its solves by
     `solve` (`_inverse`) on the probes of `layout` (`_layout`). Returns ``(per
     texture, per scalar, probing error, CG iterations, weakly determined values,
-    (probes whose solve did not converge, probes))``; where any did not, every error
-    is NaN.
+    (probes whose solve did not converge, probes, fitted values left without an
+    error))``. An error is NaN where its class's solve did not converge, and every one
+    where a free scalar's did (its column of the inverse enters every error).
 
     A probe is one colour class (texels `spacing` apart) of one block: a whole texture
     where it is the only free one (its channels couple only through the free scalars,
@@ -1814,11 +1821,16 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing, layout, solve)
     values, counts, ok = solve(stacked)
     x = {k: _host(v) for k, v in values.items()}
     cg_steps = int(np.max(_host(counts)))
-    failed = int(np.sum(~_host(ok)))
-    if failed:  # an unconverged solve's column is not the inverse's: no error is given
-        nan = {k: np.full(np.shape(y[k]), np.nan) for k in free}
-        return {k: nan[k] for k in maps}, {k: nan[k] for k in scalars}, float("nan"), cg_steps, 0, (failed, len(probes))
+    ok = _host(ok)
+    failed = int(np.sum(~ok))
     n_cls = len(blocks) * spacing * spacing
+    if not ok[n_cls:].all():  # an unconverged solve's column is not the inverse's: no error is given
+        nan = {k: np.full(np.shape(y[k]), np.nan) for k in free}
+        n_values = sum(int(np.sum(_host(mask[k]) > 0)) for k in free)
+        return (
+            {k: nan[k] for k in maps}, {k: nan[k] for k in scalars}, float("nan"), cg_steps, 0,
+            (failed, len(probes), n_values),
+        )
     # The scalars' columns of the inverse: at the texels (X_t) and at the scalars (their block).
     xt = (
         {k: np.stack([x[k][n_cls + s].reshape(-1) for s in range(len(entries))], -1) for k in maps}
@@ -1839,7 +1851,8 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing, layout, solve)
         mine = in_block(k, c)
         for a in range(spacing):
             for b in range(spacing):
-                sol = x[k][index[(bk, a, b)]].reshape(-1)
+                n = index[(bk, a, b)]
+                sol = x[k][n].reshape(-1) if ok[n] else np.full(where[k][0].shape, np.nan)
                 if scalars:
                     cls = mine & (i % spacing == a) & (j % spacing == b)
                     sol = sol - xt[k] @ (s_inv @ xt[k][cls].sum(axis=0))  # X_t^T 1_C
@@ -1859,10 +1872,11 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing, layout, solve)
         return out
 
     fine, coarse = diagonal(spacing), diagonal(spacing // 2)
-    se_tex, worst, weak = {}, 0.0, 0
+    se_tex, worst, weak, missing = {}, 0.0, 0, 0
     for k in maps:
         sc = _host(scale[k]).reshape(-1)
         fitted = _host(mask[k]).reshape(-1) > 0
+        missing += int(np.sum(fitted & np.isnan(fine[k])))
         # In the scaled variables an entry alone would have a variance of about 1.
         weak += int(np.sum(fitted & (fine[k] > WEAK)))
         var = np.maximum(fine[k], 0) / sc**2
@@ -1871,12 +1885,12 @@ def _standard_errors(problem: _Problem, y, theta, sigma, spacing, layout, solve)
         if k[1] == "es":
             se = se * np.exp(_host(theta[k])).reshape(-1)
         se_tex[k] = se.reshape(y[k].shape)
-        ok = (_host(mask[k]).reshape(-1) > 0) & (var > 0)
-        if ok.any():
-            worst = max(worst, float(np.max(np.abs(np.sqrt(var_c[ok] / var[ok]) - 1))))
+        both = fitted & (var > 0) & np.isfinite(var_c)  # (a coarse class holds a fine one unsolved)
+        if both.any():
+            worst = max(worst, float(np.max(np.abs(np.sqrt(var_c[both] / var[both]) - 1))))
     se_val = {k: np.zeros(y[k].shape) for k in scalars}
     for s, (k, idx) in enumerate(entries):
         var = float(x[k][n_cls + s][idx]) / float(np.asarray(_host(scale[k]))[idx]) ** 2
         se = sigma * math.sqrt(max(var, 0.0))
         se_val[k][idx] = se * float(np.exp(np.asarray(_host(theta[k]))[idx])) if k[1] == "es" else se
-    return se_tex, se_val, worst, cg_steps, weak, (0, len(probes))
+    return se_tex, se_val, worst, cg_steps, weak, (failed, len(probes), missing)

@@ -294,6 +294,50 @@ def test_a_float32_fit_gets_float64s_standard_errors_or_none_and_says_so(monkeyp
     assert said.startswith("no standard errors: ") and "did not converge in 3 iterations (float32" in said, said
 
 
+def test_a_probe_that_did_not_converge_withholds_only_the_errors_it_probes(monkeypatch):
+    # A texel's error is read from its own class's conjugate-gradient solve and the free
+    # scalars' (their columns of the inverse enter every error): where one class's solve
+    # does not converge, its texels get no error and the rest keep theirs; where a
+    # scalar's does not, no value gets one.
+    scene, true = wall()
+    target = np.asarray(dt.render(scene)) + 0.01 * np.random.default_rng(3).normal(size=(32, 32, 3))
+    start = start_of(scene, cs=0.5, es=10.0)
+    full = fitting.fit_texture(start, target, free=("ci", "cs", "es"), noise=0.01)
+    n_probes = 8 * 8 + 2  # spacing 8: one class a texel of 8 x 8 (ci's channels together), then cs and es
+    inverse = _texture._inverse
+
+    def failing(*which):
+        def made(*args):
+            solve = inverse(*args)
+
+            def solved(stacked):
+                values, counts, ok = solve(stacked)
+                if jax.tree.leaves(stacked)[0].shape[0] == n_probes:
+                    ok = np.array(ok)
+                    ok[list(which)] = False
+                return values, counts, ok
+
+            return solved
+
+        return made
+
+    assert full.determined["ci"][0, 5].all() and not any("conjugate-gradient" in w for w in full.warnings)
+    monkeypatch.setattr(_texture, "_inverse", failing(5))  # the class of texel (0, 5)
+    part = fitting.fit_texture(start, target, free=("ci", "cs", "es"), noise=0.01)
+    lost = np.zeros((8, 8, 3), bool)
+    lost[0, 5] = True
+    assert np.isnan(part.standard_errors["ci"][lost]).all()
+    np.testing.assert_array_equal(part.standard_errors["ci"][~lost], full.standard_errors["ci"][~lost])
+    assert part.errors == full.errors and part.probing_error <= full.probing_error
+    (said,) = [w for w in part.warnings if "conjugate-gradient" in w]
+    assert said.startswith(f"3 texel values have no standard error: 1 of the {n_probes} conjugate-gradient"), said
+    monkeypatch.setattr(_texture, "_inverse", failing(n_probes - 1))  # es's
+    none = fitting.fit_texture(start, target, free=("ci", "cs", "es"), noise=0.01)
+    assert np.isnan(none.standard_errors["ci"]).all() and np.isnan([none.errors["cs"], none.errors["es"]]).all()
+    (said,) = [w for w in none.warnings if "conjugate-gradient" in w]
+    assert said.startswith(f"no standard errors: 1 of the {n_probes} conjugate-gradient"), said
+
+
 def test_black_and_white_texels_end_on_their_bounds_at_the_bounded_minimum():
     # A texel of 0 or 1 with noise has its best value beyond its bound about half the
     # time. Reflected into [0, 1], |r|^2 had a kink there that Levenberg-Marquardt's
