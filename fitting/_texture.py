@@ -243,8 +243,8 @@ class TextureFit:
         for k, tex in self.textures.items():
             se = self.standard_errors[k]
             good = np.isfinite(se)
-            med = float(np.median(se[good])) if good.any() else float("nan")
-            lines.append(f"  {k}: texture {tex.shape[:2]}, median standard error {med:.3g}")
+            med = f"median standard error {np.median(se[good]):.3g}" if good.any() else "no standard errors"
+            lines.append(f"  {k}: texture {tex.shape[:2]}, {med}")
         for k, v in self.values.items():
             bound = np.ravel(self.on_bound.get(k, np.zeros(np.shape(v), bool)))
             shown = [
@@ -536,6 +536,12 @@ def fit_texture(
             for k in ("cs", "es") if es_scalar else ("cs",):
                 out.values[_name((i, k), single)] = 0.0 if k == "cs" else float(scene.objects[i].material.es)
                 out.errors[_name((i, k), single)] = float("nan")
+            if es_free and not es_scalar:  # the held es texture, reported as not determined
+                name, held_es = _name((i, "es"), single), np.asarray(scene.objects[i].material.es.values)
+                out.textures[name], out.standard_errors[name] = held_es, np.full(held_es.shape, np.nan)
+                out.determined[name] = np.zeros(held_es.shape, bool)
+                if errors:
+                    out.unbounded[name] = np.zeros(held_es.shape, bool)
             out.warnings.insert(
                 0,
                 f"objects[{i}].material.cs is 0, its lower bound: the target shows no highlight of it (its best "

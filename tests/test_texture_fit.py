@@ -661,6 +661,16 @@ def test_a_matte_texture_fitted_with_cs_and_es_holds_cs_at_0_and_names_es_undete
     det = r.determined["ci"]
     z = ((r.textures["ci"] - true) / r.standard_errors["ci"])[det]
     assert 0.8 < np.sqrt(np.mean(z**2)) < 1.2
+    # An es texture held so is reported as the start's, no texel determined (it was missing).
+    held = np.full((4, 4), 10.0)
+    t = fitting.fit_texture(
+        start_of(scene, cs=0.5, es=dt.Texture(held)), target, free=("ci", "cs", "es"), noise=0.01, errors=False
+    )
+    assert t.values["cs"] == 0.0 and "es" not in t.values
+    np.testing.assert_array_equal(t.textures["es"], held)
+    assert not t.determined["es"].any() and np.isnan(t.standard_errors["es"]).all()
+    assert "es: texture (4, 4), no standard errors" in str(t)
+    np.testing.assert_allclose(t.textures["ci"], r.textures["ci"], atol=1e-9)
 
 
 def test_a_target_the_model_cannot_explain_says_so():
