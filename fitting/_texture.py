@@ -465,8 +465,8 @@ def fit_texture(
     start = {k: getattr(scene.objects[k[0]].material, k[1]) for k in free}
     start = {k: v.values if k in maps else v for k, v in start.items()}
     # A start on a bound of [0, 1] is moved just inside (beyond it, a value is held).
-    # (The set-up is on the host, in numpy: an eager jax operation compiles a program of
-    # its own, a shape, and a first fit ran some fifty of them.)
+    # (The set-up is on the host, in numpy: each eager jax operation would compile a
+    # program of its own for its shape.)
     theta0 = {
         k: np.log(np.asarray(v, dtype)) if k[1] == "es" else np.clip(np.asarray(v, dtype), _EDGE, 1 - _EDGE)
         for k, v in start.items()
@@ -911,8 +911,10 @@ class _Problem(eqx.Module):
 
     def host_unscale(self, y) -> dict:
         """`unscale` on the host (numpy, the same values), of whole arrays."""
-        mask, scale, theta0 = (self.mask, self.scale, self.theta0)
-        return {k: np.where(_host(mask[k]) > 0, _host(y[k]) / _host(scale[k]), _host(theta0[k])) for k in self.free}
+        return {
+            k: np.where(_host(self.mask[k]) > 0, _host(y[k]) / _host(self.scale[k]), _host(self.theta0[k]))
+            for k in self.free
+        }
 
     def data_residual(self, theta):
         p = self.physical(theta)
