@@ -71,6 +71,27 @@ def _suite_options() -> dict:
     return {**_xla.quick_options(), **_xla._known(_UNOPTIMISED)}
 
 
+_checked = [0]  # JAX's compile count at the last count of the mappings (`_room_for_programs`)
+
+
+@pytest.fixture(autouse=True)
+def _room_for_programs():
+    """Compiled programs released between tests where a worker's memory mappings have
+    passed 40% of the kernel's limit. difftrace releases them itself past 50%
+    (`difftrace._release`), with a warning, inside whichever test's compile crosses it:
+    in a test that compares a command line's output line by line, that warning is a line
+    the test did not expect. Counted once every `CHECK_EVERY` compiles, as the library
+    counts them."""
+    from difftrace import _release
+
+    if _release._state["compiles"] - _checked[0] >= _release.CHECK_EVERY:
+        _checked[0] = _release._state["compiles"]
+        held, limit = _release.mappings(), _release.map_limit()
+        if held and limit and held > 0.4 * limit:
+            _release.clear_caches()
+    yield
+
+
 # A worker killed by a fatal signal (a crash in native code) is reported by pytest-xdist
 # as "worker crashed" and nothing else in the report; its fatal-error dump (every thread's
 # Python stack) goes to a file of its own in this folder, and the report of the test it
